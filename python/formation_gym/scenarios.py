@@ -1,0 +1,79 @@
+"""Loading scenarios: by name (the built-in ``envs/`` files), by path, or from a dict.
+
+Parsing and validation happen in the Rust core only; this module finds the text and merges
+keyword overrides into the scenario's dict.
+"""
+
+from __future__ import annotations
+
+import copy
+import os
+from typing import Any, Mapping, Union
+
+from formation_gym import _core
+from formation_gym._core import Scenario
+from formation_gym.errors import ScenarioError
+
+ScenarioLike = Union[str, "os.PathLike[str]", Mapping[str, Any], Scenario]
+
+__all__ = ["Scenario", "load_scenario", "builtin_names", "resolve"]
+
+
+def builtin_names() -> list[str]:
+    """Names of the scenarios shipped in ``envs/``."""
+    return list(_core.builtin_names())
+
+
+def load_scenario(path_or_name: ScenarioLike) -> Scenario:
+    """Load and validate a scenario.
+
+    Args:
+        path_or_name: a path to a JSON file, the name of a built-in scenario (``"paper_fig1_v0"``,
+            with or without ``.json``), a dict with the file's structure, or a ``Scenario``.
+
+    Returns:
+        The validated ``Scenario``.
+
+    Raises:
+        ScenarioError: the text or a value is invalid; the message names the field and the value.
+
+    Example:
+        >>> import formation_gym
+        >>> sc = formation_gym.load_scenario("paper_fig1_v0")
+        >>> sc.num_agents
+        3
+    """
+    if isinstance(path_or_name, Scenario):
+        return path_or_name
+    if isinstance(path_or_name, Mapping):
+        return Scenario.from_dict(dict(path_or_name))
+    path = os.fspath(path_or_name)
+    if os.path.isfile(path):
+        with open(path, encoding="utf-8") as f:
+            return Scenario.from_json(f.read())
+    return Scenario.builtin(path)
+
+
+def _merge(base: dict, overrides: Mapping[str, Any]) -> dict:
+    out = copy.deepcopy(base)
+    for key, value in overrides.items():
+        if isinstance(value, Mapping) and isinstance(out.get(key), dict):
+            out[key] = _merge(out[key], value)
+        else:
+            out[key] = copy.deepcopy(value)
+    return out
+
+
+def resolve(scenario: ScenarioLike, **overrides: Any) -> Scenario:
+    """``load_scenario`` plus overrides merged into the dict (nested dicts merge key by key).
+
+    Example:
+        >>> import formation_gym
+        >>> sc = formation_gym.scenarios.resolve("paper_fig1_v0", sim={"dt": 0.005})
+        >>> sc.to_dict()["sim"]["dt"]
+        0.005
+    """
+    sc = load_scenario(scenario)
+    if not overrides:
+        return sc
+    return Scenario.from_dict(_merge(sc.to_dict(), overrides))

@@ -1,0 +1,230 @@
+//! Run metrics, computed on every run from every accepted integration point.
+
+use serde::Serialize;
+
+use crate::avoidance::boundary_distance;
+use crate::dynamics::Layout;
+use crate::formation::formation_error;
+use crate::group::centroid;
+use crate::integrator::{Crossing, Observer, Stats};
+use crate::scenario::Scenario;
+use crate::Real;
+
+/// Entry into or exit from a safe annulus (the barrier term of eq. (8) switching on or off).
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct AnnulusEvent {
+    pub agent: usize,
+    pub obstacle: usize,
+    pub time: Real,
+    /// "enter" or "exit".
+    pub kind: &'static str,
+}
+
+/// An agent found inside an obstacle (distance to the boundary < 0) at an accepted point.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Collision {
+    pub agent: usize,
+    pub obstacle: usize,
+    /// First accepted point found inside.
+    pub time: Real,
+    /// Deepest penetration, metres (> 0).
+    pub depth: Real,
+}
+
+/// Everything measured on one run.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Metrics {
+    /// max over edges of ||(p_j - p_i) - (p*_j - p*_i)|| at the last sample.
+    pub formation_error_final: Real,
+    /// Largest formation error over the samples.
+    pub formation_error_peak: Real,
+    /// ||p_cen - g|| at the last sample.
+    pub centroid_distance_final: Real,
+    /// Minimum over the run of each agent's distance to each obstacle boundary, [agent][obstacle].
+    pub min_clearance: Vec<Vec<Real>>,
+    /// Smallest entry of `min_clearance` (infinite without obstacles).
+    pub min_clearance_overall: Real,
+    /// Every entry into / exit from a safe annulus, in time order.
+    pub annulus_events: Vec<AnnulusEvent>,
+    /// Collisions (agent inside an obstacle), one per episode of penetration.
+    pub collisions: Vec<Collision>,
+    /// Intervals [start, end] during which two or more agents were inside annuli (Assumption 2.1).
+    pub assumption_2_1_violations: Vec<[Real; 2]>,
+    /// Total time Assumption 2.1 was violated, seconds.
+    pub assumption_2_1_violation_time: Real,
+    /// Control effort, integral of sum_i ||u_i||^2 dt.
+    pub control_effort: Real,
+    /// First sample time after which formation error and centroid distance stay below
+    /// `converge_tol`; null if the run does not end converged.
+    pub time_to_converge: Option<Real>,
+    /// The tolerance used for `time_to_converge`.
+    pub converge_tol: Real,
+    /// Integrator work counters.
+    pub integrator: Stats,
+}
+
+/// Builds [`Metrics`] as an [`Observer`] of the integrator, plus per-sample series.
+#[derive(Clone, Debug)]
+pub struct Recorder {
+    layout: Layout,
+    m: usize,
+    min_clearance: Vec<Real>,
+    inside: Vec<bool>,
+    collisions: Vec<Collision>,
+    open_collision: Vec<Option<usize>>,
+    events: Vec<AnnulusEvent>,
+    active_count: Vec<u32>,
+    agents_active: u32,
+    violation_open: Option<Real>,
+    violations: Vec<[Real; 2]>,
+    /// Formation error per sample.
+    pub formation_error: Vec<Real>,
+    /// Centroid distance to the goal per sample.
+    pub centroid_distance: Vec<Real>,
+    sample_t: Vec<Real>,
+}
+
+impl Recorder {
+    /// A recorder for a run that starts in `active` (pairs already in an annulus count as
+    /// entering at t = 0).
+    pub fn new(sc: &Scenario, y0: &[Real], active: &[bool]) -> Self {
+        let n = sc.num_agents();
+        let m = sc.num_obstacles();
+        let mut r = Recorder {
+            layout: Layout { n },
+            m,
+            min_clearance: vec![Real::INFINITY; n * m],
+            inside: vec![false; n * m],
+            collisions: vec![],
+            open_collision: vec![None; n * m],
+            events: vec![],
+            active_count: vec![0; n],
+            agents_active: 0,
+            violation_open: None,
+            violations: vec![],
+            formation_error: vec![],
+            centroid_distance: vec![],
+            sample_t: vec![],
+        };
+        for (pair, &a) in active.iter().enumerate() {
+            if a {
+                r.crossing(Crossing { time: 0.0, agent: pair / m, obstacle: pair % m, entering: true });
+            }
+        }
+        r.point_with(sc, 0.0, y0);
+        r
+    }
+
+    fn point_with(&mut self, sc: &Scenario, t: Real, y: &[Real]) {
+        let p = self.layout.p(y);
+        for (i, pi) in p.iter().enumerate() {
+            for (k, o) in sc.obstacles.iter().enumerate() {
+                let pair = i * self.m + k;
+                let d = boundary_distance(*pi, o);
+                if d < self.min_clearance[pair] {
+                    self.min_clearance[pair] = d;
+                }
+                if d < 0.0 {
+                    match self.open_collision[pair] {
+                        Some(c) => self.collisions[c].depth = self.collisions[c].depth.max(-d),
+                        None => {
+                            self.open_collision[pair] = Some(self.collisions.len());
+                            self.collisions.push(Collision { agent: i, obstacle: k, time: t, depth: -d });
+                        }
+                    }
+                    self.inside[pair] = true;
+                } else {
+                    self.inside[pair] = false;
+                    self.open_collision[pair] = None;
+                }
+            }
+        }
+    }
+
+    /// Records the output sample at time t (an env step boundary).
+    pub fn sample(&mut self, sc: &Scenario, t: Real, y: &[Real]) {
+        let p = self.layout.p(y);
+        self.formation_error.push(formation_error(p, &sc.offsets, &sc.graph));
+        self.centroid_distance.push((centroid(p) - sc.goal).norm());
+        self.sample_t.push(t);
+    }
+
+    /// Closes open intervals and assembles the metrics.
+    pub fn finish(mut self, sc: &Scenario, t_end: Real, y: &[Real], stats: Stats) -> Metrics {
+        if let Some(t0) = self.violation_open.take() {
+            self.violations.push([t0, t_end]);
+        }
+        let tol = sc.converge_tol();
+        let mut time_to_converge = None;
+        for k in (0..self.sample_t.len()).rev() {
+            if self.formation_error[k] < tol && self.centroid_distance[k] < tol {
+                time_to_converge = Some(self.sample_t[k]);
+            } else {
+                break;
+            }
+        }
+        let n = self.layout.n;
+        let m = self.m;
+        Metrics {
+            formation_error_final: *self.formation_error.last().unwrap_or(&Real::NAN),
+            formation_error_peak: self.formation_error.iter().copied().fold(0.0, Real::max),
+            centroid_distance_final: *self.centroid_distance.last().unwrap_or(&Real::NAN),
+            min_clearance: (0..n).map(|i| self.min_clearance[i * m..(i + 1) * m].to_vec()).collect(),
+            min_clearance_overall: self.min_clearance.iter().copied().fold(Real::INFINITY, Real::min),
+            annulus_events: self.events,
+            collisions: self.collisions,
+            assumption_2_1_violation_time: self.violations.iter().map(|v| v[1] - v[0]).sum(),
+            assumption_2_1_violations: self.violations,
+            control_effort: y[self.layout.effort()],
+            time_to_converge,
+            converge_tol: tol,
+            integrator: stats,
+        }
+    }
+}
+
+/// A recorder bound to its scenario, as the integrator's observer.
+pub struct Observing<'a> {
+    pub sc: &'a Scenario,
+    pub rec: &'a mut Recorder,
+}
+
+impl Observer for Observing<'_> {
+    fn point(&mut self, t: Real, y: &[Real], _active: &[bool]) {
+        self.rec.point_with(self.sc, t, y);
+    }
+    fn crossing(&mut self, c: Crossing) {
+        self.rec.crossing(c);
+    }
+}
+
+impl Recorder {
+    fn crossing(&mut self, c: Crossing) {
+        self.events.push(AnnulusEvent {
+            agent: c.agent,
+            obstacle: c.obstacle,
+            time: c.time,
+            kind: if c.entering { "enter" } else { "exit" },
+        });
+        let cnt = &mut self.active_count[c.agent];
+        let was = *cnt > 0;
+        if c.entering {
+            *cnt += 1;
+        } else {
+            *cnt = cnt.saturating_sub(1);
+        }
+        let now = *cnt > 0;
+        match (was, now) {
+            (false, true) => self.agents_active += 1,
+            (true, false) => self.agents_active -= 1,
+            _ => {}
+        }
+        if self.agents_active >= 2 && self.violation_open.is_none() {
+            self.violation_open = Some(c.time);
+        } else if self.agents_active < 2 {
+            if let Some(t0) = self.violation_open.take() {
+                self.violations.push([t0, c.time]);
+            }
+        }
+    }
+}

@@ -1,0 +1,386 @@
+//! Scenario files (`envs/*.json`): the public format, parsed and validated here only.
+//!
+//! Flow: JSON text (or any serde source) -> [`ScenarioSpec`] (serde, unknown fields are errors)
+//! -> [`Scenario::new`] (validation; messages name the field path and the value).
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+use crate::graph::Graph;
+use crate::{Real, Vec2};
+
+/// One robot's initial state.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AgentSpec {
+    /// Initial position p_i(0).
+    pub position: [Real; 2],
+    /// Initial avoidance state zeta_i(0) of eq. (10); default zero.
+    #[serde(default)]
+    pub zeta: [Real; 2],
+}
+
+/// Desired formation p*: one offset per agent; only differences p*_j - p*_i matter.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FormationSpec {
+    pub offsets: Vec<[Real; 2]>,
+}
+
+/// Undirected formation graph; `weights` default to 1.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GraphSpec {
+    pub edges: Vec<[usize; 2]>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub weights: Option<Vec<Real>>,
+}
+
+/// A circular obstacle O_k: centre c_k (the paper's p^obs_k) and radius R_k.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ObstacleSpec {
+    pub center: [Real; 2],
+    pub radius: Real,
+}
+
+/// Gains of the combined law, with the paper's symbols.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Gains {
+    /// Formation gain c_f of eq. (3), > 0.
+    pub c_f: Real,
+    /// Proportional group gain c_P of eq. (6), > 0.
+    pub c_p: Real,
+    /// Integral group gain c_I of eq. (6), >= 0 (0 switches the integral action off).
+    pub c_i: Real,
+    /// Barrier gain c_alpha of eq. (8), > 0.
+    pub c_alpha: Real,
+    /// Diffusion gain c_zeta of eq. (10), > 0.
+    pub c_zeta: Real,
+}
+
+/// Which integrator steps the closed loop.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum Method {
+    /// Classic RK4 at a fixed substep dt / substeps, with annulus crossings located.
+    #[default]
+    Rk4,
+    /// Dormand-Prince 5(4), error-controlled, with annulus crossings located (reference quality).
+    Dopri5,
+}
+
+/// Time stepping. Defaults: dt 0.01 s, t_final 30 s, rk4 with 2 substeps.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SimSpec {
+    /// Env step / output sample period, seconds.
+    pub dt: Real,
+    /// Horizon, seconds; a multiple of dt.
+    pub t_final: Real,
+    /// Integrator.
+    pub integrator: Method,
+    /// RK4 substeps per env step (rk4 only).
+    pub substeps: u32,
+    /// Relative tolerance (dopri5 only).
+    pub rtol: Real,
+    /// Absolute tolerance (dopri5 only).
+    pub atol: Real,
+    /// Crossings located per substep (rk4) or per env step (dopri5) before the rest of it is
+    /// integrated with the switch evaluated at each stage: bounds the work in a sliding mode.
+    pub max_events: u32,
+}
+
+impl Default for SimSpec {
+    fn default() -> Self {
+        SimSpec {
+            dt: 0.01,
+            t_final: 30.0,
+            integrator: Method::Rk4,
+            substeps: DEFAULT_SUBSTEPS,
+            rtol: 1e-10,
+            atol: 1e-12,
+            max_events: 16,
+        }
+    }
+}
+
+/// Default RK4 substeps per env step (see the accuracy table in the README).
+pub const DEFAULT_SUBSTEPS: u32 = 2;
+
+/// Metric settings.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MetricsSpec {
+    /// Converged when formation error and centroid distance are both below this, for good.
+    pub converge_tol: Real,
+}
+
+impl Default for MetricsSpec {
+    fn default() -> Self {
+        MetricsSpec { converge_tol: 1e-3 }
+    }
+}
+
+/// The scenario file as written; `Serialize` gives the resolved form (defaults filled in).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ScenarioSpec {
+    /// Versioned name, e.g. `paper_fig1_v0`.
+    pub name: String,
+    /// Free text: where the numbers come from.
+    #[serde(default, skip_serializing_if = "String::is_empty")]
+    pub description: String,
+    pub agents: Vec<AgentSpec>,
+    pub formation: FormationSpec,
+    pub graph: GraphSpec,
+    #[serde(default)]
+    pub obstacles: Vec<ObstacleSpec>,
+    pub gains: Gains,
+    /// Safe distance R_safe to any obstacle boundary, > 0.
+    pub r_safe: Real,
+    /// Where the centroid is driven (the paper's origin); default [0, 0].
+    #[serde(default)]
+    pub goal: [Real; 2],
+    /// Initial integral state gamma(0) of eq. (6); default zero.
+    #[serde(default)]
+    pub gamma: [Real; 2],
+    #[serde(default)]
+    pub sim: SimSpec,
+    #[serde(default)]
+    pub metrics: MetricsSpec,
+}
+
+/// A circle in the plane, validated.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Obstacle {
+    pub center: Vec2,
+    pub radius: Real,
+}
+
+/// A validated scenario: the spec plus the derived data the laws need.
+#[derive(Clone, Debug)]
+pub struct Scenario {
+    spec: ScenarioSpec,
+    pub graph: Graph,
+    pub offsets: Vec<Vec2>,
+    pub obstacles: Vec<Obstacle>,
+    pub gains: Gains,
+    pub r_safe: Real,
+    pub goal: Vec2,
+    /// Number of env steps, t_final / dt.
+    pub steps: usize,
+}
+
+/// Largest number of env steps accepted (keeps a typo in t_final from exhausting memory).
+pub const MAX_STEPS: usize = 20_000_000;
+
+fn v(a: [Real; 2]) -> Vec2 {
+    Vec2::new(a[0], a[1])
+}
+
+fn finite(path: &str, x: Real) -> Result<Real> {
+    if x.is_finite() {
+        Ok(x)
+    } else {
+        Err(Error::invalid(path, format!("must be a finite number, got {x}")))
+    }
+}
+
+fn finite2(path: &str, a: [Real; 2]) -> Result<Vec2> {
+    for (c, x) in a.iter().enumerate() {
+        if !x.is_finite() {
+            return Err(Error::invalid(format!("{path}[{c}]"), format!("must be a finite number, got {x}")));
+        }
+    }
+    Ok(v(a))
+}
+
+fn positive(path: &str, x: Real) -> Result<Real> {
+    finite(path, x)?;
+    if x > 0.0 {
+        Ok(x)
+    } else {
+        Err(Error::invalid(path, format!("must be > 0, got {x}")))
+    }
+}
+
+impl ScenarioSpec {
+    /// Parses JSON text; errors name the JSON path of the field.
+    pub fn from_json(text: &str) -> Result<Self> {
+        let de = &mut serde_json::Deserializer::from_str(text);
+        serde_path_to_error::deserialize(de).map_err(|e| {
+            let path = e.path().to_string();
+            let inner = e.into_inner();
+            let path = if path == "." { "scenario".to_string() } else { path };
+            Error::Parse { path, message: inner.to_string() }
+        })
+    }
+}
+
+impl Scenario {
+    /// Parses and validates JSON text.
+    pub fn from_json(text: &str) -> Result<Self> {
+        Scenario::new(ScenarioSpec::from_json(text)?)
+    }
+
+    /// Validates a spec. Each rule's message names the field and the value.
+    pub fn new(mut spec: ScenarioSpec) -> Result<Self> {
+        if spec.name.trim().is_empty() {
+            return Err(Error::invalid("name", "must not be empty"));
+        }
+        let n = spec.agents.len();
+        if n == 0 {
+            return Err(Error::invalid("agents", "must list at least one agent"));
+        }
+        let mut p0 = Vec::with_capacity(n);
+        for (i, a) in spec.agents.iter().enumerate() {
+            p0.push(finite2(&format!("agents[{i}].position"), a.position)?);
+            finite2(&format!("agents[{i}].zeta"), a.zeta)?;
+        }
+        if spec.formation.offsets.len() != n {
+            return Err(Error::invalid(
+                "formation.offsets",
+                format!("expected {n} offsets (one per agent), got {}", spec.formation.offsets.len()),
+            ));
+        }
+        let offsets = spec
+            .formation
+            .offsets
+            .iter()
+            .enumerate()
+            .map(|(i, &o)| finite2(&format!("formation.offsets[{i}]"), o))
+            .collect::<Result<Vec<_>>>()?;
+        let weights = match &spec.graph.weights {
+            Some(w) if w.len() != spec.graph.edges.len() => {
+                return Err(Error::invalid(
+                    "graph.weights",
+                    format!("expected {} weights (one per edge), got {}", spec.graph.edges.len(), w.len()),
+                ))
+            }
+            Some(w) => w.clone(),
+            None => vec![1.0; spec.graph.edges.len()],
+        };
+        if n > 1 && spec.graph.edges.is_empty() {
+            return Err(Error::invalid("graph.edges", format!("is empty, but {n} agents need a connected graph")));
+        }
+        let graph = Graph::new(n, &spec.graph.edges, &weights)?;
+        spec.graph.weights = Some(weights);
+
+        let g = spec.gains;
+        positive("gains.c_f", g.c_f)?;
+        positive("gains.c_p", g.c_p)?;
+        finite("gains.c_i", g.c_i)?;
+        if g.c_i < 0.0 {
+            return Err(Error::invalid("gains.c_i", format!("must be >= 0, got {}", g.c_i)));
+        }
+        positive("gains.c_alpha", g.c_alpha)?;
+        positive("gains.c_zeta", g.c_zeta)?;
+        let r_safe = positive("r_safe", spec.r_safe)?;
+        let goal = finite2("goal", spec.goal)?;
+        finite2("gamma", spec.gamma)?;
+
+        let mut obstacles = Vec::with_capacity(spec.obstacles.len());
+        for (k, o) in spec.obstacles.iter().enumerate() {
+            let center = finite2(&format!("obstacles[{k}].center"), o.center)?;
+            let radius = positive(&format!("obstacles[{k}].radius"), o.radius)?;
+            obstacles.push(Obstacle { center, radius });
+        }
+        for (i, p) in p0.iter().enumerate() {
+            for (k, o) in obstacles.iter().enumerate() {
+                let dist = (p - o.center).norm();
+                if dist <= o.radius {
+                    return Err(Error::invalid(
+                        format!("agents[{i}].position"),
+                        format!(
+                            "agent {i} at [{}, {}] starts inside obstacles[{k}] (center [{}, {}], radius {}): \
+                             distance to the centre {dist:.6} <= radius",
+                            p.x, p.y, o.center.x, o.center.y, o.radius
+                        ),
+                    ));
+                }
+            }
+        }
+
+        let s = &spec.sim;
+        let dt = positive("sim.dt", s.dt)?;
+        let t_final = positive("sim.t_final", s.t_final)?;
+        let ratio = t_final / dt;
+        if ratio > MAX_STEPS as Real {
+            return Err(Error::invalid(
+                "sim.t_final",
+                format!("t_final / dt = {ratio:.0} steps, more than the limit of {MAX_STEPS}"),
+            ));
+        }
+        let steps = ratio.round() as usize;
+        if steps == 0 || (steps as Real * dt - t_final).abs() > 1e-9 * t_final.max(1.0) {
+            return Err(Error::invalid(
+                "sim.t_final",
+                format!("must be a positive multiple of sim.dt = {dt}, got {t_final}"),
+            ));
+        }
+        if s.substeps == 0 {
+            return Err(Error::invalid("sim.substeps", "must be >= 1, got 0"));
+        }
+        positive("sim.rtol", s.rtol)?;
+        positive("sim.atol", s.atol)?;
+        if s.max_events == 0 {
+            return Err(Error::invalid("sim.max_events", "must be >= 1, got 0"));
+        }
+        positive("metrics.converge_tol", spec.metrics.converge_tol)?;
+
+        Ok(Scenario { graph, offsets, obstacles, gains: g, r_safe, goal, steps, spec })
+    }
+
+    /// The resolved spec (defaults filled in), as stored next to every run.
+    pub fn spec(&self) -> &ScenarioSpec {
+        &self.spec
+    }
+
+    /// The resolved scenario as pretty JSON.
+    pub fn to_json(&self) -> String {
+        // Serialising plain data with finite floats cannot fail.
+        serde_json::to_string_pretty(&self.spec).expect("validated spec serialises")
+    }
+
+    /// Number of agents N.
+    pub fn num_agents(&self) -> usize {
+        self.spec.agents.len()
+    }
+
+    /// Number of obstacles m.
+    pub fn num_obstacles(&self) -> usize {
+        self.obstacles.len()
+    }
+
+    /// Name of the scenario.
+    pub fn name(&self) -> &str {
+        &self.spec.name
+    }
+
+    /// Time stepping settings.
+    pub fn sim(&self) -> &SimSpec {
+        &self.spec.sim
+    }
+
+    /// Convergence tolerance of the metrics.
+    pub fn converge_tol(&self) -> Real {
+        self.spec.metrics.converge_tol
+    }
+
+    /// Initial positions.
+    pub fn initial_positions(&self) -> Vec<Vec2> {
+        self.spec.agents.iter().map(|a| v(a.position)).collect()
+    }
+
+    /// Initial zeta.
+    pub fn initial_zeta(&self) -> Vec<Vec2> {
+        self.spec.agents.iter().map(|a| v(a.zeta)).collect()
+    }
+
+    /// Initial gamma.
+    pub fn initial_gamma(&self) -> Vec2 {
+        v(self.spec.gamma)
+    }
+}

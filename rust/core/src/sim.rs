@@ -1,0 +1,124 @@
+//! Whole runs: a scenario integrated over its horizon, sampled every dt, with metrics.
+
+use crate::dynamics::Layout;
+use crate::error::Result;
+use crate::integrator::{Integrator, WorldState};
+use crate::metrics::{Metrics, Observing, Recorder};
+use crate::scenario::Scenario;
+use crate::Real;
+
+/// A finished run: samples at t_k = k dt, k = 0..=steps, flattened row-major.
+#[derive(Clone, Debug)]
+pub struct Trajectory {
+    pub n: usize,
+    /// (T,)
+    pub t: Vec<Real>,
+    /// (T, N, 2)
+    pub p: Vec<Real>,
+    /// (T, N, 2)
+    pub zeta: Vec<Real>,
+    /// (T, 2)
+    pub gamma: Vec<Real>,
+    /// (T,) formation error per sample.
+    pub formation_error: Vec<Real>,
+    /// (T,) centroid distance to the goal per sample.
+    pub centroid_distance: Vec<Real>,
+    pub metrics: Metrics,
+}
+
+/// A run in progress, advanced in chunks so that a caller can show progress.
+pub struct Simulator {
+    sc: Scenario,
+    state: WorldState,
+    integ: Integrator,
+    rec: Recorder,
+    t: Vec<Real>,
+    p: Vec<Real>,
+    zeta: Vec<Real>,
+    gamma: Vec<Real>,
+}
+
+impl Simulator {
+    /// Starts a run at the scenario's initial state.
+    pub fn new(sc: Scenario) -> Self {
+        let state = WorldState::initial(&sc);
+        let integ = Integrator::new(&sc);
+        let rec = Recorder::new(&sc, &state.y, &state.active);
+        let cap = sc.steps + 1;
+        let n = sc.num_agents();
+        let mut s = Simulator {
+            t: Vec::with_capacity(cap),
+            p: Vec::with_capacity(cap * 2 * n),
+            zeta: Vec::with_capacity(cap * 2 * n),
+            gamma: Vec::with_capacity(cap * 2),
+            sc,
+            state,
+            integ,
+            rec,
+        };
+        s.record();
+        s
+    }
+
+    fn record(&mut self) {
+        let l = Layout { n: self.sc.num_agents() };
+        let t = self.state.step as Real * self.sc.sim().dt;
+        let y = &self.state.y;
+        self.t.push(t);
+        self.p.extend_from_slice(&y[..l.zeta()]);
+        self.zeta.extend_from_slice(&y[l.zeta()..l.gamma()]);
+        self.gamma.extend_from_slice(&y[l.gamma()..l.gamma() + 2]);
+        self.rec.sample(&self.sc, t, y);
+    }
+
+    /// Env steps in the whole run.
+    pub fn total_steps(&self) -> usize {
+        self.sc.steps
+    }
+
+    /// Env steps done so far.
+    pub fn steps_done(&self) -> usize {
+        self.state.step as usize
+    }
+
+    /// Advances up to `k` env steps (fewer at the end of the horizon); returns how many were done.
+    pub fn run(&mut self, k: usize) -> Result<usize> {
+        let todo = k.min(self.sc.steps - self.steps_done());
+        for _ in 0..todo {
+            let mut obs = Observing { sc: &self.sc, rec: &mut self.rec };
+            self.integ.advance(&self.sc, &mut self.state, &[], &mut obs)?;
+            self.record();
+        }
+        Ok(todo)
+    }
+
+    /// Runs to the horizon if needed and returns the trajectory and metrics.
+    pub fn finish(mut self) -> Result<Trajectory> {
+        let rest = self.sc.steps - self.steps_done();
+        self.run(rest)?;
+        let t_end = self.state.step as Real * self.sc.sim().dt;
+        let fe = self.rec.formation_error.clone();
+        let cd = self.rec.centroid_distance.clone();
+        let metrics = self.rec.finish(&self.sc, t_end, &self.state.y, self.integ.stats);
+        Ok(Trajectory {
+            n: self.sc.num_agents(),
+            t: self.t,
+            p: self.p,
+            zeta: self.zeta,
+            gamma: self.gamma,
+            formation_error: fe,
+            centroid_distance: cd,
+            metrics,
+        })
+    }
+
+    /// The scenario being run.
+    pub fn scenario(&self) -> &Scenario {
+        &self.sc
+    }
+}
+
+/// Runs a scenario over its horizon.
+pub fn simulate(sc: &Scenario) -> Result<Trajectory> {
+    Simulator::new(sc.clone()).finish()
+}

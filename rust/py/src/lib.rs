@@ -1,0 +1,175 @@
+//! Thin PyO3 binding of formation-core: `formation_gym._core`. No dynamics here.
+
+use formation_core::{self as core, builtin, Error, Scenario, ScenarioSpec};
+use numpy::{IntoPyArray, PyArray1, PyArrayMethods};
+use pyo3::create_exception;
+use pyo3::exceptions::{PyRuntimeError, PyValueError};
+use pyo3::prelude::*;
+use pyo3::types::PyDict;
+
+create_exception!(_core, ScenarioError, PyValueError, "A scenario that does not parse or breaks a rule; the message names the field and the value.");
+create_exception!(_core, ActionError, PyValueError, "An action of the wrong shape or with non-finite values; the message names the agent.");
+create_exception!(_core, SimulationError, PyRuntimeError, "The integration diverged (non-finite state or step-size underflow).");
+
+fn to_py(e: Error) -> PyErr {
+    match e {
+        Error::Parse { .. } | Error::Invalid { .. } | Error::UnknownScenario { .. } => ScenarioError::new_err(e.to_string()),
+        Error::Action { .. } => ActionError::new_err(e.to_string()),
+        Error::Diverged { .. } => SimulationError::new_err(e.to_string()),
+    }
+}
+
+/// A parsed and validated scenario (immutable).
+#[pyclass(module = "formation_gym._core", name = "Scenario", frozen)]
+#[derive(Clone)]
+pub struct PyScenario {
+    pub inner: Scenario,
+}
+
+#[pymethods]
+impl PyScenario {
+    /// Parses and validates JSON text.
+    #[staticmethod]
+    fn from_json(text: &str) -> PyResult<Self> {
+        Ok(PyScenario { inner: Scenario::from_json(text).map_err(to_py)? })
+    }
+
+    /// Parses and validates a dict with the scenario file's structure.
+    #[staticmethod]
+    fn from_dict(obj: &Bound<'_, PyAny>) -> PyResult<Self> {
+        let mut de = pythonize::Depythonizer::from_object(obj);
+        let spec: ScenarioSpec = serde_path_to_error::deserialize(&mut de).map_err(|e| {
+            let path = e.path().to_string();
+            let path = if path == "." { "scenario".to_string() } else { path };
+            to_py(Error::Parse { path, message: e.into_inner().to_string() })
+        })?;
+        Ok(PyScenario { inner: Scenario::new(spec).map_err(to_py)? })
+    }
+
+    /// A scenario compiled in from the repository's envs/ folder.
+    #[staticmethod]
+    fn builtin(name: &str) -> PyResult<Self> {
+        Ok(PyScenario { inner: builtin::load(name).map_err(to_py)? })
+    }
+
+    /// The resolved scenario (defaults filled in) as JSON text.
+    fn to_json(&self) -> String {
+        self.inner.to_json()
+    }
+
+    /// The resolved scenario as a dict.
+    fn to_dict<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        pythonize::pythonize(py, self.inner.spec()).map_err(|e| PyValueError::new_err(e.to_string()))
+    }
+
+    #[getter]
+    fn name(&self) -> &str {
+        self.inner.name()
+    }
+    #[getter]
+    fn num_agents(&self) -> usize {
+        self.inner.num_agents()
+    }
+    #[getter]
+    fn num_obstacles(&self) -> usize {
+        self.inner.num_obstacles()
+    }
+    /// Env steps in the horizon, t_final / dt.
+    #[getter]
+    fn steps(&self) -> usize {
+        self.inner.steps
+    }
+
+    fn __repr__(&self) -> String {
+        format!(
+            "Scenario(name={:?}, agents={}, obstacles={})",
+            self.inner.name(),
+            self.inner.num_agents(),
+            self.inner.num_obstacles()
+        )
+    }
+
+    fn __reduce__(&self, py: Python<'_>) -> PyResult<(Py<PyAny>, (String,))> {
+        let cls = py.get_type::<PyScenario>();
+        Ok((cls.getattr("from_json")?.unbind(), (self.inner.to_json(),)))
+    }
+}
+
+/// A whole run in progress; advance it in chunks with `run`, then call `finish`.
+#[pyclass(module = "formation_gym._core", name = "Simulator")]
+pub struct PySimulator {
+    inner: Option<core::Simulator>,
+}
+
+impl PySimulator {
+    fn get(&mut self) -> PyResult<&mut core::Simulator> {
+        self.inner.as_mut().ok_or_else(|| PyRuntimeError::new_err("this Simulator has finished"))
+    }
+}
+
+#[pymethods]
+impl PySimulator {
+    #[new]
+    fn new(scenario: &PyScenario) -> Self {
+        PySimulator { inner: Some(core::Simulator::new(scenario.inner.clone())) }
+    }
+
+    /// Advances up to k env steps without the GIL; returns how many were done.
+    fn run(&mut self, py: Python<'_>, k: usize) -> PyResult<usize> {
+        let sim = self.get()?;
+        py.detach(|| sim.run(k)).map_err(to_py)
+    }
+
+    #[getter]
+    fn steps_done(&mut self) -> PyResult<usize> {
+        Ok(self.get()?.steps_done())
+    }
+
+    #[getter]
+    fn total_steps(&mut self) -> PyResult<usize> {
+        Ok(self.get()?.total_steps())
+    }
+
+    /// Runs to the horizon and returns a dict of arrays and the metrics.
+    fn finish<'py>(&mut self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let sim = self.inner.take().ok_or_else(|| PyRuntimeError::new_err("this Simulator has finished"))?;
+        let tr = py.detach(|| sim.finish()).map_err(to_py)?;
+        let n = tr.n;
+        let steps = tr.t.len();
+        let d = PyDict::new(py);
+        d.set_item("t", tr.t.into_pyarray(py))?;
+        d.set_item("p", tr.p.into_pyarray(py).reshape([steps, n, 2])?)?;
+        d.set_item("zeta", tr.zeta.into_pyarray(py).reshape([steps, n, 2])?)?;
+        d.set_item("gamma", tr.gamma.into_pyarray(py).reshape([steps, 2])?)?;
+        d.set_item("formation_error", PyArray1::from_vec(py, tr.formation_error))?;
+        d.set_item("centroid_distance", PyArray1::from_vec(py, tr.centroid_distance))?;
+        let m = pythonize::pythonize(py, &tr.metrics).map_err(|e| PyValueError::new_err(e.to_string()))?;
+        d.set_item("metrics", m)?;
+        Ok(d)
+    }
+}
+
+/// Names of the built-in scenarios.
+#[pyfunction]
+fn builtin_names() -> Vec<&'static str> {
+    builtin::names()
+}
+
+/// JSON text of a built-in scenario.
+#[pyfunction]
+fn builtin_text(name: &str) -> PyResult<&'static str> {
+    builtin::text(name).map_err(to_py)
+}
+
+#[pymodule]
+fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_class::<PyScenario>()?;
+    m.add_class::<PySimulator>()?;
+    m.add_function(wrap_pyfunction!(builtin_names, m)?)?;
+    m.add_function(wrap_pyfunction!(builtin_text, m)?)?;
+    m.add("ScenarioError", m.py().get_type::<ScenarioError>())?;
+    m.add("ActionError", m.py().get_type::<ActionError>())?;
+    m.add("SimulationError", m.py().get_type::<SimulationError>())?;
+    m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    Ok(())
+}
