@@ -141,6 +141,9 @@ fn hermite(s: Real, h: Real, p0: Vec2, v0: Vec2, p1: Vec2, v1: Vec2) -> Vec2 {
 
 const HERMITE_SAMPLES: usize = 8;
 
+/// Width of the bracket at which a crossing time is accepted, seconds.
+const EVENT_TIME_TOL: Real = 1e-12;
+
 impl Integrator {
     /// Scratch sized for the scenario; settings from its `sim` section.
     pub fn new(sc: &Scenario) -> Self {
@@ -426,7 +429,9 @@ impl Integrator {
         }
         let mut side = 0i8;
         for _ in 0..60 {
-            if b - a <= 4.0 * Real::EPSILON * h.max(Real::MIN_POSITIVE) || gb > -1e-13 {
+            // 1e-12 s: the jump in zeta's rate is c_alpha / R_safe, so a crossing-time error
+            // dt moves zeta by about 1e-9 at most, far below either method's local error.
+            if b - a <= EVENT_TIME_TOL || gb > -1e-13 {
                 break;
             }
             let mut c = b - gb * (b - a) / (gb - ga);

@@ -173,7 +173,7 @@ impl Recorder {
             min_clearance_overall: self.min_clearance.iter().copied().fold(Real::INFINITY, Real::min),
             annulus_events: self.events,
             collisions: self.collisions,
-            assumption_2_1_violation_time: self.violations.iter().map(|v| v[1] - v[0]).sum(),
+            assumption_2_1_violation_time: self.violations.iter().fold(0.0, |acc, v| acc + (v[1] - v[0])),
             assumption_2_1_violations: self.violations,
             control_effort: y[self.layout.effort()],
             time_to_converge,

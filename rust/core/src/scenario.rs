@@ -71,7 +71,7 @@ pub enum Method {
     Dopri5,
 }
 
-/// Time stepping. Defaults: dt 0.01 s, t_final 30 s, rk4 with 2 substeps.
+/// Time stepping. Defaults: dt 0.01 s, t_final 30 s, rk4 with 8 substeps (h = 1.25 ms: error < 1e-4, README).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SimSpec {
@@ -107,7 +107,7 @@ impl Default for SimSpec {
 }
 
 /// Default RK4 substeps per env step (see the accuracy table in the README).
-pub const DEFAULT_SUBSTEPS: u32 = 2;
+pub const DEFAULT_SUBSTEPS: u32 = 8;
 
 /// Metric settings.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

@@ -1,0 +1,71 @@
+"""Accuracy of the core against an independent scipy solution, and error against step size.
+
+Usage: python benchmarks/accuracy.py [--random 20] [--json out.json]
+
+For the two paper scenarios and seeded random scenarios (tests/reference.py) in the regular
+regime (the core reports no sliding-mode fallback and fewer than 1,000 crossings; the
+reference cannot follow a sliding mode), prints the max position error over the dt grid of
+dopri5 and of RK4 at several steps h = dt / substeps.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))
+import reference  # noqa: E402
+
+import formation_gym as fg  # noqa: E402
+
+
+def regular_cases(n_random: int):
+    cases = [json.loads(fg.load_scenario(n).to_json()) for n in ("paper_fig1_v0", "paper_fig2_v0")]
+    seed, found = 0, 0
+    while found < n_random:
+        d = reference.random_scenario(seed)
+        m = fg.simulate(d, sim={"integrator": "dopri5"}).metrics["integrator"]
+        if m["fallback_steps"] == 0 and m["crossings"] < 1000:
+            cases.append(d)
+            found += 1
+        seed += 1
+    return cases, seed
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--random", type=int, default=20)
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args()
+    cases, seeds = regular_cases(args.random)
+    substeps = [1, 2, 4, 8]
+    rows = []
+    t0 = time.time()
+    for d in cases:
+        _, pref, nev = reference.solve_reference(d)
+        row = {"name": d["name"], "n": len(d["agents"]), "m": len(d["obstacles"]), "crossings": nev}
+        row["dopri5"] = float(np.abs(fg.simulate(d, sim={"integrator": "dopri5"}).p - pref).max())
+        for s in substeps:
+            tr = fg.simulate(d, sim={"integrator": "rk4", "substeps": s})
+            row[f"rk4_h{d['sim']['dt'] / s:g}"] = float(np.abs(tr.p - pref).max())
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+    keys = [k for k in rows[0] if k.startswith(("dopri", "rk4"))]
+    print(f"\n{len(rows)} scenarios ({args.random} random, regular among seeds 0..{seeds - 1}), {time.time() - t0:.0f} s")
+    print("| integrator | max error (worst scenario) | median error |")
+    print("|---|---|---|")
+    for k in keys:
+        v = np.array([r[k] for r in rows])
+        print(f"| {k.replace('_h', ', h = ')} | {v.max():.2e} | {np.median(v):.2e} |")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(rows, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
