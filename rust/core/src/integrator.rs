@@ -113,6 +113,10 @@ pub struct Integrator {
     stage_active: Vec<bool>,
     f0_valid: bool,
     h_adapt: Real,
+    /// The pair toggled last, until a step passes without a crossing: it gets a hysteresis of
+    /// [`HYSTERESIS`] so that rounding right after a near-tangential crossing does not log a
+    /// zero-length exit and re-entry.
+    just_toggled: Option<usize>,
     /// Work done so far.
     pub stats: Stats,
 }
@@ -140,6 +144,11 @@ fn hermite(s: Real, h: Real, p0: Vec2, v0: Vec2, p1: Vec2, v1: Vec2) -> Vec2 {
 }
 
 const HERMITE_SAMPLES: usize = 8;
+
+/// Hysteresis of the pair just toggled, metres: just above the rounding noise of s at |p| ~ 10.
+/// Kept this small on purpose: near a tangential graze a threshold shift e moves the crossing
+/// time by e / |ds/dt|, and the graze's impulse on zeta is c_alpha / R_safe times its length.
+const HYSTERESIS: Real = 2e-14;
 
 /// Width of the bracket at which a crossing time is accepted, seconds.
 const EVENT_TIME_TOL: Real = 1e-12;
@@ -169,6 +178,7 @@ impl Integrator {
             stage_active: vec![false; layout.n * sc.num_obstacles()],
             f0_valid: false,
             h_adapt: s.dt / 4.0,
+            just_toggled: None,
             stats: Stats::default(),
         }
     }
@@ -343,16 +353,17 @@ impl Integrator {
             for (k, o) in sc.obstacles.iter().enumerate() {
                 let pair = i * self.m + k;
                 let act = active[pair];
-                let g0 = g_of(act, annulus_switch(p0, o, sc.r_safe));
+                let mg = self.margin(pair);
+                let g0 = g_of(act, annulus_switch(p0, o, sc.r_safe)) + mg;
                 if g0 < 0.0 {
                     return Some((pair, 0.0, 0.0));
                 }
-                let g1 = g_of(act, annulus_switch(p1, o, sc.r_safe));
+                let g1 = g_of(act, annulus_switch(p1, o, sc.r_safe)) + mg;
                 if g1 >= 0.0 && g0.min(g1) > reach {
                     continue;
                 }
                 // Sample the cubic for the first sign change.
-                let g_at = |s: Real| g_of(act, annulus_switch(hermite(s, h, p0, v0, p1, v1), o, sc.r_safe));
+                let g_at = |s: Real| g_of(act, annulus_switch(hermite(s, h, p0, v0, p1, v1), o, sc.r_safe)) + mg;
                 let mut lo = 0.0;
                 let mut hi = None;
                 for j in 1..=HERMITE_SAMPLES {
@@ -384,14 +395,24 @@ impl Integrator {
         best.map(|(pair, a, b, _)| (pair, a, b))
     }
 
+    #[inline]
+    fn margin(&self, pair: usize) -> Real {
+        if self.just_toggled == Some(pair) {
+            HYSTERESIS
+        } else {
+            0.0
+        }
+    }
+
     fn g_pair(&self, sc: &Scenario, y: &[Real], pair: usize, active: &[bool]) -> Real {
         let (i, k) = (pair / self.m, pair % self.m);
         let p = self.layout.p(y)[i];
-        g_of(active[pair], annulus_switch(p, &sc.obstacles[k], sc.r_safe))
+        g_of(active[pair], annulus_switch(p, &sc.obstacles[k], sc.r_safe)) + self.margin(pair)
     }
 
     /// Illinois iteration for the crossing time of `pair` on real partial steps; leaves the
-    /// state just past the boundary in `yp` and returns the step time.
+    /// state just past the boundary in `yp` and returns the step time and whether the boundary
+    /// was really crossed (false: `yp` is a plain partial step, no toggle).
     #[allow(clippy::too_many_arguments)]
     fn locate(
         &mut self,
@@ -402,7 +423,7 @@ impl Integrator {
         bracket: (Real, Real),
         active: &[bool],
         inputs: &[AgentInput],
-    ) -> Real {
+    ) -> (Real, bool) {
         let g0 = self.g_pair(sc, y0, pair, active);
         let g1 = self.g_pair(sc, &self.y1, pair, active);
         let eval = |this: &mut Self, th: Real| {
@@ -420,11 +441,12 @@ impl Integrator {
                 b = h;
                 gb = g1;
             } else {
-                // The interpolant dipped across but the real step does not: cut at the estimate
-                // (the next sub-step toggles straight back if the boundary was not crossed).
+                // The interpolant dipped across but the real step does not: no crossing here.
+                // Advance to the middle of the bracket without toggling; the shorter rest of the
+                // step is then checked again with a more accurate interpolant.
                 let th = 0.5 * (bracket.0 + bracket.1);
                 self.partial(sc, y0, th, active, inputs);
-                return th;
+                return (th, false);
             }
         }
         let mut side = 0i8;
@@ -456,11 +478,35 @@ impl Integrator {
             }
         }
         self.partial(sc, y0, b, active, inputs);
-        b
+        (b, true)
+    }
+
+    /// Cuts the current step at the crossing of `pair` (or at once for a pair already on the
+    /// wrong side, `bracket.1 == 0`): moves the state there, returns (time taken, crossed).
+    fn cut(
+        &mut self,
+        sc: &Scenario,
+        state: &mut WorldState,
+        h: Real,
+        pair: usize,
+        bracket: (Real, Real),
+        inputs: &[AgentInput],
+    ) -> (Real, bool) {
+        if bracket.1 == 0.0 {
+            return (0.0, true);
+        }
+        let y0 = std::mem::take(&mut state.y);
+        let active = std::mem::take(&mut state.active);
+        let r = self.locate(sc, &y0, h, pair, bracket, &active, inputs);
+        state.y = y0;
+        state.active = active;
+        std::mem::swap(&mut state.y, &mut self.yp);
+        r
     }
 
     fn toggle<O: Observer>(&mut self, state: &mut WorldState, pair: usize, t: Real, obs: &mut O) {
         state.active[pair] = !state.active[pair];
+        self.just_toggled = Some(pair);
         self.stats.crossings += 1;
         obs.crossing(Crossing { time: t, agent: pair / self.m, obstacle: pair % self.m, entering: state.active[pair] });
     }
@@ -546,6 +592,7 @@ impl Integrator {
                 None => {
                     std::mem::swap(&mut state.y, &mut self.y1);
                     std::mem::swap(&mut self.f0, &mut self.f1);
+                    self.just_toggled = None;
                     t = tb;
                     Self::check_finite(&state.y, t)?;
                     obs.point(t, &state.y, &state.active);
@@ -563,23 +610,12 @@ impl Integrator {
                     break;
                 }
                 Some((pair, a, b)) => {
-                    let theta = if b == 0.0 {
-                        0.0
-                    } else {
-                        let y0 = std::mem::take(&mut state.y);
-                        let active = std::mem::take(&mut state.active);
-                        let th = self.locate(sc, &y0, h, pair, (a, b), &active, inputs);
-                        state.y = y0;
-                        state.active = active;
-                        std::mem::swap(&mut state.y, &mut self.yp);
-                        th
-                    };
-                    t += theta;
-                    if theta >= h {
-                        t = tb;
-                    }
+                    let (theta, crossed) = self.cut(sc, state, h, pair, (a, b), inputs);
+                    t = if theta >= h { tb } else { t + theta };
                     Self::check_finite(&state.y, t)?;
-                    self.toggle(state, pair, t, obs);
+                    if crossed {
+                        self.toggle(state, pair, t, obs);
+                    }
                     self.f0_valid = false;
                     obs.point(t, &state.y, &state.active);
                     events += 1;
@@ -650,6 +686,7 @@ impl Integrator {
                 None => {
                     std::mem::swap(&mut state.y, &mut self.y1);
                     std::mem::swap(&mut self.f0, &mut self.f1);
+                    self.just_toggled = None;
                     t = if h == rest { tb } else { t + h };
                     if h < rest || grow < 1.0 {
                         self.h_adapt = h * grow;
@@ -658,20 +695,12 @@ impl Integrator {
                     obs.point(t, &state.y, &state.active);
                 }
                 Some((pair, a, b)) => {
-                    let theta = if b == 0.0 {
-                        0.0
-                    } else {
-                        let y0 = std::mem::take(&mut state.y);
-                        let active = std::mem::take(&mut state.active);
-                        let th = self.locate(sc, &y0, h, pair, (a, b), &active, inputs);
-                        state.y = y0;
-                        state.active = active;
-                        std::mem::swap(&mut state.y, &mut self.yp);
-                        th
-                    };
+                    let (theta, crossed) = self.cut(sc, state, h, pair, (a, b), inputs);
                     t = if theta >= rest { tb } else { t + theta };
                     Self::check_finite(&state.y, t)?;
-                    self.toggle(state, pair, t, obs);
+                    if crossed {
+                        self.toggle(state, pair, t, obs);
+                    }
                     self.f0_valid = false;
                     obs.point(t, &state.y, &state.active);
                     events += 1;

@@ -59,7 +59,8 @@ impl PyScenario {
 
     /// The resolved scenario as a dict.
     fn to_dict<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
-        pythonize::pythonize(py, self.inner.spec()).map_err(|e| PyValueError::new_err(e.to_string()))
+        // Through JSON, so that fixed-size arrays come back as lists, as in the file.
+        py.import("json")?.call_method1("loads", (self.inner.to_json(),))
     }
 
     #[getter]
