@@ -9,6 +9,13 @@ from formation_gym._core import __version__
 from formation_gym.errors import ActionError, ScenarioError, SimulationError
 from formation_gym.scenarios import Scenario, builtin_names, load_scenario
 from formation_gym.sim import Trajectory, simulate
+from formation_gym.envs.formation_v0 import env, parallel_env
+from formation_gym.single import FormationSingleEnv, make_single
+
+import gymnasium as _gym
+
+if "formation_gym/Formation-v0" not in _gym.registry:
+    _gym.register(id="formation_gym/Formation-v0", entry_point="formation_gym.single:FormationSingleEnv")
 
 __all__ = [
     "__version__",
@@ -17,7 +24,11 @@ __all__ = [
     "ScenarioError",
     "SimulationError",
     "Trajectory",
+    "FormationSingleEnv",
     "builtin_names",
+    "env",
+    "make_single",
+    "parallel_env",
     "load_scenario",
     "simulate",
 ]

@@ -10,6 +10,9 @@
 //! one substep (rk4) or env step (dopri5), the rest of it is integrated with the switch
 //! evaluated at each stage (first order there, bounded work, counted in `Stats::fallback_steps`).
 
+// Index loops over the flat state read more like the tableau they implement than zips.
+#![allow(clippy::needless_range_loop)]
+
 use crate::avoidance::annulus_switch;
 use crate::dynamics::{active_from_positions, rhs, AgentInput, Layout};
 use crate::error::{Error, Result};

@@ -7,6 +7,7 @@
 pub mod avoidance;
 pub mod builtin;
 pub mod dynamics;
+pub mod env;
 pub mod error;
 pub mod formation;
 pub mod graph;
@@ -14,6 +15,7 @@ pub mod group;
 pub mod integrator;
 pub mod metrics;
 pub mod scenario;
+pub mod shield;
 pub mod sim;
 
 pub use error::Error;

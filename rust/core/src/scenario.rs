@@ -90,6 +90,19 @@ pub struct SimSpec {
     /// Crossings located per substep (rk4) or per env step (dopri5) before the rest of it is
     /// integrated with the switch evaluated at each stage: bounds the work in a sliding mode.
     pub max_events: u32,
+    /// How `simulate` applies the law: `continuous` (the paper's ODE) or `zero_order_hold`
+    /// (u_i computed at each env step and held over it, as a digital controller or an env
+    /// policy that returns the reference action does).
+    pub law_sampling: LawSampling,
+}
+
+/// See [`SimSpec::law_sampling`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum LawSampling {
+    #[default]
+    Continuous,
+    ZeroOrderHold,
 }
 
 impl Default for SimSpec {
@@ -102,6 +115,7 @@ impl Default for SimSpec {
             rtol: 1e-10,
             atol: 1e-12,
             max_events: 16,
+            law_sampling: LawSampling::Continuous,
         }
     }
 }
@@ -150,6 +164,30 @@ pub struct ScenarioSpec {
     pub sim: SimSpec,
     #[serde(default)]
     pub metrics: MetricsSpec,
+    #[serde(default)]
+    pub reward: RewardSpec,
+}
+
+/// Weights of the per-agent reward terms of the env (`env.rs`); each term is reported alone.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RewardSpec {
+    /// Times -sum over the agent's edges of ||(p_j - p_i) - (p*_j - p*_i)||.
+    pub formation: Real,
+    /// Times -||p_cen - g|| (shared).
+    pub centroid: Real,
+    /// Times the decrease of ||p_cen - g|| over the step (shared).
+    pub progress: Real,
+    /// Times -||u_i||^2 (u_i at the start of the step).
+    pub effort: Real,
+    /// Times -1 if the agent was inside an obstacle during the step.
+    pub collision: Real,
+}
+
+impl Default for RewardSpec {
+    fn default() -> Self {
+        RewardSpec { formation: 0.1, centroid: 0.01, progress: 1.0, effort: 1e-4, collision: 10.0 }
+    }
 }
 
 /// A circle in the plane, validated.
@@ -329,6 +367,16 @@ impl Scenario {
             return Err(Error::invalid("sim.max_events", "must be >= 1, got 0"));
         }
         positive("metrics.converge_tol", spec.metrics.converge_tol)?;
+        let r = &spec.reward;
+        for (name, w) in [
+            ("formation", r.formation),
+            ("centroid", r.centroid),
+            ("progress", r.progress),
+            ("effort", r.effort),
+            ("collision", r.collision),
+        ] {
+            finite(&format!("reward.{name}"), w)?;
+        }
 
         Ok(Scenario { graph, offsets, obstacles, gains: g, r_safe, goal, steps, spec })
     }

@@ -1,6 +1,7 @@
 //! Whole runs: a scenario integrated over its horizon, sampled every dt, with metrics.
 
-use crate::dynamics::Layout;
+use crate::dynamics::{law_input, AgentInput, Layout};
+use crate::scenario::LawSampling;
 use crate::error::Result;
 use crate::integrator::{Integrator, WorldState};
 use crate::metrics::{Metrics, Observing, Recorder};
@@ -36,6 +37,7 @@ pub struct Simulator {
     p: Vec<Real>,
     zeta: Vec<Real>,
     gamma: Vec<Real>,
+    held: Vec<AgentInput>,
 }
 
 impl Simulator {
@@ -51,6 +53,7 @@ impl Simulator {
             p: Vec::with_capacity(cap * 2 * n),
             zeta: Vec::with_capacity(cap * 2 * n),
             gamma: Vec::with_capacity(cap * 2),
+            held: vec![AgentInput::Law; n],
             sc,
             state,
             integ,
@@ -84,9 +87,17 @@ impl Simulator {
     /// Advances up to `k` env steps (fewer at the end of the horizon); returns how many were done.
     pub fn run(&mut self, k: usize) -> Result<usize> {
         let todo = k.min(self.sc.steps - self.steps_done());
+        let hold = self.sc.sim().law_sampling == LawSampling::ZeroOrderHold;
         for _ in 0..todo {
+            if hold {
+                for i in 0..self.sc.num_agents() {
+                    self.held[i] = AgentInput::Replace(law_input(&self.sc, &self.state.y, i));
+                }
+                self.integ.invalidate();
+            }
             let mut obs = Observing { sc: &self.sc, rec: &mut self.rec };
-            self.integ.advance(&self.sc, &mut self.state, &[], &mut obs)?;
+            let inputs: &[AgentInput] = if hold { &self.held } else { &[] };
+            self.integ.advance(&self.sc, &mut self.state, inputs, &mut obs)?;
             self.record();
         }
         Ok(todo)

@@ -1,7 +1,8 @@
 //! Thin PyO3 binding of formation-core: `formation_gym._core`. No dynamics here.
 
 use formation_core::{self as core, builtin, Error, Scenario, ScenarioSpec};
-use numpy::{IntoPyArray, PyArray1, PyArrayMethods};
+use formation_core::env::{Env, EnvOptions, N_TERMS, REWARD_TERMS};
+use numpy::{IntoPyArray, PyArray1, PyArray2, PyArrayMethods, PyReadonlyArray2, PyUntypedArrayMethods};
 use pyo3::create_exception;
 use pyo3::exceptions::{PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
@@ -150,6 +151,144 @@ impl PySimulator {
     }
 }
 
+fn parse_options(obj: Option<&Bound<'_, PyAny>>) -> PyResult<EnvOptions> {
+    let Some(obj) = obj else { return Ok(EnvOptions::default()) };
+    let mut de = pythonize::Depythonizer::from_object(obj);
+    serde_path_to_error::deserialize(&mut de).map_err(|e| {
+        let path = e.path().to_string();
+        let path = if path == "." { "options".to_string() } else { format!("options.{path}") };
+        to_py(Error::Parse { path, message: e.into_inner().to_string() })
+    })
+}
+
+/// One RL environment stepped in the core (see `formation_gym.envs.formation_v0`).
+#[pyclass(module = "formation_gym._core", name = "Env")]
+pub struct PyEnv {
+    inner: Env,
+}
+
+#[pymethods]
+impl PyEnv {
+    #[new]
+    #[pyo3(signature = (scenario, options=None))]
+    fn new(scenario: &PyScenario, options: Option<&Bound<'_, PyAny>>) -> PyResult<Self> {
+        let opts = parse_options(options)?;
+        Ok(PyEnv { inner: Env::new(scenario.inner.clone(), opts).map_err(to_py)? })
+    }
+
+    /// The resolved options as a dict.
+    fn options<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        let text = serde_json::to_string(self.inner.options()).map_err(|e| PyValueError::new_err(e.to_string()))?;
+        py.import("json")?.call_method1("loads", (text,))
+    }
+
+    #[pyo3(signature = (seed=None))]
+    fn reset(&mut self, seed: Option<u64>) {
+        self.inner.reset(seed);
+    }
+
+    /// Steps with actions of shape (n_controlled, 2), float64.
+    fn step(&mut self, py: Python<'_>, actions: PyReadonlyArray2<'_, f64>) -> PyResult<()> {
+        let k = self.inner.controlled().len();
+        if actions.shape() != [k, 2] {
+            return Err(ActionError::new_err(format!(
+                "actions: expected shape ({k}, 2), got {:?}",
+                actions.shape()
+            )));
+        }
+        let a = actions.as_array();
+        let flat: Vec<f64> = a.iter().copied().collect();
+        let env = &mut self.inner;
+        py.detach(|| env.step(&flat)).map_err(to_py)
+    }
+
+    #[getter]
+    fn controlled(&self) -> Vec<usize> {
+        self.inner.controlled().to_vec()
+    }
+    #[getter]
+    fn obs_dim(&self) -> usize {
+        self.inner.obs_dim()
+    }
+    #[getter]
+    fn state_dim(&self) -> usize {
+        self.inner.state_dim()
+    }
+    #[getter]
+    fn max_cycles(&self) -> usize {
+        self.inner.max_cycles()
+    }
+    #[getter]
+    fn cycles(&self) -> usize {
+        self.inner.cycles()
+    }
+    #[getter]
+    fn terminated(&self) -> bool {
+        self.inner.terminated
+    }
+    #[getter]
+    fn truncated(&self) -> bool {
+        self.inner.truncated
+    }
+    #[getter]
+    fn success(&self) -> bool {
+        self.inner.success
+    }
+    #[getter]
+    fn collision(&self) -> bool {
+        self.inner.collision
+    }
+    /// Time of the current state, seconds.
+    #[getter]
+    fn time(&self) -> f64 {
+        self.inner.state().step as f64 * self.inner.scenario().sim().dt
+    }
+    /// Names of the reward terms, in the column order of `reward_terms()`.
+    #[staticmethod]
+    fn reward_term_names() -> Vec<&'static str> {
+        REWARD_TERMS.to_vec()
+    }
+
+    /// (n_controlled, obs_dim) float32.
+    fn observations<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray2<f32>>> {
+        let k = self.inner.controlled().len();
+        self.inner.obs.clone().into_pyarray(py).reshape([k, self.inner.obs_dim()])
+    }
+    fn rewards<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f64>> {
+        PyArray1::from_slice(py, &self.inner.rewards)
+    }
+    /// (n_controlled, 5): the weighted reward terms.
+    fn reward_terms<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        let k = self.inner.controlled().len();
+        self.inner.terms.clone().into_pyarray(py).reshape([k, N_TERMS])
+    }
+    fn costs<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f64>> {
+        PyArray1::from_slice(py, &self.inner.costs)
+    }
+    fn clearance<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f64>> {
+        PyArray1::from_slice(py, &self.inner.clearance)
+    }
+    fn cbf_feasible(&self) -> Vec<bool> {
+        self.inner.cbf_feasible.clone()
+    }
+    /// (n_controlled, 2): the paper's u_i at the current state, in action units (unclipped).
+    fn reference_action<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        let k = self.inner.controlled().len();
+        self.inner.reference_action.clone().into_pyarray(py).reshape([k, 2])
+    }
+    /// (state_dim,) float32: p, zeta, gamma, goal, obstacles.
+    fn state<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f32>> {
+        let mut out = vec![0.0f32; self.inner.state_dim()];
+        self.inner.write_state(&mut out);
+        out.into_pyarray(py)
+    }
+    /// (N, 2) float64 positions.
+    fn positions<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        let n = self.inner.scenario().num_agents();
+        self.inner.state().y[..2 * n].to_vec().into_pyarray(py).reshape([n, 2])
+    }
+}
+
 /// Names of the built-in scenarios.
 #[pyfunction]
 fn builtin_names() -> Vec<&'static str> {
@@ -166,6 +305,7 @@ fn builtin_text(name: &str) -> PyResult<&'static str> {
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyScenario>()?;
     m.add_class::<PySimulator>()?;
+    m.add_class::<PyEnv>()?;
     m.add_function(wrap_pyfunction!(builtin_names, m)?)?;
     m.add_function(wrap_pyfunction!(builtin_text, m)?)?;
     m.add("ScenarioError", m.py().get_type::<ScenarioError>())?;

@@ -1,0 +1,236 @@
+"""formation_v0: robots in formation among circular obstacles (PettingZoo parallel API).
+
+## Description
+N single-integrator robots in the plane (eq. (1) of Chan, Jayawardhana & Scherpen, MTNS 2018)
+must reach a formation with its centroid at the goal without entering the obstacles. The robots
+named in ``controlled`` (default: all) are the PettingZoo agents, whose velocity u_i comes from
+the policy; every other robot follows the paper's law u = u_f + u_g + zeta (eq. (2)) inside the
+Rust core. The controller states zeta (eq. (10)) and gamma (eq. (6)) evolve every step in every
+mode, so the paper's action is always defined and reported as ``infos[agent]["reference_action"]``.
+
+## Action Space
+``Box(-1, 1, (2,), float32)`` per agent. Actions outside the box are **clipped** to it. NaN or
+infinite values raise ``ActionError``, naming the agent. ``mode`` says how an action becomes u_i:
+
+| mode | u_i |
+|---|---|
+| ``replace`` (default) | ``u_max * action`` |
+| ``residual`` | the paper's u_i + ``u_max * action`` (a zero action reproduces the paper) |
+
+``shield`` adds a safety layer on top: ``"paper"`` adds the paper's avoidance term zeta_i to
+the policy's u_i (``replace`` only). ``"cbf"`` passes u_i through a CBF-QP filter that keeps
+h_k = ||p_i - c_k|| - R_k - cbf_margin >= 0, with dh/dt >= -cbf_kappa h per obstacle, and holds
+the filtered u_i over the step.
+
+## Observation Space
+``Box(-1e4, 1e4, (obs_dim,), float32)``, the same for every agent, clipped to the bounds.
+D is the graph's maximum degree and K is ``k_obstacles``.
+
+| slice | content |
+|---|---|
+| 0:2 | own zeta_i |
+| 2:4 | broadcast group command u_g (eq. (6)) |
+| 4 : 4+7D | per neighbour slot: p_j - p_i (2), p*_j - p*_i (2), zeta_j (2), mask (1); zero-padded |
+| next 3K | per obstacle slot, nearest first within ``sensing_radius``: p*_{i,k} - p_i (eq. (9)) (2), mask (1) |
+| ``global`` only: next 2N + 3m | absolute positions of all robots; obstacle centres and radii |
+
+``state()`` / ``state_space``: p (2N), zeta (2N), gamma (2), goal (2), obstacles (3m).
+
+## Rewards
+Per agent, the sum of the weighted terms of the scenario's ``reward`` section, each reported as
+``infos[agent]["reward/<term>"]``: ``formation`` (-sum over the agent's edges of the formation
+error), ``centroid`` (-||p_cen - goal||, shared), ``progress`` (the decrease of that distance,
+shared), ``effort`` (-||u_i||^2), ``collision`` (-1 when inside an obstacle during the step).
+``infos[agent]["cost"]`` is 1.0 when the agent's clearance dropped below ``cost_margin`` (or it
+was inside an obstacle) during the step, else 0.0. ``"clearance"`` is that minimum distance.
+
+## Starting State
+The scenario's initial positions, jittered by ``reset_noise`` (Gaussian, seeded by ``reset``).
+
+## Episode End
+Termination on a collision of any robot (``terminate_on_collision``) or on success (formation
+error and centroid distance below ``success_tol``). Truncation after ``max_cycles`` steps
+(default t_final / dt). When the episode ends, every agent leaves ``env.agents``.
+
+## Arguments
+``parallel_env(scenario="paper_fig1_v0", render_mode=None, **options)``, where the options are
+``controlled``, ``mode``, ``shield``, ``u_max`` (10), ``observation`` ("local" / "global"),
+``k_obstacles`` (2), ``sensing_radius`` (3), ``max_cycles``, ``terminate_on_collision`` (True),
+``success_tol`` (1e-2), ``cost_margin`` (0.05), ``cbf_margin`` (0.1), ``cbf_kappa`` (20) and
+``reset_noise`` (0). Unknown options are errors.
+
+## Example
+>>> import numpy as np
+>>> from formation_gym.envs import formation_v0
+>>> env = formation_v0.parallel_env("paper_fig2_v0", controlled=[0], shield="cbf")
+>>> obs, infos = env.reset(seed=0)
+>>> while env.agents:
+...     actions = {a: env.action_space(a).sample() for a in env.agents}
+...     obs, rewards, terminations, truncations, infos = env.step(actions)
+>>> env.close()
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from pettingzoo import ParallelEnv
+from pettingzoo.utils.conversions import parallel_to_aec
+
+from formation_gym import _core
+from formation_gym.errors import ActionError
+from formation_gym.scenarios import ScenarioLike, load_scenario
+
+OBS_BOUND = 1e4
+REWARD_TERMS = tuple(_core.Env.reward_term_names())
+
+__all__ = ["raw_env", "parallel_env", "env"]
+
+
+class raw_env(ParallelEnv):
+    """The formation_v0 parallel env; see the module docstring."""
+
+    metadata = {"name": "formation_v0", "render_modes": ["human", "rgb_array"], "render_fps": 30, "is_parallelizable": True}
+
+    def __init__(self, scenario: ScenarioLike = "paper_fig1_v0", render_mode: str | None = None, **options: Any):
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode: must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
+        self._scenario = load_scenario(scenario)
+        self._options = dict(options)
+        self._core = _core.Env(self._scenario, self._options)
+        self.render_mode = render_mode
+        self.possible_agents = [f"agent_{i}" for i in self._core.controlled]
+        self.agents: list[str] = []
+        self._index = {a: k for k, a in enumerate(self.possible_agents)}
+        self._obs_space = spaces.Box(-OBS_BOUND, OBS_BOUND, (self._core.obs_dim,), np.float32)
+        self._act_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
+        self.state_space = spaces.Box(-OBS_BOUND, OBS_BOUND, (self._core.state_dim,), np.float32)
+        self._renderer = None
+        self._fig = None
+        # Informational (pettingzoo's tests assign it); the horizon is the max_cycles option.
+        self.max_cycles = self._core.max_cycles
+
+    # -- spaces ---------------------------------------------------------------------------
+    @functools.lru_cache(maxsize=None)
+    def observation_space(self, agent: str) -> spaces.Box:
+        return self._obs_space
+
+    @functools.lru_cache(maxsize=None)
+    def action_space(self, agent: str) -> spaces.Box:
+        return self._act_space
+
+    # -- API ------------------------------------------------------------------------------
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        self._core.reset(seed)
+        self.agents = self.possible_agents[:]
+        if self._renderer is not None:
+            self._renderer.reset()
+        obs = self._core.observations()
+        return {a: obs[k] for k, a in enumerate(self.agents)}, self._infos()
+
+    def step(self, actions: dict[str, Any]):
+        if not self.agents:
+            raise RuntimeError("the episode has ended: call reset()")
+        missing = [a for a in self.agents if a not in actions]
+        if missing:
+            raise ActionError(f"{missing[0]}: no action given (every live agent needs one)")
+        extra = [a for a in actions if a not in self._index]
+        if extra:
+            raise ActionError(f"{extra[0]!r}: not an agent of this env (agents: {', '.join(self.agents)})")
+        arr = np.empty((len(self.agents), 2), np.float64)
+        for k, a in enumerate(self.agents):
+            v = np.asarray(actions[a], dtype=np.float64)
+            if v.shape != (2,):
+                raise ActionError(f"{a}: action must have shape (2,), got {v.shape}")
+            arr[k] = v
+        self._core.step(arr)
+        obs = self._core.observations()
+        rew = self._core.rewards()
+        term, trunc = self._core.terminated, self._core.truncated
+        agents = self.agents
+        observations = {a: obs[k] for k, a in enumerate(agents)}
+        rewards = {a: float(rew[k]) for k, a in enumerate(agents)}
+        terminations = {a: term for a in agents}
+        truncations = {a: trunc for a in agents}
+        infos = self._infos()
+        if term or trunc:
+            self.agents = []
+        if self.render_mode == "human":
+            self.render()
+        return observations, rewards, terminations, truncations, infos
+
+    def _infos(self) -> dict[str, dict]:
+        ref = self._core.reference_action()
+        terms = self._core.reward_terms()
+        cost = self._core.costs()
+        clr = self._core.clearance()
+        feas = self._core.cbf_feasible()
+        success, collision = float(self._core.success), float(self._core.collision)
+        out = {}
+        for k, a in enumerate(self.possible_agents):
+            info = {"reference_action": ref[k], "cost": float(cost[k]), "clearance": float(clr[k])}
+            for j, name in enumerate(REWARD_TERMS):
+                info[f"reward/{name}"] = float(terms[k, j])
+            info["success"] = success
+            info["collision"] = collision
+            info["cbf_feasible"] = float(feas[k])
+            out[a] = info
+        return out
+
+    def state(self) -> np.ndarray:
+        return self._core.state()
+
+    def positions(self) -> np.ndarray:
+        """Positions of all robots, (N, 2) float64."""
+        return self._core.positions()
+
+    def render(self):
+        if self.render_mode is None:
+            return None
+        if self._renderer is None:
+            from formation_gym.render import Renderer
+
+            sc = self._scenario.to_dict()
+            self._renderer = Renderer(sc, np.array([a["position"] for a in sc["agents"]], float))
+        frame = self._renderer.frame(self._core.positions())
+        if self.render_mode == "rgb_array":
+            return frame
+        from formation_gym.plot import _pyplot
+
+        plt = _pyplot()
+        if self._fig is None:
+            self._fig, ax = plt.subplots()
+            ax.axis("off")
+            self._img = ax.imshow(frame)
+        else:
+            self._img.set_data(frame)
+        self._fig.canvas.draw_idle()
+        plt.pause(1.0 / self.metadata["render_fps"])
+        return None
+
+    def close(self):
+        if self._fig is not None:
+            from formation_gym.plot import _pyplot
+
+            _pyplot().close(self._fig)
+            self._fig = None
+
+    # Pickling rebuilds from the scenario and the options (state is restored by reset()).
+    def __getstate__(self):
+        return {"scenario": self._scenario.to_json(), "options": self._options, "render_mode": self.render_mode}
+
+    def __setstate__(self, st):
+        self.__init__(_core.Scenario.from_json(st["scenario"]), st["render_mode"], **st["options"])
+
+
+def parallel_env(scenario: ScenarioLike = "paper_fig1_v0", render_mode: str | None = None, **options: Any) -> raw_env:
+    """The parallel env (see the module docstring)."""
+    return raw_env(scenario, render_mode=render_mode, **options)
+
+
+def env(scenario: ScenarioLike = "paper_fig1_v0", render_mode: str | None = None, **options: Any):
+    """The AEC form of the parallel env (``parallel_to_aec``)."""
+    return parallel_to_aec(parallel_env(scenario, render_mode=render_mode, **options))

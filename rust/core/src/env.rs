@@ -1,0 +1,539 @@
+//! The RL environment: any subset of robots driven by a policy, the others by the paper's law.
+//!
+//! All dynamics, observations, rewards, costs and shields live here; the Python PettingZoo and
+//! Gymnasium classes only translate. Actions are in [-1, 1]^2 per controlled agent (clipped,
+//! after a non-finite check), scaled by `u_max`.
+
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::avoidance::{boundary_distance, nearest_boundary_point};
+use crate::dynamics::{law_input, AgentInput, Layout};
+use crate::error::{Error, Result};
+use crate::group::{centroid, u_group};
+use crate::integrator::{Crossing, Integrator, Observer, WorldState};
+use crate::scenario::Scenario;
+use crate::shield::cbf_filter;
+use crate::{Real, Vec2};
+
+/// How a controlled agent's action becomes u_i.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum Mode {
+    /// u_i = u_max * action.
+    #[default]
+    Replace,
+    /// u_i = the paper's u_i (eq. (2)) + u_max * action.
+    Residual,
+}
+
+/// Safety layer on top of the mode.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum Shield {
+    #[default]
+    None,
+    /// Adds the paper's avoidance term zeta_i (eqs. (10), (11)) to the policy's u_i (replace only).
+    Paper,
+    /// CBF-QP filter of u_i ([`crate::shield`]); u_i is then held over the env step.
+    Cbf,
+}
+
+/// Observation preset.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum ObsPreset {
+    /// The paper's information structure (relative, neighbours only).
+    #[default]
+    Local,
+    /// Local plus absolute positions of all robots and all obstacles.
+    Global,
+}
+
+/// Env options (the keyword arguments of `parallel_env`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EnvOptions {
+    /// Robots driven by the policy (indices); default all.
+    pub controlled: Option<Vec<usize>>,
+    pub mode: Mode,
+    pub shield: Shield,
+    /// Speed of a unit action, m/s.
+    pub u_max: Real,
+    pub observation: ObsPreset,
+    /// Obstacles observed per agent (nearest first, within `sensing_radius`).
+    pub k_obstacles: usize,
+    /// Range of the obstacle sensor, metres from the boundary.
+    pub sensing_radius: Real,
+    /// Truncation after this many steps; default the scenario's t_final / dt.
+    pub max_cycles: Option<usize>,
+    /// End the episode when any robot is inside an obstacle.
+    pub terminate_on_collision: bool,
+    /// Success (termination) when formation error and centroid distance are below this.
+    pub success_tol: Real,
+    /// Safety cost 1 when an agent's clearance is below this (or it is inside an obstacle).
+    pub cost_margin: Real,
+    /// Margin of the CBF barrier h = ||p - c|| - R - margin.
+    pub cbf_margin: Real,
+    /// CBF class-K gain kappa, 1/s (kappa dt <= 1).
+    pub cbf_kappa: Real,
+    /// Std. dev. of a Gaussian jitter of the initial positions at reset, metres (seeded).
+    pub reset_noise: Real,
+}
+
+impl Default for EnvOptions {
+    fn default() -> Self {
+        EnvOptions {
+            controlled: None,
+            mode: Mode::Replace,
+            shield: Shield::None,
+            u_max: 10.0,
+            observation: ObsPreset::Local,
+            k_obstacles: 2,
+            sensing_radius: 3.0,
+            max_cycles: None,
+            terminate_on_collision: true,
+            success_tol: 1e-2,
+            cost_margin: 0.05,
+            cbf_margin: 0.1,
+            cbf_kappa: 20.0,
+            reset_noise: 0.0,
+        }
+    }
+}
+
+/// Number of reward terms, in the order of [`REWARD_TERMS`].
+pub const N_TERMS: usize = 5;
+/// Names of the reward terms (infos carry them as `reward/<name>`).
+pub const REWARD_TERMS: [&str; N_TERMS] = ["formation", "centroid", "progress", "effort", "collision"];
+/// Observations are clipped to [-OBS_BOUND, OBS_BOUND] (the Box bounds).
+pub const OBS_BOUND: f32 = 1e4;
+
+/// One environment: scenario, options, state, and its output buffers.
+#[derive(Clone, Debug)]
+pub struct Env {
+    sc: Scenario,
+    opts: EnvOptions,
+    controlled: Vec<usize>,
+    max_degree: usize,
+    max_cycles: usize,
+    p0: Vec<Vec2>,
+    state: WorldState,
+    integ: Integrator,
+    inputs: Vec<AgentInput>,
+    cycles: usize,
+    prev_centroid_dist: Real,
+    /// Observations, (n_controlled, obs_dim), row-major.
+    pub obs: Vec<f32>,
+    /// Rewards per controlled agent.
+    pub rewards: Vec<Real>,
+    /// Reward terms per controlled agent, (n_controlled, N_TERMS), weighted.
+    pub terms: Vec<Real>,
+    /// Safety cost per controlled agent (0 or 1).
+    pub costs: Vec<Real>,
+    /// Clearance (min distance to any obstacle boundary over the step) per controlled agent.
+    pub clearance: Vec<Real>,
+    /// The paper's u_i at the current state, in action units, (n_controlled, 2).
+    pub reference_action: Vec<Real>,
+    /// Whether the CBF problem was feasible for each controlled agent at the last step.
+    pub cbf_feasible: Vec<bool>,
+    /// Episode ended by collision or success.
+    pub terminated: bool,
+    /// Episode ended by max_cycles.
+    pub truncated: bool,
+    /// The episode ended in success.
+    pub success: bool,
+    /// Some robot was inside an obstacle during the last step.
+    pub collision: bool,
+}
+
+struct StepWatch<'a> {
+    sc: &'a Scenario,
+    min_d: &'a mut [Real],
+}
+
+impl Observer for StepWatch<'_> {
+    fn point(&mut self, _t: Real, y: &[Real], _active: &[bool]) {
+        let p = Layout { n: self.sc.num_agents() }.p(y);
+        for (i, pi) in p.iter().enumerate() {
+            for o in &self.sc.obstacles {
+                let d = boundary_distance(*pi, o);
+                if d < self.min_d[i] {
+                    self.min_d[i] = d;
+                }
+            }
+        }
+    }
+    fn crossing(&mut self, _c: Crossing) {}
+}
+
+fn opt_err(path: &str, msg: String) -> Error {
+    Error::Invalid { path: format!("options.{path}"), message: msg }
+}
+
+impl Env {
+    /// Builds an env; option errors name the option (`options.u_max: ...`).
+    pub fn new(sc: Scenario, opts: EnvOptions) -> Result<Self> {
+        let n = sc.num_agents();
+        let controlled = match &opts.controlled {
+            None => (0..n).collect::<Vec<_>>(),
+            Some(c) => {
+                if c.is_empty() {
+                    return Err(opt_err("controlled", "must name at least one agent".into()));
+                }
+                let mut seen = vec![false; n];
+                for &i in c {
+                    if i >= n {
+                        return Err(opt_err("controlled", format!("agent {i} does not exist ({n} agents)")));
+                    }
+                    if seen[i] {
+                        return Err(opt_err("controlled", format!("agent {i} listed twice")));
+                    }
+                    seen[i] = true;
+                }
+                let mut c = c.clone();
+                c.sort_unstable();
+                c
+            }
+        };
+        let pos = |name: &str, x: Real| {
+            if x.is_finite() && x > 0.0 {
+                Ok(())
+            } else {
+                Err(opt_err(name, format!("must be finite and > 0, got {x}")))
+            }
+        };
+        pos("u_max", opts.u_max)?;
+        pos("sensing_radius", opts.sensing_radius)?;
+        pos("success_tol", opts.success_tol)?;
+        pos("cbf_kappa", opts.cbf_kappa)?;
+        for (name, x) in [("cost_margin", opts.cost_margin), ("cbf_margin", opts.cbf_margin), ("reset_noise", opts.reset_noise)] {
+            if !(x.is_finite() && x >= 0.0) {
+                return Err(opt_err(name, format!("must be finite and >= 0, got {x}")));
+            }
+        }
+        let dt = sc.sim().dt;
+        if opts.cbf_kappa * dt > 1.0 {
+            return Err(opt_err("cbf_kappa", format!("kappa * dt must be <= 1, got {} * {dt}", opts.cbf_kappa)));
+        }
+        if opts.shield == Shield::Paper && opts.mode == Mode::Residual {
+            return Err(opt_err(
+                "shield",
+                "'paper' adds zeta_i to the policy's u_i, but mode 'residual' already contains it; use mode 'replace'".into(),
+            ));
+        }
+        if opts.max_cycles == Some(0) {
+            return Err(opt_err("max_cycles", "must be >= 1, got 0".into()));
+        }
+        let max_cycles = opts.max_cycles.unwrap_or(sc.steps);
+        let k = controlled.len();
+        let max_degree = sc.graph.max_degree();
+        let state = WorldState::initial(&sc);
+        let integ = Integrator::new(&sc);
+        let p0 = sc.initial_positions();
+        let mut env = Env {
+            obs: vec![],
+            rewards: vec![0.0; k],
+            terms: vec![0.0; k * N_TERMS],
+            costs: vec![0.0; k],
+            clearance: vec![0.0; k],
+            reference_action: vec![0.0; 2 * k],
+            cbf_feasible: vec![true; k],
+            terminated: false,
+            truncated: false,
+            success: false,
+            collision: false,
+            inputs: vec![AgentInput::Law; n],
+            cycles: 0,
+            prev_centroid_dist: 0.0,
+            max_cycles,
+            max_degree,
+            p0,
+            controlled,
+            state,
+            integ,
+            opts,
+            sc,
+        };
+        env.obs = vec![0.0; k * env.obs_dim()];
+        env.reset(None);
+        Ok(env)
+    }
+
+    /// The scenario.
+    pub fn scenario(&self) -> &Scenario {
+        &self.sc
+    }
+    /// The options.
+    pub fn options(&self) -> &EnvOptions {
+        &self.opts
+    }
+    /// Indices of the controlled robots, ascending.
+    pub fn controlled(&self) -> &[usize] {
+        &self.controlled
+    }
+    /// Truncation horizon.
+    pub fn max_cycles(&self) -> usize {
+        self.max_cycles
+    }
+    /// Steps taken in this episode.
+    pub fn cycles(&self) -> usize {
+        self.cycles
+    }
+    /// Current world state.
+    pub fn state(&self) -> &WorldState {
+        &self.state
+    }
+
+    /// Length of one agent's observation.
+    pub fn obs_dim(&self) -> usize {
+        let local = 2 + 2 + 7 * self.max_degree + 3 * self.opts.k_obstacles;
+        match self.opts.observation {
+            ObsPreset::Local => local,
+            ObsPreset::Global => local + 2 * self.sc.num_agents() + 3 * self.sc.num_obstacles(),
+        }
+    }
+
+    /// Length of the global state: p (2N), zeta (2N), gamma (2), goal (2), obstacles (3m).
+    pub fn state_dim(&self) -> usize {
+        4 * self.sc.num_agents() + 4 + 3 * self.sc.num_obstacles()
+    }
+
+    /// Resets to the scenario's initial state (jittered by `reset_noise`, drawn from ChaCha8
+    /// seeded with `seed`; without a seed the jitter is zero-mean noise from seed 0).
+    pub fn reset(&mut self, seed: Option<u64>) {
+        let mut st = WorldState::initial(&self.sc);
+        if self.opts.reset_noise > 0.0 {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed.unwrap_or(0));
+            let n = self.sc.num_agents();
+            for i in 0..n {
+                // Redraw while inside an obstacle (bounded: falls back to the nominal start).
+                for _ in 0..100 {
+                    let q = self.p0[i] + self.opts.reset_noise * Vec2::new(gauss(&mut rng), gauss(&mut rng));
+                    if self.sc.obstacles.iter().all(|o| boundary_distance(q, o) > 0.0) {
+                        st.y[2 * i] = q.x;
+                        st.y[2 * i + 1] = q.y;
+                        break;
+                    }
+                }
+            }
+            crate::dynamics::active_from_positions(&self.sc, &st.y, &mut st.active);
+        }
+        self.state = st;
+        self.integ = Integrator::new(&self.sc);
+        self.cycles = 0;
+        self.terminated = false;
+        self.truncated = false;
+        self.success = false;
+        self.collision = false;
+        self.rewards.iter_mut().for_each(|r| *r = 0.0);
+        self.terms.iter_mut().for_each(|r| *r = 0.0);
+        let p = Layout { n: self.sc.num_agents() }.p(&self.state.y);
+        self.prev_centroid_dist = (centroid(p) - self.sc.goal).norm();
+        let mut min_d = vec![Real::INFINITY; self.sc.num_agents()];
+        StepWatch { sc: &self.sc, min_d: &mut min_d }.point(0.0, &self.state.y, &self.state.active);
+        self.finish_outputs(&min_d, false);
+        self.cbf_feasible.iter_mut().for_each(|f| *f = true);
+    }
+
+    /// One env step with `actions` (n_controlled x 2, action units, row-major).
+    pub fn step(&mut self, actions: &[Real]) -> Result<()> {
+        let k = self.controlled.len();
+        if actions.len() != 2 * k {
+            return Err(Error::Action {
+                path: "actions".into(),
+                message: format!("expected {} values ({k} agents x 2), got {}", 2 * k, actions.len()),
+            });
+        }
+        for (c, &i) in self.controlled.iter().enumerate() {
+            let (ax, ay) = (actions[2 * c], actions[2 * c + 1]);
+            if !ax.is_finite() || !ay.is_finite() {
+                return Err(Error::Action {
+                    path: format!("agent_{i}"),
+                    message: format!("action must be finite, got [{ax}, {ay}]"),
+                });
+            }
+        }
+        let u_max = self.opts.u_max;
+        let mut effort = vec![0.0; k];
+        for (c, &i) in self.controlled.iter().enumerate() {
+            let a = u_max * Vec2::new(actions[2 * c].clamp(-1.0, 1.0), actions[2 * c + 1].clamp(-1.0, 1.0));
+            let input = match (self.opts.mode, self.opts.shield) {
+                (Mode::Replace, Shield::None) => AgentInput::Replace(a),
+                (Mode::Residual, Shield::None) => AgentInput::Residual(a),
+                (Mode::Replace, Shield::Paper) => AgentInput::ReplacePlusZeta(a),
+                (Mode::Residual, Shield::Paper) => unreachable!("rejected in Env::new"),
+                (mode, Shield::Cbf) => {
+                    let p = Layout { n: self.sc.num_agents() }.p(&self.state.y)[i];
+                    let u_nom = if mode == Mode::Residual { law_input(&self.sc, &self.state.y, i) + a } else { a };
+                    let f = cbf_filter(p, u_nom, &self.sc.obstacles, self.opts.cbf_margin, self.opts.cbf_kappa);
+                    self.cbf_feasible[c] = f.feasible;
+                    AgentInput::Replace(f.u)
+                }
+            };
+            let u0 = match input {
+                AgentInput::Replace(v) => v,
+                AgentInput::Residual(v) => law_input(&self.sc, &self.state.y, i) + v,
+                AgentInput::ReplacePlusZeta(v) => v + Layout { n: self.sc.num_agents() }.zetas(&self.state.y)[i],
+                AgentInput::Law => law_input(&self.sc, &self.state.y, i),
+            };
+            effort[c] = u0.norm_squared();
+            self.inputs[i] = input;
+        }
+        self.integ.invalidate();
+        let mut min_d = vec![Real::INFINITY; self.sc.num_agents()];
+        let mut watch = StepWatch { sc: &self.sc, min_d: &mut min_d };
+        self.integ.advance(&self.sc, &mut self.state, &self.inputs, &mut watch)?;
+        self.cycles += 1;
+        for (c, e) in effort.iter().enumerate() {
+            self.terms[c * N_TERMS + 3] = -self.sc.spec().reward.effort * e;
+        }
+        self.finish_outputs(&min_d, true);
+        Ok(())
+    }
+
+    /// Observations, rewards, costs, flags and reference actions at the current state.
+    fn finish_outputs(&mut self, min_d: &[Real], stepped: bool) {
+        let n = self.sc.num_agents();
+        let l = Layout { n };
+        let y = &self.state.y;
+        let p = l.p(y);
+        let w = &self.sc.spec().reward;
+        let cen_d = (centroid(p) - self.sc.goal).norm();
+        let progress = self.prev_centroid_dist - cen_d;
+        self.prev_centroid_dist = cen_d;
+        self.collision = min_d.iter().any(|&d| d < 0.0);
+        let ferr = crate::formation::formation_error(p, &self.sc.offsets, &self.sc.graph);
+        for (c, &i) in self.controlled.iter().enumerate() {
+            let mut fe = 0.0;
+            for (j, _) in self.sc.graph.neighbours(i) {
+                fe += ((p[j] - p[i]) - (self.sc.offsets[j] - self.sc.offsets[i])).norm();
+            }
+            let t = &mut self.terms[c * N_TERMS..(c + 1) * N_TERMS];
+            if stepped {
+                t[0] = -w.formation * fe;
+                t[1] = -w.centroid * cen_d;
+                t[2] = w.progress * progress;
+                t[4] = if min_d[i] < 0.0 { -w.collision } else { 0.0 };
+            } else {
+                t.iter_mut().for_each(|x| *x = 0.0);
+            }
+            self.rewards[c] = t.iter().sum();
+            self.clearance[c] = min_d[i];
+            self.costs[c] = if min_d[i] < self.opts.cost_margin { 1.0 } else { 0.0 };
+            let u = law_input(&self.sc, y, i) / self.opts.u_max;
+            self.reference_action[2 * c] = u.x;
+            self.reference_action[2 * c + 1] = u.y;
+        }
+        self.success = ferr < self.opts.success_tol && cen_d < self.opts.success_tol;
+        if stepped {
+            self.terminated = (self.opts.terminate_on_collision && self.collision) || self.success;
+            self.truncated = !self.terminated && self.cycles >= self.max_cycles;
+        }
+        self.write_obs();
+    }
+
+    fn write_obs(&mut self) {
+        let n = self.sc.num_agents();
+        let l = Layout { n };
+        let y = &self.state.y;
+        let p = l.p(y);
+        let zeta = l.zetas(y);
+        let g = &self.sc.gains;
+        let ug = u_group(centroid(p), l.gamma_of(y), self.sc.goal, g.c_p, g.c_i);
+        let dim = self.obs_dim();
+        let kobs = self.opts.k_obstacles;
+        let mut near: Vec<(Real, usize)> = Vec::with_capacity(self.sc.num_obstacles());
+        for (c, &i) in self.controlled.iter().enumerate() {
+            let o = &mut self.obs[c * dim..(c + 1) * dim];
+            o.iter_mut().for_each(|x| *x = 0.0);
+            let mut w = 0;
+            let mut put = |o: &mut [f32], v: Real| {
+                o[w] = (v as f32).clamp(-OBS_BOUND, OBS_BOUND);
+                w += 1;
+            };
+            put(o, zeta[i].x);
+            put(o, zeta[i].y);
+            put(o, ug.x);
+            put(o, ug.y);
+            let mut slots = 0;
+            for (j, _) in self.sc.graph.neighbours(i) {
+                let r = p[j] - p[i];
+                let d = self.sc.offsets[j] - self.sc.offsets[i];
+                for v in [r.x, r.y, d.x, d.y, zeta[j].x, zeta[j].y, 1.0] {
+                    put(o, v);
+                }
+                slots += 1;
+            }
+            for _ in slots..self.max_degree {
+                for _ in 0..7 {
+                    put(o, 0.0);
+                }
+            }
+            near.clear();
+            for (k, ob) in self.sc.obstacles.iter().enumerate() {
+                let d = boundary_distance(p[i], ob);
+                if d <= self.opts.sensing_radius {
+                    near.push((d, k));
+                }
+            }
+            near.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+            for s in 0..kobs {
+                match near.get(s) {
+                    Some(&(_, k)) => {
+                        let v = nearest_boundary_point(p[i], &self.sc.obstacles[k]) - p[i];
+                        put(o, v.x);
+                        put(o, v.y);
+                        put(o, 1.0);
+                    }
+                    None => {
+                        put(o, 0.0);
+                        put(o, 0.0);
+                        put(o, 0.0);
+                    }
+                }
+            }
+            if self.opts.observation == ObsPreset::Global {
+                for q in p {
+                    put(o, q.x);
+                    put(o, q.y);
+                }
+                for ob in &self.sc.obstacles {
+                    put(o, ob.center.x);
+                    put(o, ob.center.y);
+                    put(o, ob.radius);
+                }
+            }
+            debug_assert_eq!(w, dim);
+        }
+    }
+
+    /// Writes the global state into `out` (length `state_dim`).
+    pub fn write_state(&self, out: &mut [f32]) {
+        let n = self.sc.num_agents();
+        let y = &self.state.y;
+        let mut w = 0;
+        for v in y.iter().take(4 * n + 2) {
+            out[w] = (*v as f32).clamp(-OBS_BOUND, OBS_BOUND);
+            w += 1;
+        }
+        for v in [self.sc.goal.x, self.sc.goal.y] {
+            out[w] = v as f32;
+            w += 1;
+        }
+        for ob in &self.sc.obstacles {
+            for v in [ob.center.x, ob.center.y, ob.radius] {
+                out[w] = v as f32;
+                w += 1;
+            }
+        }
+    }
+}
+
+fn gauss(rng: &mut ChaCha8Rng) -> Real {
+    // Box-Muller from two uniforms in (0, 1]: portable, no distribution crate needed.
+    let u1: Real = 1.0 - rng.random::<Real>();
+    let u2: Real = rng.random::<Real>();
+    (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()
+}
