@@ -11,15 +11,22 @@ from formation_gym.scenarios import Scenario, builtin_names, load_scenario
 from formation_gym.sim import Trajectory, simulate
 from formation_gym.envs.formation_v0 import env, parallel_env
 from formation_gym.single import FormationSingleEnv, make_single
+from formation_gym.batch import BatchEnv, FormationVectorEnv
 
 import gymnasium as _gym
 
 if "formation_gym/Formation-v0" not in _gym.registry:
-    _gym.register(id="formation_gym/Formation-v0", entry_point="formation_gym.single:FormationSingleEnv")
+    _gym.register(
+        id="formation_gym/Formation-v0",
+        entry_point="formation_gym.single:FormationSingleEnv",
+        vector_entry_point="formation_gym.batch:FormationVectorEnv",
+    )
 
 __all__ = [
     "__version__",
     "ActionError",
+    "BatchEnv",
+    "FormationVectorEnv",
     "Scenario",
     "ScenarioError",
     "SimulationError",

@@ -119,8 +119,13 @@ pub struct Env {
     max_degree: usize,
     max_cycles: usize,
     p0: Vec<Vec2>,
+    init: WorldState,
     state: WorldState,
     integ: Integrator,
+    rng: ChaCha8Rng,
+    scratch_effort: Vec<Real>,
+    scratch_min_d: Vec<Real>,
+    scratch_near: Vec<(Real, usize)>,
     inputs: Vec<AgentInput>,
     cycles: usize,
     prev_centroid_dist: Real,
@@ -233,6 +238,11 @@ impl Env {
         let integ = Integrator::new(&sc);
         let p0 = sc.initial_positions();
         let mut env = Env {
+            init: state.clone(),
+            rng: ChaCha8Rng::seed_from_u64(0),
+            scratch_effort: vec![0.0; k],
+            scratch_min_d: vec![0.0; n],
+            scratch_near: Vec::with_capacity(sc.num_obstacles()),
             obs: vec![],
             rewards: vec![0.0; k],
             terms: vec![0.0; k * N_TERMS],
@@ -300,28 +310,29 @@ impl Env {
         4 * self.sc.num_agents() + 4 + 3 * self.sc.num_obstacles()
     }
 
-    /// Resets to the scenario's initial state (jittered by `reset_noise`, drawn from ChaCha8
-    /// seeded with `seed`; without a seed the jitter is zero-mean noise from seed 0).
+    /// Resets to the scenario's initial state, jittered by `reset_noise` with draws from a
+    /// ChaCha8 stream: `Some(seed)` reseeds it, `None` continues it (as Gymnasium's autoreset
+    /// does). Allocation-free.
     pub fn reset(&mut self, seed: Option<u64>) {
-        let mut st = WorldState::initial(&self.sc);
+        if let Some(s) = seed {
+            self.rng = ChaCha8Rng::seed_from_u64(s);
+        }
+        self.state.clone_from(&self.init);
         if self.opts.reset_noise > 0.0 {
-            let mut rng = ChaCha8Rng::seed_from_u64(seed.unwrap_or(0));
-            let n = self.sc.num_agents();
-            for i in 0..n {
-                // Redraw while inside an obstacle (bounded: falls back to the nominal start).
+            for i in 0..self.sc.num_agents() {
+                // Redraw while inside an obstacle (bounded: keeps the nominal start after 100).
                 for _ in 0..100 {
-                    let q = self.p0[i] + self.opts.reset_noise * Vec2::new(gauss(&mut rng), gauss(&mut rng));
+                    let q = self.p0[i] + self.opts.reset_noise * Vec2::new(gauss(&mut self.rng), gauss(&mut self.rng));
                     if self.sc.obstacles.iter().all(|o| boundary_distance(q, o) > 0.0) {
-                        st.y[2 * i] = q.x;
-                        st.y[2 * i + 1] = q.y;
+                        self.state.y[2 * i] = q.x;
+                        self.state.y[2 * i + 1] = q.y;
                         break;
                     }
                 }
             }
-            crate::dynamics::active_from_positions(&self.sc, &st.y, &mut st.active);
+            crate::dynamics::active_from_positions(&self.sc, &self.state.y, &mut self.state.active);
         }
-        self.state = st;
-        self.integ = Integrator::new(&self.sc);
+        self.integ.reset();
         self.cycles = 0;
         self.terminated = false;
         self.truncated = false;
@@ -331,9 +342,11 @@ impl Env {
         self.terms.iter_mut().for_each(|r| *r = 0.0);
         let p = Layout { n: self.sc.num_agents() }.p(&self.state.y);
         self.prev_centroid_dist = (centroid(p) - self.sc.goal).norm();
-        let mut min_d = vec![Real::INFINITY; self.sc.num_agents()];
+        let mut min_d = std::mem::take(&mut self.scratch_min_d);
+        min_d.iter_mut().for_each(|d| *d = Real::INFINITY);
         StepWatch { sc: &self.sc, min_d: &mut min_d }.point(0.0, &self.state.y, &self.state.active);
         self.finish_outputs(&min_d, false);
+        self.scratch_min_d = min_d;
         self.cbf_feasible.iter_mut().for_each(|f| *f = true);
     }
 
@@ -356,7 +369,7 @@ impl Env {
             }
         }
         let u_max = self.opts.u_max;
-        let mut effort = vec![0.0; k];
+        let mut effort = std::mem::take(&mut self.scratch_effort);
         for (c, &i) in self.controlled.iter().enumerate() {
             let a = u_max * Vec2::new(actions[2 * c].clamp(-1.0, 1.0), actions[2 * c + 1].clamp(-1.0, 1.0));
             let input = match (self.opts.mode, self.opts.shield) {
@@ -382,15 +395,20 @@ impl Env {
             self.inputs[i] = input;
         }
         self.integ.invalidate();
-        let mut min_d = vec![Real::INFINITY; self.sc.num_agents()];
+        let mut min_d = std::mem::take(&mut self.scratch_min_d);
+        min_d.iter_mut().for_each(|d| *d = Real::INFINITY);
         let mut watch = StepWatch { sc: &self.sc, min_d: &mut min_d };
-        self.integ.advance(&self.sc, &mut self.state, &self.inputs, &mut watch)?;
-        self.cycles += 1;
-        for (c, e) in effort.iter().enumerate() {
-            self.terms[c * N_TERMS + 3] = -self.sc.spec().reward.effort * e;
+        let r = self.integ.advance(&self.sc, &mut self.state, &self.inputs, &mut watch);
+        if r.is_ok() {
+            self.cycles += 1;
+            for (c, e) in effort.iter().enumerate() {
+                self.terms[c * N_TERMS + 3] = -self.sc.spec().reward.effort * e;
+            }
+            self.finish_outputs(&min_d, true);
         }
-        self.finish_outputs(&min_d, true);
-        Ok(())
+        self.scratch_min_d = min_d;
+        self.scratch_effort = effort;
+        r
     }
 
     /// Observations, rewards, costs, flags and reference actions at the current state.
@@ -444,7 +462,7 @@ impl Env {
         let ug = u_group(centroid(p), l.gamma_of(y), self.sc.goal, g.c_p, g.c_i);
         let dim = self.obs_dim();
         let kobs = self.opts.k_obstacles;
-        let mut near: Vec<(Real, usize)> = Vec::with_capacity(self.sc.num_obstacles());
+        let mut near = std::mem::take(&mut self.scratch_near);
         for (c, &i) in self.controlled.iter().enumerate() {
             let o = &mut self.obs[c * dim..(c + 1) * dim];
             o.iter_mut().for_each(|x| *x = 0.0);
@@ -507,6 +525,7 @@ impl Env {
             }
             debug_assert_eq!(w, dim);
         }
+        self.scratch_near = near;
     }
 
     /// Writes the global state into `out` (length `state_dim`).

@@ -186,6 +186,15 @@ impl Integrator {
         }
     }
 
+    /// Back to the state of a new integrator (work counters, step-size memory), without
+    /// reallocating.
+    pub fn reset(&mut self) {
+        self.f0_valid = false;
+        self.h_adapt = self.dt / 4.0;
+        self.just_toggled = None;
+        self.stats = Stats::default();
+    }
+
     /// Forget the cached derivative (call when the state or the inputs change from outside).
     pub fn invalidate(&mut self) {
         self.f0_valid = false;

@@ -5,6 +5,7 @@
 //! Pure Rust: no Python, no I/O in the laws. Equation numbers in doc comments are the paper's.
 
 pub mod avoidance;
+pub mod batch;
 pub mod builtin;
 pub mod dynamics;
 pub mod env;

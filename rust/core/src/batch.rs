@@ -1,0 +1,229 @@
+//! B envs stepped together, in parallel over envs, writing into caller-provided buffers.
+//!
+//! Each env keeps its own flat state (see `dynamics::Layout`); the batch step fans the envs out
+//! over a rayon pool of a settable size and writes every output straight into the caller's
+//! contiguous (B, ...) buffers, with no allocation per step. Envs are independent, so results
+//! do not depend on the number of threads.
+
+use rayon::prelude::*;
+
+use crate::env::{Env, EnvOptions};
+use crate::error::{Error, Result};
+use crate::scenario::Scenario;
+use crate::Real;
+
+/// What happens after an env's episode ends.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Autoreset {
+    /// Gymnasium's NEXT_STEP (default): the step that ends an episode returns its final
+    /// outputs; the next step resets that env (its actions are ignored) and returns the reset
+    /// observation with reward 0 and both flags false.
+    NextStep,
+    /// Never reset automatically; stepping an ended env is an error.
+    Disabled,
+}
+
+/// Caller-owned output buffers of one batch step (row-major, B first).
+pub struct Outputs<'a> {
+    /// (B, k, obs_dim)
+    pub obs: &'a mut [f32],
+    /// (B, k)
+    pub rewards: &'a mut [Real],
+    /// (B, k)
+    pub costs: &'a mut [Real],
+    /// (B, k)
+    pub clearance: &'a mut [Real],
+    /// (B, k, 2)
+    pub reference_action: &'a mut [Real],
+    /// (B,)
+    pub terminated: &'a mut [bool],
+    /// (B,)
+    pub truncated: &'a mut [bool],
+    /// (B, state_dim)
+    pub state: &'a mut [f32],
+}
+
+/// B copies of one env.
+pub struct BatchEnv {
+    envs: Vec<Env>,
+    ended: Vec<bool>,
+    autoreset: Autoreset,
+    pool: rayon::ThreadPool,
+    k: usize,
+    obs_dim: usize,
+    state_dim: usize,
+}
+
+impl BatchEnv {
+    /// `threads = 0` uses all cores.
+    pub fn new(sc: Scenario, opts: EnvOptions, num_envs: usize, threads: usize, autoreset: Autoreset) -> Result<Self> {
+        if num_envs == 0 {
+            return Err(Error::invalid("num_envs", "must be >= 1, got 0"));
+        }
+        let proto = Env::new(sc, opts)?;
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .map_err(|e| Error::invalid("num_threads", e.to_string()))?;
+        Ok(BatchEnv {
+            k: proto.controlled().len(),
+            obs_dim: proto.obs_dim(),
+            state_dim: proto.state_dim(),
+            envs: vec![proto; num_envs],
+            ended: vec![false; num_envs],
+            autoreset,
+            pool,
+        })
+    }
+
+    pub fn num_envs(&self) -> usize {
+        self.envs.len()
+    }
+    pub fn num_agents(&self) -> usize {
+        self.k
+    }
+    pub fn obs_dim(&self) -> usize {
+        self.obs_dim
+    }
+    pub fn state_dim(&self) -> usize {
+        self.state_dim
+    }
+    pub fn threads(&self) -> usize {
+        self.pool.current_num_threads()
+    }
+    /// Env b.
+    pub fn env(&self, b: usize) -> &Env {
+        &self.envs[b]
+    }
+
+    fn check(&self, out: &Outputs) -> Result<()> {
+        let (b, k) = (self.envs.len(), self.k);
+        let want = [
+            ("obs", out.obs.len(), b * k * self.obs_dim),
+            ("rewards", out.rewards.len(), b * k),
+            ("costs", out.costs.len(), b * k),
+            ("clearance", out.clearance.len(), b * k),
+            ("reference_action", out.reference_action.len(), b * k * 2),
+            ("terminated", out.terminated.len(), b),
+            ("truncated", out.truncated.len(), b),
+            ("state", out.state.len(), b * self.state_dim),
+        ];
+        for (name, got, exp) in want {
+            if got != exp {
+                return Err(Error::invalid(format!("outputs.{name}"), format!("expected {exp} values, got {got}")));
+            }
+        }
+        Ok(())
+    }
+
+    /// Resets the envs where `mask` is true (all if `mask` is empty); env b gets
+    /// `seeds[b]` if `seeds` is non-empty (else its stream continues). Writes all outputs.
+    pub fn reset(&mut self, seeds: &[u64], mask: &[bool], out: Outputs) -> Result<()> {
+        let b = self.envs.len();
+        if !seeds.is_empty() && seeds.len() != b {
+            return Err(Error::invalid("seed", format!("expected {b} seeds, got {}", seeds.len())));
+        }
+        if !mask.is_empty() && mask.len() != b {
+            return Err(Error::invalid("mask", format!("expected {b} flags, got {}", mask.len())));
+        }
+        self.check(&out)?;
+        let (k, od, sd) = (self.k, self.obs_dim, self.state_dim);
+        let envs = &mut self.envs;
+        let ended = &mut self.ended;
+        self.pool.install(|| {
+            par_outputs(envs, ended, out, k, od, sd).for_each(|(b_idx, env, ended, o)| {
+                if mask.is_empty() || mask[b_idx] {
+                    env.reset(seeds.get(b_idx).copied());
+                    *ended = false;
+                }
+                write(env, o);
+            })
+        });
+        Ok(())
+    }
+
+    /// Steps every env with `actions` (B, k, 2); ended envs are reset instead (NEXT_STEP).
+    pub fn step(&mut self, actions: &[Real], out: Outputs) -> Result<()> {
+        let (b, k) = (self.envs.len(), self.k);
+        if actions.len() != b * k * 2 {
+            return Err(Error::Action { path: "actions".into(), message: format!("expected {} values (B={b} x {k} agents x 2), got {}", b * k * 2, actions.len()) });
+        }
+        if let Some(pos) = actions.iter().position(|a| !a.is_finite()) {
+            let (e, rest) = (pos / (2 * k), pos % (2 * k));
+            let i = self.envs[e].controlled()[rest / 2];
+            return Err(Error::Action {
+                path: format!("env {e}, agent_{i}"),
+                message: format!("action must be finite, got {}", actions[pos]),
+            });
+        }
+        if self.autoreset == Autoreset::Disabled {
+            if let Some(e) = self.ended.iter().position(|&x| x) {
+                return Err(Error::Action { path: format!("env {e}"), message: "episode has ended; reset it first".into() });
+            }
+        }
+        self.check(&out)?;
+        let (od, sd) = (self.obs_dim, self.state_dim);
+        let envs = &mut self.envs;
+        let ended = &mut self.ended;
+        self.pool.install(|| {
+            par_outputs(envs, ended, out, k, od, sd).try_for_each(|(b_idx, env, ended, o)| -> Result<()> {
+                if *ended {
+                    env.reset(None);
+                    *ended = false;
+                } else {
+                    env.step(&actions[b_idx * 2 * k..(b_idx + 1) * 2 * k])?;
+                    *ended = env.terminated || env.truncated;
+                }
+                write(env, o);
+                Ok(())
+            })
+        })
+    }
+}
+
+/// One env's slices of the outputs.
+struct EnvOut<'a> {
+    obs: &'a mut [f32],
+    rewards: &'a mut [Real],
+    costs: &'a mut [Real],
+    clearance: &'a mut [Real],
+    reference_action: &'a mut [Real],
+    terminated: &'a mut bool,
+    truncated: &'a mut bool,
+    state: &'a mut [f32],
+}
+
+fn write(env: &Env, o: EnvOut) {
+    o.obs.copy_from_slice(&env.obs);
+    o.rewards.copy_from_slice(&env.rewards);
+    o.costs.copy_from_slice(&env.costs);
+    o.clearance.copy_from_slice(&env.clearance);
+    o.reference_action.copy_from_slice(&env.reference_action);
+    *o.terminated = env.terminated;
+    *o.truncated = env.truncated;
+    env.write_state(o.state);
+}
+
+fn par_outputs<'a>(
+    envs: &'a mut [Env],
+    ended: &'a mut [bool],
+    out: Outputs<'a>,
+    k: usize,
+    od: usize,
+    sd: usize,
+) -> impl IndexedParallelIterator<Item = (usize, &'a mut Env, &'a mut bool, EnvOut<'a>)> {
+    envs.par_iter_mut()
+        .zip(ended.par_iter_mut())
+        .zip(out.obs.par_chunks_mut(k * od))
+        .zip(out.rewards.par_chunks_mut(k))
+        .zip(out.costs.par_chunks_mut(k))
+        .zip(out.clearance.par_chunks_mut(k))
+        .zip(out.reference_action.par_chunks_mut(2 * k))
+        .zip(out.terminated.par_iter_mut())
+        .zip(out.truncated.par_iter_mut())
+        .zip(out.state.par_chunks_mut(sd))
+        .enumerate()
+        .map(|(i, (((((((((env, ended), obs), rewards), costs), clearance), reference_action), terminated), truncated), state))| {
+            (i, env, ended, EnvOut { obs, rewards, costs, clearance, reference_action, terminated, truncated, state })
+        })
+}

@@ -1,0 +1,141 @@
+"""The batched env: alignment with single envs, autoreset, masks, threads, the VectorEnv."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import formation_gym as fg
+from formation_gym import ActionError
+from formation_gym.envs import formation_v0
+
+OPTS = dict(reset_noise=0.2, max_cycles=60, shield="cbf")
+
+
+def test_batch_equals_single_envs_bit_for_bit_over_1000_steps_with_autoresets():
+    B, steps = 6, 1000
+    batch = fg.BatchEnv("paper_fig2_v0", B, num_threads=2, **OPTS)
+    singles = [formation_v0.parallel_env("paper_fig2_v0", **OPTS) for _ in range(B)]
+    obs, infos = batch.reset(seed=100)
+    sobs = [e.reset(seed=100 + b)[0] for b, e in enumerate(singles)]
+    for b in range(B):
+        assert obs[b].tobytes() == np.stack(list(sobs[b].values())).tobytes()
+    rng = np.random.default_rng(0)
+    done = [False] * B
+    resets = 0
+    for t in range(steps):
+        a = rng.uniform(-1.5, 1.5, (B, 3, 2))
+        obs, rew, term, trunc, infos = batch.step(a)
+        for b, e in enumerate(singles):
+            if done[b]:  # NEXT_STEP: this step resets env b
+                o, i = e.reset()
+                r = {ag: 0.0 for ag in e.possible_agents}
+                te = tr = False
+                done[b] = False
+                resets += 1
+            else:
+                o, r, te_d, tr_d, i = e.step({ag: a[b, k] for k, ag in enumerate(e.agents)})
+                te, tr = te_d["agent_0"], tr_d["agent_0"]
+                done[b] = te or tr
+            assert obs[b].tobytes() == np.stack(list(o.values())).tobytes(), (t, b)
+            assert rew[b].tolist() == [r[ag] for ag in e.possible_agents], (t, b)
+            assert (term[b], trunc[b]) == (te, tr), (t, b)
+            ref = np.stack([i[ag]["reference_action"] for ag in e.possible_agents])
+            assert infos["reference_action"][b].tobytes() == ref.tobytes()
+            assert infos["cost"][b].tolist() == [i[ag]["cost"] for ag in e.possible_agents]
+    assert resets >= 5 * B, f"only {resets} autoresets"
+
+
+def _rollout(threads, B=16, steps=150):
+    env = fg.BatchEnv("paper_fig1_v0", B, num_threads=threads, **OPTS)
+    env.reset(seed=3)
+    rng = np.random.default_rng(1)
+    out = []
+    for _ in range(steps):
+        obs, rew, term, trunc, infos = env.step(rng.uniform(-1, 1, (B, 3, 2)))
+        out.append((obs.copy(), rew.copy(), term.copy(), infos["state"].copy()))
+    return out
+
+
+def test_results_do_not_depend_on_the_thread_count():
+    a, b = _rollout(1), _rollout(2)
+    assert all(x.tobytes() == y.tobytes() for s, t in zip(a, b) for x, y in zip(s, t))
+
+
+def test_reset_by_mask_resets_only_those_envs():
+    env = fg.BatchEnv("paper_fig1_v0", 4, mode="residual")
+    obs0, _ = env.reset(seed=0)
+    obs0 = obs0.copy()
+    for _ in range(10):
+        env.step(np.zeros((4, 3, 2)))
+    moved = env.obs.copy()
+    obs, _ = env.reset(mask=[True, False, True, False])
+    np.testing.assert_array_equal(obs[[0, 2]], obs0[[0, 2]])
+    np.testing.assert_array_equal(obs[[1, 3]], moved[[1, 3]])
+
+
+def test_outputs_are_zero_copy_views_of_core_buffers():
+    env = fg.BatchEnv("paper_fig1_v0", 2)
+    o1, _ = env.reset()
+    o2, *_ = env.step(np.zeros((2, 3, 2)))
+    assert o1 is o2 and o1.dtype == np.float32 and o1.flags.c_contiguous
+
+
+def test_batch_bad_actions():
+    env = fg.BatchEnv("paper_fig1_v0", 3)
+    env.reset()
+    with pytest.raises(ActionError, match=r"expected shape \(3, 3, 2\)"):
+        env.step(np.zeros((3, 2)))
+    a = np.zeros((3, 3, 2))
+    a[2, 1, 0] = np.nan
+    with pytest.raises(ActionError, match="env 2, agent_1: action must be finite"):
+        env.step(a)
+    with pytest.raises(fg.ScenarioError, match="num_envs"):
+        fg.BatchEnv("paper_fig1_v0", 0)
+
+
+def test_disabled_autoreset_refuses_to_step_an_ended_env():
+    env = fg.BatchEnv("paper_fig1_v0", 2, autoreset="disabled", max_cycles=2)
+    env.reset()
+    for _ in range(2):
+        env.step(np.zeros((2, 3, 2)))
+    with pytest.raises(ActionError, match="env 0: episode has ended"):
+        env.step(np.zeros((2, 3, 2)))
+
+
+def test_vector_env_from_make_vec_follows_the_vector_api():
+    B = 5
+    v = gym.make_vec("formation_gym/Formation-v0", num_envs=B, vectorization_mode="vector_entry_point",
+                     scenario="paper_fig2_v0", max_cycles=7)
+    assert isinstance(v.unwrapped, fg.FormationVectorEnv)
+    assert v.metadata["autoreset_mode"] == gym.vector.AutoresetMode.NEXT_STEP
+    obs, info = v.reset(seed=42)
+    assert obs.shape == (B, *v.single_observation_space.shape) and obs.dtype == np.float32
+    assert obs in v.observation_space
+    obs2, _ = v.reset(seed=42)
+    np.testing.assert_array_equal(obs, obs2)
+    v.action_space.seed(0)
+    for t in range(7):
+        obs, rew, term, trunc, info = v.step(v.action_space.sample())
+        assert obs in v.observation_space and rew.shape == (B,) and rew.dtype == np.float64
+        assert term.dtype == np.bool_ and trunc.dtype == np.bool_
+    assert trunc.all()
+    # NEXT_STEP: the step after the end returns the reset observation with reward 0.
+    obs, rew, term, trunc, info = v.step(v.action_space.sample())
+    np.testing.assert_array_equal(obs, obs2)
+    assert (rew == 0).all() and not term.any() and not trunc.any()
+    v.close()
+
+
+def test_vector_env_equals_single_env_sequence():
+    v = fg.FormationVectorEnv(2, "paper_fig1_v0", max_cycles=30, reset_noise=0.1)
+    s = fg.make_single("paper_fig1_v0", max_cycles=30, reset_noise=0.1)
+    ov, _ = v.reset(seed=[5, 9])
+    os_, _ = s.reset(seed=9)
+    np.testing.assert_array_equal(ov[1], os_)
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        a = rng.uniform(-1, 1, (2, 6)).astype(np.float32)
+        ov, rv, *_ = v.step(a)
+        os_, rs, *_ = s.step(a[1])
+        np.testing.assert_array_equal(ov[1], os_)
+        assert rv[1] == rs
