@@ -423,6 +423,10 @@ impl Env {
         self.prev_centroid_dist = cen_d;
         self.collision = min_d.iter().any(|&d| d < 0.0);
         let ferr = crate::formation::formation_error(p, &self.sc.offsets, &self.sc.graph);
+        // Eq. (6) once for all agents; eq. (2) per agent below.
+        let g = &self.sc.gains;
+        let ug = u_group(centroid(p), l.gamma_of(y), self.sc.goal, g.c_p, g.c_i);
+        let zeta = l.zetas(y);
         for (c, &i) in self.controlled.iter().enumerate() {
             let mut fe = 0.0;
             for (j, _) in self.sc.graph.neighbours(i) {
@@ -440,7 +444,8 @@ impl Env {
             self.rewards[c] = t.iter().sum();
             self.clearance[c] = min_d[i];
             self.costs[c] = if min_d[i] < self.opts.cost_margin { 1.0 } else { 0.0 };
-            let u = law_input(&self.sc, y, i) / self.opts.u_max;
+            let law = crate::formation::u_formation(i, p, &self.sc.offsets, &self.sc.graph, g.c_f) + ug + zeta[i];
+            let u = law / self.opts.u_max;
             self.reference_action[2 * c] = u.x;
             self.reference_action[2 * c + 1] = u.y;
         }

@@ -219,7 +219,7 @@ impl Integrator {
                 for j in 0..self.substeps {
                     let ta = t0 + j as Real * h;
                     let tb = if j + 1 == self.substeps { t1 } else { t0 + (j + 1) as Real * h };
-                    self.rk4_segment(sc, state, inputs, ta, tb, obs)?;
+                    self.rk4_segment(sc, state, inputs, ta, tb, t1, obs)?;
                 }
             }
             Method::Dopri5 => self.dopri_segment(sc, state, inputs, t0, t1, obs)?,
@@ -564,7 +564,35 @@ impl Integrator {
         }
     }
 
-    /// Integrates [ta, tb] with RK4, locating crossings.
+    /// Conservative test, before f(y1) is known, of whether any pair may cross in the step:
+    /// the RK4 stages bound the speed over the step by twice their largest value (a bound
+    /// that holds by a wide margin for steps that resolve the dynamics); a sign change at the
+    /// step's end is always caught.
+    fn near_boundary(&self, sc: &Scenario, y0: &[Real], y1: &[Real], h: Real, active: &[bool]) -> bool {
+        if self.m == 0 {
+            return false;
+        }
+        let l = self.layout;
+        let (p0s, p1s) = (l.p(y0), l.p(y1));
+        let (v0s, v2s, v3s, v4s) = (l.p(&self.f0), l.p(&self.k[0]), l.p(&self.k[1]), l.p(&self.k[2]));
+        for i in 0..l.n {
+            let vmax = v0s[i].norm().max(v2s[i].norm()).max(v3s[i].norm()).max(v4s[i].norm());
+            let reach = (p1s[i] - p0s[i]).norm() + 4.0 / 27.0 * h * 3.0 * vmax;
+            for (k, o) in sc.obstacles.iter().enumerate() {
+                let pair = i * self.m + k;
+                let mg = self.margin(pair);
+                let g0 = g_of(active[pair], annulus_switch(p0s[i], o, sc.r_safe)) + mg;
+                let g1 = g_of(active[pair], annulus_switch(p1s[i], o, sc.r_safe)) + mg;
+                if g1 < 0.0 || g0.min(g1) <= reach {
+                    return true;
+                }
+            }
+        }
+        false
+    }
+
+    /// Integrates [ta, tb] with RK4, locating crossings; `t_env_end` is the env step's end.
+    #[allow(clippy::too_many_arguments)]
     fn rk4_segment<O: Observer>(
         &mut self,
         sc: &Scenario,
@@ -572,6 +600,7 @@ impl Integrator {
         inputs: &[AgentInput],
         ta: Real,
         tb: Real,
+        t_env_end: Real,
         obs: &mut O,
     ) -> Result<()> {
         let mut t = ta;
@@ -596,14 +625,24 @@ impl Integrator {
                 inputs,
                 &mut self.y1,
             );
-            rhs(sc, &self.y1, &state.active, inputs, &mut self.f1);
-            self.stats.rhs_evals += 1;
             self.stats.steps += 1;
-            let found = self.find_crossing(sc, &state.y, &self.y1, h, &state.active);
+            // f(y1) is needed for the crossing check only near a boundary, and as the next f0
+            // only within an env step (the inputs change between env steps).
+            let last = tb >= t_env_end;
+            let need_f1 = !last || self.near_boundary(sc, &state.y, &self.y1, h, &state.active);
+            if need_f1 {
+                rhs(sc, &self.y1, &state.active, inputs, &mut self.f1);
+                self.stats.rhs_evals += 1;
+            }
+            let found = if need_f1 { self.find_crossing(sc, &state.y, &self.y1, h, &state.active) } else { None };
             match found {
                 None => {
                     std::mem::swap(&mut state.y, &mut self.y1);
-                    std::mem::swap(&mut self.f0, &mut self.f1);
+                    if need_f1 {
+                        std::mem::swap(&mut self.f0, &mut self.f1);
+                    } else {
+                        self.f0_valid = false;
+                    }
                     self.just_toggled = None;
                     t = tb;
                     Self::check_finite(&state.y, t)?;
