@@ -127,19 +127,15 @@ impl BatchEnv {
             return Err(Error::invalid("mask", format!("expected {b} flags, got {}", mask.len())));
         }
         self.check(&out)?;
-        let (k, od, sd) = (self.k, self.obs_dim, self.state_dim);
-        let envs = &mut self.envs;
-        let ended = &mut self.ended;
-        self.pool.install(|| {
-            par_outputs(envs, ended, out, k, od, sd).for_each(|(b_idx, env, ended, o)| {
-                if mask.is_empty() || mask[b_idx] {
-                    env.reset(seeds.get(b_idx).copied());
-                    *ended = false;
-                }
-                write(env, o);
-            })
-        });
-        Ok(())
+        let f = |(b_idx, env, ended, o): (usize, &mut Env, &mut bool, EnvOut)| -> Result<()> {
+            if mask.is_empty() || mask[b_idx] {
+                env.reset(seeds.get(b_idx).copied());
+                *ended = false;
+            }
+            write(env, o);
+            Ok(())
+        };
+        self.run(out, f)
     }
 
     /// Steps every env with `actions` (B, k, 2); ended envs are reset instead (NEXT_STEP).
@@ -162,23 +158,62 @@ impl BatchEnv {
             }
         }
         self.check(&out)?;
-        let (od, sd) = (self.obs_dim, self.state_dim);
+        let f = |(b_idx, env, ended, o): (usize, &mut Env, &mut bool, EnvOut)| -> Result<()> {
+            if *ended {
+                env.reset(None);
+                *ended = false;
+            } else {
+                env.step(&actions[b_idx * 2 * k..(b_idx + 1) * 2 * k])?;
+                *ended = env.terminated || env.truncated;
+            }
+            write(env, o);
+            Ok(())
+        };
+        self.run(out, f)
+    }
+
+    /// Applies `f` to every env and its outputs: on the pool, or inline on the caller's thread
+    /// for one thread or a small batch (waking pool threads costs tens of microseconds).
+    fn run<F>(&mut self, out: Outputs, f: F) -> Result<()>
+    where
+        F: Fn((usize, &mut Env, &mut bool, EnvOut)) -> Result<()> + Sync + Send,
+    {
+        let (k, od, sd) = (self.k, self.obs_dim, self.state_dim);
         let envs = &mut self.envs;
         let ended = &mut self.ended;
-        self.pool.install(|| {
-            par_outputs(envs, ended, out, k, od, sd).try_for_each(|(b_idx, env, ended, o)| -> Result<()> {
-                if *ended {
-                    env.reset(None);
-                    *ended = false;
-                } else {
-                    env.step(&actions[b_idx * 2 * k..(b_idx + 1) * 2 * k])?;
-                    *ended = env.terminated || env.truncated;
-                }
-                write(env, o);
-                Ok(())
-            })
-        })
+        if self.pool.current_num_threads() == 1 || envs.len() < INLINE_BELOW {
+            seq_outputs(envs, ended, out, k, od, sd).try_for_each(f)
+        } else {
+            self.pool.install(|| par_outputs(envs, ended, out, k, od, sd).try_for_each(f))
+        }
     }
+}
+
+/// Batches smaller than this run inline on the caller's thread.
+const INLINE_BELOW: usize = 8;
+
+fn seq_outputs<'a>(
+    envs: &'a mut [Env],
+    ended: &'a mut [bool],
+    out: Outputs<'a>,
+    k: usize,
+    od: usize,
+    sd: usize,
+) -> impl Iterator<Item = (usize, &'a mut Env, &'a mut bool, EnvOut<'a>)> {
+    envs.iter_mut()
+        .zip(ended.iter_mut())
+        .zip(out.obs.chunks_mut(k * od))
+        .zip(out.rewards.chunks_mut(k))
+        .zip(out.costs.chunks_mut(k))
+        .zip(out.clearance.chunks_mut(k))
+        .zip(out.reference_action.chunks_mut(2 * k))
+        .zip(out.terminated.iter_mut())
+        .zip(out.truncated.iter_mut())
+        .zip(out.state.chunks_mut(sd))
+        .enumerate()
+        .map(|(i, (((((((((env, ended), obs), rewards), costs), clearance), reference_action), terminated), truncated), state))| {
+            (i, env, ended, EnvOut { obs, rewards, costs, clearance, reference_action, terminated, truncated, state })
+        })
 }
 
 /// One env's slices of the outputs.

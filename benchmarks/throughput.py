@@ -1,0 +1,332 @@
+"""Throughput of formation-gym against its peers, measured side by side in one run.
+
+Usage:
+    pip install ".[bench]"                   # vmas with torch, mpe2
+    python benchmarks/throughput.py          # full grid (long: about 10 min on 2 cores)
+    python benchmarks/throughput.py --quick  # a small grid, a minute
+Writes benchmarks/results/throughput.json and the Markdown table that the README's
+"Performance" section shows (between its markers, with --readme).
+
+Measured, all with random actions and time per step only (action generation excluded):
+- formation-gym BatchEnv: B x N x obstacles, default integrator settings (RK4, 8 substeps) and
+  the 1-substep figure, with 1 thread and all cores; env-steps/s and agent-steps/s;
+- formation-gym parallel_env (one env, Python dicts included): steps/s, us/step;
+- VMAS `navigation` on CPU (torch), same N and B;
+- PettingZoo MPE2 `simple_spread_v3` (one env, parallel API);
+- a hand-written batched NumPy version of the same law and RK4 (switch evaluated at each
+  stage, broadcasting, in-place where NumPy allows), same N and B;
+- bytes per env and the peak RSS of a B = 65536 process.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import re
+import resource
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def scenario(n: int, m: int, substeps: int = 8) -> dict:
+    """n robots on a circle heading for the origin, m obstacles on a grid beside their path."""
+    ang = 2 * np.pi * np.arange(n) / n
+    rad = 1.0 + 0.05 * n
+    off = np.stack([rad * np.cos(ang), rad * np.sin(ang)], 1)
+    start = np.array([30.0, 30.0])
+    edges = [[i, (i + 1) % n] for i in range(n)] if n > 2 else [[0, 1], [1, 2], [0, 2]]
+    edges += [[i, (i + n // 2) % n] for i in range(n // 2) if n > 3 and (i + n // 2) % n != (i + 1) % n]
+    seen, uniq = set(), []
+    for i, j in edges:
+        key = (min(i, j), max(i, j))
+        if i != j and key not in seen:
+            seen.add(key)
+            uniq.append([i, j])
+    obstacles = [{"center": [-20.0 + 4.0 * (k % 8), -20.0 - 4.0 * (k // 8)], "radius": 0.75} for k in range(m)]
+    return {
+        "name": f"bench_n{n}_m{m}",
+        "agents": [{"position": (start + q).tolist()} for q in off],
+        "formation": {"offsets": off.tolist()},
+        "graph": {"edges": uniq},
+        "obstacles": obstacles,
+        "gains": {"c_f": 10, "c_p": 1, "c_i": 0.9, "c_alpha": 400, "c_zeta": 10},
+        "r_safe": 0.5,
+        "sim": {"dt": 0.01, "t_final": 1000.0, "substeps": substeps},
+    }
+
+
+def timeit(step, min_time: float, max_iters: int = 100000, repeats: int = 3) -> float:
+    """Best of `repeats` runs of seconds per call of step() (each run at least min_time)."""
+    step()
+    best = float("inf")
+    for _ in range(repeats):
+        n, t0 = 0, time.perf_counter()
+        while True:
+            step()
+            n += 1
+            el = time.perf_counter() - t0
+            if el >= min_time or n >= max_iters:
+                break
+        best = min(best, el / n)
+    return best
+
+
+def bench_batch(n, m, b, threads, substeps, min_time):
+    import formation_gym as fg
+
+    env = fg.BatchEnv(scenario(n, m, substeps), b, num_threads=threads, max_cycles=1000)
+    env.reset(seed=0)
+    a = np.random.default_rng(0).uniform(-1, 1, (b, n, 2))
+    s = timeit(lambda: env.step(a), min_time)
+    return {"env_steps_s": b / s, "agent_steps_s": b * n / s, "bytes_per_env": env.bytes_per_env}
+
+
+def bench_parallel_env(min_time):
+    import formation_gym as fg
+
+    env = fg.parallel_env("paper_fig1_v0", max_cycles=10**6, terminate_on_collision=False, success_tol=1e-12)
+    env.reset(seed=0)
+    acts = {a: np.zeros(2, np.float32) for a in env.agents}
+    s = timeit(lambda: env.step(acts), min_time)
+    return {"steps_s": 1 / s, "us_per_step": 1e6 * s}
+
+
+def bench_mpe2(min_time):
+    try:
+        from mpe2 import simple_spread_v3
+    except ImportError:
+        return None
+    env = simple_spread_v3.parallel_env(max_cycles=10**9, continuous_actions=True)
+    env.reset(seed=0)
+    acts = {a: env.action_space(a).sample() for a in env.agents}
+    s = timeit(lambda: env.step(acts), min_time)
+    return {"steps_s": 1 / s, "us_per_step": 1e6 * s}
+
+
+def bench_vmas(n, b, threads, min_time):
+    try:
+        import torch
+        import vmas
+    except ImportError:
+        return None
+    torch.set_num_threads(threads)
+    env = vmas.make_env("navigation", num_envs=b, device="cpu", continuous_actions=True, n_agents=n, max_steps=None)
+    env.reset()
+    g = torch.Generator().manual_seed(0)
+    acts = [torch.rand(b, 2, generator=g) * 2 - 1 for _ in range(n)]
+    with torch.no_grad():
+        s = timeit(lambda: env.step(acts), min_time, max_iters=2000)
+    return {"env_steps_s": b / s, "agent_steps_s": b * n / s}
+
+
+class NumpyBatch:
+    """What a careful user would write in NumPy: the same law and RK4 (switch evaluated at
+    every stage), broadcast over (B, N, 2)."""
+
+    def __init__(self, d, b, u_max=10.0):
+        n = len(d["agents"])
+        self.n, self.b = n, b
+        L = np.zeros((n, n))
+        for i, j in d["graph"]["edges"]:
+            L[i, j] -= 1
+            L[j, i] -= 1
+            L[i, i] += 1
+            L[j, j] += 1
+        self.L = L
+        self.off = np.array(d["formation"]["offsets"])
+        self.c = np.array([o["center"] for o in d["obstacles"]]).reshape(-1, 2)
+        self.R = np.array([o["radius"] for o in d["obstacles"]])
+        g = d["gains"]
+        self.g = g
+        self.r_safe = d["r_safe"]
+        self.h = d["sim"]["dt"] / d["sim"]["substeps"]
+        self.sub = d["sim"]["substeps"]
+        self.u_max = u_max
+        p0 = np.array([a["position"] for a in d["agents"]])
+        self.p = np.broadcast_to(p0, (b, n, 2)).copy()
+        self.z = np.zeros((b, n, 2))
+        self.gam = np.zeros((b, 2))
+
+    def rhs(self, p, z, gam, u):
+        g = self.g
+        pc = p.mean(axis=1)
+        r = p[:, :, None, :] - self.c
+        dist = np.linalg.norm(r, axis=3)
+        d = dist - self.R
+        on = d <= self.r_safe
+        alpha = (r / (dist * np.abs(d))[..., None] * on[..., None]).sum(axis=2)
+        dz = -g["c_zeta"] * (self.L @ z) + g["c_alpha"] * alpha
+        return u, dz, -pc
+
+    def step(self, actions):
+        u = self.u_max * np.clip(actions, -1, 1)
+        h = self.h
+        for _ in range(self.sub):
+            p, z, gam = self.p, self.z, self.gam
+            k1 = self.rhs(p, z, gam, u)
+            k2 = self.rhs(p + 0.5 * h * k1[0], z + 0.5 * h * k1[1], gam + 0.5 * h * k1[2], u)
+            k3 = self.rhs(p + 0.5 * h * k2[0], z + 0.5 * h * k2[1], gam + 0.5 * h * k2[2], u)
+            k4 = self.rhs(p + h * k3[0], z + h * k3[1], gam + h * k3[2], u)
+            for s, ks in ((self.p, 0), (self.z, 1), (self.gam, 2)):
+                s += h / 6 * (k1[ks] + 2 * k2[ks] + 2 * k3[ks] + k4[ks])
+        # the reference action, as the env reports it
+        pc = self.p.mean(axis=1, keepdims=True)
+        ug = -self.g["c_p"] * pc + self.g["c_i"] * self.gam[:, None, :]
+        return (self.g["c_f"] * (self.L @ (self.off - self.p)) + ug + self.z) / self.u_max
+
+
+def bench_numpy(n, m, b, substeps, min_time):
+    env = NumpyBatch(scenario(n, m, substeps), b)
+    a = np.random.default_rng(0).uniform(-1, 1, (b, n, 2))
+    s = timeit(lambda: env.step(a), min_time, max_iters=2000)
+    return {"env_steps_s": b / s, "agent_steps_s": b * n / s}
+
+
+def peak_rss_child(b):
+    code = (
+        "import resource, numpy as np, formation_gym as fg, sys; sys.path.insert(0, %r);"
+        "from throughput import scenario;"
+        "env = fg.BatchEnv(scenario(3, 2), %d, max_cycles=1000); env.reset(seed=0);"
+        "a = np.zeros((%d, 3, 2));\nfor _ in range(3): env.step(a)\n"
+        "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)" % (HERE, b, b)
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    return int(out.stdout.strip()) * 1024
+
+
+def cpu_model():
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor()
+
+
+def versions():
+    out = {"python": platform.python_version()}
+    for mod in ("formation_gym", "numpy", "torch", "vmas", "mpe2", "pettingzoo", "gymnasium"):
+        try:
+            m = __import__(mod)
+            out[mod] = getattr(m, "__version__", "?")
+        except ImportError:
+            out[mod] = None
+    return out
+
+
+def fmt(x):
+    return "-" if x is None else f"{x:.3g}"
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--readme", action="store_true", help="write the table into README.md")
+    ap.add_argument("--min-time", type=float, default=None)
+    args = ap.parse_args()
+    quick = args.quick
+    min_time = args.min_time or (0.05 if quick else 0.3)
+    cores = os.cpu_count() or 1
+    Bs = [1, 32, 1024] if quick else [1, 32, 1024, 4096, 65536]
+    Ns = [3, 10] if quick else [3, 10, 50]
+    Ms = [2] if quick else [2, 16]
+    res = {"cpu": cpu_model(), "cores": cores, "versions": versions(), "batch": [], "peers": {}}
+    t_start = time.time()
+    try:
+        from tqdm import tqdm
+    except ImportError:  # pragma: no cover
+        tqdm = None
+    grid = [(n, m, b, th) for n in Ns for m in Ms for b in Bs for th in sorted({1, cores})]
+    it = tqdm(grid, desc="formation-gym BatchEnv") if tqdm else grid
+    for n, m, b, th in it:
+        if n * b > 65536 * 10:  # keep the N = 50, B = 65536 cell out: ~1.5 GB and minutes
+            continue
+        r = bench_batch(n, m, b, th, 8, min_time)
+        res["batch"].append({"n": n, "m": m, "b": b, "threads": th, "substeps": 8, **r})
+    for th in sorted({1, cores}):
+        for b in ([1, 4096] if not quick else [1, 1024]):
+            r = bench_batch(3, 2, b, th, 1, min_time)
+            res["batch"].append({"n": 3, "m": 2, "b": b, "threads": th, "substeps": 1, **r})
+    res["parallel_env"] = bench_parallel_env(min_time)
+    res["peers"]["mpe2_simple_spread"] = bench_mpe2(min_time)
+    vm, npy = [], []
+    for n in Ns:
+        for b in Bs:
+            if b > 4096 and not quick:
+                continue
+            v = bench_vmas(n, b, cores, min_time)
+            if v:
+                vm.append({"n": n, "b": b, **v})
+            for sub in (1, 8):
+                r = bench_numpy(n, 2, b, sub, min_time)
+                npy.append({"n": n, "m": 2, "b": b, "substeps": sub, **r})
+    res["peers"]["vmas_navigation_cpu"] = vm
+    res["peers"]["numpy_same_law"] = npy
+    res["peak_rss_b65536"] = None if quick else peak_rss_child(65536)
+    res["seconds"] = time.time() - t_start
+    os.makedirs(os.path.join(HERE, "results"), exist_ok=True)
+    with open(os.path.join(HERE, "results", "throughput.json" if not quick else "throughput_quick.json"), "w") as f:
+        json.dump(res, f, indent=1)
+    md = table(res)
+    print(md)
+    if args.readme:
+        readme = os.path.join(HERE, "..", "README.md")
+        text = open(readme, encoding="utf-8").read()
+        text = re.sub(r"<!-- perf:start -->.*<!-- perf:end -->", "<!-- perf:start -->\n" + md + "\n<!-- perf:end -->", text, flags=re.S)
+        open(readme, "w", encoding="utf-8").write(text)
+
+
+def table(res):
+    def get(lst, **kw):
+        for r in lst:
+            if all(r.get(k) == v for k, v in kw.items()):
+                return r
+        return None
+
+    cores = res["cores"]
+    lines = [f"Machine: {res['cpu']}, {cores} cores. Versions: "
+             + ", ".join(f"{k} {v}" for k, v in res["versions"].items() if v) + f". Run: {res['seconds']:.0f} s.", ""]
+    lines += ["Agent-steps/s of `BatchEnv` (default RK4, 8 substeps; random actions), 1 thread / all cores:", "",
+              "| N | obstacles | " + " | ".join(f"B = {b}" for b in sorted({r['b'] for r in res['batch']})) + " |",
+              "|---|---|" + "---|" * len({r['b'] for r in res["batch"]})]
+    Bs = sorted({r["b"] for r in res["batch"]})
+    for n in sorted({r["n"] for r in res["batch"]}):
+        for m in sorted({r["m"] for r in res["batch"]}):
+            cells = []
+            for b in Bs:
+                one = get(res["batch"], n=n, m=m, b=b, threads=1, substeps=8)
+                allc = get(res["batch"], n=n, m=m, b=b, threads=cores, substeps=8)
+                cells.append("-" if not one else f"{fmt(one['agent_steps_s'])} / {fmt(allc['agent_steps_s'])}")
+            lines.append(f"| {n} | {m} | " + " | ".join(cells) + " |")
+    lines += ["", "N = 3, 2 obstacles, side by side (agent-steps/s, all cores; ratios are formation-gym / peer):", "",
+              "| B | formation-gym, 1 substep | formation-gym, default (8) | NumPy same law, 1 substep | NumPy, 8 | VMAS navigation CPU | ratio vs VMAS (1 substep / default) | ratio vs NumPy (same substeps) |",
+              "|---|---|---|---|---|---|---|---|"]
+    for b in Bs:
+        f1 = get(res["batch"], n=3, m=2, b=b, threads=cores, substeps=1)
+        f8 = get(res["batch"], n=3, m=2, b=b, threads=cores, substeps=8)
+        n1 = get(res["peers"]["numpy_same_law"], n=3, b=b, substeps=1)
+        n8 = get(res["peers"]["numpy_same_law"], n=3, b=b, substeps=8)
+        v = get(res["peers"]["vmas_navigation_cpu"], n=3, b=b)
+        rv = "-" if not (v and f8) else f"{fmt((f1 or f8)['agent_steps_s'] / v['agent_steps_s']) if f1 else '-'} / {fmt(f8['agent_steps_s'] / v['agent_steps_s'])}"
+        rn = "-" if not (n8 and f8) else (f"{fmt(f1['agent_steps_s'] / n1['agent_steps_s'])} / " if (f1 and n1) else "- / ") + fmt(f8["agent_steps_s"] / n8["agent_steps_s"])
+        lines.append(f"| {b} | {fmt(f1 and f1['agent_steps_s'])} | {fmt(f8 and f8['agent_steps_s'])} | {fmt(n1 and n1['agent_steps_s'])} | {fmt(n8 and n8['agent_steps_s'])} | {fmt(v and v['agent_steps_s'])} | {rv} | {rn} |")
+    pe, mp = res["parallel_env"], res["peers"]["mpe2_simple_spread"]
+    lines += ["", f"Single env, Python API included: formation-gym `parallel_env` (N = 3) {fmt(pe['steps_s'])} steps/s "
+              f"({pe['us_per_step']:.1f} us/step); MPE2 `simple_spread_v3` "
+              + (f"{fmt(mp['steps_s'])} steps/s ({mp['us_per_step']:.1f} us/step): ratio {pe['steps_s'] / mp['steps_s']:.1f}x." if mp else "not installed.")]
+    bpe = get(res["batch"], n=3, m=2, b=1, threads=1, substeps=8)
+    lines += ["", f"Memory: {bpe['bytes_per_env']} bytes of core buffers per env (N = 3, 2 obstacles)"
+              + (f"; peak RSS of a B = 65536 process: {res['peak_rss_b65536'] / 2**20:.0f} MiB." if res.get("peak_rss_b65536") else ".")]
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    main()
