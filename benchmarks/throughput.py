@@ -117,7 +117,11 @@ def bench_vmas(n, b, threads, min_time):
     except ImportError:
         return None
     torch.set_num_threads(threads)
-    env = vmas.make_env("navigation", num_envs=b, device="cpu", continuous_actions=True, n_agents=n, max_steps=None)
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        env = vmas.make_env("navigation", num_envs=b, device="cpu", continuous_actions=True, n_agents=n, max_steps=None)
     env.reset()
     g = torch.Generator().manual_seed(0)
     acts = [torch.rand(b, 2, generator=g) * 2 - 1 for _ in range(n)]
@@ -231,7 +235,15 @@ def main():
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--readme", action="store_true", help="write the table into README.md")
     ap.add_argument("--min-time", type=float, default=None)
+    ap.add_argument("--from-json", help="print (and with --readme write) the tables of a saved run")
     args = ap.parse_args()
+    if args.from_json:
+        res = json.load(open(args.from_json))
+        md = table(res)
+        print(md)
+        if args.readme:
+            write_readme(md)
+        return
     quick = args.quick
     min_time = args.min_time or (0.05 if quick else 0.3)
     cores = os.cpu_count() or 1
@@ -262,7 +274,9 @@ def main():
         for b in Bs:
             if b > 4096 and not quick:
                 continue
-            v = bench_vmas(n, b, cores, min_time)
+            # VMAS's navigation spawns agents by rejection in a fixed world: at N = 50 its
+            # make_env did not return within minutes even at B = 1, so N = 50 is not measured.
+            v = bench_vmas(n, b, cores, min_time) if n < 50 else None
             if v:
                 vm.append({"n": n, "b": b, **v})
             for sub in (1, 8):
@@ -278,10 +292,14 @@ def main():
     md = table(res)
     print(md)
     if args.readme:
-        readme = os.path.join(HERE, "..", "README.md")
-        text = open(readme, encoding="utf-8").read()
-        text = re.sub(r"<!-- perf:start -->.*<!-- perf:end -->", "<!-- perf:start -->\n" + md + "\n<!-- perf:end -->", text, flags=re.S)
-        open(readme, "w", encoding="utf-8").write(text)
+        write_readme(md)
+
+
+def write_readme(md):
+    readme = os.path.join(HERE, "..", "README.md")
+    text = open(readme, encoding="utf-8").read()
+    text = re.sub(r"<!-- perf:start -->.*<!-- perf:end -->", lambda _: "<!-- perf:start -->\n" + md + "\n<!-- perf:end -->", text, flags=re.S)
+    open(readme, "w", encoding="utf-8").write(text)
 
 
 def table(res):
@@ -322,6 +340,18 @@ def table(res):
     lines += ["", f"Single env, Python API included: formation-gym `parallel_env` (N = 3) {fmt(pe['steps_s'])} steps/s "
               f"({pe['us_per_step']:.1f} us/step); MPE2 `simple_spread_v3` "
               + (f"{fmt(mp['steps_s'])} steps/s ({mp['us_per_step']:.1f} us/step): ratio {pe['steps_s'] / mp['steps_s']:.1f}x." if mp else "not installed.")]
+    lines += ["", "Cost per env step against N x (mean degree + obstacles), B = 1024, 1 thread, default integrator:", "",
+              "| N | obstacles | N (deg + m) | us per env step | ns per unit of N (deg + m) |", "|---|---|---|---|---|"]
+    for n in sorted({r["n"] for r in res["batch"]}):
+        for m in sorted({r["m"] for r in res["batch"]}):
+            r = get(res["batch"], n=n, m=m, b=1024, threads=1, substeps=8)
+            if not r:
+                continue
+            d = scenario(n, m)
+            deg = 2 * len(d["graph"]["edges"]) / n
+            units = n * (deg + m)
+            us = 1e6 / r["env_steps_s"]
+            lines.append(f"| {n} | {m} | {units:.0f} | {us:.2f} | {1e3 * us / units:.0f} |")
     bpe = get(res["batch"], n=3, m=2, b=1, threads=1, substeps=8)
     lines += ["", f"Memory: {bpe['bytes_per_env']} bytes of core buffers per env (N = 3, 2 obstacles)"
               + (f"; peak RSS of a B = 65536 process: {res['peak_rss_b65536'] / 2**20:.0f} MiB." if res.get("peak_rss_b65536") else ".")]
