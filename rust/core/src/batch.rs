@@ -192,6 +192,28 @@ impl BatchEnv {
 /// Batches smaller than this run inline on the caller's thread.
 const INLINE_BELOW: usize = 8;
 
+/// Zips every env with its slices of the outputs; `$iter` / `$chunks` pick sequential or
+/// rayon iterators, so that both paths share one definition.
+macro_rules! zip_outputs {
+    ($envs:expr, $ended:expr, $out:expr, $k:expr, $od:expr, $sd:expr, $iter:ident, $chunks:ident) => {
+        $envs
+            .$iter()
+            .zip($ended.$iter())
+            .zip($out.obs.$chunks($k * $od))
+            .zip($out.rewards.$chunks($k))
+            .zip($out.costs.$chunks($k))
+            .zip($out.clearance.$chunks($k))
+            .zip($out.reference_action.$chunks(2 * $k))
+            .zip($out.terminated.$iter())
+            .zip($out.truncated.$iter())
+            .zip($out.state.$chunks($sd))
+            .enumerate()
+            .map(|(i, (((((((((env, ended), obs), rewards), costs), clearance), reference_action), terminated), truncated), state))| {
+                (i, env, ended, EnvOut { obs, rewards, costs, clearance, reference_action, terminated, truncated, state })
+            })
+    };
+}
+
 fn seq_outputs<'a>(
     envs: &'a mut [Env],
     ended: &'a mut [bool],
@@ -200,20 +222,7 @@ fn seq_outputs<'a>(
     od: usize,
     sd: usize,
 ) -> impl Iterator<Item = (usize, &'a mut Env, &'a mut bool, EnvOut<'a>)> {
-    envs.iter_mut()
-        .zip(ended.iter_mut())
-        .zip(out.obs.chunks_mut(k * od))
-        .zip(out.rewards.chunks_mut(k))
-        .zip(out.costs.chunks_mut(k))
-        .zip(out.clearance.chunks_mut(k))
-        .zip(out.reference_action.chunks_mut(2 * k))
-        .zip(out.terminated.iter_mut())
-        .zip(out.truncated.iter_mut())
-        .zip(out.state.chunks_mut(sd))
-        .enumerate()
-        .map(|(i, (((((((((env, ended), obs), rewards), costs), clearance), reference_action), terminated), truncated), state))| {
-            (i, env, ended, EnvOut { obs, rewards, costs, clearance, reference_action, terminated, truncated, state })
-        })
+    zip_outputs!(envs, ended, out, k, od, sd, iter_mut, chunks_mut)
 }
 
 /// One env's slices of the outputs.
@@ -247,18 +256,5 @@ fn par_outputs<'a>(
     od: usize,
     sd: usize,
 ) -> impl IndexedParallelIterator<Item = (usize, &'a mut Env, &'a mut bool, EnvOut<'a>)> {
-    envs.par_iter_mut()
-        .zip(ended.par_iter_mut())
-        .zip(out.obs.par_chunks_mut(k * od))
-        .zip(out.rewards.par_chunks_mut(k))
-        .zip(out.costs.par_chunks_mut(k))
-        .zip(out.clearance.par_chunks_mut(k))
-        .zip(out.reference_action.par_chunks_mut(2 * k))
-        .zip(out.terminated.par_iter_mut())
-        .zip(out.truncated.par_iter_mut())
-        .zip(out.state.par_chunks_mut(sd))
-        .enumerate()
-        .map(|(i, (((((((((env, ended), obs), rewards), costs), clearance), reference_action), terminated), truncated), state))| {
-            (i, env, ended, EnvOut { obs, rewards, costs, clearance, reference_action, terminated, truncated, state })
-        })
+    zip_outputs!(envs, ended, out, k, od, sd, par_iter_mut, par_chunks_mut)
 }

@@ -166,6 +166,7 @@ fn parse_options(obj: Option<&Bound<'_, PyAny>>) -> PyResult<EnvOptions> {
 #[pyclass(module = "formation_gym._core", name = "Env")]
 pub struct PyEnv {
     inner: Env,
+    actions: Vec<f64>,
 }
 
 #[pymethods]
@@ -174,7 +175,9 @@ impl PyEnv {
     #[pyo3(signature = (scenario, options=None))]
     fn new(scenario: &PyScenario, options: Option<&Bound<'_, PyAny>>) -> PyResult<Self> {
         let opts = parse_options(options)?;
-        Ok(PyEnv { inner: Env::new(scenario.inner.clone(), opts).map_err(to_py)? })
+        let inner = Env::new(scenario.inner.clone(), opts).map_err(to_py)?;
+        let k = inner.controlled().len();
+        Ok(PyEnv { inner, actions: vec![0.0; 2 * k] })
     }
 
     /// The resolved options as a dict.
@@ -197,10 +200,11 @@ impl PyEnv {
                 actions.shape()
             )));
         }
-        let a = actions.as_array();
-        let flat: Vec<f64> = a.iter().copied().collect();
-        let env = &mut self.inner;
-        py.detach(|| env.step(&flat)).map_err(to_py)
+        for (dst, src) in self.actions.iter_mut().zip(actions.as_array().iter()) {
+            *dst = *src;
+        }
+        let (env, acts) = (&mut self.inner, &self.actions);
+        py.detach(|| env.step(acts)).map_err(to_py)
     }
 
     #[getter]
