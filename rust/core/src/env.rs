@@ -9,7 +9,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::avoidance::{boundary_distance, nearest_boundary_point};
-use crate::dynamics::{law_input, AgentInput, Layout};
+use crate::dynamics::{AgentInput, Layout};
 use crate::error::{Error, Result};
 use crate::group::{centroid, u_group};
 use crate::integrator::{Crossing, Integrator, Observer, WorldState};
@@ -370,26 +370,30 @@ impl Env {
         }
         let u_max = self.opts.u_max;
         let mut effort = std::mem::take(&mut self.scratch_effort);
+        let l = Layout { n: self.sc.num_agents() };
+        let (p, zeta) = (l.p(&self.state.y), l.zetas(&self.state.y));
+        let g = &self.sc.gains;
+        // Eq. (6) once for all agents; eq. (2) per agent only where the mode needs it.
+        let ug = u_group(centroid(p), l.gamma_of(&self.state.y), self.sc.goal, g.c_p, g.c_i);
+        let residual = self.opts.mode == Mode::Residual;
         for (c, &i) in self.controlled.iter().enumerate() {
             let a = u_max * Vec2::new(actions[2 * c].clamp(-1.0, 1.0), actions[2 * c + 1].clamp(-1.0, 1.0));
-            let input = match (self.opts.mode, self.opts.shield) {
-                (Mode::Replace, Shield::None) => AgentInput::Replace(a),
-                (Mode::Residual, Shield::None) => AgentInput::Residual(a),
-                (Mode::Replace, Shield::Paper) => AgentInput::ReplacePlusZeta(a),
+            let law = if residual {
+                crate::formation::u_formation(i, p, &self.sc.offsets, &self.sc.graph, g.c_f) + ug + zeta[i]
+            } else {
+                Vec2::zeros()
+            };
+            let (input, u0) = match (self.opts.mode, self.opts.shield) {
+                (Mode::Replace, Shield::None) => (AgentInput::Replace(a), a),
+                (Mode::Residual, Shield::None) => (AgentInput::Residual(a), law + a),
+                (Mode::Replace, Shield::Paper) => (AgentInput::ReplacePlusZeta(a), a + zeta[i]),
                 (Mode::Residual, Shield::Paper) => unreachable!("rejected in Env::new"),
                 (mode, Shield::Cbf) => {
-                    let p = Layout { n: self.sc.num_agents() }.p(&self.state.y)[i];
-                    let u_nom = if mode == Mode::Residual { law_input(&self.sc, &self.state.y, i) + a } else { a };
-                    let f = cbf_filter(p, u_nom, &self.sc.obstacles, self.opts.cbf_margin, self.opts.cbf_kappa);
+                    let u_nom = if mode == Mode::Residual { law + a } else { a };
+                    let f = cbf_filter(p[i], u_nom, &self.sc.obstacles, self.opts.cbf_margin, self.opts.cbf_kappa);
                     self.cbf_feasible[c] = f.feasible;
-                    AgentInput::Replace(f.u)
+                    (AgentInput::Replace(f.u), f.u)
                 }
-            };
-            let u0 = match input {
-                AgentInput::Replace(v) => v,
-                AgentInput::Residual(v) => law_input(&self.sc, &self.state.y, i) + v,
-                AgentInput::ReplacePlusZeta(v) => v + Layout { n: self.sc.num_agents() }.zetas(&self.state.y)[i],
-                AgentInput::Law => law_input(&self.sc, &self.state.y, i),
             };
             effort[c] = u0.norm_squared();
             self.inputs[i] = input;

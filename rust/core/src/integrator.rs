@@ -75,8 +75,7 @@ pub struct Stats {
     pub fallback_steps: u64,
 }
 
-// Dormand-Prince 5(4) tableau.
-const C: [Real; 7] = [0.0, 1.0 / 5.0, 3.0 / 10.0, 4.0 / 5.0, 8.0 / 9.0, 1.0, 1.0];
+// Dormand-Prince 5(4) tableau (nodes c_i are implicit: the system is autonomous).
 const A: [[Real; 6]; 7] = [
     [0.0; 6],
     [1.0 / 5.0, 0.0, 0.0, 0.0, 0.0, 0.0],
@@ -290,8 +289,7 @@ impl Integrator {
                 }
                 self.ytmp[i] = y0[i] + h * acc;
             }
-            let (head, tail) = self.k.split_at_mut(s);
-            let _ = head;
+            let (_, tail) = self.k.split_at_mut(s);
             rhs(sc, &self.ytmp, active, inputs, &mut tail[0]);
         }
         self.stats.rhs_evals += 5;
@@ -303,7 +301,6 @@ impl Integrator {
             }
             out[i] = y0[i] + h * acc;
         }
-        let _ = C;
         if !want_err {
             return 0.0;
         }
