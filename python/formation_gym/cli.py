@@ -58,6 +58,26 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench(args: argparse.Namespace) -> int:
+    from formation_gym import bench
+
+    ctrls = [bench.parse_controller(c.strip()) for c in args.controllers.split(",") if c.strip()]
+    res = bench.run(
+        args.families,
+        ctrls,
+        episodes=args.episodes,
+        seed=args.seed,
+        workers=args.workers,
+        backend=args.backend,
+        ray_address=args.ray_address,
+        progress=not args.quiet,
+    )
+    wrote = res.write(args.out, plots=not args.no_plot, trajectories=0 if args.no_plot else args.trajectories)
+    print(res.markdown())
+    print(f"\n{len(res.rows)} episodes in {res.config['elapsed_s']} s; wrote {', '.join(wrote)} to {args.out}/")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="formation-gym", description=__doc__)
     sub = ap.add_subparsers(dest="command")
@@ -67,14 +87,32 @@ def main(argv: list[str] | None = None) -> int:
     run.add_argument("--integrator", choices=["rk4", "dopri5"], help="override sim.integrator")
     run.add_argument("--no-plot", action="store_true", help="skip trajectory.png")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
-    sub.add_parser("list", help="list the built-in scenarios")
+    from formation_gym.bench import CONTROLLERS
+    from formation_gym.scenarios import family_names
+
+    b = sub.add_parser("bench", help="compare controllers on seeded random layouts of scenario families")
+    b.add_argument("families", nargs="+", help=f"built-in family names or family JSON paths; built-in: {', '.join(family_names())}")
+    b.add_argument("--controllers", default=",".join(CONTROLLERS), help="comma-separated: " + ", ".join(CONTROLLERS) + ", or py:module:function[:shield] (default: all reference controllers)")
+    b.add_argument("--episodes", type=int, default=100, help="layouts per family (default 100); episode e uses seed SEED + e")
+    b.add_argument("--seed", type=int, default=0, help="first layout seed (default 0)")
+    b.add_argument("--workers", type=int, default=0, help="threads, 0 = all cores (results do not depend on it)")
+    b.add_argument("--backend", choices=["local", "ray"], default="local")
+    b.add_argument("--ray-address", default=None, help="ray.init(address=...) for --backend ray (default: start a local cluster)")
+    b.add_argument("--out", default="runs/bench", help="output folder (default runs/bench)")
+    b.add_argument("--trajectories", type=int, default=4, help="sample trajectory panels per family (default 4)")
+    b.add_argument("--no-plot", action="store_true", help="skip the box plots and trajectory figures")
+    b.add_argument("--quiet", action="store_true", help="no progress bar")
+    sub.add_parser("list", help="list the built-in scenarios and scenario families")
     args = ap.parse_args(argv)
     if args.command is None:
         args = ap.parse_args(["run", *(argv or [])])
     try:
         if args.command == "list":
             print("\n".join(builtin_names()))
+            print("\n".join(f"{n} (family)" for n in family_names()))
             return 0
+        if args.command == "bench":
+            return cmd_bench(args)
         return cmd_run(args)
     except (ScenarioError, SimulationError) as e:
         print(f"formation-gym: error: {e}", file=sys.stderr)

@@ -68,8 +68,72 @@ def plot_trajectory(tr: "Trajectory", path: str | None = None, ax=None):
         f"centroid {m['centroid_distance_final']:.1e}",
         fontsize=9,
     )
-    ax.legend(fontsize=8, loc="best")
+    if n <= 8:
+        ax.legend(fontsize=8, loc="best")
     ax.grid(alpha=0.3)
     if path is not None:
         fig.savefig(path, bbox_inches="tight")
+    return fig
+
+
+#: Metrics in the bench box plots: (row key, axis label, log scale).
+BOX_METRICS = (
+    ("min_clearance", "min clearance (m)", False),
+    ("formation_error_peak", "peak formation error (m)", True),
+    ("centroid_error_final", "final centroid error (m)", True),
+    ("time_to_converge", "time to converge (s)", False),
+    ("path_length", "path length per robot (m)", True),
+    ("control_effort", "control effort", True),
+)
+
+
+def plot_bench_boxes(rows: list[dict], path: str | None = None, title: str = ""):
+    """One box plot per metric, one box per controller (rows of one family).
+
+    ``time_to_converge`` counts converged episodes only; log axes drop values <= 0.
+    """
+    plt = _pyplot()
+    ctrls = list(dict.fromkeys(r["controller"] for r in rows))
+    fig, axes = plt.subplots(2, 3, figsize=(13, 7), dpi=110)
+    for ax, (key, label, log) in zip(axes.flat, BOX_METRICS):
+        data = []
+        for c in ctrls:
+            v = np.array([r[key] for r in rows if r["controller"] == c and r[key] is not None], float)
+            v = v[np.isfinite(v)]
+            if log:
+                v = v[v > 0]
+            data.append(v)
+        ax.boxplot(data, showfliers=True, flierprops={"markersize": 2})
+        ax.set_xticks(range(1, len(ctrls) + 1), ctrls, rotation=25, ha="right", fontsize=8)
+        ax.set_title(label, fontsize=9)
+        if log:
+            ax.set_yscale("log")
+        ax.grid(alpha=0.3)
+    fig.suptitle(f"{title}: {len(rows) // max(1, len(ctrls))} episodes per controller", fontsize=10)
+    fig.tight_layout()
+    if path is not None:
+        fig.savefig(path, bbox_inches="tight")
+        plt.close(fig)
+    return fig
+
+
+def plot_family_samples(family, seeds: list[int], path: str | None = None, controller: str = "paper"):
+    """Trajectories of a few layouts of a family under one controller, as in the paper's figures."""
+    plt = _pyplot()
+    from formation_gym.sim import simulate
+
+    k = len(seeds)
+    cols = 2 if k > 1 else 1
+    rows = (k + cols - 1) // cols
+    fig, axes = plt.subplots(rows, cols, figsize=(6.5 * cols, 5 * rows), dpi=100, squeeze=False)
+    for ax, s in zip(axes.flat, seeds):
+        sc, _ = family.sample(s)
+        plot_trajectory(simulate(sc, controller=controller), ax=ax)
+    for ax in list(axes.flat)[k:]:
+        ax.axis("off")
+    fig.suptitle(f"{family.name} under {controller!r}: seeds {seeds}", fontsize=10)
+    fig.tight_layout()
+    if path is not None:
+        fig.savefig(path, bbox_inches="tight")
+        plt.close(fig)
     return fig

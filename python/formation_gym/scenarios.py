@@ -11,17 +11,57 @@ import os
 from typing import Any, Mapping, Union
 
 from formation_gym import _core
-from formation_gym._core import Scenario
+from formation_gym._core import Family, Scenario
 from formation_gym.errors import ScenarioError
 
 ScenarioLike = Union[str, "os.PathLike[str]", Mapping[str, Any], Scenario]
 
-__all__ = ["Scenario", "load_scenario", "builtin_names", "resolve"]
+__all__ = ["Family", "Scenario", "load_scenario", "load_family", "sample_scenario", "builtin_names", "family_names", "resolve"]
 
 
 def builtin_names() -> list[str]:
-    """Names of the scenarios shipped in ``envs/``."""
+    """Names of the scenarios shipped in ``envs/`` (families excluded)."""
     return list(_core.builtin_names())
+
+
+def family_names() -> list[str]:
+    """Names of the scenario families shipped in ``envs/``."""
+    return list(_core.family_names())
+
+
+def load_family(path_or_name: Union[str, "os.PathLike[str]", Family]) -> Family:
+    """Load and validate a scenario family (a built-in name such as ``"random_sparse_v0"`` or a
+    path to a family JSON file).
+
+    Raises:
+        ScenarioError: the family spec is invalid; the message names the field and the value.
+    """
+    if isinstance(path_or_name, Family):
+        return path_or_name
+    path = os.fspath(path_or_name)
+    if os.path.isfile(path):
+        with open(path, encoding="utf-8") as f:
+            return Family.from_json(f.read())
+    return Family.builtin(path)
+
+
+def sample_scenario(family: Union[str, "os.PathLike[str]", Family], seed: int) -> Scenario:
+    """The scenario of ``seed`` in a family: the same on every machine and in every face.
+
+    Raises:
+        ScenarioError: the family spec is invalid, or no valid layout was found within its
+            ``max_draws`` draws (the message counts the reasons).
+
+    Example:
+        >>> import formation_gym
+        >>> sc = formation_gym.sample_scenario("random_sparse_v0", seed=3)
+        >>> sc.name
+        'random_sparse_v0_seed3'
+        >>> sc.to_json() == formation_gym.sample_scenario("random_sparse_v0", seed=3).to_json()
+        True
+    """
+    scenario, _draws = load_family(family).sample(int(seed))
+    return scenario
 
 
 def load_scenario(path_or_name: ScenarioLike) -> Scenario:
@@ -50,8 +90,20 @@ def load_scenario(path_or_name: ScenarioLike) -> Scenario:
     path = os.fspath(path_or_name)
     if os.path.isfile(path):
         with open(path, encoding="utf-8") as f:
-            return Scenario.from_json(f.read())
+            text = f.read()
+        if '"family"' in text and _is_family_text(text):
+            raise ScenarioError(f"{path}: is a scenario family; draw a scenario with sample_scenario({path!r}, seed)")
+        return Scenario.from_json(text)
     return Scenario.builtin(path)
+
+
+def _is_family_text(text: str) -> bool:
+    import json
+
+    try:
+        return "family" in json.loads(text)
+    except ValueError:
+        return False
 
 
 def _merge(base: dict, overrides: Mapping[str, Any]) -> dict:

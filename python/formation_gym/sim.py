@@ -50,11 +50,20 @@ class Trajectory:
         )
 
 
-def simulate(scenario: ScenarioLike = "paper_fig1_v0", *, progress: bool = False, **overrides: Any) -> Trajectory:
-    """Run a scenario over its horizon with the paper's law for every agent.
+def simulate(
+    scenario: ScenarioLike = "paper_fig1_v0",
+    *,
+    controller: str = "paper",
+    progress: bool = False,
+    **overrides: Any,
+) -> Trajectory:
+    """Run a scenario over its horizon with the paper's law (or a reference controller).
 
     Args:
         scenario: name, path, dict or ``Scenario`` (see ``load_scenario``).
+        controller: ``"paper"`` (eq. (2)) or another reference controller:
+            ``"paper_no_diffusion"``, ``"paper_no_integral"``, ``"nominal_cbf"``, ``"zero"``
+            (see ``formation_gym.bench``).
         progress: show a progress bar.
         **overrides: top-level scenario keys to replace; nested dicts merge key by key,
             e.g. ``sim={"integrator": "dopri5"}``.
@@ -75,7 +84,7 @@ def simulate(scenario: ScenarioLike = "paper_fig1_v0", *, progress: bool = False
         []
     """
     sc = resolve(scenario, **overrides)
-    sim = _core.Simulator(sc)
+    sim = _core.Simulator(sc, controller)
     total = sim.total_steps
     if progress:
         from tqdm.auto import tqdm

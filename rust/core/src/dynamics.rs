@@ -67,6 +67,9 @@ pub enum AgentInput {
     /// u_i = v + zeta_i: the paper's avoidance term (11) added to an external input (eq. (2) with
     /// uf + ug replaced).
     ReplacePlusZeta(Vec2),
+    /// u_i = uf_i + ug + ualpha_i: eq. (8) applied directly, without the diffusion of eq. (10)
+    /// (the `paper_no_diffusion` baseline); zeta_i is then held at its value.
+    LawNoDiffusion,
 }
 
 /// Initial flat state from a scenario.
@@ -121,29 +124,36 @@ pub fn rhs(sc: &Scenario, y: &[Real], active: &[bool], inputs: &[AgentInput], dy
     let (dp, rest) = dy.split_at_mut(2 * n);
     let (dz, rest) = rest.split_at_mut(2 * n);
     for i in 0..n {
-        let law = || u_formation(i, p, &sc.offsets, &sc.graph, g.c_f) + ug + u_obstacle(zeta[i]);
-        let u = match inputs.get(i).copied().unwrap_or_default() {
-            AgentInput::Law => law(),
-            AgentInput::Replace(v) => v,
-            AgentInput::Residual(v) => law() + v,
-            AgentInput::ReplacePlusZeta(v) => v + zeta[i],
-        };
-        dp[2 * i] = u.x;
-        dp[2 * i + 1] = u.y;
-        effort += u.norm_squared();
-
-        // Eq. (10) with ualpha_i = c_alpha * sum over the active annuli of eq. (8).
+        // Eq. (8): ualpha_i / c_alpha, summed over the active annuli.
         let mut a = Vec2::zeros();
         for (k, o) in sc.obstacles.iter().enumerate() {
             if active[i * m + k] {
                 a += alpha_active(p[i], o);
             }
         }
-        let mut diff = Vec2::zeros();
-        for (j, w) in sc.graph.neighbours(i) {
-            diff += w * (zeta[j] - zeta[i]);
-        }
-        let rz = g.c_zeta * diff + g.c_alpha * a;
+        let input = inputs.get(i).copied().unwrap_or_default();
+        let law = || u_formation(i, p, &sc.offsets, &sc.graph, g.c_f) + ug;
+        let u = match input {
+            AgentInput::Law => law() + u_obstacle(zeta[i]),
+            AgentInput::Replace(v) => v,
+            AgentInput::Residual(v) => law() + u_obstacle(zeta[i]) + v,
+            AgentInput::ReplacePlusZeta(v) => v + zeta[i],
+            AgentInput::LawNoDiffusion => law() + g.c_alpha * a,
+        };
+        dp[2 * i] = u.x;
+        dp[2 * i + 1] = u.y;
+        effort += u.norm_squared();
+
+        // Eq. (10) with ualpha_i = c_alpha * a.
+        let rz = if input == AgentInput::LawNoDiffusion {
+            Vec2::zeros()
+        } else {
+            let mut diff = Vec2::zeros();
+            for (j, w) in sc.graph.neighbours(i) {
+                diff += w * (zeta[j] - zeta[i]);
+            }
+            g.c_zeta * diff + g.c_alpha * a
+        };
         dz[2 * i] = rz.x;
         dz[2 * i + 1] = rz.y;
     }

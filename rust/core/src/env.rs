@@ -13,6 +13,7 @@ use crate::dynamics::{AgentInput, Layout};
 use crate::error::{Error, Result};
 use crate::group::{centroid, u_group};
 use crate::integrator::{Crossing, Integrator, Observer, WorldState};
+use crate::metrics::{Metrics, Observing, Recorder};
 use crate::scenario::Scenario;
 use crate::shield::cbf_filter;
 use crate::{Real, Vec2};
@@ -80,6 +81,10 @@ pub struct EnvOptions {
     pub cbf_kappa: Real,
     /// Std. dev. of a Gaussian jitter of the initial positions at reset, metres (seeded).
     pub reset_noise: Real,
+    /// End the episode (terminated) on success; off, episodes run to `max_cycles`.
+    pub terminate_on_success: bool,
+    /// Keep the run's metrics ([`Metrics`], as `simulate` reports them) for `episode_metrics`.
+    pub record_metrics: bool,
 }
 
 impl Default for EnvOptions {
@@ -99,6 +104,8 @@ impl Default for EnvOptions {
             cbf_margin: 0.1,
             cbf_kappa: 20.0,
             reset_noise: 0.0,
+            terminate_on_success: true,
+            record_metrics: false,
         }
     }
 }
@@ -151,15 +158,20 @@ pub struct Env {
     pub success: bool,
     /// Some robot was inside an obstacle during the last step.
     pub collision: bool,
+    recorder: Option<Recorder>,
 }
 
 struct StepWatch<'a> {
     sc: &'a Scenario,
     min_d: &'a mut [Real],
+    rec: Option<&'a mut Recorder>,
 }
 
 impl Observer for StepWatch<'_> {
-    fn point(&mut self, _t: Real, y: &[Real], _active: &[bool]) {
+    fn point(&mut self, t: Real, y: &[Real], active: &[bool]) {
+        if let Some(r) = self.rec.as_deref_mut() {
+            Observing { sc: self.sc, rec: r }.point(t, y, active);
+        }
         let p = Layout { n: self.sc.num_agents() }.p(y);
         for (i, pi) in p.iter().enumerate() {
             for o in &self.sc.obstacles {
@@ -170,7 +182,11 @@ impl Observer for StepWatch<'_> {
             }
         }
     }
-    fn crossing(&mut self, _c: Crossing) {}
+    fn crossing(&mut self, c: Crossing) {
+        if let Some(r) = self.rec.as_deref_mut() {
+            Observing { sc: self.sc, rec: r }.crossing(c);
+        }
+    }
 }
 
 fn opt_err(path: &str, msg: String) -> Error {
@@ -254,6 +270,7 @@ impl Env {
             truncated: false,
             success: false,
             collision: false,
+            recorder: None,
             inputs: vec![AgentInput::Law; n],
             cycles: 0,
             prev_centroid_dist: 0.0,
@@ -342,9 +359,15 @@ impl Env {
         self.terms.iter_mut().for_each(|r| *r = 0.0);
         let p = Layout { n: self.sc.num_agents() }.p(&self.state.y);
         self.prev_centroid_dist = (centroid(p) - self.sc.goal).norm();
+        if self.opts.record_metrics {
+            self.recorder = Some(Recorder::new(&self.sc, &self.state.y, &self.state.active));
+            if let Some(r) = self.recorder.as_mut() {
+                r.sample(&self.sc, 0.0, &self.state.y);
+            }
+        }
         let mut min_d = std::mem::take(&mut self.scratch_min_d);
         min_d.iter_mut().for_each(|d| *d = Real::INFINITY);
-        StepWatch { sc: &self.sc, min_d: &mut min_d }.point(0.0, &self.state.y, &self.state.active);
+        StepWatch { sc: &self.sc, min_d: &mut min_d, rec: None }.point(0.0, &self.state.y, &self.state.active);
         self.finish_outputs(&min_d, false);
         self.scratch_min_d = min_d;
         self.cbf_feasible.iter_mut().for_each(|f| *f = true);
@@ -401,10 +424,13 @@ impl Env {
         self.integ.invalidate();
         let mut min_d = std::mem::take(&mut self.scratch_min_d);
         min_d.iter_mut().for_each(|d| *d = Real::INFINITY);
-        let mut watch = StepWatch { sc: &self.sc, min_d: &mut min_d };
+        let mut watch = StepWatch { sc: &self.sc, min_d: &mut min_d, rec: self.recorder.as_mut() };
         let r = self.integ.advance(&self.sc, &mut self.state, &self.inputs, &mut watch);
         if r.is_ok() {
             self.cycles += 1;
+            if let Some(rec) = self.recorder.as_mut() {
+                rec.sample(&self.sc, self.state.step as Real * self.sc.sim().dt, &self.state.y);
+            }
             for (c, e) in effort.iter().enumerate() {
                 self.terms[c * N_TERMS + 3] = -self.sc.spec().reward.effort * e;
             }
@@ -455,7 +481,8 @@ impl Env {
         }
         self.success = ferr < self.opts.success_tol && cen_d < self.opts.success_tol;
         if stepped {
-            self.terminated = (self.opts.terminate_on_collision && self.collision) || self.success;
+            self.terminated = (self.opts.terminate_on_collision && self.collision)
+                || (self.opts.terminate_on_success && self.success);
             self.truncated = !self.terminated && self.cycles >= self.max_cycles;
         }
         self.write_obs();
@@ -535,6 +562,12 @@ impl Env {
             debug_assert_eq!(w, dim);
         }
         self.scratch_near = near;
+    }
+
+    /// Metrics of the episode so far, as `simulate` reports them (`record_metrics` must be on).
+    pub fn episode_metrics(&self) -> Option<Metrics> {
+        let t_end = self.state.step as Real * self.sc.sim().dt;
+        self.recorder.as_ref().map(|r| r.clone().finish(&self.sc, t_end, &self.state.y, self.integ.stats))
     }
 
     /// Writes the global state into `out` (length `state_dim`).

@@ -5,11 +5,14 @@
 //! Pure Rust: no Python, no I/O in the laws. Equation numbers in doc comments are the paper's.
 
 pub mod avoidance;
+pub mod baseline;
 pub mod batch;
+pub mod bench;
 pub mod builtin;
 pub mod dynamics;
 pub mod env;
 pub mod error;
+pub mod family;
 pub mod formation;
 pub mod graph;
 pub mod group;
@@ -20,8 +23,9 @@ pub mod shield;
 pub mod sim;
 
 pub use error::Error;
+pub use family::{Family, FamilySpec};
 pub use scenario::{Scenario, ScenarioSpec};
-pub use sim::{simulate, Simulator, Trajectory};
+pub use sim::{simulate, simulate_with, Simulator, Trajectory};
 
 /// Scalar type of the whole core.
 pub type Real = f64;

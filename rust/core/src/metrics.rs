@@ -52,6 +52,8 @@ pub struct Metrics {
     pub assumption_2_1_violations: Vec<[Real; 2]>,
     /// Total time Assumption 2.1 was violated, seconds.
     pub assumption_2_1_violation_time: Real,
+    /// Distance travelled by each agent (polyline through the accepted points), metres.
+    pub path_length: Vec<Real>,
     /// Control effort, integral of sum_i ||u_i||^2 dt.
     pub control_effort: Real,
     /// First sample time after which formation error and centroid distance stay below
@@ -82,6 +84,8 @@ pub struct Recorder {
     /// Centroid distance to the goal per sample.
     pub centroid_distance: Vec<Real>,
     sample_t: Vec<Real>,
+    last_p: Vec<crate::Vec2>,
+    path: Vec<Real>,
 }
 
 impl Recorder {
@@ -105,6 +109,8 @@ impl Recorder {
             formation_error: vec![],
             centroid_distance: vec![],
             sample_t: vec![],
+            last_p: Layout { n }.p(y0).to_vec(),
+            path: vec![0.0; n],
         };
         for (pair, &a) in active.iter().enumerate() {
             if a {
@@ -118,6 +124,8 @@ impl Recorder {
     fn point_with(&mut self, sc: &Scenario, t: Real, y: &[Real]) {
         let p = self.layout.p(y);
         for (i, pi) in p.iter().enumerate() {
+            self.path[i] += (pi - self.last_p[i]).norm();
+            self.last_p[i] = *pi;
             for (k, o) in sc.obstacles.iter().enumerate() {
                 let pair = i * self.m + k;
                 let d = boundary_distance(*pi, o);
@@ -175,6 +183,7 @@ impl Recorder {
             collisions: self.collisions,
             assumption_2_1_violation_time: self.violations.iter().fold(0.0, |acc, v| acc + (v[1] - v[0])),
             assumption_2_1_violations: self.violations,
+            path_length: self.path,
             control_effort: y[self.layout.effort()],
             time_to_converge,
             converge_tol: tol,

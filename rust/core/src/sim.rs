@@ -1,5 +1,6 @@
 //! Whole runs: a scenario integrated over its horizon, sampled every dt, with metrics.
 
+use crate::baseline::Baseline;
 use crate::dynamics::{law_input, AgentInput, Layout};
 use crate::scenario::LawSampling;
 use crate::error::Result;
@@ -38,11 +39,21 @@ pub struct Simulator {
     zeta: Vec<Real>,
     gamma: Vec<Real>,
     held: Vec<AgentInput>,
+    baseline: Baseline,
 }
 
 impl Simulator {
-    /// Starts a run at the scenario's initial state.
+    /// Starts a run at the scenario's initial state, under the paper's law.
     pub fn new(sc: Scenario) -> Self {
+        Self::build(sc, Baseline::Paper)
+    }
+
+    /// Starts a run under one of the reference controllers ([`Baseline`]).
+    pub fn with_baseline(sc: &Scenario, baseline: Baseline) -> Result<Self> {
+        Ok(Self::build(baseline.scenario(sc)?, baseline))
+    }
+
+    fn build(sc: Scenario, baseline: Baseline) -> Self {
         let state = WorldState::initial(&sc);
         let integ = Integrator::new(&sc);
         let rec = Recorder::new(&sc, &state.y, &state.active);
@@ -54,11 +65,13 @@ impl Simulator {
             zeta: Vec::with_capacity(cap * 2 * n),
             gamma: Vec::with_capacity(cap * 2),
             held: vec![AgentInput::Law; n],
+            baseline,
             sc,
             state,
             integ,
             rec,
         };
+        s.baseline.inputs(&s.sc, &s.state.y, &mut s.held);
         s.record();
         s
     }
@@ -87,17 +100,21 @@ impl Simulator {
     /// Advances up to `k` env steps (fewer at the end of the horizon); returns how many were done.
     pub fn run(&mut self, k: usize) -> Result<usize> {
         let todo = k.min(self.sc.steps - self.steps_done());
-        let hold = self.sc.sim().law_sampling == LawSampling::ZeroOrderHold;
+        // `law_sampling` applies to the paper's law; held baselines recompute at each step.
+        let hold_law = self.sc.sim().law_sampling == LawSampling::ZeroOrderHold
+            && matches!(self.baseline, Baseline::Paper | Baseline::PaperNoIntegral);
         for _ in 0..todo {
-            if hold {
+            if hold_law {
                 for i in 0..self.sc.num_agents() {
                     self.held[i] = AgentInput::Replace(law_input(&self.sc, &self.state.y, i));
                 }
                 self.integ.invalidate();
+            } else if self.baseline.held() {
+                self.baseline.inputs(&self.sc, &self.state.y, &mut self.held);
+                self.integ.invalidate();
             }
             let mut obs = Observing { sc: &self.sc, rec: &mut self.rec };
-            let inputs: &[AgentInput] = if hold { &self.held } else { &[] };
-            self.integ.advance(&self.sc, &mut self.state, inputs, &mut obs)?;
+            self.integ.advance(&self.sc, &mut self.state, &self.held, &mut obs)?;
             self.record();
         }
         Ok(todo)
@@ -123,6 +140,12 @@ impl Simulator {
         })
     }
 
+    /// Metrics of the run up to now (the horizon's metrics once all steps are done).
+    pub fn metrics_so_far(&self) -> Metrics {
+        let t_end = self.state.step as Real * self.sc.sim().dt;
+        self.rec.clone().finish(&self.sc, t_end, &self.state.y, self.integ.stats)
+    }
+
     /// The scenario being run.
     pub fn scenario(&self) -> &Scenario {
         &self.sc
@@ -132,4 +155,9 @@ impl Simulator {
 /// Runs a scenario over its horizon.
 pub fn simulate(sc: &Scenario) -> Result<Trajectory> {
     Simulator::new(sc.clone()).finish()
+}
+
+/// Runs a scenario over its horizon under a reference controller.
+pub fn simulate_with(sc: &Scenario, baseline: Baseline) -> Result<Trajectory> {
+    Simulator::with_baseline(sc, baseline)?.finish()
 }

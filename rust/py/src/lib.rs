@@ -1,6 +1,11 @@
 //! Thin PyO3 binding of formation-core: `formation_gym._core`. No dynamics here.
 
-use formation_core::{self as core, builtin, Error, Scenario, ScenarioSpec};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::Arc;
+
+use formation_core::baseline::Baseline;
+use formation_core::bench::{self, EpisodeRow, Job};
+use formation_core::{self as core, builtin, Error, Family, Scenario, ScenarioSpec};
 use formation_core::env::{Env, EnvOptions, N_TERMS, REWARD_TERMS};
 use formation_core::batch::{Autoreset, BatchEnv, Outputs};
 use numpy::{IntoPyArray, PyArray1, PyArray2, PyArray3, PyArrayMethods, PyReadonlyArray2, PyReadonlyArray3, PyUntypedArrayMethods};
@@ -112,9 +117,12 @@ impl PySimulator {
 
 #[pymethods]
 impl PySimulator {
+    /// `controller`: one of the reference controllers (`paper`, `paper_no_diffusion`, ...).
     #[new]
-    fn new(scenario: &PyScenario) -> Self {
-        PySimulator { inner: Some(core::Simulator::new(scenario.inner.clone())) }
+    #[pyo3(signature = (scenario, controller="paper"))]
+    fn new(scenario: &PyScenario, controller: &str) -> PyResult<Self> {
+        let b = Baseline::from_name(controller).map_err(to_py)?;
+        Ok(PySimulator { inner: Some(core::Simulator::with_baseline(&scenario.inner, b).map_err(to_py)?) })
     }
 
     /// Advances up to k env steps without the GIL; returns how many were done.
@@ -255,6 +263,31 @@ impl PyEnv {
     }
 
     /// (n_controlled, obs_dim) float32.
+    /// The episode's metrics so far (as `simulate` reports them), or None without
+    /// `record_metrics`.
+    fn episode_metrics<'py>(&self, py: Python<'py>) -> PyResult<Option<Bound<'py, PyAny>>> {
+        self.inner
+            .episode_metrics()
+            .map(|m| pythonize::pythonize(py, &m).map_err(|e| PyValueError::new_err(e.to_string())))
+            .transpose()
+    }
+
+    /// The per-episode bench row for this env's finished episode (`record_metrics` on).
+    #[pyo3(signature = (family, controller, episode, seed, draws))]
+    fn episode_row<'py>(
+        &self,
+        py: Python<'py>,
+        family: &str,
+        controller: &str,
+        episode: u64,
+        seed: u64,
+        draws: u32,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        let m = self.inner.episode_metrics().ok_or_else(|| PyRuntimeError::new_err("record_metrics is off"))?;
+        let row = EpisodeRow::from_metrics(family, controller, episode, seed, self.inner.scenario(), draws, &m);
+        pythonize::pythonize(py, &row).map_err(|e| PyValueError::new_err(e.to_string()))
+    }
+
     fn observations<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray2<f32>>> {
         let k = self.inner.controlled().len();
         self.inner.obs.clone().into_pyarray(py).reshape([k, self.inner.obs_dim()])
@@ -477,6 +510,140 @@ impl PyBatchEnv {
 }
 
 /// Names of the built-in scenarios.
+/// A scenario family (seeded random layouts); `sample(seed)` draws one scenario.
+#[pyclass(module = "formation_gym._core", name = "Family", frozen)]
+#[derive(Clone)]
+pub struct PyFamily {
+    inner: Family,
+}
+
+#[pymethods]
+impl PyFamily {
+    #[staticmethod]
+    fn from_json(text: &str) -> PyResult<Self> {
+        Ok(PyFamily { inner: Family::from_json(text).map_err(to_py)? })
+    }
+
+    /// A family compiled in from the repository's envs/ folder.
+    #[staticmethod]
+    fn builtin(name: &str) -> PyResult<Self> {
+        Ok(PyFamily { inner: builtin::family(name).map_err(to_py)? })
+    }
+
+    /// The scenario of `seed` and the number of draws it took.
+    fn sample(&self, py: Python<'_>, seed: u64) -> PyResult<(PyScenario, u32)> {
+        let s = py.detach(|| self.inner.sample(seed)).map_err(to_py)?;
+        Ok((PyScenario { inner: s.scenario }, s.draws))
+    }
+
+    fn to_json(&self) -> String {
+        self.inner.to_json()
+    }
+
+    #[getter]
+    fn name(&self) -> &str {
+        self.inner.name()
+    }
+
+    fn __repr__(&self) -> String {
+        format!("Family(name={:?})", self.inner.name())
+    }
+
+    fn __reduce__(&self, py: Python<'_>) -> PyResult<(Py<PyAny>, (String,))> {
+        let cls = py.get_type::<PyFamily>();
+        Ok((cls.getattr("from_json")?.unbind(), (self.inner.to_json(),)))
+    }
+}
+
+/// Reference-controller episodes running on a background thread pool. Poll `done` for
+/// progress, then call `results` (which waits). `cancel` stops the run early.
+#[pyclass(module = "formation_gym._core", name = "BenchRun")]
+pub struct PyBenchRun {
+    done: Arc<AtomicUsize>,
+    cancel: Arc<AtomicBool>,
+    total: usize,
+    handle: Option<std::thread::JoinHandle<core::error::Result<Vec<EpisodeRow>>>>,
+}
+
+#[pymethods]
+impl PyBenchRun {
+    /// `jobs`: (family index, episode, seed, controller name) tuples; `threads` 0 = all cores.
+    #[new]
+    #[pyo3(signature = (families, jobs, threads=0))]
+    fn new(families: Vec<PyRef<'_, PyFamily>>, jobs: Vec<(usize, u64, u64, String)>, threads: usize) -> PyResult<Self> {
+        let fams: Vec<Family> = families.iter().map(|f| f.inner.clone()).collect();
+        let jobs = jobs
+            .into_iter()
+            .map(|(family, episode, seed, c)| Ok(Job { family, episode, seed, controller: Baseline::from_name(&c)? }))
+            .collect::<core::error::Result<Vec<_>>>()
+            .map_err(to_py)?;
+        let done = Arc::new(AtomicUsize::new(0));
+        let cancel = Arc::new(AtomicBool::new(false));
+        let (d, c) = (done.clone(), cancel.clone());
+        let total = jobs.len();
+        let handle = std::thread::Builder::new()
+            .name("formation-bench".into())
+            .spawn(move || bench::run_jobs(&fams, &jobs, threads, &d, &c))
+            .map_err(|e| PyRuntimeError::new_err(format!("cannot start the bench thread: {e}")))?;
+        Ok(PyBenchRun { done, cancel, total, handle: Some(handle) })
+    }
+
+    /// Episodes finished so far.
+    #[getter]
+    fn done(&self) -> usize {
+        self.done.load(Ordering::Relaxed)
+    }
+
+    #[getter]
+    fn total(&self) -> usize {
+        self.total
+    }
+
+    /// Whether the worker thread has ended.
+    #[getter]
+    fn finished(&self) -> bool {
+        self.handle.as_ref().is_none_or(|h| h.is_finished())
+    }
+
+    /// Asks the workers to stop; `results` then raises.
+    fn cancel(&self) {
+        self.cancel.store(true, Ordering::Relaxed);
+    }
+
+    /// Waits for the run and returns its rows (dicts, in job order).
+    fn results<'py>(&mut self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        let h = self.handle.take().ok_or_else(|| PyRuntimeError::new_err("results() was already taken"))?;
+        let rows = py
+            .detach(|| h.join())
+            .map_err(|_| PyRuntimeError::new_err("a bench worker panicked (a bug: please report it)"))?
+            .map_err(to_py)?;
+        pythonize::pythonize(py, &rows).map_err(|e| PyValueError::new_err(e.to_string()))
+    }
+}
+
+impl Drop for PyBenchRun {
+    fn drop(&mut self) {
+        // Do not leave workers running after the Python object is gone.
+        self.cancel.store(true, Ordering::Relaxed);
+    }
+}
+
+#[pyfunction]
+fn family_names() -> Vec<&'static str> {
+    builtin::family_names()
+}
+
+#[pyfunction]
+fn controller_names() -> Vec<&'static str> {
+    formation_core::baseline::NAMES.to_vec()
+}
+
+/// Whether `name` is a built-in family.
+#[pyfunction]
+fn is_family(name: &str) -> bool {
+    builtin::is_family(name)
+}
+
 #[pyfunction]
 fn builtin_names() -> Vec<&'static str> {
     builtin::names()
@@ -494,6 +661,11 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PySimulator>()?;
     m.add_class::<PyEnv>()?;
     m.add_class::<PyBatchEnv>()?;
+    m.add_class::<PyFamily>()?;
+    m.add_class::<PyBenchRun>()?;
+    m.add_function(wrap_pyfunction!(family_names, m)?)?;
+    m.add_function(wrap_pyfunction!(controller_names, m)?)?;
+    m.add_function(wrap_pyfunction!(is_family, m)?)?;
     m.add_function(wrap_pyfunction!(builtin_names, m)?)?;
     m.add_function(wrap_pyfunction!(builtin_text, m)?)?;
     m.add("ScenarioError", m.py().get_type::<ScenarioError>())?;
