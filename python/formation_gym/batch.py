@@ -21,7 +21,7 @@ from gymnasium.vector.utils import batch_space
 from formation_gym import _core
 from formation_gym.envs.formation_v0 import OBS_BOUND
 from formation_gym.errors import ActionError
-from formation_gym.scenarios import ScenarioLike, load_scenario
+from formation_gym.scenarios import ScenarioLike, load_source
 
 __all__ = ["BatchEnv", "FormationVectorEnv"]
 
@@ -71,7 +71,7 @@ class BatchEnv:
 
     def __init__(self, scenario: ScenarioLike = "paper_fig1_v0", num_envs: int = 1, *, num_threads: int = 0,
                  autoreset: str = "next_step", **options: Any):
-        self.scenario = load_scenario(scenario)
+        self.scenario = load_source(scenario)  # a Scenario, or a Family (a layout per env and reset)
         self._core = _core.BatchEnv(self.scenario, num_envs, options, num_threads, autoreset)
         self.num_envs = num_envs
         self.agents = [f"agent_{i}" for i in self._core.controlled]
@@ -114,6 +114,10 @@ class BatchEnv:
 
     def positions(self, b: int) -> np.ndarray:
         return self._core.positions(b)
+
+    def scenario_of(self, b: int) -> _core.Scenario:
+        """Env b's scenario (for a family, the layout drawn at its last reset)."""
+        return self._core.scenario_of(b)
 
 
 class FormationVectorEnv(gym.vector.VectorEnv):

@@ -34,7 +34,22 @@ from formation_gym import _core
 from formation_gym.errors import ScenarioError
 from formation_gym.scenarios import Family, load_family
 
-__all__ = ["CONTROLLERS", "COLUMNS", "PolicyController", "BenchResult", "run", "parse_controller"]
+__all__ = ["CONTROLLERS", "COLUMNS", "PolicyController", "BenchResult", "run", "parse_controller", "update_readme"]
+
+README_START = "<!-- bench:start -->"
+README_END = "<!-- bench:end -->"
+
+
+def update_readme(path: str, text: str) -> None:
+    """Replace the text between the bench markers of a Markdown file."""
+    with open(path, encoding="utf-8") as f:
+        doc = f.read()
+    a, b = doc.find(README_START), doc.find(README_END)
+    if a < 0 or b < a:
+        raise ValueError(f"{path}: no {README_START} ... {README_END} markers")
+    doc = doc[: a + len(README_START)] + "\n" + text.rstrip() + "\n" + doc[b:]
+    with open(path, "w", encoding="utf-8") as f:
+        f.write(doc)
 
 #: Reference controllers implemented in the core, in table order.
 CONTROLLERS: tuple[str, ...] = tuple(_core.controller_names())

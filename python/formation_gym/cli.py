@@ -73,6 +73,14 @@ def cmd_bench(args: argparse.Namespace) -> int:
         progress=not args.quiet,
     )
     wrote = res.write(args.out, plots=not args.no_plot, trajectories=0 if args.no_plot else args.trajectories)
+    if args.readme:
+        c = res.config
+        bench.update_readme(
+            args.readme,
+            f"{c['episodes']} episodes per family and controller, seeds {c['seed']}..{c['seed'] + c['episodes'] - 1}, "
+            f"{len(res.rows)} episodes in {c['elapsed_s']:.0f} s on this machine (`{args.out}/`):\n\n" + res.markdown(),
+        )
+        wrote.append(args.readme)
     print(res.markdown())
     print(f"\n{len(res.rows)} episodes in {res.config['elapsed_s']} s; wrote {', '.join(wrote)} to {args.out}/")
     return 0
@@ -102,6 +110,7 @@ def main(argv: list[str] | None = None) -> int:
     b.add_argument("--trajectories", type=int, default=4, help="sample trajectory panels per family (default 4)")
     b.add_argument("--no-plot", action="store_true", help="skip the box plots and trajectory figures")
     b.add_argument("--quiet", action="store_true", help="no progress bar")
+    b.add_argument("--readme", default=None, help="also write the summary table between the bench markers of this Markdown file")
     sub.add_parser("list", help="list the built-in scenarios and scenario families")
     args = ap.parse_args(argv)
     if args.command is None:

@@ -45,6 +45,23 @@ def load_family(path_or_name: Union[str, "os.PathLike[str]", Family]) -> Family:
     return Family.builtin(path)
 
 
+def load_source(obj: Union[ScenarioLike, Family]) -> Union[Scenario, Family]:
+    """What an env runs on: a ``Family`` (given, a built-in family name or a family file:
+    the env then draws a new layout at every reset) or a ``Scenario`` (``load_scenario``)."""
+    if isinstance(obj, (Family, Scenario)):
+        return obj
+    if isinstance(obj, (str, os.PathLike)):
+        path = os.fspath(obj)
+        if os.path.isfile(path):
+            with open(path, encoding="utf-8") as f:
+                text = f.read()
+            if _is_family_text(text):
+                return Family.from_json(text)
+        elif _core.is_family(path):
+            return Family.builtin(path)
+    return load_scenario(obj)
+
+
 def sample_scenario(family: Union[str, "os.PathLike[str]", Family], seed: int) -> Scenario:
     """The scenario of ``seed`` in a family: the same on every machine and in every face.
 

@@ -59,6 +59,12 @@ error and centroid distance below ``success_tol``). Truncation after ``max_cycle
 ``success_tol`` (1e-2), ``cost_margin`` (0.05), ``cbf_margin`` (0.1), ``cbf_kappa`` (20) and
 ``reset_noise`` (0). Unknown options are errors.
 
+``scenario`` may also be a scenario family with a fixed number of robots and obstacles (a
+built-in name such as ``"random_n4_v0"``, a family file or a ``Family``): each reset then draws a
+new layout, ``reset(seed=s)`` the layout ``family.sample(s)`` and an unseeded reset the next one
+of the env's seeded stream. The observation then has as many neighbour slots as the family's
+graphs can need, and ``env.scenario`` is the current layout.
+
 ## Example
 >>> import numpy as np
 >>> from formation_gym.envs import formation_v0
@@ -82,7 +88,7 @@ from pettingzoo.utils.conversions import parallel_to_aec
 
 from formation_gym import _core
 from formation_gym.errors import ActionError
-from formation_gym.scenarios import ScenarioLike, load_scenario
+from formation_gym.scenarios import ScenarioLike, load_source
 
 OBS_BOUND = 1e4
 REWARD_TERMS = tuple(_core.Env.reward_term_names())
@@ -98,7 +104,7 @@ class raw_env(ParallelEnv):
     def __init__(self, scenario: ScenarioLike = "paper_fig1_v0", render_mode: str | None = None, **options: Any):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode: must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
-        self._scenario = load_scenario(scenario)
+        self._scenario = load_source(scenario)  # a Scenario, or a Family (new layout per reset)
         self._options = dict(options)
         self._core = _core.Env(self._scenario, self._options)
         self.render_mode = render_mode
@@ -126,7 +132,9 @@ class raw_env(ParallelEnv):
     def reset(self, seed: int | None = None, options: dict | None = None):
         self._core.reset(seed)
         self.agents = self.possible_agents[:]
-        if self._renderer is not None:
+        if isinstance(self._scenario, _core.Family):
+            self._renderer = None  # a new layout: rebuild the static layer
+        elif self._renderer is not None:
             self._renderer.reset()
         obs = self._core.observations()
         return {a: obs[k] for k, a in enumerate(self.agents)}, self._infos()
@@ -183,6 +191,11 @@ class raw_env(ParallelEnv):
     def state(self) -> np.ndarray:
         return self._core.state()
 
+    @property
+    def scenario(self) -> _core.Scenario:
+        """The scenario being run (for a family, the layout drawn at the last reset)."""
+        return self._core.scenario
+
     def positions(self) -> np.ndarray:
         """Positions of all robots, (N, 2) float64."""
         return self._core.positions()
@@ -193,7 +206,7 @@ class raw_env(ParallelEnv):
         if self._renderer is None:
             from formation_gym.render import Renderer
 
-            sc = self._scenario.to_dict()
+            sc = self._core.scenario.to_dict()
             self._renderer = Renderer(sc, np.array([a["position"] for a in sc["agents"]], float))
         frame = self._renderer.frame(self._core.positions())
         if self.render_mode == "rgb_array":
@@ -220,10 +233,12 @@ class raw_env(ParallelEnv):
 
     # Pickling rebuilds from the scenario and the options (state is restored by reset()).
     def __getstate__(self):
-        return {"scenario": self._scenario.to_json(), "options": self._options, "render_mode": self.render_mode}
+        kind = "family" if isinstance(self._scenario, _core.Family) else "scenario"
+        return {"scenario": self._scenario.to_json(), "kind": kind, "options": self._options, "render_mode": self.render_mode}
 
     def __setstate__(self, st):
-        self.__init__(_core.Scenario.from_json(st["scenario"]), st["render_mode"], **st["options"])
+        cls = _core.Family if st.get("kind") == "family" else _core.Scenario
+        self.__init__(cls.from_json(st["scenario"]), st["render_mode"], **st["options"])
 
 
 def parallel_env(scenario: ScenarioLike = "paper_fig1_v0", render_mode: str | None = None, **options: Any) -> raw_env:

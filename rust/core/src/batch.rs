@@ -7,7 +7,10 @@
 
 use rayon::prelude::*;
 
+use std::sync::Arc;
+
 use crate::env::{Env, EnvOptions};
+use crate::family::Family;
 use crate::error::{Error, Result};
 use crate::scenario::Scenario;
 use crate::Real;
@@ -43,7 +46,7 @@ pub struct Outputs<'a> {
     pub state: &'a mut [f32],
 }
 
-/// B copies of one env.
+/// B envs of one scenario (sharing it), or of one family (a layout each).
 pub struct BatchEnv {
     envs: Vec<Env>,
     ended: Vec<bool>,
@@ -60,7 +63,19 @@ impl BatchEnv {
         if num_envs == 0 {
             return Err(Error::invalid("num_envs", "must be >= 1, got 0"));
         }
-        let proto = Env::new(sc, opts)?;
+        Self::from_proto(Env::new(sc, opts)?, num_envs, threads, autoreset)
+    }
+
+    /// B envs that each draw a new layout from `family` at every reset ([`Env::from_family`]);
+    /// env b's layout after `reset(seeds)` is `family.sample(seeds[b])`.
+    pub fn from_family(family: Family, opts: EnvOptions, num_envs: usize, threads: usize, autoreset: Autoreset) -> Result<Self> {
+        if num_envs == 0 {
+            return Err(Error::invalid("num_envs", "must be >= 1, got 0"));
+        }
+        Self::from_proto(Env::from_family(Arc::new(family), opts)?, num_envs, threads, autoreset)
+    }
+
+    fn from_proto(proto: Env, num_envs: usize, threads: usize, autoreset: Autoreset) -> Result<Self> {
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(threads)
             .build()
@@ -129,7 +144,7 @@ impl BatchEnv {
         self.check(&out)?;
         let f = |(b_idx, env, ended, o): (usize, &mut Env, &mut bool, EnvOut)| -> Result<()> {
             if mask.is_empty() || mask[b_idx] {
-                env.reset(seeds.get(b_idx).copied());
+                env.reset(seeds.get(b_idx).copied())?;
                 *ended = false;
             }
             write(env, o);
@@ -160,7 +175,7 @@ impl BatchEnv {
         self.check(&out)?;
         let f = |(b_idx, env, ended, o): (usize, &mut Env, &mut bool, EnvOut)| -> Result<()> {
             if *ended {
-                env.reset(None);
+                env.reset(None)?;
                 *ended = false;
             } else {
                 env.step(&actions[b_idx * 2 * k..(b_idx + 1) * 2 * k])?;

@@ -4,6 +4,8 @@
 //! Gymnasium classes only translate. Actions are in [-1, 1]^2 per controlled agent (clipped,
 //! after a non-finite check), scaled by `u_max`.
 
+use std::sync::Arc;
+
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -14,6 +16,7 @@ use crate::error::{Error, Result};
 use crate::group::{centroid, u_group};
 use crate::integrator::{Crossing, Integrator, Observer, WorldState};
 use crate::metrics::{Metrics, Observing, Recorder};
+use crate::family::Family;
 use crate::scenario::Scenario;
 use crate::shield::cbf_filter;
 use crate::{Real, Vec2};
@@ -120,7 +123,8 @@ pub const OBS_BOUND: f32 = 1e4;
 /// One environment: scenario, options, state, and its output buffers.
 #[derive(Clone, Debug)]
 pub struct Env {
-    sc: Scenario,
+    /// Shared by the envs of a batch: read-only, so B envs read one copy (cache-friendly).
+    sc: Arc<Scenario>,
     opts: EnvOptions,
     controlled: Vec<usize>,
     max_degree: usize,
@@ -159,6 +163,10 @@ pub struct Env {
     /// Some robot was inside an obstacle during the last step.
     pub collision: bool,
     recorder: Option<Recorder>,
+    /// Set for an env that draws a new layout from a family at each reset.
+    family: Option<Arc<Family>>,
+    /// Seed and draws of the current layout (family envs).
+    layout: (u64, u32),
 }
 
 struct StepWatch<'a> {
@@ -196,6 +204,11 @@ fn opt_err(path: &str, msg: String) -> Error {
 impl Env {
     /// Builds an env; option errors name the option (`options.u_max: ...`).
     pub fn new(sc: Scenario, opts: EnvOptions) -> Result<Self> {
+        Env::shared(Arc::new(sc), opts)
+    }
+
+    /// An env on a scenario shared with other envs.
+    pub fn shared(sc: Arc<Scenario>, opts: EnvOptions) -> Result<Self> {
         let n = sc.num_agents();
         let controlled = match &opts.controlled {
             None => (0..n).collect::<Vec<_>>(),
@@ -271,6 +284,8 @@ impl Env {
             success: false,
             collision: false,
             recorder: None,
+            family: None,
+            layout: (0, 0),
             inputs: vec![AgentInput::Law; n],
             cycles: 0,
             prev_centroid_dist: 0.0,
@@ -284,8 +299,45 @@ impl Env {
             sc,
         };
         env.obs = vec![0.0; k * env.obs_dim()];
-        env.reset(None);
+        env.reset(None)?;
         Ok(env)
+    }
+
+    /// An env that draws a new layout from `family` at every reset: `reset(Some(seed))` uses
+    /// `family.sample(seed)`, an unseeded reset the next seed of the env's ChaCha8 stream. The
+    /// family must fix N and the obstacle count ([`Family::fixed_shape`]); the observation has
+    /// as many neighbour slots as the family's graphs can need. A reset allocates the new
+    /// layout's few vectors; steps stay allocation-free.
+    pub fn from_family(family: Arc<Family>, opts: EnvOptions) -> Result<Self> {
+        let (_, _, deg) = family.fixed_shape()?;
+        let first = family.sample(0)?;
+        let mut env = Env::shared(Arc::new(first.scenario), opts)?;
+        env.max_degree = env.max_degree.max(deg);
+        env.obs = vec![0.0; env.controlled.len() * env.obs_dim()];
+        env.family = Some(family);
+        env.reset(Some(0))?;
+        Ok(env)
+    }
+
+    /// Seed and number of draws of the current layout (family envs; (0, 0) otherwise).
+    pub fn layout(&self) -> (u64, u32) {
+        self.layout
+    }
+
+    fn draw_layout(&mut self, seed: u64) -> Result<()> {
+        let Some(family) = self.family.clone() else { return Ok(()) };
+        let s = family.sample(seed)?;
+        let sc = s.scenario;
+        debug_assert_eq!(sc.num_agents(), self.sc.num_agents());
+        debug_assert_eq!(sc.num_obstacles(), self.sc.num_obstacles());
+        debug_assert!(sc.graph.max_degree() <= self.max_degree);
+        self.init = WorldState::initial(&sc);
+        self.p0 = sc.initial_positions();
+        self.integ = Integrator::new(&sc);
+        self.max_cycles = self.opts.max_cycles.unwrap_or(sc.steps);
+        self.sc = Arc::new(sc);
+        self.layout = (seed, s.draws);
+        Ok(())
     }
 
     /// The scenario.
@@ -329,10 +381,18 @@ impl Env {
 
     /// Resets to the scenario's initial state, jittered by `reset_noise` with draws from a
     /// ChaCha8 stream: `Some(seed)` reseeds it, `None` continues it (as Gymnasium's autoreset
-    /// does). Allocation-free.
-    pub fn reset(&mut self, seed: Option<u64>) {
+    /// does). A family env first draws its new layout ([`Env::from_family`]). Allocation-free
+    /// for a fixed scenario; fails only when a family cannot draw a layout.
+    pub fn reset(&mut self, seed: Option<u64>) -> Result<()> {
         if let Some(s) = seed {
             self.rng = ChaCha8Rng::seed_from_u64(s);
+        }
+        if self.family.is_some() {
+            let layout_seed = match seed {
+                Some(s) => s,
+                None => self.rng.random::<u64>(),
+            };
+            self.draw_layout(layout_seed)?;
         }
         self.state.clone_from(&self.init);
         if self.opts.reset_noise > 0.0 {
@@ -371,6 +431,7 @@ impl Env {
         self.finish_outputs(&min_d, false);
         self.scratch_min_d = min_d;
         self.cbf_feasible.iter_mut().for_each(|f| *f = true);
+        Ok(())
     }
 
     /// One env step with `actions` (n_controlled x 2, action units, row-major).

@@ -376,6 +376,44 @@ impl Family {
         serde_json::to_string_pretty(&self.spec).expect("validated family serialises")
     }
 
+    /// (N, m, neighbour bound) shared by every draw, which an env that redraws its layout at
+    /// each reset needs (its observation and state sizes must not change); an error names the
+    /// range that is not fixed.
+    pub fn fixed_shape(&self) -> Result<(usize, usize, usize)> {
+        let s = &self.spec;
+        let n = match s.agents {
+            Count::Fixed(n) => n as usize,
+            Count::Uniform([a, b]) if a == b => a as usize,
+            Count::Uniform([a, b]) => {
+                return Err(Error::invalid("agents", format!("an env that draws its layouts from a family needs a fixed number of robots, got [{a}, {b}]")))
+            }
+        };
+        let c = match s.obstacles.count {
+            Count::Fixed(c) => c as usize,
+            Count::Uniform([a, b]) if a == b => a as usize,
+            Count::Uniform([a, b]) => {
+                return Err(Error::invalid(
+                    "obstacles.count",
+                    format!("an env that draws its layouts from a family needs a fixed number of obstacles, got [{a}, {b}]"),
+                ))
+            }
+        };
+        let m = if s.obstacles.kind == FieldKind::Corridor { 2 * c } else { c };
+        let cap = n.saturating_sub(1);
+        let deg = s
+            .graph
+            .kinds
+            .iter()
+            .map(|k| match k {
+                GraphKind::Complete => cap,
+                GraphKind::Ring | GraphKind::Path => cap.min(2),
+                GraphKind::Random => cap.min(s.graph.max_degree.max(2) as usize),
+            })
+            .max()
+            .unwrap_or(0);
+        Ok((n, m, deg))
+    }
+
     /// Draws the scenario of `seed`: the same seed gives the same scenario everywhere.
     pub fn sample(&self, seed: u64) -> Result<Sample> {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);

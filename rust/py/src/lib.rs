@@ -160,6 +160,24 @@ impl PySimulator {
     }
 }
 
+enum Source {
+    Scenario(Scenario),
+    Family(Family),
+}
+
+fn source(obj: &Bound<'_, PyAny>) -> PyResult<Source> {
+    if let Ok(sc) = obj.cast::<PyScenario>() {
+        return Ok(Source::Scenario(sc.get().inner.clone()));
+    }
+    if let Ok(f) = obj.cast::<PyFamily>() {
+        return Ok(Source::Family(f.get().inner.clone()));
+    }
+    Err(pyo3::exceptions::PyTypeError::new_err(format!(
+        "scenario: expected a Scenario or a Family, got {}",
+        obj.get_type().name()?
+    )))
+}
+
 fn parse_options(obj: Option<&Bound<'_, PyAny>>) -> PyResult<EnvOptions> {
     let Some(obj) = obj else { return Ok(EnvOptions::default()) };
     let mut de = pythonize::Depythonizer::from_object(obj);
@@ -179,11 +197,16 @@ pub struct PyEnv {
 
 #[pymethods]
 impl PyEnv {
+    /// `scenario`: a Scenario, or a Family (a new layout at every reset).
     #[new]
     #[pyo3(signature = (scenario, options=None))]
-    fn new(scenario: &PyScenario, options: Option<&Bound<'_, PyAny>>) -> PyResult<Self> {
+    fn new(scenario: &Bound<'_, PyAny>, options: Option<&Bound<'_, PyAny>>) -> PyResult<Self> {
         let opts = parse_options(options)?;
-        let inner = Env::new(scenario.inner.clone(), opts).map_err(to_py)?;
+        let inner = match source(scenario)? {
+            Source::Scenario(sc) => Env::new(sc, opts),
+            Source::Family(f) => Env::from_family(Arc::new(f), opts),
+        }
+        .map_err(to_py)?;
         let k = inner.controlled().len();
         Ok(PyEnv { inner, actions: vec![0.0; 2 * k] })
     }
@@ -195,8 +218,14 @@ impl PyEnv {
     }
 
     #[pyo3(signature = (seed=None))]
-    fn reset(&mut self, seed: Option<u64>) {
-        self.inner.reset(seed);
+    fn reset(&mut self, seed: Option<u64>) -> PyResult<()> {
+        self.inner.reset(seed).map_err(to_py)
+    }
+
+    /// The current scenario (for a family env, the layout drawn at the last reset).
+    #[getter]
+    fn scenario(&self) -> PyScenario {
+        PyScenario { inner: self.inner.scenario().clone() }
     }
 
     /// Steps with actions of shape (n_controlled, 2), float64.
@@ -373,7 +402,7 @@ impl PyBatchEnv {
     #[pyo3(signature = (scenario, num_envs, options=None, num_threads=0, autoreset="next_step"))]
     fn new(
         py: Python<'_>,
-        scenario: &PyScenario,
+        scenario: &Bound<'_, PyAny>,
         num_envs: usize,
         options: Option<&Bound<'_, PyAny>>,
         num_threads: usize,
@@ -389,7 +418,11 @@ impl PyBatchEnv {
                 )))
             }
         };
-        let inner = BatchEnv::new(scenario.inner.clone(), opts, num_envs, num_threads, mode).map_err(to_py)?;
+        let inner = match source(scenario)? {
+            Source::Scenario(sc) => BatchEnv::new(sc, opts, num_envs, num_threads, mode),
+            Source::Family(f) => BatchEnv::from_family(f, opts, num_envs, num_threads, mode),
+        }
+        .map_err(to_py)?;
         let (b, k, od, sd) = (num_envs, inner.num_agents(), inner.obs_dim(), inner.state_dim());
         Ok(PyBatchEnv {
             actions: vec![0.0; b * k * 2],
@@ -499,6 +532,14 @@ impl PyBatchEnv {
         self.state.bind(py).clone()
     }
     /// (N, 2) positions of env b.
+    /// Env b's current scenario (for a family batch, the layout drawn at its last reset).
+    fn scenario_of(&self, b: usize) -> PyResult<PyScenario> {
+        if b >= self.inner.num_envs() {
+            return Err(PyValueError::new_err(format!("b: env {b} does not exist ({} envs)", self.inner.num_envs())));
+        }
+        Ok(PyScenario { inner: self.inner.env(b).scenario().clone() })
+    }
+
     fn positions<'py>(&self, py: Python<'py>, b: usize) -> PyResult<Bound<'py, PyArray2<f64>>> {
         if b >= self.inner.num_envs() {
             return Err(PyValueError::new_err(format!("b: env {b} does not exist ({} envs)", self.inner.num_envs())));
