@@ -158,3 +158,14 @@ def test_cli_bench_writes_rows_summary_and_plots(tmp_path, capsys):
     assert "| random_sparse_v0 | zero | 2 |" in capsys.readouterr().out
     assert main(["bench", "random_sparse_v0", "--controllers", "paper,bogus", "--quiet", "--no-plot", "--out", str(out)]) == 2
     assert "unknown controller 'bogus'" in capsys.readouterr().err
+
+
+def test_paper_no_diffusion_needs_the_error_controlled_integrator():
+    """Why the bench families use dopri5: ualpha = c_alpha / d applied directly is stiff, and
+    fixed-step RK4 jumps through an obstacle on this dense layout where dopri5 does not."""
+    sc = fg.sample_scenario("random_dense_v0", seed=2)
+    assert sc.to_dict()["sim"]["integrator"] == "dopri5"
+    exact = fg.simulate(sc, controller="paper_no_diffusion")
+    assert exact.metrics["collisions"] == [] and exact.metrics["min_clearance_overall"] > 0.4
+    rk4 = fg.simulate(sc, controller="paper_no_diffusion", sim={"integrator": "rk4"})
+    assert len(rk4.metrics["collisions"]) > 0

@@ -75,7 +75,9 @@ impl BatchEnv {
         Self::from_proto(Env::from_family(Arc::new(family), opts)?, num_envs, threads, autoreset)
     }
 
-    fn from_proto(proto: Env, num_envs: usize, threads: usize, autoreset: Autoreset) -> Result<Self> {
+    fn from_proto(mut proto: Env, num_envs: usize, threads: usize, autoreset: Autoreset) -> Result<Self> {
+        // The envs borrow their thread's integrator work vectors: B envs, B x less memory.
+        proto.share_scratch();
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(threads)
             .build()

@@ -14,7 +14,7 @@ use crate::avoidance::{boundary_distance, nearest_boundary_point};
 use crate::dynamics::{AgentInput, Layout};
 use crate::error::{Error, Result};
 use crate::group::{centroid, u_group};
-use crate::integrator::{Crossing, Integrator, Observer, WorldState};
+use crate::integrator::{Crossing, Integrator, Observer, Scratch, WorldState};
 use crate::metrics::{Metrics, Observing, Recorder};
 use crate::family::Family;
 use crate::scenario::Scenario;
@@ -197,6 +197,11 @@ impl Observer for StepWatch<'_> {
     }
 }
 
+thread_local! {
+    /// Integrator work vectors of this thread, lent to the batch envs it steps.
+    static SCRATCH: std::cell::RefCell<Scratch> = std::cell::RefCell::new(Scratch::default());
+}
+
 fn opt_err(path: &str, msg: String) -> Error {
     Error::Invalid { path: format!("options.{path}"), message: msg }
 }
@@ -319,6 +324,12 @@ impl Env {
         Ok(env)
     }
 
+    /// Frees the integrator's work vectors: steps then borrow the stepping thread's (a batch
+    /// does this for each env, so that B envs touch B times less memory).
+    pub fn share_scratch(&mut self) {
+        self.integ.drop_scratch();
+    }
+
     /// Seed and number of draws of the current layout (family envs; (0, 0) otherwise).
     pub fn layout(&self) -> (u64, u32) {
         self.layout
@@ -333,7 +344,7 @@ impl Env {
         debug_assert!(sc.graph.max_degree() <= self.max_degree);
         self.init = WorldState::initial(&sc);
         self.p0 = sc.initial_positions();
-        self.integ = Integrator::new(&sc);
+        // The integrator's settings and sizes are the family's, the same for every draw.
         self.max_cycles = self.opts.max_cycles.unwrap_or(sc.steps);
         self.sc = Arc::new(sc);
         self.layout = (seed, s.draws);
@@ -486,7 +497,18 @@ impl Env {
         let mut min_d = std::mem::take(&mut self.scratch_min_d);
         min_d.iter_mut().for_each(|d| *d = Real::INFINITY);
         let mut watch = StepWatch { sc: &self.sc, min_d: &mut min_d, rec: self.recorder.as_mut() };
-        let r = self.integ.advance(&self.sc, &mut self.state, &self.inputs, &mut watch);
+        let r = if self.integ.has_scratch() {
+            self.integ.advance(&self.sc, &mut self.state, &self.inputs, &mut watch)
+        } else {
+            // A batch env: borrow this thread's work vectors (see `Scratch`).
+            SCRATCH.with(|cell| {
+                let mut s = cell.borrow_mut();
+                self.integ.lend_scratch(&mut s);
+                let r = self.integ.advance(&self.sc, &mut self.state, &self.inputs, &mut watch);
+                self.integ.return_scratch(&mut s);
+                r
+            })
+        };
         if r.is_ok() {
             self.cycles += 1;
             if let Some(rec) = self.recorder.as_mut() {

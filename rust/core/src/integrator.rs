@@ -95,6 +95,40 @@ const E: [Real; 7] = [
     -1.0 / 40.0,
 ];
 
+/// The integrator's work vectors: stage derivatives, trial states, the stage switching state.
+/// Nothing in them outlives a call of `advance` except f0 (see `f0_valid`), so the envs of a
+/// batch share one per thread instead of carrying 12 vectors each ([`Integrator::lend_scratch`]).
+#[derive(Clone, Debug, Default)]
+pub struct Scratch {
+    k: [Vec<Real>; 7],
+    ytmp: Vec<Real>,
+    y1: Vec<Real>,
+    yp: Vec<Real>,
+    f0: Vec<Real>,
+    f1: Vec<Real>,
+    stage_active: Vec<bool>,
+}
+
+impl Scratch {
+    fn sized(len: usize, pairs: usize) -> Self {
+        let z = || vec![0.0; len];
+        Scratch {
+            k: [z(), z(), z(), z(), z(), z(), z()],
+            ytmp: z(),
+            y1: z(),
+            yp: z(),
+            f0: z(),
+            f1: z(),
+            stage_active: vec![false; pairs],
+        }
+    }
+
+    /// Whether it fits a state of length `len` with `pairs` agent-obstacle pairs.
+    pub fn fits(&self, len: usize, pairs: usize) -> bool {
+        self.f0.len() == len && self.stage_active.len() == pairs
+    }
+}
+
 /// Stepper with its scratch buffers; one per env, never serialised.
 #[derive(Clone, Debug)]
 pub struct Integrator {
@@ -106,13 +140,7 @@ pub struct Integrator {
     rtol: Real,
     atol: Real,
     max_events: u32,
-    k: [Vec<Real>; 7],
-    ytmp: Vec<Real>,
-    y1: Vec<Real>,
-    yp: Vec<Real>,
-    f0: Vec<Real>,
-    f1: Vec<Real>,
-    stage_active: Vec<bool>,
+    s: Scratch,
     f0_valid: bool,
     h_adapt: Real,
     /// The pair toggled last, until a step passes without a crossing: it gets a hysteresis of
@@ -161,7 +189,6 @@ impl Integrator {
         let layout = Layout { n: sc.num_agents() };
         let len = layout.len();
         let s = sc.sim();
-        let z = || vec![0.0; len];
         Integrator {
             layout,
             m: sc.num_obstacles(),
@@ -171,13 +198,7 @@ impl Integrator {
             rtol: s.rtol,
             atol: s.atol,
             max_events: s.max_events,
-            k: [z(), z(), z(), z(), z(), z(), z()],
-            ytmp: z(),
-            y1: z(),
-            yp: z(),
-            f0: z(),
-            f1: z(),
-            stage_active: vec![false; layout.n * sc.num_obstacles()],
+            s: Scratch::sized(len, layout.n * sc.num_obstacles()),
             f0_valid: false,
             h_adapt: s.dt / 4.0,
             just_toggled: None,
@@ -192,6 +213,36 @@ impl Integrator {
         self.h_adapt = self.dt / 4.0;
         self.just_toggled = None;
         self.stats = Stats::default();
+    }
+
+    /// Swaps the work vectors with `other` (a thread's scratch, see [`Scratch`]): an env of a
+    /// batch keeps none of its own and borrows its thread's for each step. The cached
+    /// derivative is dropped, since the vectors now come from elsewhere. `other` is resized
+    /// if it does not fit (the first time only, per thread and shape).
+    pub fn lend_scratch(&mut self, other: &mut Scratch) {
+        let (len, pairs) = (self.layout.len(), self.layout.n * self.m);
+        std::mem::swap(&mut self.s, other);
+        if !self.s.fits(len, pairs) {
+            self.s = Scratch::sized(len, pairs);
+        }
+        self.f0_valid = false;
+    }
+
+    /// Hands the work vectors back (after [`Integrator::lend_scratch`]).
+    pub fn return_scratch(&mut self, other: &mut Scratch) {
+        std::mem::swap(&mut self.s, other);
+        self.f0_valid = false;
+    }
+
+    /// Gives up the work vectors (a batch env borrows its thread's instead).
+    pub fn drop_scratch(&mut self) {
+        self.s = Scratch::default();
+        self.f0_valid = false;
+    }
+
+    /// Whether the integrator holds its own work vectors.
+    pub fn has_scratch(&self) -> bool {
+        self.s.fits(self.layout.len(), self.layout.n * self.m)
     }
 
     /// Forget the cached derivative (call when the state or the inputs change from outside).
@@ -229,7 +280,7 @@ impl Integrator {
 
     fn eval_f0(&mut self, sc: &Scenario, y: &[Real], active: &[bool], inputs: &[AgentInput]) {
         self.stats.rhs_evals += 1;
-        rhs(sc, y, active, inputs, &mut self.f0);
+        rhs(sc, y, active, inputs, &mut self.s.f0);
         self.f0_valid = true;
     }
 
@@ -280,24 +331,24 @@ impl Integrator {
         want_err: bool,
     ) -> Real {
         let len = y0.len();
-        self.k[0].copy_from_slice(&self.f0);
+        self.s.k[0].copy_from_slice(&self.s.f0);
         for s in 1..6 {
             for i in 0..len {
                 let mut acc = 0.0;
                 for (j, a) in A[s].iter().enumerate().take(s) {
-                    acc += a * self.k[j][i];
+                    acc += a * self.s.k[j][i];
                 }
-                self.ytmp[i] = y0[i] + h * acc;
+                self.s.ytmp[i] = y0[i] + h * acc;
             }
-            let (_, tail) = self.k.split_at_mut(s);
-            rhs(sc, &self.ytmp, active, inputs, &mut tail[0]);
+            let (_, tail) = self.s.k.split_at_mut(s);
+            rhs(sc, &self.s.ytmp, active, inputs, &mut tail[0]);
         }
         self.stats.rhs_evals += 5;
-        let out = if to_y1 { &mut self.y1 } else { &mut self.yp };
+        let out = if to_y1 { &mut self.s.y1 } else { &mut self.s.yp };
         for i in 0..len {
             let mut acc = 0.0;
             for j in 0..6 {
-                acc += A[6][j] * self.k[j][i];
+                acc += A[6][j] * self.s.k[j][i];
             }
             out[i] = y0[i] + h * acc;
         }
@@ -305,16 +356,16 @@ impl Integrator {
             return 0.0;
         }
         // k7 = f(y1) (first same as last).
-        rhs(sc, &self.y1, active, inputs, &mut self.f1);
+        rhs(sc, &self.s.y1, active, inputs, &mut self.s.f1);
         self.stats.rhs_evals += 1;
         let mut sum = 0.0;
         for i in 0..len {
             let mut e = 0.0;
             for j in 0..6 {
-                e += E[j] * self.k[j][i];
+                e += E[j] * self.s.k[j][i];
             }
-            e += E[6] * self.f1[i];
-            let sc_i = self.atol + self.rtol * y0[i].abs().max(self.y1[i].abs());
+            e += E[6] * self.s.f1[i];
+            let sc_i = self.atol + self.rtol * y0[i].abs().max(self.s.y1[i].abs());
             let r = h * e / sc_i;
             sum += r * r;
         }
@@ -328,14 +379,14 @@ impl Integrator {
                 Self::rk4_step(
                     sc,
                     &mut self.stats,
-                    &mut self.k,
-                    &mut self.ytmp,
+                    &mut self.s.k,
+                    &mut self.s.ytmp,
                     y0,
-                    &self.f0,
+                    &self.s.f0,
                     theta,
                     active,
                     inputs,
-                    &mut self.yp,
+                    &mut self.s.yp,
                 );
             }
             Method::Dopri5 => {
@@ -353,7 +404,7 @@ impl Integrator {
         }
         let l = self.layout;
         let (p0s, p1s) = (l.p(y0), l.p(y1));
-        let (v0s, v1s) = (l.p(&self.f0), l.p(&self.f1));
+        let (v0s, v1s) = (l.p(&self.s.f0), l.p(&self.s.f1));
         let mut best: Option<(usize, Real, Real, Real)> = None; // pair, a, b, estimate
         for i in 0..l.n {
             let (p0, p1, v0, v1) = (p0s[i], p1s[i], v0s[i], v1s[i]);
@@ -434,10 +485,10 @@ impl Integrator {
         inputs: &[AgentInput],
     ) -> (Real, bool) {
         let g0 = self.g_pair(sc, y0, pair, active);
-        let g1 = self.g_pair(sc, &self.y1, pair, active);
+        let g1 = self.g_pair(sc, &self.s.y1, pair, active);
         let eval = |this: &mut Self, th: Real| {
             this.partial(sc, y0, th, active, inputs);
-            this.g_pair(sc, &this.yp, pair, active)
+            this.g_pair(sc, &this.s.yp, pair, active)
         };
         // Real bracket: try the Hermite one, else the whole step.
         let (mut a, mut b) = bracket;
@@ -509,7 +560,7 @@ impl Integrator {
         let r = self.locate(sc, &y0, h, pair, bracket, &active, inputs);
         state.y = y0;
         state.active = active;
-        std::mem::swap(&mut state.y, &mut self.yp);
+        std::mem::swap(&mut state.y, &mut self.s.yp);
         r
     }
 
@@ -522,9 +573,9 @@ impl Integrator {
 
     /// After a fallback step: set the switch from the positions, reporting each change at t.
     fn resync<O: Observer>(&mut self, sc: &Scenario, state: &mut WorldState, t: Real, obs: &mut O) {
-        active_from_positions(sc, &state.y, &mut self.stage_active);
+        active_from_positions(sc, &state.y, &mut self.s.stage_active);
         for pair in 0..state.active.len() {
-            if self.stage_active[pair] != state.active[pair] {
+            if self.s.stage_active[pair] != state.active[pair] {
                 self.toggle(state, pair, t, obs);
             }
         }
@@ -533,22 +584,22 @@ impl Integrator {
     /// RK4 with the switch evaluated at every stage (the bounded-work fallback).
     fn rk4_switching(&mut self, sc: &Scenario, y: &mut [Real], h: Real, inputs: &[AgentInput]) {
         let len = y.len();
-        let mut sa = std::mem::take(&mut self.stage_active);
+        let mut sa = std::mem::take(&mut self.s.stage_active);
         active_from_positions(sc, y, &mut sa);
-        rhs(sc, y, &sa, inputs, &mut self.k[0]);
+        rhs(sc, y, &sa, inputs, &mut self.s.k[0]);
         for s in 1..4 {
             let c = if s == 3 { 1.0 } else { 0.5 };
             for i in 0..len {
-                self.ytmp[i] = y[i] + c * h * self.k[s - 1][i];
+                self.s.ytmp[i] = y[i] + c * h * self.s.k[s - 1][i];
             }
-            active_from_positions(sc, &self.ytmp, &mut sa);
-            let (_, tail) = self.k.split_at_mut(s);
-            rhs(sc, &self.ytmp, &sa, inputs, &mut tail[0]);
+            active_from_positions(sc, &self.s.ytmp, &mut sa);
+            let (_, tail) = self.s.k.split_at_mut(s);
+            rhs(sc, &self.s.ytmp, &sa, inputs, &mut tail[0]);
         }
         for i in 0..len {
-            y[i] += h / 6.0 * (self.k[0][i] + 2.0 * self.k[1][i] + 2.0 * self.k[2][i] + self.k[3][i]);
+            y[i] += h / 6.0 * (self.s.k[0][i] + 2.0 * self.s.k[1][i] + 2.0 * self.s.k[2][i] + self.s.k[3][i]);
         }
-        self.stage_active = sa;
+        self.s.stage_active = sa;
         self.stats.rhs_evals += 4;
         self.stats.fallback_steps += 1;
     }
@@ -571,7 +622,7 @@ impl Integrator {
         }
         let l = self.layout;
         let (p0s, p1s) = (l.p(y0), l.p(y1));
-        let (v0s, v2s, v3s, v4s) = (l.p(&self.f0), l.p(&self.k[0]), l.p(&self.k[1]), l.p(&self.k[2]));
+        let (v0s, v2s, v3s, v4s) = (l.p(&self.s.f0), l.p(&self.s.k[0]), l.p(&self.s.k[1]), l.p(&self.s.k[2]));
         for i in 0..l.n {
             let vmax = v0s[i].norm().max(v2s[i].norm()).max(v3s[i].norm()).max(v4s[i].norm());
             let reach = (p1s[i] - p0s[i]).norm() + 4.0 / 27.0 * h * 3.0 * vmax;
@@ -613,30 +664,30 @@ impl Integrator {
             Self::rk4_step(
                 sc,
                 &mut self.stats,
-                &mut self.k,
-                &mut self.ytmp,
+                &mut self.s.k,
+                &mut self.s.ytmp,
                 &state.y,
-                &self.f0,
+                &self.s.f0,
                 h,
                 &state.active,
                 inputs,
-                &mut self.y1,
+                &mut self.s.y1,
             );
             self.stats.steps += 1;
             // f(y1) is needed for the crossing check only near a boundary, and as the next f0
             // only within an env step (the inputs change between env steps).
             let last = tb >= t_env_end;
-            let need_f1 = !last || self.near_boundary(sc, &state.y, &self.y1, h, &state.active);
+            let need_f1 = !last || self.near_boundary(sc, &state.y, &self.s.y1, h, &state.active);
             if need_f1 {
-                rhs(sc, &self.y1, &state.active, inputs, &mut self.f1);
+                rhs(sc, &self.s.y1, &state.active, inputs, &mut self.s.f1);
                 self.stats.rhs_evals += 1;
             }
-            let found = if need_f1 { self.find_crossing(sc, &state.y, &self.y1, h, &state.active) } else { None };
+            let found = if need_f1 { self.find_crossing(sc, &state.y, &self.s.y1, h, &state.active) } else { None };
             match found {
                 None => {
-                    std::mem::swap(&mut state.y, &mut self.y1);
+                    std::mem::swap(&mut state.y, &mut self.s.y1);
                     if need_f1 {
-                        std::mem::swap(&mut self.f0, &mut self.f1);
+                        std::mem::swap(&mut self.s.f0, &mut self.s.f1);
                     } else {
                         self.f0_valid = false;
                     }
@@ -728,12 +779,12 @@ impl Integrator {
                 continue;
             }
             self.stats.steps += 1;
-            let found = self.find_crossing(sc, &state.y, &self.y1, h, &state.active);
+            let found = self.find_crossing(sc, &state.y, &self.s.y1, h, &state.active);
             let grow = if err > 0.0 { (0.9 * err.powf(-0.2)).clamp(0.2, 5.0) } else { 5.0 };
             match found {
                 None => {
-                    std::mem::swap(&mut state.y, &mut self.y1);
-                    std::mem::swap(&mut self.f0, &mut self.f1);
+                    std::mem::swap(&mut state.y, &mut self.s.y1);
+                    std::mem::swap(&mut self.s.f0, &mut self.s.f1);
                     self.just_toggled = None;
                     t = if h == rest { tb } else { t + h };
                     if h < rest || grow < 1.0 {

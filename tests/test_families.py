@@ -1,0 +1,59 @@
+"""Envs on a scenario family: a new layout at every reset, the same in every face."""
+
+from __future__ import annotations
+
+import pickle
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from pettingzoo.test import parallel_api_test
+
+import formation_gym as fg
+
+FAM = "random_n4_v0"
+
+
+def test_parallel_env_draws_the_layout_of_the_reset_seed():
+    env = fg.parallel_env(FAM, max_cycles=40)
+    obs, _ = env.reset(seed=3)
+    assert env.scenario.to_json() == fg.sample_scenario(FAM, 3).to_json()
+    assert env.positions().tolist() == [a["position"] for a in env.scenario.to_dict()["agents"]]
+    first = env.scenario.to_json()
+    while env.agents:
+        obs, *_ = env.step({a: env.action_space(a).sample() for a in env.agents})
+    env.reset()
+    assert env.scenario.to_json() != first
+    assert obs["agent_0"].shape == env.observation_space("agent_0").shape == (4 + 7 * 3 + 3 * 2,)
+    frame = fg.parallel_env(FAM, render_mode="rgb_array")
+    frame.reset(seed=1)
+    assert frame.render().shape == (400, 400, 3)
+
+
+def test_a_family_env_passes_the_pettingzoo_api_test_and_pickles():
+    env = fg.parallel_env(FAM, max_cycles=60)
+    parallel_api_test(env, num_cycles=200)
+    env2 = pickle.loads(pickle.dumps(env))
+    env2.reset(seed=5)
+    assert env2.scenario.to_json() == fg.sample_scenario(FAM, 5).to_json()
+
+
+def test_batch_env_gives_env_b_the_layout_of_seed_plus_b():
+    b = fg.BatchEnv(FAM, num_envs=3, max_cycles=20)
+    b.reset(seed=10)
+    for k in range(3):
+        assert b.scenario_of(k).to_json() == fg.sample_scenario(FAM, 10 + k).to_json()
+    for _ in range(21):
+        b.step(np.zeros((3, 4, 2)))
+    assert all(b.scenario_of(k).to_json() != fg.sample_scenario(FAM, 10 + k).to_json() for k in range(3))
+    vec = gym.make_vec("formation_gym/Formation-v0", num_envs=2, vectorization_mode="vector_entry_point", scenario=FAM)
+    obs, _ = vec.reset(seed=0)
+    assert obs.shape == (2, 4 * 4 + 4 + 3 * 3)  # state: p, zeta, gamma, goal, obstacles
+    vec.close()
+
+
+def test_a_family_whose_shape_varies_is_refused_with_the_field():
+    with pytest.raises(fg.ScenarioError, match=r"agents: an env that draws its layouts from a family needs a fixed number of robots, got \[3, 6\]"):
+        fg.parallel_env("random_sparse_v0")
+    with pytest.raises(fg.ScenarioError, match="obstacles.count"):
+        fg.BatchEnv(fg.Family.from_json(fg.load_family(FAM).to_json().replace('"count": 3', '"count": [2, 3]')), num_envs=2)
