@@ -9,7 +9,7 @@ use rayon::prelude::*;
 
 use std::sync::Arc;
 
-use crate::env::{Env, EnvOptions};
+use crate::env::{AgentOutputs, Env, EnvOptions};
 use crate::family::Family;
 use crate::error::{Error, Result};
 use crate::scenario::Scenario;
@@ -76,8 +76,10 @@ impl BatchEnv {
     }
 
     fn from_proto(mut proto: Env, num_envs: usize, threads: usize, autoreset: Autoreset) -> Result<Self> {
-        // The envs borrow their thread's integrator work vectors: B envs, B x less memory.
+        // The envs borrow their thread's integrator work vectors and write their outputs
+        // straight into the batch's buffers: each env step touches far less memory.
         proto.share_scratch();
+        proto.drop_own_outputs();
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(threads)
             .build()
@@ -144,9 +146,10 @@ impl BatchEnv {
             return Err(Error::invalid("mask", format!("expected {b} flags, got {}", mask.len())));
         }
         self.check(&out)?;
-        let f = |(b_idx, env, ended, o): (usize, &mut Env, &mut bool, EnvOut)| -> Result<()> {
+        let f = |(b_idx, env, ended, mut o): (usize, &mut Env, &mut bool, EnvOut)| -> Result<()> {
+            // Envs outside the mask keep their slices of the per-agent outputs as they are.
             if mask.is_empty() || mask[b_idx] {
-                env.reset(seeds.get(b_idx).copied())?;
+                env.reset_into(seeds.get(b_idx).copied(), &mut o.agents())?;
                 *ended = false;
             }
             write(env, o);
@@ -175,12 +178,12 @@ impl BatchEnv {
             }
         }
         self.check(&out)?;
-        let f = |(b_idx, env, ended, o): (usize, &mut Env, &mut bool, EnvOut)| -> Result<()> {
+        let f = |(b_idx, env, ended, mut o): (usize, &mut Env, &mut bool, EnvOut)| -> Result<()> {
             if *ended {
-                env.reset(None)?;
+                env.reset_into(None, &mut o.agents())?;
                 *ended = false;
             } else {
-                env.step(&actions[b_idx * 2 * k..(b_idx + 1) * 2 * k])?;
+                env.step_into(&actions[b_idx * 2 * k..(b_idx + 1) * 2 * k], &mut o.agents())?;
                 *ended = env.terminated || env.truncated;
             }
             write(env, o);
@@ -254,12 +257,20 @@ struct EnvOut<'a> {
     state: &'a mut [f32],
 }
 
+impl EnvOut<'_> {
+    fn agents(&mut self) -> AgentOutputs<'_> {
+        AgentOutputs {
+            obs: self.obs,
+            rewards: self.rewards,
+            costs: self.costs,
+            clearance: self.clearance,
+            reference_action: self.reference_action,
+        }
+    }
+}
+
+/// The flags and the global state (the per-agent outputs are written in place by the env).
 fn write(env: &Env, o: EnvOut) {
-    o.obs.copy_from_slice(&env.obs);
-    o.rewards.copy_from_slice(&env.rewards);
-    o.costs.copy_from_slice(&env.costs);
-    o.clearance.copy_from_slice(&env.clearance);
-    o.reference_action.copy_from_slice(&env.reference_action);
     *o.terminated = env.terminated;
     *o.truncated = env.truncated;
     env.write_state(o.state);

@@ -113,6 +113,16 @@ impl Default for EnvOptions {
     }
 }
 
+/// Per-agent outputs of a step or reset: the env's own buffers, or a batch's slices of its
+/// (B, ...) buffers (`obs` (k, obs_dim), `rewards`, `costs`, `clearance` (k), `reference_action` (k, 2)).
+pub struct AgentOutputs<'a> {
+    pub obs: &'a mut [f32],
+    pub rewards: &'a mut [Real],
+    pub costs: &'a mut [Real],
+    pub clearance: &'a mut [Real],
+    pub reference_action: &'a mut [Real],
+}
+
 /// Number of reward terms, in the order of [`REWARD_TERMS`].
 pub const N_TERMS: usize = 5;
 /// Names of the reward terms (infos carry them as `reward/<name>`).
@@ -330,6 +340,29 @@ impl Env {
         self.integ.drop_scratch();
     }
 
+    /// Frees the env's own output buffers: a batch env writes into the batch's slices
+    /// ([`Env::step_into`]); `step` and `reset` then reallocate them on first use.
+    pub fn drop_own_outputs(&mut self) {
+        self.obs = Vec::new();
+        self.rewards = Vec::new();
+        self.costs = Vec::new();
+        self.clearance = Vec::new();
+        self.reference_action = Vec::new();
+    }
+
+    /// Heap and inline bytes this env holds (its scenario, shared in a batch, not counted).
+    pub fn memory_bytes(&self) -> usize {
+        fn v<T>(x: &Vec<T>) -> usize {
+            x.capacity() * std::mem::size_of::<T>()
+        }
+        std::mem::size_of::<Env>()
+            + v(&self.init.y) + v(&self.init.active) + v(&self.state.y) + v(&self.state.active)
+            + v(&self.p0) + v(&self.scratch_effort) + v(&self.scratch_min_d) + v(&self.scratch_near)
+            + v(&self.inputs) + v(&self.obs) + v(&self.rewards) + v(&self.terms) + v(&self.costs)
+            + v(&self.clearance) + v(&self.reference_action) + v(&self.cbf_feasible) + v(&self.controlled)
+            + self.integ.memory_bytes()
+    }
+
     /// Seed and number of draws of the current layout (family envs; (0, 0) otherwise).
     pub fn layout(&self) -> (u64, u32) {
         self.layout
@@ -395,6 +428,12 @@ impl Env {
     /// does). A family env first draws its new layout ([`Env::from_family`]). Allocation-free
     /// for a fixed scenario; fails only when a family cannot draw a layout.
     pub fn reset(&mut self, seed: Option<u64>) -> Result<()> {
+        self.with_own_outputs(|env, out| env.reset_into(seed, out))
+    }
+
+    /// [`Env::reset`], writing the per-agent outputs into `out` (a batch's slices) instead of
+    /// the env's own buffers.
+    pub fn reset_into(&mut self, seed: Option<u64>, out: &mut AgentOutputs) -> Result<()> {
         if let Some(s) = seed {
             self.rng = ChaCha8Rng::seed_from_u64(s);
         }
@@ -426,7 +465,6 @@ impl Env {
         self.truncated = false;
         self.success = false;
         self.collision = false;
-        self.rewards.iter_mut().for_each(|r| *r = 0.0);
         self.terms.iter_mut().for_each(|r| *r = 0.0);
         let p = Layout { n: self.sc.num_agents() }.p(&self.state.y);
         self.prev_centroid_dist = (centroid(p) - self.sc.goal).norm();
@@ -439,7 +477,7 @@ impl Env {
         let mut min_d = std::mem::take(&mut self.scratch_min_d);
         min_d.iter_mut().for_each(|d| *d = Real::INFINITY);
         StepWatch { sc: &self.sc, min_d: &mut min_d, rec: None }.point(0.0, &self.state.y, &self.state.active);
-        self.finish_outputs(&min_d, false);
+        self.finish_outputs(&min_d, false, out);
         self.scratch_min_d = min_d;
         self.cbf_feasible.iter_mut().for_each(|f| *f = true);
         Ok(())
@@ -447,6 +485,11 @@ impl Env {
 
     /// One env step with `actions` (n_controlled x 2, action units, row-major).
     pub fn step(&mut self, actions: &[Real]) -> Result<()> {
+        self.with_own_outputs(|env, out| env.step_into(actions, out))
+    }
+
+    /// [`Env::step`], writing the per-agent outputs into `out` (a batch's slices).
+    pub fn step_into(&mut self, actions: &[Real], out: &mut AgentOutputs) -> Result<()> {
         let k = self.controlled.len();
         if actions.len() != 2 * k {
             return Err(Error::Action {
@@ -517,7 +560,7 @@ impl Env {
             for (c, e) in effort.iter().enumerate() {
                 self.terms[c * N_TERMS + 3] = -self.sc.spec().reward.effort * e;
             }
-            self.finish_outputs(&min_d, true);
+            self.finish_outputs(&min_d, true, out);
         }
         self.scratch_min_d = min_d;
         self.scratch_effort = effort;
@@ -525,7 +568,42 @@ impl Env {
     }
 
     /// Observations, rewards, costs, flags and reference actions at the current state.
-    fn finish_outputs(&mut self, min_d: &[Real], stepped: bool) {
+    /// Runs `f` with the env's own output buffers as its outputs (moved out and back: no
+    /// allocation).
+    fn with_own_outputs<R>(&mut self, f: impl FnOnce(&mut Self, &mut AgentOutputs) -> R) -> R {
+        let mut obs = std::mem::take(&mut self.obs);
+        let mut rewards = std::mem::take(&mut self.rewards);
+        let mut costs = std::mem::take(&mut self.costs);
+        let mut clearance = std::mem::take(&mut self.clearance);
+        let mut reference_action = std::mem::take(&mut self.reference_action);
+        let k = self.controlled.len();
+        if obs.is_empty() {
+            // After `drop_own_outputs` (a batch env stepped on its own): allocate them again.
+            obs = vec![0.0; k * self.obs_dim()];
+            rewards = vec![0.0; k];
+            costs = vec![0.0; k];
+            clearance = vec![0.0; k];
+            reference_action = vec![0.0; 2 * k];
+        }
+        let r = f(
+            self,
+            &mut AgentOutputs {
+                obs: &mut obs,
+                rewards: &mut rewards,
+                costs: &mut costs,
+                clearance: &mut clearance,
+                reference_action: &mut reference_action,
+            },
+        );
+        self.obs = obs;
+        self.rewards = rewards;
+        self.costs = costs;
+        self.clearance = clearance;
+        self.reference_action = reference_action;
+        r
+    }
+
+    fn finish_outputs(&mut self, min_d: &[Real], stepped: bool, out: &mut AgentOutputs) {
         let n = self.sc.num_agents();
         let l = Layout { n };
         let y = &self.state.y;
@@ -554,13 +632,13 @@ impl Env {
             } else {
                 t.iter_mut().for_each(|x| *x = 0.0);
             }
-            self.rewards[c] = t.iter().sum();
-            self.clearance[c] = min_d[i];
-            self.costs[c] = if min_d[i] < self.opts.cost_margin { 1.0 } else { 0.0 };
+            out.rewards[c] = t.iter().sum();
+            out.clearance[c] = min_d[i];
+            out.costs[c] = if min_d[i] < self.opts.cost_margin { 1.0 } else { 0.0 };
             let law = crate::formation::u_formation(i, p, &self.sc.offsets, &self.sc.graph, g.c_f) + ug + zeta[i];
             let u = law / self.opts.u_max;
-            self.reference_action[2 * c] = u.x;
-            self.reference_action[2 * c + 1] = u.y;
+            out.reference_action[2 * c] = u.x;
+            out.reference_action[2 * c + 1] = u.y;
         }
         self.success = ferr < self.opts.success_tol && cen_d < self.opts.success_tol;
         if stepped {
@@ -568,10 +646,10 @@ impl Env {
                 || (self.opts.terminate_on_success && self.success);
             self.truncated = !self.terminated && self.cycles >= self.max_cycles;
         }
-        self.write_obs();
+        self.write_obs(out.obs);
     }
 
-    fn write_obs(&mut self) {
+    fn write_obs(&mut self, obs: &mut [f32]) {
         let n = self.sc.num_agents();
         let l = Layout { n };
         let y = &self.state.y;
@@ -583,7 +661,7 @@ impl Env {
         let kobs = self.opts.k_obstacles;
         let mut near = std::mem::take(&mut self.scratch_near);
         for (c, &i) in self.controlled.iter().enumerate() {
-            let o = &mut self.obs[c * dim..(c + 1) * dim];
+            let o = &mut obs[c * dim..(c + 1) * dim];
             o.iter_mut().for_each(|x| *x = 0.0);
             let mut w = 0;
             let mut put = |o: &mut [f32], v: Real| {

@@ -240,6 +240,14 @@ impl Integrator {
         self.f0_valid = false;
     }
 
+    /// Bytes of the work vectors held.
+    pub fn memory_bytes(&self) -> usize {
+        let s = &self.s;
+        8 * (s.k.iter().map(Vec::capacity).sum::<usize>()
+            + s.ytmp.capacity() + s.y1.capacity() + s.yp.capacity() + s.f0.capacity() + s.f1.capacity())
+            + s.stage_active.capacity()
+    }
+
     /// Whether the integrator holds its own work vectors.
     pub fn has_scratch(&self) -> bool {
         self.s.fits(self.layout.len(), self.layout.n * self.m)

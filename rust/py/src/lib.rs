@@ -490,14 +490,19 @@ impl PyBatchEnv {
     fn controlled(&self) -> Vec<usize> {
         self.inner.env(0).controlled().to_vec()
     }
-    /// Bytes of core state and scratch per env (approximate: the main buffers).
+    /// Bytes the core holds per env (its vectors' capacities plus the struct; the shared
+    /// scenario, the per-thread scratch and the batch's output buffers not counted).
     #[getter]
     fn bytes_per_env(&self) -> usize {
-        let e = self.inner.env(0);
-        let y = e.state().y.len();
-        // y, init, 7 stages + 5 scratch vectors of the integrator, outputs.
-        (2 + 12) * y * 8 + e.obs.len() * 4 + (e.rewards.len() * 3 + e.reference_action.len() + e.terms.len()) * 8
-            + std::mem::size_of::<Env>()
+        self.inner.env(0).memory_bytes()
+    }
+
+    /// Bytes of the batch's output buffers per env (obs, rewards, costs, clearance, reference
+    /// actions, flags, state).
+    #[getter]
+    fn output_bytes_per_env(&self) -> usize {
+        let (k, od, sd) = (self.inner.num_agents(), self.inner.obs_dim(), self.inner.state_dim());
+        4 * k * od + 8 * (3 * k + 2 * k) + 2 + 4 * sd
     }
     #[getter]
     fn obs<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray3<f32>> {
