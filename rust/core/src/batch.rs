@@ -1,9 +1,12 @@
 //! B envs stepped together, in parallel over envs, writing into caller-provided buffers.
 //!
-//! Each env keeps its own flat state (see `dynamics::Layout`); the batch step fans the envs out
-//! over a rayon pool of a settable size and writes every output straight into the caller's
-//! contiguous (B, ...) buffers, with no allocation per step. Envs are independent, so results
-//! do not depend on the number of threads.
+//! Each env keeps only its own state (flat `y`, see `dynamics::Layout`, and a few small
+//! vectors): the scenario is shared (`Arc`), the integrator's work vectors are the stepping
+//! thread's, and every output is written straight into the caller's contiguous (B, ...)
+//! buffers. That keeps the memory a step touches per env small (about 1.2 KB for N = 3, was
+//! 4 KB plus a scenario copy), which is what bounds a large batch on a CPU (see README). The
+//! batch step fans the envs out over a rayon pool of a settable size, with no allocation per
+//! step. Envs are independent, so results do not depend on the number of threads.
 
 use rayon::prelude::*;
 
@@ -136,7 +139,8 @@ impl BatchEnv {
     }
 
     /// Resets the envs where `mask` is true (all if `mask` is empty); env b gets
-    /// `seeds[b]` if `seeds` is non-empty (else its stream continues). Writes all outputs.
+    /// `seeds[b]` if `seeds` is non-empty (else its stream continues). The other envs keep
+    /// their slices of the per-agent outputs; flags and states are written for all.
     pub fn reset(&mut self, seeds: &[u64], mask: &[bool], out: Outputs) -> Result<()> {
         let b = self.envs.len();
         if !seeds.is_empty() && seeds.len() != b {

@@ -209,7 +209,7 @@ impl Observer for StepWatch<'_> {
 
 thread_local! {
     /// Integrator work vectors of this thread, lent to the batch envs it steps.
-    static SCRATCH: std::cell::RefCell<Scratch> = std::cell::RefCell::new(Scratch::default());
+    static SCRATCH: std::cell::RefCell<Box<Scratch>> = std::cell::RefCell::new(Box::default());
 }
 
 fn opt_err(path: &str, msg: String) -> Error {
@@ -609,19 +609,28 @@ impl Env {
         let y = &self.state.y;
         let p = l.p(y);
         let w = &self.sc.spec().reward;
-        let cen_d = (centroid(p) - self.sc.goal).norm();
+        let p_cen = centroid(p);
+        let cen_d = (p_cen - self.sc.goal).norm();
         let progress = self.prev_centroid_dist - cen_d;
         self.prev_centroid_dist = cen_d;
         self.collision = min_d.iter().any(|&d| d < 0.0);
-        let ferr = crate::formation::formation_error(p, &self.sc.offsets, &self.sc.graph);
         // Eq. (6) once for all agents; eq. (2) per agent below.
         let g = &self.sc.gains;
-        let ug = u_group(centroid(p), l.gamma_of(y), self.sc.goal, g.c_p, g.c_i);
+        let ug = u_group(p_cen, l.gamma_of(y), self.sc.goal, g.c_p, g.c_i);
         let zeta = l.zetas(y);
+        // One pass over each agent's edges gives its formation reward, its eq. (3) term and
+        // (when every agent is controlled) the formation error; same arithmetic as
+        // `u_formation` and `formation_error`, so the same bits.
+        let mut ferr_seen: Real = 0.0;
         for (c, &i) in self.controlled.iter().enumerate() {
             let mut fe = 0.0;
-            for (j, _) in self.sc.graph.neighbours(i) {
-                fe += ((p[j] - p[i]) - (self.sc.offsets[j] - self.sc.offsets[i])).norm();
+            let mut acc = Vec2::zeros();
+            for (j, wij) in self.sc.graph.neighbours(i) {
+                let e = (p[j] - p[i]) - (self.sc.offsets[j] - self.sc.offsets[i]);
+                let en = e.norm();
+                fe += en;
+                ferr_seen = ferr_seen.max(en);
+                acc += wij * e;
             }
             let t = &mut self.terms[c * N_TERMS..(c + 1) * N_TERMS];
             if stepped {
@@ -635,11 +644,16 @@ impl Env {
             out.rewards[c] = t.iter().sum();
             out.clearance[c] = min_d[i];
             out.costs[c] = if min_d[i] < self.opts.cost_margin { 1.0 } else { 0.0 };
-            let law = crate::formation::u_formation(i, p, &self.sc.offsets, &self.sc.graph, g.c_f) + ug + zeta[i];
+            let law = g.c_f * acc + ug + zeta[i];
             let u = law / self.opts.u_max;
             out.reference_action[2 * c] = u.x;
             out.reference_action[2 * c + 1] = u.y;
         }
+        let ferr = if self.controlled.len() == n {
+            ferr_seen
+        } else {
+            crate::formation::formation_error(p, &self.sc.offsets, &self.sc.graph)
+        };
         self.success = ferr < self.opts.success_tol && cen_d < self.opts.success_tol;
         if stepped {
             self.terminated = (self.opts.terminate_on_collision && self.collision)
@@ -661,8 +675,8 @@ impl Env {
         let kobs = self.opts.k_obstacles;
         let mut near = std::mem::take(&mut self.scratch_near);
         for (c, &i) in self.controlled.iter().enumerate() {
+            // Every slot is written below (debug-asserted), so no zeroing first.
             let o = &mut obs[c * dim..(c + 1) * dim];
-            o.iter_mut().for_each(|x| *x = 0.0);
             let mut w = 0;
             let mut put = |o: &mut [f32], v: Real| {
                 o[w] = (v as f32).clamp(-OBS_BOUND, OBS_BOUND);

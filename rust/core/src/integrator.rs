@@ -140,7 +140,8 @@ pub struct Integrator {
     rtol: Real,
     atol: Real,
     max_events: u32,
-    s: Scratch,
+    /// Boxed, so that lending it to a batch env swaps a pointer, not 13 vectors.
+    s: Box<Scratch>,
     f0_valid: bool,
     h_adapt: Real,
     /// The pair toggled last, until a step passes without a crossing: it gets a hysteresis of
@@ -198,7 +199,7 @@ impl Integrator {
             rtol: s.rtol,
             atol: s.atol,
             max_events: s.max_events,
-            s: Scratch::sized(len, layout.n * sc.num_obstacles()),
+            s: Box::new(Scratch::sized(len, layout.n * sc.num_obstacles())),
             f0_valid: false,
             h_adapt: s.dt / 4.0,
             just_toggled: None,
@@ -219,24 +220,24 @@ impl Integrator {
     /// batch keeps none of its own and borrows its thread's for each step. The cached
     /// derivative is dropped, since the vectors now come from elsewhere. `other` is resized
     /// if it does not fit (the first time only, per thread and shape).
-    pub fn lend_scratch(&mut self, other: &mut Scratch) {
+    pub fn lend_scratch(&mut self, other: &mut Box<Scratch>) {
         let (len, pairs) = (self.layout.len(), self.layout.n * self.m);
         std::mem::swap(&mut self.s, other);
         if !self.s.fits(len, pairs) {
-            self.s = Scratch::sized(len, pairs);
+            *self.s = Scratch::sized(len, pairs);
         }
         self.f0_valid = false;
     }
 
     /// Hands the work vectors back (after [`Integrator::lend_scratch`]).
-    pub fn return_scratch(&mut self, other: &mut Scratch) {
+    pub fn return_scratch(&mut self, other: &mut Box<Scratch>) {
         std::mem::swap(&mut self.s, other);
         self.f0_valid = false;
     }
 
     /// Gives up the work vectors (a batch env borrows its thread's instead).
     pub fn drop_scratch(&mut self) {
-        self.s = Scratch::default();
+        *self.s = Scratch::default();
         self.f0_valid = false;
     }
 
