@@ -3,8 +3,8 @@
 //! Each env keeps only its own state (flat `y`, see `dynamics::Layout`, and a few small
 //! vectors): the scenario is shared (`Arc`), the integrator's work vectors are the stepping
 //! thread's, and every output is written straight into the caller's contiguous (B, ...)
-//! buffers. That keeps the memory a step touches per env small (about 1.2 KB for N = 3, was
-//! 4 KB plus a scenario copy), which is what bounds a large batch on a CPU (see README). The
+//! buffers. That keeps the memory a step touches per env small (1975 bytes for N = 3, was
+//! about 5 KB with a scenario copy each), which is what bounds a large batch on a CPU (see README). The
 //! batch step fans the envs out over a rayon pool of a settable size, with no allocation per
 //! step. Envs are independent, so results do not depend on the number of threads.
 
