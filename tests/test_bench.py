@@ -169,3 +169,16 @@ def test_paper_no_diffusion_needs_the_error_controlled_integrator():
     assert exact.metrics["collisions"] == [] and exact.metrics["min_clearance_overall"] > 0.4
     rk4 = fg.simulate(sc, controller="paper_no_diffusion", sim={"integrator": "rk4"})
     assert len(rk4.metrics["collisions"]) > 0
+
+
+def test_cli_runs_a_python_policy_named_as_module_and_function(tmp_path, monkeypatch, capsys):
+    monkeypatch.syspath_prepend(os.path.dirname(__file__))
+    out = tmp_path / "p"
+    rc = main(["bench", "corridor_v0", "--episodes", "1", "--controllers", "zero,py:policies:still:cbf", "--out", str(out), "--quiet", "--no-plot"])
+    assert rc == 0
+    rows = list(csv.DictReader(open(out / "rows.csv")))
+    assert [r["controller"] for r in rows] == ["zero", "still+cbf"]
+    # Standing still under the CBF shield is standing still.
+    assert rows[0]["path_length"] == rows[1]["path_length"] == "0.0"
+    assert main(["bench", "corridor_v0", "--controllers", "py:policies", "--quiet", "--no-plot", "--out", str(out)]) == 2
+    assert "must look like py:module:function" in capsys.readouterr().err

@@ -105,7 +105,10 @@ def parse_controller(spec: str) -> ControllerLike:
     parts = spec[3:].split(":")
     if len(parts) not in (2, 3) or not all(parts):
         raise ScenarioError(f"controllers: {spec!r} must look like py:module:function or py:module:function:shield")
-    fn = getattr(importlib.import_module(parts[0]), parts[1])
+    try:
+        fn = getattr(importlib.import_module(parts[0]), parts[1])
+    except (ImportError, AttributeError) as e:
+        raise ScenarioError(f"controllers: cannot load {spec!r}: {e}") from e
     return PolicyController(name=f"{parts[1]}" + (f"+{parts[2]}" if len(parts) == 3 else ""), policy=fn, shield=parts[2] if len(parts) == 3 else "none")
 
 
