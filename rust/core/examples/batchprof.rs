@@ -1,3 +1,15 @@
+//! A Rust-only batch loop for profilers (the README's "where the time goes").
+//!
+//! ```text
+//! python -c "import sys, json; sys.path.insert(0, 'benchmarks'); import throughput as t; \
+//!            json.dump(t.scenario(3, 2, 1), open('/tmp/bench_n3_m2.json', 'w'))"
+//! cargo build --release --example batchprof
+//! valgrind --tool=cachegrind --cache-sim=yes --LL=4194304,16,64 \
+//!     target/release/examples/batchprof 4096 12 1 [/tmp/bench_n3_m2.json]
+//! ```
+//! Arguments: B, steps, threads, scenario file. Prints agent-steps/s and a checksum of the
+//! observations (equal checksums: the same outputs).
+
 use formation_core::batch::{Autoreset, BatchEnv, Outputs};
 use formation_core::env::EnvOptions;
 use formation_core::Scenario;
@@ -6,7 +18,9 @@ fn main() {
     let b: usize = a[1].parse().unwrap();
     let steps: usize = a[2].parse().unwrap();
     let threads: usize = a[3].parse().unwrap();
-    let sc = Scenario::from_json(&std::fs::read_to_string("/tmp/bench_n3_m2.json").unwrap()).unwrap();
+    let path = a.get(4).map(String::as_str).unwrap_or("/tmp/bench_n3_m2.json");
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{path}: {e} (see the header of this file)"));
+    let sc = Scenario::from_json(&text).unwrap();
     let o = EnvOptions { max_cycles: Some(1000), ..EnvOptions::default() };
     let mut batch = BatchEnv::new(sc, o, b, threads, Autoreset::NextStep).unwrap();
     let (k, od, sd) = (batch.num_agents(), batch.obs_dim(), batch.state_dim());
