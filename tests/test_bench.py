@@ -182,3 +182,17 @@ def test_cli_runs_a_python_policy_named_as_module_and_function(tmp_path, monkeyp
     assert rows[0]["path_length"] == rows[1]["path_length"] == "0.0"
     assert main(["bench", "corridor_v0", "--controllers", "py:policies", "--quiet", "--no-plot", "--out", str(out)]) == 2
     assert "must look like py:module:function" in capsys.readouterr().err
+
+
+def test_paper_no_diffusion_with_dopri5_is_the_converged_sliding_solution():
+    """paper_no_diffusion rides the annulus rim (a sliding mode, hundreds of crossings). RK4's
+    peak formation error converges as h -> 0 toward the dopri5 figure, which is what the
+    bench families use; at the default h = 1.25 ms it is 70% too high."""
+    def fpeak(**sim):
+        return fg.simulate("paper_fig1_v0", controller="paper_no_diffusion", sim=sim).metrics["formation_error_peak"]
+
+    fine = [fpeak(integrator="rk4", substeps=s) for s in (8, 32, 128)]
+    dp = fpeak(integrator="dopri5")
+    assert fine[0] > fine[1] > fine[2]  # converging from above
+    assert abs(dp - fine[2]) < 0.005 * dp
+    assert fine[0] > 1.5 * dp
