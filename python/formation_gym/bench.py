@@ -99,8 +99,7 @@ def parse_controller(spec: str) -> ControllerLike:
     """A controller from its command-line name: a reference controller, or
     ``py:module:function[:shield]`` for a Python policy."""
     if not spec.startswith("py:"):
-        if spec not in CONTROLLERS:
-            raise ScenarioError(f"controllers: unknown controller {spec!r}; known: {', '.join(CONTROLLERS)} or py:module:function[:shield]")
+        _check_reference(spec, " or py:module:function[:shield]")
         return spec
     parts = spec[3:].split(":")
     if len(parts) not in (2, 3) or not all(parts):
@@ -110,6 +109,11 @@ def parse_controller(spec: str) -> ControllerLike:
     except (ImportError, AttributeError) as e:
         raise ScenarioError(f"controllers: cannot load {spec!r}: {e}") from e
     return PolicyController(name=f"{parts[1]}" + (f"+{parts[2]}" if len(parts) == 3 else ""), policy=fn, shield=parts[2] if len(parts) == 3 else "none")
+
+
+def _check_reference(name: str, also: str = "") -> None:
+    if name not in CONTROLLERS:
+        raise ScenarioError(f"controllers: unknown controller {name!r}; known: {', '.join(CONTROLLERS)}{also}")
 
 
 def _name(c: ControllerLike) -> str:
@@ -296,8 +300,8 @@ def run(
     if backend not in ("local", "ray"):
         raise ScenarioError(f"backend: must be 'local' or 'ray', got {backend!r}")
     for c in ctrls:
-        if isinstance(c, str) and c not in CONTROLLERS:
-            raise ScenarioError(f"controllers: unknown controller {c!r}; known: {', '.join(CONTROLLERS)}")
+        if isinstance(c, str):
+            _check_reference(c)
     names = [_name(c) for c in ctrls]
     if len(set(names)) != len(names):
         raise ScenarioError(f"controllers: names must be unique, got {names}")

@@ -55,9 +55,8 @@ def load_source(obj: Union[ScenarioLike, Family]) -> Union[Scenario, Family]:
         if os.path.isfile(path):
             with open(path, encoding="utf-8") as f:
                 text = f.read()
-            if _is_family_text(text):
-                return Family.from_json(text)
-        elif _core.is_family(path):
+            return Family.from_json(text) if _is_family_text(text) else Scenario.from_json(text)
+        if _core.is_family(path):
             return Family.builtin(path)
     return load_scenario(obj)
 

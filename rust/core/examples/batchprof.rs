@@ -10,7 +10,7 @@
 //! Arguments: B, steps, threads, scenario file. Prints agent-steps/s and a checksum of the
 //! observations (equal checksums: the same outputs).
 
-use formation_core::batch::{Autoreset, BatchEnv, Outputs};
+use formation_core::batch::{Autoreset, BatchEnv, OutputBuffers};
 use formation_core::env::EnvOptions;
 use formation_core::Scenario;
 fn main() {
@@ -23,19 +23,15 @@ fn main() {
     let sc = Scenario::from_json(&text).unwrap();
     let o = EnvOptions { max_cycles: Some(1000), ..EnvOptions::default() };
     let mut batch = BatchEnv::new(sc, o, b, threads, Autoreset::NextStep).unwrap();
-    let (k, od, sd) = (batch.num_agents(), batch.obs_dim(), batch.state_dim());
-    let mut obs = vec![0f32; b * k * od];
-    let (mut rew, mut cost, mut clr) = (vec![0.0; b * k], vec![0.0; b * k], vec![0.0; b * k]);
-    let mut refa = vec![0.0; b * k * 2];
-    let (mut te, mut tr) = (vec![false; b], vec![false; b]);
-    let mut st = vec![0f32; b * sd];
+    let k = batch.num_agents();
+    let mut out = OutputBuffers::for_batch(&batch);
     let seeds: Vec<u64> = (0..b as u64).collect();
-    batch.reset(&seeds, &[], Outputs { obs: &mut obs, rewards: &mut rew, costs: &mut cost, clearance: &mut clr, reference_action: &mut refa, terminated: &mut te, truncated: &mut tr, state: &mut st }).unwrap();
+    batch.reset(&seeds, &[], out.outputs()).unwrap();
     let act: Vec<f64> = (0..b * k * 2).map(|j| ((j * 7919) % 200) as f64 / 100.0 - 1.0).collect();
     let t = std::time::Instant::now();
     for _ in 0..steps {
-        batch.step(&act, Outputs { obs: &mut obs, rewards: &mut rew, costs: &mut cost, clearance: &mut clr, reference_action: &mut refa, terminated: &mut te, truncated: &mut tr, state: &mut st }).unwrap();
+        batch.step(&act, out.outputs()).unwrap();
     }
     let el = t.elapsed().as_secs_f64();
-    println!("B {b} threads {threads}: {:.3e} agent-steps/s ({:.1} ns/env-step) checksum {}", (b * k * steps) as f64 / el, el * 1e9 / (b * steps) as f64, obs.iter().map(|x| *x as f64).sum::<f64>());
+    println!("B {b} threads {threads}: {:.3e} agent-steps/s ({:.1} ns/env-step) checksum {}", (b * k * steps) as f64 / el, el * 1e9 / (b * steps) as f64, out.obs.iter().map(|x| *x as f64).sum::<f64>());
 }

@@ -49,6 +49,49 @@ pub struct Outputs<'a> {
     pub state: &'a mut [f32],
 }
 
+/// Output buffers sized for a batch, for Rust callers (the Python binding owns NumPy arrays
+/// instead); `outputs()` lends them to `reset` and `step`.
+#[derive(Clone, Debug, Default)]
+pub struct OutputBuffers {
+    pub obs: Vec<f32>,
+    pub rewards: Vec<Real>,
+    pub costs: Vec<Real>,
+    pub clearance: Vec<Real>,
+    pub reference_action: Vec<Real>,
+    pub terminated: Vec<bool>,
+    pub truncated: Vec<bool>,
+    pub state: Vec<f32>,
+}
+
+impl OutputBuffers {
+    pub fn for_batch(batch: &BatchEnv) -> Self {
+        let (b, k) = (batch.num_envs(), batch.num_agents());
+        OutputBuffers {
+            obs: vec![0.0; b * k * batch.obs_dim()],
+            rewards: vec![0.0; b * k],
+            costs: vec![0.0; b * k],
+            clearance: vec![0.0; b * k],
+            reference_action: vec![0.0; b * k * 2],
+            terminated: vec![false; b],
+            truncated: vec![false; b],
+            state: vec![0.0; b * batch.state_dim()],
+        }
+    }
+
+    pub fn outputs(&mut self) -> Outputs<'_> {
+        Outputs {
+            obs: &mut self.obs,
+            rewards: &mut self.rewards,
+            costs: &mut self.costs,
+            clearance: &mut self.clearance,
+            reference_action: &mut self.reference_action,
+            terminated: &mut self.terminated,
+            truncated: &mut self.truncated,
+            state: &mut self.state,
+        }
+    }
+}
+
 /// B envs of one scenario (sharing it), or of one family (a layout each).
 pub struct BatchEnv {
     envs: Vec<Env>,
@@ -63,18 +106,14 @@ pub struct BatchEnv {
 impl BatchEnv {
     /// `threads = 0` uses all cores.
     pub fn new(sc: Scenario, opts: EnvOptions, num_envs: usize, threads: usize, autoreset: Autoreset) -> Result<Self> {
-        if num_envs == 0 {
-            return Err(Error::invalid("num_envs", "must be >= 1, got 0"));
-        }
+        check_num_envs(num_envs)?;
         Self::from_proto(Env::new(sc, opts)?, num_envs, threads, autoreset)
     }
 
     /// B envs that each draw a new layout from `family` at every reset ([`Env::from_family`]);
     /// env b's layout after `reset(seeds)` is `family.sample(seeds[b])`.
     pub fn from_family(family: Family, opts: EnvOptions, num_envs: usize, threads: usize, autoreset: Autoreset) -> Result<Self> {
-        if num_envs == 0 {
-            return Err(Error::invalid("num_envs", "must be >= 1, got 0"));
-        }
+        check_num_envs(num_envs)?;
         Self::from_proto(Env::from_family(Arc::new(family), opts)?, num_envs, threads, autoreset)
     }
 
@@ -211,6 +250,13 @@ impl BatchEnv {
             self.pool.install(|| par_outputs(envs, ended, out, k, od, sd).try_for_each(f))
         }
     }
+}
+
+fn check_num_envs(num_envs: usize) -> Result<()> {
+    if num_envs == 0 {
+        return Err(Error::invalid("num_envs", "must be >= 1, got 0"));
+    }
+    Ok(())
 }
 
 /// Batches smaller than this run inline on the caller's thread.

@@ -101,7 +101,7 @@ pub fn run_episode(family: &Family, episode: u64, seed: u64, controller: Baselin
     let mut error = String::new();
     while sim.steps_done() < sim.total_steps() {
         if cancel.load(Ordering::Relaxed) {
-            return Err(Error::invalid("bench", "cancelled"));
+            return Err(Error::Cancelled);
         }
         if let Err(e) = sim.run(CHUNK) {
             // A diverged episode is a failed episode, not a failed benchmark.
@@ -155,7 +155,7 @@ pub fn run_jobs(
     for r in rows {
         match r {
             Ok(row) => out.push(row),
-            Err(e) if e.to_string().ends_with("cancelled") => {
+            Err(e @ Error::Cancelled) => {
                 first_cancel.get_or_insert(e);
             }
             Err(e) => return Err(e),

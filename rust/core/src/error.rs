@@ -18,12 +18,25 @@ pub enum Error {
     /// An external input (a policy's action) that is non-finite or of the wrong shape.
     #[error("{path}: {message}")]
     Action { path: String, message: String },
+    /// A bench run stopped by its cancel flag (Ctrl-C, or another episode's error).
+    #[error("bench: cancelled")]
+    Cancelled,
 }
 
 impl Error {
     pub(crate) fn invalid(path: impl Into<String>, message: impl Into<String>) -> Self {
         Error::Invalid { path: path.into(), message: message.into() }
     }
+}
+
+/// Parses JSON text into `T`; a parse error names the JSON path (`root` for the top level).
+pub(crate) fn parse_json<T: serde::de::DeserializeOwned>(text: &str, root: &str) -> Result<T> {
+    let de = &mut serde_json::Deserializer::from_str(text);
+    serde_path_to_error::deserialize(de).map_err(|e| {
+        let path = e.path().to_string();
+        let path = if path == "." { root.to_string() } else { path };
+        Error::Parse { path, message: e.into_inner().to_string() }
+    })
 }
 
 /// Result with the core's error.

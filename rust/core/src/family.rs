@@ -84,6 +84,16 @@ impl Count {
         }
         Ok(())
     }
+    /// The value when the range is a single value, else an error naming `path`.
+    fn fixed(self, path: &str, what: &str) -> Result<usize> {
+        match self.bounds() {
+            (a, b) if a == b => Ok(a as usize),
+            (a, b) => Err(Error::invalid(
+                path,
+                format!("an env that draws its layouts from a family needs a fixed number of {what}, got [{a}, {b}]"),
+            )),
+        }
+    }
     fn draw(self, rng: &mut ChaCha8Rng) -> u32 {
         let (a, b) = self.bounds();
         // u32 sampling: the same values on 32- and 64-bit targets.
@@ -295,13 +305,7 @@ fn fin(path: &str, x: Real, min: Real) -> Result<()> {
 impl Family {
     /// Parses JSON text; errors name the JSON path.
     pub fn from_json(text: &str) -> Result<Self> {
-        let de = &mut serde_json::Deserializer::from_str(text);
-        let spec: FamilySpec = serde_path_to_error::deserialize(de).map_err(|e| {
-            let path = e.path().to_string();
-            let path = if path == "." { "family".to_string() } else { path };
-            Error::Parse { path, message: e.into_inner().to_string() }
-        })?;
-        Family::new(spec)
+        Family::new(crate::error::parse_json(text, "family")?)
     }
 
     /// Validates the ranges that can be checked without drawing.
@@ -381,23 +385,8 @@ impl Family {
     /// range that is not fixed.
     pub fn fixed_shape(&self) -> Result<(usize, usize, usize)> {
         let s = &self.spec;
-        let n = match s.agents {
-            Count::Fixed(n) => n as usize,
-            Count::Uniform([a, b]) if a == b => a as usize,
-            Count::Uniform([a, b]) => {
-                return Err(Error::invalid("agents", format!("an env that draws its layouts from a family needs a fixed number of robots, got [{a}, {b}]")))
-            }
-        };
-        let c = match s.obstacles.count {
-            Count::Fixed(c) => c as usize,
-            Count::Uniform([a, b]) if a == b => a as usize,
-            Count::Uniform([a, b]) => {
-                return Err(Error::invalid(
-                    "obstacles.count",
-                    format!("an env that draws its layouts from a family needs a fixed number of obstacles, got [{a}, {b}]"),
-                ))
-            }
-        };
+        let n = s.agents.fixed("agents", "robots")?;
+        let c = s.obstacles.count.fixed("obstacles.count", "obstacles")?;
         let m = if s.obstacles.kind == FieldKind::Corridor { 2 * c } else { c };
         let cap = n.saturating_sub(1);
         let deg = s

@@ -247,13 +247,7 @@ fn positive(path: &str, x: Real) -> Result<Real> {
 impl ScenarioSpec {
     /// Parses JSON text; errors name the JSON path of the field.
     pub fn from_json(text: &str) -> Result<Self> {
-        let de = &mut serde_json::Deserializer::from_str(text);
-        serde_path_to_error::deserialize(de).map_err(|e| {
-            let path = e.path().to_string();
-            let inner = e.into_inner();
-            let path = if path == "." { "scenario".to_string() } else { path };
-            Error::Parse { path, message: inner.to_string() }
-        })
+        crate::error::parse_json(text, "scenario")
     }
 }
 

@@ -1,6 +1,6 @@
 //! The RL env and the batch, from Rust: shields, autoreset, batch = singles, thread count.
 
-use formation_core::batch::{Autoreset, BatchEnv, Outputs};
+use formation_core::batch::{Autoreset, BatchEnv, OutputBuffers};
 use formation_core::builtin;
 use formation_core::env::{Env, EnvOptions, Mode, Shield};
 use rand::{RngExt, SeedableRng};
@@ -48,38 +48,20 @@ fn run_batch(threads: usize, steps: usize) -> (Vec<f32>, Vec<f64>, usize) {
     let o = EnvOptions { reset_noise: 0.2, max_cycles: Some(25), ..EnvOptions::default() };
     let b = 5;
     let mut batch = BatchEnv::new(sc, o, b, threads, Autoreset::NextStep).unwrap();
-    let (k, od, sd) = (batch.num_agents(), batch.obs_dim(), batch.state_dim());
-    let mut obs = vec![0f32; b * k * od];
-    let (mut rew, mut cost, mut clr) = (vec![0.0; b * k], vec![0.0; b * k], vec![0.0; b * k]);
-    let mut refa = vec![0.0; b * k * 2];
-    let (mut te, mut tr) = (vec![false; b], vec![false; b]);
-    let mut st = vec![0f32; b * sd];
-    macro_rules! out {
-        () => {
-            Outputs {
-                obs: &mut obs,
-                rewards: &mut rew,
-                costs: &mut cost,
-                clearance: &mut clr,
-                reference_action: &mut refa,
-                terminated: &mut te,
-                truncated: &mut tr,
-                state: &mut st,
-            }
-        };
-    }
+    let k = batch.num_agents();
+    let mut out = OutputBuffers::for_batch(&batch);
     let seeds: Vec<u64> = (0..b as u64).collect();
-    batch.reset(&seeds, &[], out!()).unwrap();
+    batch.reset(&seeds, &[], out.outputs()).unwrap();
     let mut rng = ChaCha8Rng::seed_from_u64(9);
     let mut ends = 0;
     let mut trace_obs = vec![];
     let mut trace_rew = vec![];
     for _ in 0..steps {
         let a = random_actions(&mut rng, b * k * 2);
-        batch.step(&a, out!()).unwrap();
-        ends += tr.iter().filter(|&&x| x).count();
-        trace_obs.extend_from_slice(&obs);
-        trace_rew.extend_from_slice(&rew);
+        batch.step(&a, out.outputs()).unwrap();
+        ends += out.truncated.iter().filter(|&&x| x).count();
+        trace_obs.extend_from_slice(&out.obs);
+        trace_rew.extend_from_slice(&out.rewards);
     }
     (trace_obs, trace_rew, ends)
 }

@@ -186,7 +186,7 @@ fn a_cancelled_run_stops_with_an_error() {
 mod family_envs {
     use std::sync::Arc;
 
-    use formation_core::batch::{Autoreset, BatchEnv, Outputs};
+    use formation_core::batch::{Autoreset, BatchEnv, OutputBuffers};
     use formation_core::builtin;
     use formation_core::env::{Env, EnvOptions};
 
@@ -224,16 +224,10 @@ mod family_envs {
         let b = 4;
         let mut batch = BatchEnv::from_family(fam.clone(), opts(), b, 2, Autoreset::NextStep).unwrap();
         let mut singles: Vec<Env> = (0..b).map(|_| Env::from_family(Arc::new(fam.clone()), opts()).unwrap()).collect();
-        let (k, od, sd) = (batch.num_agents(), batch.obs_dim(), batch.state_dim());
-        let mut obs = vec![0f32; b * k * od];
-        let (mut rew, mut cost, mut clr) = (vec![0.0; b * k], vec![0.0; b * k], vec![0.0; b * k]);
-        let mut refa = vec![0.0; b * k * 2];
-        let (mut te, mut tr) = (vec![false; b], vec![false; b]);
-        let mut st = vec![0f32; b * sd];
+        let (k, od) = (batch.num_agents(), batch.obs_dim());
+        let mut out = OutputBuffers::for_batch(&batch);
         let seeds: Vec<u64> = (40..40 + b as u64).collect();
-        batch
-            .reset(&seeds, &[], Outputs { obs: &mut obs, rewards: &mut rew, costs: &mut cost, clearance: &mut clr, reference_action: &mut refa, terminated: &mut te, truncated: &mut tr, state: &mut st })
-            .unwrap();
+        batch.reset(&seeds, &[], out.outputs()).unwrap();
         for (e, s) in singles.iter_mut().zip(&seeds) {
             e.reset(Some(*s)).unwrap();
         }
@@ -241,9 +235,7 @@ mod family_envs {
         let mut layouts = std::collections::BTreeSet::new();
         for step in 0..100 {
             let a: Vec<f64> = (0..b * k * 2).map(|j| ((j * 7 + step * 3) % 11) as f64 / 5.0 - 1.0).collect();
-            batch
-                .step(&a, Outputs { obs: &mut obs, rewards: &mut rew, costs: &mut cost, clearance: &mut clr, reference_action: &mut refa, terminated: &mut te, truncated: &mut tr, state: &mut st })
-                .unwrap();
+            batch.step(&a, out.outputs()).unwrap();
             for (j, e) in singles.iter_mut().enumerate() {
                 if ended[j] {
                     e.reset(None).unwrap();
@@ -252,7 +244,7 @@ mod family_envs {
                     e.step(&a[j * k * 2..(j + 1) * k * 2]).unwrap();
                     ended[j] = e.terminated || e.truncated;
                 }
-                assert_eq!(&obs[j * k * od..(j + 1) * k * od], &e.obs[..], "step {step} env {j}");
+                assert_eq!(&out.obs[j * k * od..(j + 1) * k * od], &e.obs[..], "step {step} env {j}");
                 assert_eq!(batch.env(j).scenario().to_json(), e.scenario().to_json());
                 layouts.insert(e.scenario().to_json());
             }

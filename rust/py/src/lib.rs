@@ -23,6 +23,7 @@ fn to_py(e: Error) -> PyErr {
         Error::Parse { .. } | Error::Invalid { .. } | Error::UnknownScenario { .. } => ScenarioError::new_err(e.to_string()),
         Error::Action { .. } => ActionError::new_err(e.to_string()),
         Error::Diverged { .. } => SimulationError::new_err(e.to_string()),
+        Error::Cancelled => pyo3::exceptions::PyKeyboardInterrupt::new_err(e.to_string()),
     }
 }
 
