@@ -56,7 +56,9 @@ def main() -> None:
         rows.append(row)
         print(json.dumps(row), flush=True)
     keys = [k for k in rows[0] if k.startswith(("dopri", "rk4"))]
-    print(f"\n{len(rows)} scenarios ({args.random} random, regular among seeds 0..{seeds - 1}), {time.time() - t0:.0f} s")
+    print(
+        f"\n{len(rows)} scenarios ({args.random} random, regular among seeds 0..{seeds - 1}), {time.time() - t0:.0f} s"
+    )
     print("| integrator | max error (worst scenario) | median error |")
     print("|---|---|---|")
     for k in keys:

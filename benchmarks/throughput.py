@@ -264,7 +264,7 @@ def main():
         r = bench_batch(n, m, b, th, 8, min_time)
         res["batch"].append({"n": n, "m": m, "b": b, "threads": th, "substeps": 8, **r})
     for th in sorted({1, cores}):
-        for b in ([1, 4096] if not quick else [1, 1024]):
+        for b in [1, 4096] if not quick else [1, 1024]:
             r = bench_batch(3, 2, b, th, 1, min_time)
             res["batch"].append({"n": 3, "m": 2, "b": b, "threads": th, "substeps": 1, **r})
     res["parallel_env"] = bench_parallel_env(min_time)
@@ -298,7 +298,12 @@ def main():
 def write_readme(md):
     readme = os.path.join(HERE, "..", "README.md")
     text = open(readme, encoding="utf-8").read()
-    text = re.sub(r"<!-- perf:start -->.*<!-- perf:end -->", lambda _: "<!-- perf:start -->\n" + md + "\n<!-- perf:end -->", text, flags=re.S)
+    text = re.sub(
+        r"<!-- perf:start -->.*<!-- perf:end -->",
+        lambda _: "<!-- perf:start -->\n" + md + "\n<!-- perf:end -->",
+        text,
+        flags=re.S,
+    )
     open(readme, "w", encoding="utf-8").write(text)
 
 
@@ -310,11 +315,18 @@ def table(res):
         return None
 
     cores = res["cores"]
-    lines = [f"Machine: {res['cpu']}, {cores} cores. Versions: "
-             + ", ".join(f"{k} {v}" for k, v in res["versions"].items() if v) + f". Run: {res['seconds']:.0f} s.", ""]
-    lines += ["Agent-steps/s of `BatchEnv` (default RK4, 8 substeps; random actions), 1 thread / all cores:", "",
-              "| N | obstacles | " + " | ".join(f"B = {b}" for b in sorted({r['b'] for r in res['batch']})) + " |",
-              "|---|---|" + "---|" * len({r['b'] for r in res["batch"]})]
+    lines = [
+        f"Machine: {res['cpu']}, {cores} cores. Versions: "
+        + ", ".join(f"{k} {v}" for k, v in res["versions"].items() if v)
+        + f". Run: {res['seconds']:.0f} s.",
+        "",
+    ]
+    lines += [
+        "Agent-steps/s of `BatchEnv` (default RK4, 8 substeps; random actions), 1 thread / all cores:",
+        "",
+        "| N | obstacles | " + " | ".join(f"B = {b}" for b in sorted({r["b"] for r in res["batch"]})) + " |",
+        "|---|---|" + "---|" * len({r["b"] for r in res["batch"]}),
+    ]
     Bs = sorted({r["b"] for r in res["batch"]})
     for n in sorted({r["n"] for r in res["batch"]}):
         for m in sorted({r["m"] for r in res["batch"]}):
@@ -324,24 +336,51 @@ def table(res):
                 allc = get(res["batch"], n=n, m=m, b=b, threads=cores, substeps=8)
                 cells.append("-" if not one else f"{fmt(one['agent_steps_s'])} / {fmt(allc['agent_steps_s'])}")
             lines.append(f"| {n} | {m} | " + " | ".join(cells) + " |")
-    lines += ["", "N = 3, 2 obstacles, side by side (agent-steps/s, all cores; ratios are formation-gym / peer):", "",
-              "| B | formation-gym, 1 substep | formation-gym, default (8) | NumPy same law, 1 substep | NumPy, 8 | VMAS navigation CPU | ratio vs VMAS (1 substep / default) | ratio vs NumPy (same substeps) |",
-              "|---|---|---|---|---|---|---|---|"]
+    lines += [
+        "",
+        "N = 3, 2 obstacles, side by side (agent-steps/s, all cores; ratios are formation-gym / peer):",
+        "",
+        "| B | formation-gym, 1 substep | formation-gym, default (8) | NumPy same law, 1 substep | NumPy, 8 | VMAS navigation CPU | ratio vs VMAS (1 substep / default) | ratio vs NumPy (same substeps) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for b in Bs:
         f1 = get(res["batch"], n=3, m=2, b=b, threads=cores, substeps=1)
         f8 = get(res["batch"], n=3, m=2, b=b, threads=cores, substeps=8)
         n1 = get(res["peers"]["numpy_same_law"], n=3, b=b, substeps=1)
         n8 = get(res["peers"]["numpy_same_law"], n=3, b=b, substeps=8)
         v = get(res["peers"]["vmas_navigation_cpu"], n=3, b=b)
-        rv = "-" if not (v and f8) else f"{fmt((f1 or f8)['agent_steps_s'] / v['agent_steps_s']) if f1 else '-'} / {fmt(f8['agent_steps_s'] / v['agent_steps_s'])}"
-        rn = "-" if not (n8 and f8) else (f"{fmt(f1['agent_steps_s'] / n1['agent_steps_s'])} / " if (f1 and n1) else "- / ") + fmt(f8["agent_steps_s"] / n8["agent_steps_s"])
-        lines.append(f"| {b} | {fmt(f1 and f1['agent_steps_s'])} | {fmt(f8 and f8['agent_steps_s'])} | {fmt(n1 and n1['agent_steps_s'])} | {fmt(n8 and n8['agent_steps_s'])} | {fmt(v and v['agent_steps_s'])} | {rv} | {rn} |")
+        rv = (
+            "-"
+            if not (v and f8)
+            else f"{fmt((f1 or f8)['agent_steps_s'] / v['agent_steps_s']) if f1 else '-'} / {fmt(f8['agent_steps_s'] / v['agent_steps_s'])}"
+        )
+        rn = (
+            "-"
+            if not (n8 and f8)
+            else (f"{fmt(f1['agent_steps_s'] / n1['agent_steps_s'])} / " if (f1 and n1) else "- / ")
+            + fmt(f8["agent_steps_s"] / n8["agent_steps_s"])
+        )
+        lines.append(
+            f"| {b} | {fmt(f1 and f1['agent_steps_s'])} | {fmt(f8 and f8['agent_steps_s'])} | {fmt(n1 and n1['agent_steps_s'])} | {fmt(n8 and n8['agent_steps_s'])} | {fmt(v and v['agent_steps_s'])} | {rv} | {rn} |"
+        )
     pe, mp = res["parallel_env"], res["peers"]["mpe2_simple_spread"]
-    lines += ["", f"Single env, Python API included: formation-gym `parallel_env` (N = 3) {fmt(pe['steps_s'])} steps/s "
-              f"({pe['us_per_step']:.1f} us/step); MPE2 `simple_spread_v3` "
-              + (f"{fmt(mp['steps_s'])} steps/s ({mp['us_per_step']:.1f} us/step): ratio {pe['steps_s'] / mp['steps_s']:.1f}x." if mp else "not installed.")]
-    lines += ["", "Cost per env step against N x (mean degree + obstacles), B = 1024, 1 thread, default integrator:", "",
-              "| N | obstacles | N (deg + m) | us per env step | ns per unit of N (deg + m) |", "|---|---|---|---|---|"]
+    lines += [
+        "",
+        f"Single env, Python API included: formation-gym `parallel_env` (N = 3) {fmt(pe['steps_s'])} steps/s "
+        f"({pe['us_per_step']:.1f} us/step); MPE2 `simple_spread_v3` "
+        + (
+            f"{fmt(mp['steps_s'])} steps/s ({mp['us_per_step']:.1f} us/step): ratio {pe['steps_s'] / mp['steps_s']:.1f}x."
+            if mp
+            else "not installed."
+        ),
+    ]
+    lines += [
+        "",
+        "Cost per env step against N x (mean degree + obstacles), B = 1024, 1 thread, default integrator:",
+        "",
+        "| N | obstacles | N (deg + m) | us per env step | ns per unit of N (deg + m) |",
+        "|---|---|---|---|---|",
+    ]
     for n in sorted({r["n"] for r in res["batch"]}):
         for m in sorted({r["m"] for r in res["batch"]}):
             r = get(res["batch"], n=n, m=m, b=1024, threads=1, substeps=8)
@@ -353,8 +392,15 @@ def table(res):
             us = 1e6 / r["env_steps_s"]
             lines.append(f"| {n} | {m} | {units:.0f} | {us:.2f} | {1e3 * us / units:.0f} |")
     bpe = get(res["batch"], n=3, m=2, b=1, threads=1, substeps=8)
-    lines += ["", f"Memory: {bpe['bytes_per_env']} bytes of core buffers per env (N = 3, 2 obstacles)"
-              + (f"; peak RSS of a B = 65536 process: {res['peak_rss_b65536'] / 2**20:.0f} MiB." if res.get("peak_rss_b65536") else ".")]
+    lines += [
+        "",
+        f"Memory: {bpe['bytes_per_env']} bytes of core buffers per env (N = 3, 2 obstacles)"
+        + (
+            f"; peak RSS of a B = 65536 process: {res['peak_rss_b65536'] / 2**20:.0f} MiB."
+            if res.get("peak_rss_b65536")
+            else "."
+        ),
+    ]
     return "\n".join(lines)
 
 

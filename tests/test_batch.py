@@ -104,8 +104,13 @@ def test_disabled_autoreset_refuses_to_step_an_ended_env():
 
 def test_vector_env_from_make_vec_follows_the_vector_api():
     B = 5
-    v = gym.make_vec("formation_gym/Formation-v0", num_envs=B, vectorization_mode="vector_entry_point",
-                     scenario="paper_fig2_v0", max_cycles=7)
+    v = gym.make_vec(
+        "formation_gym/Formation-v0",
+        num_envs=B,
+        vectorization_mode="vector_entry_point",
+        scenario="paper_fig2_v0",
+        max_cycles=7,
+    )
     assert isinstance(v.unwrapped, fg.FormationVectorEnv)
     assert v.metadata["autoreset_mode"] == gym.vector.AutoresetMode.NEXT_STEP
     obs, info = v.reset(seed=42)

@@ -61,7 +61,9 @@ def test_an_impossible_family_is_a_clear_error_in_bounded_time(tmp_path):
         bench.run([str(path)], ["paper"], episodes=1, progress=False)
     assert time.perf_counter() - t < 20
     with pytest.raises(fg.ScenarioError, match=r"obstacles\.count: lower bound 4 > upper bound 2"):
-        fg.load_family(str(path)).from_json(json.dumps({**IMPOSSIBLE, "obstacles": {**IMPOSSIBLE["obstacles"], "count": [4, 2]}}))
+        fg.load_family(str(path)).from_json(
+            json.dumps({**IMPOSSIBLE, "obstacles": {**IMPOSSIBLE["obstacles"], "count": [4, 2]}})
+        )
 
 
 def test_rows_columns_and_summary(small):
@@ -81,15 +83,24 @@ def test_rows_columns_and_summary(small):
         if r["controller"] == "nominal_cbf":
             assert r["collisions"] == 0 and r["min_clearance"] >= 0.1 - 1e-9
     s = small.summary()
-    assert [(x["family"], x["controller"]) for x in s][:2] == [("random_sparse_v0", "paper"), ("random_sparse_v0", "paper_no_diffusion")]
+    assert [(x["family"], x["controller"]) for x in s][:2] == [
+        ("random_sparse_v0", "paper"),
+        ("random_sparse_v0", "paper_no_diffusion"),
+    ]
     for x in s:
         lo, hi = x["success_rate"][1:]
         assert 0 <= lo <= x["success_rate"][0] <= hi <= 1
         m, h, n = x["path_length"]
         vals = [r["path_length"] for r in rows if r["family"] == x["family"] and r["controller"] == x["controller"]]
-        assert n == 3 and m == pytest.approx(np.mean(vals)) and h == pytest.approx(1.96 * np.std(vals, ddof=1) / np.sqrt(3))
+        assert (
+            n == 3
+            and m == pytest.approx(np.mean(vals))
+            and h == pytest.approx(1.96 * np.std(vals, ddof=1) / np.sqrt(3))
+        )
     md = small.markdown().splitlines()
-    assert md[0].startswith("| family | controller | n | success | collision | min clearance (m) | peak formation err (m)")
+    assert md[0].startswith(
+        "| family | controller | n | success | collision | min clearance (m) | peak formation err (m)"
+    )
     assert len(md) == 2 + len(s)
 
 
@@ -126,7 +137,9 @@ def test_a_python_policy_runs_through_the_env_like_the_core_controller():
         calls.append(obs.shape)
         return np.zeros((obs.shape[0], 2))
 
-    shielded = bench.run(["random_sparse_v0"], [bench.PolicyController("p", toward_goal, shield="cbf")], episodes=1, progress=False)
+    shielded = bench.run(
+        ["random_sparse_v0"], [bench.PolicyController("p", toward_goal, shield="cbf")], episodes=1, progress=False
+    )
     assert shielded.rows[0]["controller"] == "p" and len(calls) == fg.sample_scenario("random_sparse_v0", 0).steps
 
 
@@ -138,7 +151,9 @@ def test_the_papers_two_claims_on_a_ci_sized_run():
     claims. It is not always successful: in about half of the layouts it deadlocks in front of
     an obstacle that lies dead ahead (README, "Benchmarks"), which this test also pins.
     """
-    res = bench.run(["random_sparse_v0"], ["paper", "paper_no_integral", "paper_no_diffusion"], episodes=8, progress=False)
+    res = bench.run(
+        ["random_sparse_v0"], ["paper", "paper_no_integral", "paper_no_diffusion"], episodes=8, progress=False
+    )
     by = {s["controller"]: s for s in res.summary()}
     assert by["paper"]["centroid_error_final"][0] < by["paper_no_integral"]["centroid_error_final"][0]
     assert by["paper"]["formation_error_peak"][0] < by["paper_no_diffusion"]["formation_error_peak"][0]
@@ -148,15 +163,40 @@ def test_the_papers_two_claims_on_a_ci_sized_run():
 
 def test_cli_bench_writes_rows_summary_and_plots(tmp_path, capsys):
     out = tmp_path / "b"
-    rc = main(["bench", "random_sparse_v0", "--episodes", "2", "--controllers", "paper,zero", "--out", str(out), "--quiet", "--trajectories", "1"])
+    rc = main(
+        [
+            "bench",
+            "random_sparse_v0",
+            "--episodes",
+            "2",
+            "--controllers",
+            "paper,zero",
+            "--out",
+            str(out),
+            "--quiet",
+            "--trajectories",
+            "1",
+        ]
+    )
     assert rc == 0
-    for f in ["rows.csv", "rows.json", "summary.md", "summary.json", "config.json", "box_random_sparse_v0.png", "trajectories_random_sparse_v0.png"]:
+    for f in [
+        "rows.csv",
+        "rows.json",
+        "summary.md",
+        "summary.json",
+        "config.json",
+        "box_random_sparse_v0.png",
+        "trajectories_random_sparse_v0.png",
+    ]:
         assert (out / f).stat().st_size > 0, f
     rows = list(csv.DictReader(open(out / "rows.csv")))
     assert [r["controller"] for r in rows] == ["paper", "zero", "paper", "zero"]
     assert json.loads((out / "config.json").read_text())["episodes"] == 2
     assert "| random_sparse_v0 | zero | 2 |" in capsys.readouterr().out
-    assert main(["bench", "random_sparse_v0", "--controllers", "paper,bogus", "--quiet", "--no-plot", "--out", str(out)]) == 2
+    assert (
+        main(["bench", "random_sparse_v0", "--controllers", "paper,bogus", "--quiet", "--no-plot", "--out", str(out)])
+        == 2
+    )
     assert "unknown controller 'bogus'" in capsys.readouterr().err
 
 
@@ -174,13 +214,28 @@ def test_paper_no_diffusion_needs_the_error_controlled_integrator():
 def test_cli_runs_a_python_policy_named_as_module_and_function(tmp_path, monkeypatch, capsys):
     monkeypatch.syspath_prepend(os.path.dirname(__file__))
     out = tmp_path / "p"
-    rc = main(["bench", "corridor_v0", "--episodes", "1", "--controllers", "zero,py:policies:still:cbf", "--out", str(out), "--quiet", "--no-plot"])
+    rc = main(
+        [
+            "bench",
+            "corridor_v0",
+            "--episodes",
+            "1",
+            "--controllers",
+            "zero,py:policies:still:cbf",
+            "--out",
+            str(out),
+            "--quiet",
+            "--no-plot",
+        ]
+    )
     assert rc == 0
     rows = list(csv.DictReader(open(out / "rows.csv")))
     assert [r["controller"] for r in rows] == ["zero", "still+cbf"]
     # Standing still under the CBF shield is standing still.
     assert rows[0]["path_length"] == rows[1]["path_length"] == "0.0"
-    assert main(["bench", "corridor_v0", "--controllers", "py:policies", "--quiet", "--no-plot", "--out", str(out)]) == 2
+    assert (
+        main(["bench", "corridor_v0", "--controllers", "py:policies", "--quiet", "--no-plot", "--out", str(out)]) == 2
+    )
     assert "must look like py:module:function" in capsys.readouterr().err
 
 
@@ -188,6 +243,7 @@ def test_paper_no_diffusion_with_dopri5_is_the_converged_sliding_solution():
     """paper_no_diffusion rides the annulus rim (a sliding mode, hundreds of crossings). RK4's
     peak formation error converges as h -> 0 toward the dopri5 figure, which is what the
     bench families use; at the default h = 1.25 ms it is 70% too high."""
+
     def fpeak(**sim):
         return fg.simulate("paper_fig1_v0", controller="paper_no_diffusion", sim=sim).metrics["formation_error_peak"]
 

@@ -24,7 +24,9 @@ def test_run_writes_trajectory_metrics_scenario_and_plot(tmp_path, capsys):
 def test_console_script_defaults_to_fig1(tmp_path):
     r = subprocess.run(
         [sys.executable, "-m", "formation_gym.cli", "run", "--out", str(tmp_path), "--no-plot", "--quiet"],
-        capture_output=True, text=True, check=True,
+        capture_output=True,
+        text=True,
+        check=True,
     )
     assert json.loads((tmp_path / "scenario.json").read_text())["name"] == "paper_fig1_v0"
     assert "wrote" in r.stdout

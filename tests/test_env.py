@@ -104,8 +104,16 @@ def test_infos_carry_the_same_numeric_keys_from_reset_on():
     env = formation_v0.parallel_env("paper_fig1_v0", controlled=[0, 2], shield="cbf")
     _, infos = env.reset(seed=0)
     keys = set(infos["agent_0"])
-    assert {"reference_action", "cost", "clearance", "reward/formation", "reward/centroid", "reward/progress",
-            "reward/effort", "reward/collision"} <= keys
+    assert {
+        "reference_action",
+        "cost",
+        "clearance",
+        "reward/formation",
+        "reward/centroid",
+        "reward/progress",
+        "reward/effort",
+        "reward/collision",
+    } <= keys
     _, rewards, _, _, infos = env.step({a: np.zeros(2) for a in env.agents})
     assert set(infos["agent_2"]) == keys
     for a in env.agents:
@@ -130,8 +138,9 @@ def test_reference_action_policy_reproduces_simulate_zoh():
     """A policy returning infos["reference_action"] (replace mode, all robots) is the paper's
     law sampled and held every dt: it must match simulate(law_sampling=zero_order_hold)."""
     steps = 1500
-    env = formation_v0.parallel_env("paper_fig1_v0", u_max=100.0, max_cycles=steps, terminate_on_collision=False,
-                                    success_tol=1e-12)
+    env = formation_v0.parallel_env(
+        "paper_fig1_v0", u_max=100.0, max_cycles=steps, terminate_on_collision=False, success_tol=1e-12
+    )
     _, infos = env.reset(seed=0)
     ps = [env.positions()]
     for _ in range(steps):
@@ -213,8 +222,12 @@ def test_pickle_and_supersuit_vector_envs():
     import supersuit as ss
 
     for cpus in (0, 2):
-        v = ss.concat_vec_envs_v1(ss.pettingzoo_env_to_vec_env_v1(formation_v0.parallel_env("paper_fig1_v0", max_cycles=30)),
-                                  2, num_cpus=cpus, base_class="gymnasium")
+        v = ss.concat_vec_envs_v1(
+            ss.pettingzoo_env_to_vec_env_v1(formation_v0.parallel_env("paper_fig1_v0", max_cycles=30)),
+            2,
+            num_cpus=cpus,
+            base_class="gymnasium",
+        )
         obs, _ = v.reset(seed=0)
         assert obs.shape == (6, formation_v0.parallel_env("paper_fig1_v0").observation_space("agent_0").shape[0])
         for _ in range(40):
@@ -235,14 +248,17 @@ def _dense_layout(seed):
     while len(agents) < n:
         q = rng.uniform(-4, 4, 2)
         if all(np.linalg.norm(q - o["center"]) > o["radius"] + 0.2 for o in obstacles) and all(
-                np.linalg.norm(q - np.array(a["position"])) > 0.3 for a in agents):
+            np.linalg.norm(q - np.array(a["position"])) > 0.3 for a in agents
+        ):
             agents.append({"position": q.tolist()})
     return {
-        "name": f"dense_{seed}", "agents": agents,
+        "name": f"dense_{seed}",
+        "agents": agents,
         "formation": {"offsets": [[np.cos(2 * np.pi * i / n), np.sin(2 * np.pi * i / n)] for i in range(n)]},
         "graph": {"edges": [[i, (i + 1) % n] for i in range(n)]},
         "obstacles": obstacles,
-        "gains": {"c_f": 10, "c_p": 1, "c_i": 0.9, "c_alpha": 400, "c_zeta": 10}, "r_safe": 0.5,
+        "gains": {"c_f": 10, "c_p": 1, "c_i": 0.9, "c_alpha": 400, "c_zeta": 10},
+        "r_safe": 0.5,
         "sim": {"dt": 0.01, "t_final": 3.0},
     }
 

@@ -53,7 +53,12 @@ def test_batch_env_gives_env_b_the_layout_of_seed_plus_b():
 
 
 def test_a_family_whose_shape_varies_is_refused_with_the_field():
-    with pytest.raises(fg.ScenarioError, match=r"agents: an env that draws its layouts from a family needs a fixed number of robots, got \[3, 6\]"):
+    with pytest.raises(
+        fg.ScenarioError,
+        match=r"agents: an env that draws its layouts from a family needs a fixed number of robots, got \[3, 6\]",
+    ):
         fg.parallel_env("random_sparse_v0")
     with pytest.raises(fg.ScenarioError, match="obstacles.count"):
-        fg.BatchEnv(fg.Family.from_json(fg.load_family(FAM).to_json().replace('"count": 3', '"count": [2, 3]')), num_envs=2)
+        fg.BatchEnv(
+            fg.Family.from_json(fg.load_family(FAM).to_json().replace('"count": 3', '"count": [2, 3]')), num_envs=2
+        )

@@ -175,8 +175,14 @@ def test_trajectory_arrays_and_metrics_shapes():
     np.testing.assert_array_equal(tr.p[0], np.array([a["position"] for a in tr.scenario.to_dict()["agents"]]))
     m = tr.metrics
     for key in (
-        "formation_error_final", "centroid_distance_final", "min_clearance", "annulus_events", "collisions",
-        "assumption_2_1_violations", "control_effort", "time_to_converge",
+        "formation_error_final",
+        "centroid_distance_final",
+        "min_clearance",
+        "annulus_events",
+        "collisions",
+        "assumption_2_1_violations",
+        "control_effort",
+        "time_to_converge",
     ):
         assert key in m
     assert np.array(m["min_clearance"]).shape == (3, 2)

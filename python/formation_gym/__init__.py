@@ -7,7 +7,15 @@ Group Stabilization" (MTNS 2018).
 
 from formation_gym._core import __version__
 from formation_gym.errors import ActionError, ScenarioError, SimulationError
-from formation_gym.scenarios import Family, Scenario, builtin_names, family_names, load_family, load_scenario, sample_scenario
+from formation_gym.scenarios import (
+    Family,
+    Scenario,
+    builtin_names,
+    family_names,
+    load_family,
+    load_scenario,
+    sample_scenario,
+)
 from formation_gym.sim import Trajectory, simulate
 from formation_gym.envs.formation_v0 import env, parallel_env
 from formation_gym.single import FormationSingleEnv, make_single

@@ -79,8 +79,14 @@ class Env:
     def positions(self) -> np.ndarray: ...
 
 class BatchEnv:
-    def __init__(self, scenario: Scenario | Family, num_envs: int, options: Optional[dict[str, Any]] = None,
-                 num_threads: int = 0, autoreset: str = "next_step") -> None: ...
+    def __init__(
+        self,
+        scenario: Scenario | Family,
+        num_envs: int,
+        options: Optional[dict[str, Any]] = None,
+        num_threads: int = 0,
+        autoreset: str = "next_step",
+    ) -> None: ...
     def reset(self, seeds: Optional[list[int]] = None, mask: Optional[list[bool]] = None) -> None: ...
     def step(self, actions: np.ndarray) -> None: ...
     @property

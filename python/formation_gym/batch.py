@@ -69,8 +69,15 @@ class BatchEnv:
         ((64, 3, 24), (64, 3))
     """
 
-    def __init__(self, scenario: ScenarioLike = "paper_fig1_v0", num_envs: int = 1, *, num_threads: int = 0,
-                 autoreset: str = "next_step", **options: Any):
+    def __init__(
+        self,
+        scenario: ScenarioLike = "paper_fig1_v0",
+        num_envs: int = 1,
+        *,
+        num_threads: int = 0,
+        autoreset: str = "next_step",
+        **options: Any,
+    ):
         self.scenario = load_source(scenario)  # a Scenario, or a Family (a layout per env and reset)
         self._core = _core.BatchEnv(self.scenario, num_envs, options, num_threads, autoreset)
         self.num_envs = num_envs
@@ -127,8 +134,9 @@ class FormationVectorEnv(gym.vector.VectorEnv):
 
     metadata = {"autoreset_mode": gym.vector.AutoresetMode.NEXT_STEP, "render_modes": []}
 
-    def __init__(self, num_envs: int = 1, scenario: ScenarioLike = "paper_fig1_v0", *, num_threads: int = 0,
-                 **options: Any):
+    def __init__(
+        self, num_envs: int = 1, scenario: ScenarioLike = "paper_fig1_v0", *, num_threads: int = 0, **options: Any
+    ):
         options.pop("controlled", None)
         options.pop("render_mode", None)
         self._b = BatchEnv(scenario, num_envs, num_threads=num_threads, **options)

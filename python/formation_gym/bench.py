@@ -51,21 +51,44 @@ def update_readme(path: str, text: str) -> None:
     with open(path, "w", encoding="utf-8") as f:
         f.write(doc)
 
+
 #: Reference controllers implemented in the core, in table order.
 CONTROLLERS: tuple[str, ...] = tuple(_core.controller_names())
 
 #: Columns of the per-episode rows (CSV order).
 COLUMNS: tuple[str, ...] = (
-    "family", "controller", "episode", "seed", "n_agents", "n_obstacles", "draws", "success",
-    "collisions", "assumption_violations", "assumption_violation_time", "min_clearance",
-    "formation_error_peak", "formation_error_final", "centroid_error_final", "time_to_converge",
-    "path_length", "control_effort", "rhs_evals", "error",
+    "family",
+    "controller",
+    "episode",
+    "seed",
+    "n_agents",
+    "n_obstacles",
+    "draws",
+    "success",
+    "collisions",
+    "assumption_violations",
+    "assumption_violation_time",
+    "min_clearance",
+    "formation_error_peak",
+    "formation_error_final",
+    "centroid_error_final",
+    "time_to_converge",
+    "path_length",
+    "control_effort",
+    "rhs_evals",
+    "error",
 )
 
 #: Metrics summarised as mean +- 95% CI (time_to_converge over converged episodes only).
 MEAN_METRICS: tuple[str, ...] = (
-    "min_clearance", "formation_error_peak", "formation_error_final", "centroid_error_final",
-    "time_to_converge", "path_length", "control_effort", "assumption_violation_time",
+    "min_clearance",
+    "formation_error_peak",
+    "formation_error_final",
+    "centroid_error_final",
+    "time_to_converge",
+    "path_length",
+    "control_effort",
+    "assumption_violation_time",
 )
 
 
@@ -108,7 +131,11 @@ def parse_controller(spec: str) -> ControllerLike:
         fn = getattr(importlib.import_module(parts[0]), parts[1])
     except (ImportError, AttributeError) as e:
         raise ScenarioError(f"controllers: cannot load {spec!r}: {e}") from e
-    return PolicyController(name=f"{parts[1]}" + (f"+{parts[2]}" if len(parts) == 3 else ""), policy=fn, shield=parts[2] if len(parts) == 3 else "none")
+    return PolicyController(
+        name=f"{parts[1]}" + (f"+{parts[2]}" if len(parts) == 3 else ""),
+        policy=fn,
+        shield=parts[2] if len(parts) == 3 else "none",
+    )
 
 
 def _check_reference(name: str, also: str = "") -> None:
@@ -123,7 +150,13 @@ def _name(c: ControllerLike) -> str:
 def _policy_episode(family: Family, episode: int, seed: int, ctrl: PolicyController) -> dict:
     sc, draws = family.sample(seed)
     opts = dict(ctrl.options)
-    opts.update(mode=ctrl.mode, shield=ctrl.shield, record_metrics=True, terminate_on_success=False, terminate_on_collision=False)
+    opts.update(
+        mode=ctrl.mode,
+        shield=ctrl.shield,
+        record_metrics=True,
+        terminate_on_success=False,
+        terminate_on_collision=False,
+    )
     env = _core.Env(sc, opts)
     env.reset(seed)
     n = len(env.controlled)
@@ -144,6 +177,7 @@ def _core_chunk(family_json: list[str], jobs: list[tuple[int, int, int, str]], t
 
 
 # --- statistics -------------------------------------------------------------------------------
+
 
 def _mean_ci(xs: Sequence[float]) -> tuple[float, float, int]:
     """Mean and the half-width of its 95% normal CI (nan with fewer than 2 values)."""
@@ -199,6 +233,7 @@ class BenchResult:
 
     def markdown(self) -> str:
         """The summary as a Markdown table."""
+
         def rate(t):
             return f"{t[0]:.2f} [{t[1]:.2f}, {t[2]:.2f}]"
 
@@ -206,17 +241,39 @@ class BenchResult:
             m, h, n = t
             if n == 0:
                 return "n/a"
-            return (fmt.format(m) + (f" ± {fmt.format(h)}" if math.isfinite(h) else ""))
+            return fmt.format(m) + (f" ± {fmt.format(h)}" if math.isfinite(h) else "")
 
-        head = ["family", "controller", "n", "success", "collision", "min clearance (m)", "peak formation err (m)",
-                "final centroid err (m)", "time to converge (s)", "path length (m)", "effort", "A2.1 violated (s)"]
+        head = [
+            "family",
+            "controller",
+            "n",
+            "success",
+            "collision",
+            "min clearance (m)",
+            "peak formation err (m)",
+            "final centroid err (m)",
+            "time to converge (s)",
+            "path length (m)",
+            "effort",
+            "A2.1 violated (s)",
+        ]
         lines = ["| " + " | ".join(head) + " |", "|" + "|".join("---" for _ in head) + "|"]
         for s in self.summary():
             ttc = s["time_to_converge"]
-            cells = [s["family"], s["controller"], str(s["episodes"]), rate(s["success_rate"]), rate(s["collision_rate"]),
-                     mean(s["min_clearance"]), mean(s["formation_error_peak"]), mean(s["centroid_error_final"]),
-                     (mean(ttc, "{:.1f}") + f" (n={ttc[2]})") if ttc[2] else "none converged",
-                     mean(s["path_length"], "{:.1f}"), mean(s["control_effort"]), mean(s["assumption_violation_time"])]
+            cells = [
+                s["family"],
+                s["controller"],
+                str(s["episodes"]),
+                rate(s["success_rate"]),
+                rate(s["collision_rate"]),
+                mean(s["min_clearance"]),
+                mean(s["formation_error_peak"]),
+                mean(s["centroid_error_final"]),
+                (mean(ttc, "{:.1f}") + f" (n={ttc[2]})") if ttc[2] else "none converged",
+                mean(s["path_length"], "{:.1f}"),
+                mean(s["control_effort"]),
+                mean(s["assumption_violation_time"]),
+            ]
             lines.append("| " + " | ".join(cells) + " |")
         return "\n".join(lines)
 
@@ -254,7 +311,9 @@ class BenchResult:
                 if trajectories:
                     spec = self.config["family_specs"][self.config["families"].index(fam)]
                     p = os.path.join(out, f"trajectories_{fam}.png")
-                    plot_family_samples(Family.from_json(spec), [self.config["seed"] + e for e in range(trajectories)], p)
+                    plot_family_samples(
+                        Family.from_json(spec), [self.config["seed"] + e for e in range(trajectories)], p
+                    )
                     wrote.append(os.path.basename(p))
         return wrote
 
@@ -379,7 +438,9 @@ def _run_local(fams: list[Family], jobs: list, workers: int, bar) -> list[dict]:
     return handle.results()
 
 
-def _run_ray(fam_json: list[str], core_jobs: list, py_jobs: list, address: str | None, bar) -> tuple[list[dict], list[dict]]:
+def _run_ray(
+    fam_json: list[str], core_jobs: list, py_jobs: list, address: str | None, bar
+) -> tuple[list[dict], list[dict]]:
     try:
         import ray
     except ImportError as e:  # pragma: no cover - depends on the environment
@@ -392,7 +453,7 @@ def _run_ray(fam_json: list[str], core_jobs: list, py_jobs: list, address: str |
 
     def chunks(items: list, k: int) -> list[list]:
         size = max(1, math.ceil(len(items) / k))
-        return [items[i:i + size] for i in range(0, len(items), size)]
+        return [items[i : i + size] for i in range(0, len(items), size)]
 
     pending = {}
     for ch in chunks(core_jobs, 4 * cpus):

@@ -18,13 +18,19 @@ def _summary(m: dict) -> str:
     rows = [
         ("formation error (final / peak)", f"{m['formation_error_final']:.3e} / {m['formation_error_peak']:.3e}"),
         ("centroid distance to goal (final)", f"{m['centroid_distance_final']:.3e}"),
-        ("time to converge (tol %g)" % m["converge_tol"], "not converged" if m["time_to_converge"] is None else f"{m['time_to_converge']:.2f} s"),
+        (
+            "time to converge (tol %g)" % m["converge_tol"],
+            "not converged" if m["time_to_converge"] is None else f"{m['time_to_converge']:.2f} s",
+        ),
         ("min clearance to any obstacle", f"{m['min_clearance_overall']:.4f}"),
         ("annulus entries", str(sum(e["kind"] == "enter" for e in m["annulus_events"]))),
         ("collisions", str(len(m["collisions"]))),
         ("Assumption 2.1 violated for", f"{m['assumption_2_1_violation_time']:.3f} s"),
         ("control effort (int sum |u|^2 dt)", f"{m['control_effort']:.4g}"),
-        ("integrator (rhs evals / crossings / fallback steps)", "{rhs_evals} / {crossings} / {fallback_steps}".format(**m["integrator"])),
+        (
+            "integrator (rhs evals / crossings / fallback steps)",
+            "{rhs_evals} / {crossings} / {fallback_steps}".format(**m["integrator"]),
+        ),
     ]
     w = max(len(r[0]) for r in rows)
     lines = [f"| {'metric'.ljust(w)} | value |", f"|{'-' * (w + 2)}|-------|"]
@@ -90,7 +96,12 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="formation-gym", description=__doc__)
     sub = ap.add_subparsers(dest="command")
     run = sub.add_parser("run", help="simulate a scenario with the paper's law; write trajectory, metrics and plot")
-    run.add_argument("scenario", nargs="?", default=DEFAULT_SCENARIO, help=f"built-in name or JSON path (default {DEFAULT_SCENARIO}); built-in: {', '.join(builtin_names())}")
+    run.add_argument(
+        "scenario",
+        nargs="?",
+        default=DEFAULT_SCENARIO,
+        help=f"built-in name or JSON path (default {DEFAULT_SCENARIO}); built-in: {', '.join(builtin_names())}",
+    )
     run.add_argument("--out", help="output folder (default runs/<scenario name>)")
     run.add_argument("--integrator", choices=["rk4", "dopri5"], help="override sim.integrator")
     run.add_argument("--no-plot", action="store_true", help="skip trajectory.png")
@@ -99,18 +110,32 @@ def main(argv: list[str] | None = None) -> int:
     from formation_gym.scenarios import family_names
 
     b = sub.add_parser("bench", help="compare controllers on seeded random layouts of scenario families")
-    b.add_argument("families", nargs="+", help=f"built-in family names or family JSON paths; built-in: {', '.join(family_names())}")
-    b.add_argument("--controllers", default=",".join(CONTROLLERS), help="comma-separated: " + ", ".join(CONTROLLERS) + ", or py:module:function[:shield] (default: all reference controllers)")
-    b.add_argument("--episodes", type=int, default=100, help="layouts per family (default 100); episode e uses seed SEED + e")
+    b.add_argument(
+        "families", nargs="+", help=f"built-in family names or family JSON paths; built-in: {', '.join(family_names())}"
+    )
+    b.add_argument(
+        "--controllers",
+        default=",".join(CONTROLLERS),
+        help="comma-separated: "
+        + ", ".join(CONTROLLERS)
+        + ", or py:module:function[:shield] (default: all reference controllers)",
+    )
+    b.add_argument(
+        "--episodes", type=int, default=100, help="layouts per family (default 100); episode e uses seed SEED + e"
+    )
     b.add_argument("--seed", type=int, default=0, help="first layout seed (default 0)")
     b.add_argument("--workers", type=int, default=0, help="threads, 0 = all cores (results do not depend on it)")
     b.add_argument("--backend", choices=["local", "ray"], default="local")
-    b.add_argument("--ray-address", default=None, help="ray.init(address=...) for --backend ray (default: start a local cluster)")
+    b.add_argument(
+        "--ray-address", default=None, help="ray.init(address=...) for --backend ray (default: start a local cluster)"
+    )
     b.add_argument("--out", default="runs/bench", help="output folder (default runs/bench)")
     b.add_argument("--trajectories", type=int, default=4, help="sample trajectory panels per family (default 4)")
     b.add_argument("--no-plot", action="store_true", help="skip the box plots and trajectory figures")
     b.add_argument("--quiet", action="store_true", help="no progress bar")
-    b.add_argument("--readme", default=None, help="also write the summary table between the bench markers of this Markdown file")
+    b.add_argument(
+        "--readme", default=None, help="also write the summary table between the bench markers of this Markdown file"
+    )
     sub.add_parser("list", help="list the built-in scenarios and scenario families")
     args = ap.parse_args(argv)
     if args.command is None:

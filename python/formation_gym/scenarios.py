@@ -16,7 +16,16 @@ from formation_gym.errors import ScenarioError
 
 ScenarioLike = Union[str, "os.PathLike[str]", Mapping[str, Any], Scenario]
 
-__all__ = ["Family", "Scenario", "load_scenario", "load_family", "sample_scenario", "builtin_names", "family_names", "resolve"]
+__all__ = [
+    "Family",
+    "Scenario",
+    "load_scenario",
+    "load_family",
+    "sample_scenario",
+    "builtin_names",
+    "family_names",
+    "resolve",
+]
 
 
 def builtin_names() -> list[str]:

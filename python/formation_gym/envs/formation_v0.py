@@ -99,11 +99,18 @@ __all__ = ["raw_env", "parallel_env", "env"]
 class raw_env(ParallelEnv):
     """The formation_v0 parallel env; see the module docstring."""
 
-    metadata = {"name": "formation_v0", "render_modes": ["human", "rgb_array"], "render_fps": 30, "is_parallelizable": True}
+    metadata = {
+        "name": "formation_v0",
+        "render_modes": ["human", "rgb_array"],
+        "render_fps": 30,
+        "is_parallelizable": True,
+    }
 
     def __init__(self, scenario: ScenarioLike = "paper_fig1_v0", render_mode: str | None = None, **options: Any):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode: must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
+            raise ValueError(
+                f"render_mode: must be one of {self.metadata['render_modes']} or None, got {render_mode!r}"
+            )
         self._scenario = load_source(scenario)  # a Scenario, or a Family (new layout per reset)
         self._options = dict(options)
         self._core = _core.Env(self._scenario, self._options)
@@ -234,7 +241,12 @@ class raw_env(ParallelEnv):
     # Pickling rebuilds from the scenario and the options (state is restored by reset()).
     def __getstate__(self):
         kind = "family" if isinstance(self._scenario, _core.Family) else "scenario"
-        return {"scenario": self._scenario.to_json(), "kind": kind, "options": self._options, "render_mode": self.render_mode}
+        return {
+            "scenario": self._scenario.to_json(),
+            "kind": kind,
+            "options": self._options,
+            "render_mode": self.render_mode,
+        }
 
     def __setstate__(self, st):
         cls = _core.Family if st.get("kind") == "family" else _core.Scenario
