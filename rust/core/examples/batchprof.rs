@@ -10,7 +10,7 @@
 //! Arguments: B, steps, threads, scenario file. Prints agent-steps/s and a checksum of the
 //! observations (equal checksums: the same outputs).
 
-use formation_core::batch::{Autoreset, BatchEnv, OutputBuffers};
+use formation_core::env::batch::{Autoreset, BatchEnv, OutputBuffers};
 use formation_core::env::EnvOptions;
 use formation_core::Scenario;
 fn main() {

@@ -3,29 +3,26 @@
 //! Coordinated Group Stabilization" (MTNS 2018), with event-locating integrators.
 //!
 //! Pure Rust: no Python, no I/O in the laws. Equation numbers in doc comments are the paper's.
+//!
+//! | folder | what |
+//! |---|---|
+//! | `model/` | the paper's laws (3)-(11), the closed loop (1), (2), the graph, the CBF filter |
+//! | `integrate/` | RK4 and Dormand-Prince with annulus crossings located |
+//! | `scenario/` | scenario files, families of random layouts, the built-in files |
+//! | `env/` | the RL environment and its batch |
+//! | `run/` | whole runs: simulator, metrics, reference controllers, bench |
 
-pub mod avoidance;
-pub mod baseline;
-pub mod batch;
-pub mod bench;
-pub mod builtin;
-pub mod dynamics;
 pub mod env;
 pub mod error;
-pub mod family;
-pub mod formation;
-pub mod graph;
-pub mod group;
-pub mod integrator;
-pub mod metrics;
+pub mod integrate;
+pub mod model;
+pub mod run;
 pub mod scenario;
-pub mod shield;
-pub mod sim;
 
 pub use error::Error;
-pub use family::{Family, FamilySpec};
+pub use run::sim::{simulate, simulate_with, Simulator, Trajectory};
+pub use scenario::family::{Family, FamilySpec};
 pub use scenario::{Scenario, ScenarioSpec};
-pub use sim::{simulate, simulate_with, Simulator, Trajectory};
 
 /// Scalar type of the whole core.
 pub type Real = f64;

@@ -1,7 +1,7 @@
 //! The RL env and the batch, from Rust: shields, autoreset, batch = singles, thread count.
 
-use formation_core::batch::{Autoreset, BatchEnv, OutputBuffers};
-use formation_core::builtin;
+use formation_core::env::batch::{Autoreset, BatchEnv, OutputBuffers};
+use formation_core::scenario::builtin;
 use formation_core::env::{Env, EnvOptions, Mode, Shield};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;

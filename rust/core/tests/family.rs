@@ -3,11 +3,11 @@
 use std::sync::atomic::{AtomicBool, AtomicUsize};
 use std::time::Instant;
 
-use formation_core::avoidance::boundary_distance;
-use formation_core::baseline::Baseline;
-use formation_core::bench::{run_episode, run_jobs, Job};
-use formation_core::family::{Count, FamilySpec};
-use formation_core::{builtin, simulate_with, Family};
+use formation_core::model::avoidance::boundary_distance;
+use formation_core::run::controller::Baseline;
+use formation_core::run::bench::{run_episode, run_jobs, Job};
+use formation_core::scenario::family::{Count, FamilySpec};
+use formation_core::{scenario::builtin, simulate_with, Family};
 
 const FAMILIES: [&str; 4] = ["random_sparse_v0", "random_dense_v0", "random_large_v0", "corridor_v0"];
 
@@ -143,7 +143,7 @@ fn baselines_behave_as_named() {
         let sc = fam.sample(seed).unwrap().scenario;
         let tr = simulate_with(&sc, Baseline::NominalCbf).unwrap();
         assert!(
-            tr.metrics.min_clearance_overall >= formation_core::baseline::CBF_MARGIN - 1e-9,
+            tr.metrics.min_clearance_overall >= formation_core::run::controller::CBF_MARGIN - 1e-9,
             "seed {seed}: clearance {}",
             tr.metrics.min_clearance_overall
         );
@@ -186,8 +186,8 @@ fn a_cancelled_run_stops_with_an_error() {
 mod family_envs {
     use std::sync::Arc;
 
-    use formation_core::batch::{Autoreset, BatchEnv, OutputBuffers};
-    use formation_core::builtin;
+    use formation_core::env::batch::{Autoreset, BatchEnv, OutputBuffers};
+    use formation_core::scenario::builtin;
     use formation_core::env::{Env, EnvOptions};
 
     fn opts() -> EnvOptions {

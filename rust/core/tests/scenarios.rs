@@ -1,7 +1,7 @@
 //! Whole-run claims: every shipped scenario validates, runs are deterministic, and the
 //! reference law does on the paper's scenarios what the paper describes.
 
-use formation_core::{builtin, simulate, Scenario, ScenarioSpec};
+use formation_core::{scenario::builtin, simulate, Scenario, ScenarioSpec};
 
 #[test]
 fn every_file_in_envs_parses_and_validates() {
@@ -43,7 +43,7 @@ fn different_initial_state_different_trajectory() {
     assert_ne!(a.p, b.p);
 }
 
-fn entered(m: &formation_core::metrics::Metrics, agent: usize, obstacle: usize) -> bool {
+fn entered(m: &formation_core::run::metrics::Metrics, agent: usize, obstacle: usize) -> bool {
     m.annulus_events.iter().any(|e| e.agent == agent && e.obstacle == obstacle && e.kind == "enter")
 }
 

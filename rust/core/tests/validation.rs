@@ -1,6 +1,6 @@
 //! Bad scenarios give errors that name the field and the value.
 
-use formation_core::{builtin, Error, Scenario};
+use formation_core::{scenario::builtin, Error, Scenario};
 use serde_json::{json, Value};
 
 fn base() -> Value {

@@ -71,7 +71,7 @@ pub fn u_alpha(p_i: Vec2, obstacles: &[Obstacle], r_safe: Real, c_alpha: Real) -
 
 /// Eq. (10): d zeta_i / dt = c_zeta sum_j w_ij (zeta_j - zeta_i) + ualpha_i.
 #[inline]
-pub fn zeta_rate(i: usize, zeta: &[Vec2], graph: &crate::graph::Graph, u_alpha_i: Vec2, c_zeta: Real) -> Vec2 {
+pub fn zeta_rate(i: usize, zeta: &[Vec2], graph: &crate::model::graph::Graph, u_alpha_i: Vec2, c_zeta: Real) -> Vec2 {
     let mut acc = Vec2::zeros();
     for (j, w) in graph.neighbours(i) {
         acc += w * (zeta[j] - zeta[i]);
@@ -88,7 +88,7 @@ pub fn u_obstacle(zeta_i: Vec2) -> Vec2 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::graph::Graph;
+    use crate::model::graph::Graph;
 
     const O: Obstacle = Obstacle { center: Vec2::new(4.0, 7.0), radius: 0.75 };
 

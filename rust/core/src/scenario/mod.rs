@@ -3,10 +3,13 @@
 //! Flow: JSON text (or any serde source) -> [`ScenarioSpec`] (serde, unknown fields are errors)
 //! -> [`Scenario::new`] (validation; messages name the field path and the value).
 
+pub mod builtin;
+pub mod family;
+
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
-use crate::graph::Graph;
+use crate::model::graph::Graph;
 use crate::{Real, Vec2};
 
 /// One robot's initial state.

@@ -13,8 +13,8 @@
 // Index loops over the flat state read more like the tableau they implement than zips.
 #![allow(clippy::needless_range_loop)]
 
-use crate::avoidance::annulus_switch;
-use crate::dynamics::{active_from_positions, rhs, AgentInput, Layout};
+use crate::model::avoidance::annulus_switch;
+use crate::model::dynamics::{active_from_positions, rhs, AgentInput, Layout};
 use crate::error::{Error, Result};
 use crate::scenario::{Method, Scenario};
 use crate::{Real, Vec2};
@@ -58,7 +58,7 @@ pub struct WorldState {
 impl WorldState {
     /// The initial state of a scenario (switching state from the positions).
     pub fn initial(sc: &Scenario) -> Self {
-        let y = crate::dynamics::initial_state(sc);
+        let y = crate::model::dynamics::initial_state(sc);
         let mut active = vec![false; sc.num_agents() * sc.num_obstacles()];
         active_from_positions(sc, &y, &mut active);
         WorldState { step: 0, y, active }

@@ -4,21 +4,23 @@
 //! Gymnasium classes only translate. Actions are in [-1, 1]^2 per controlled agent (clipped,
 //! after a non-finite check), scaled by `u_max`.
 
+pub mod batch;
+
 use std::sync::Arc;
 
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::avoidance::{boundary_distance, nearest_boundary_point};
-use crate::dynamics::{AgentInput, Layout};
+use crate::model::avoidance::{boundary_distance, nearest_boundary_point};
+use crate::model::dynamics::{AgentInput, Layout};
 use crate::error::{Error, Result};
-use crate::group::{centroid, u_group};
-use crate::integrator::{Crossing, Integrator, Observer, Scratch, WorldState};
-use crate::metrics::{Metrics, Observing, Recorder};
-use crate::family::Family;
+use crate::model::group::{centroid, u_group};
+use crate::integrate::{Crossing, Integrator, Observer, Scratch, WorldState};
+use crate::run::metrics::{Metrics, Observing, Recorder};
+use crate::scenario::family::Family;
 use crate::scenario::Scenario;
-use crate::shield::cbf_filter;
+use crate::model::shield::cbf_filter;
 use crate::{Real, Vec2};
 
 /// How a controlled agent's action becomes u_i.
@@ -40,7 +42,7 @@ pub enum Shield {
     None,
     /// Adds the paper's avoidance term zeta_i (eqs. (10), (11)) to the policy's u_i (replace only).
     Paper,
-    /// CBF-QP filter of u_i ([`crate::shield`]); u_i is then held over the env step.
+    /// CBF-QP filter of u_i ([`crate::model::shield`]); u_i is then held over the env step.
     Cbf,
 }
 
@@ -457,7 +459,7 @@ impl Env {
                     }
                 }
             }
-            crate::dynamics::active_from_positions(&self.sc, &self.state.y, &mut self.state.active);
+            crate::model::dynamics::active_from_positions(&self.sc, &self.state.y, &mut self.state.active);
         }
         self.integ.reset();
         self.cycles = 0;
@@ -517,7 +519,7 @@ impl Env {
         for (c, &i) in self.controlled.iter().enumerate() {
             let a = u_max * Vec2::new(actions[2 * c].clamp(-1.0, 1.0), actions[2 * c + 1].clamp(-1.0, 1.0));
             let law = if residual {
-                crate::formation::u_formation(i, p, &self.sc.offsets, &self.sc.graph, g.c_f) + ug + zeta[i]
+                crate::model::formation::u_formation(i, p, &self.sc.offsets, &self.sc.graph, g.c_f) + ug + zeta[i]
             } else {
                 Vec2::zeros()
             };
@@ -652,7 +654,7 @@ impl Env {
         let ferr = if self.controlled.len() == n {
             ferr_seen
         } else {
-            crate::formation::formation_error(p, &self.sc.offsets, &self.sc.graph)
+            crate::model::formation::formation_error(p, &self.sc.offsets, &self.sc.graph)
         };
         self.success = ferr < self.opts.success_tol && cen_d < self.opts.success_tol;
         if stepped {

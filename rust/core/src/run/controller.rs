@@ -2,12 +2,12 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::dynamics::{AgentInput, Layout};
+use crate::model::dynamics::{AgentInput, Layout};
 use crate::error::{Error, Result};
-use crate::formation::u_formation;
-use crate::group::{centroid, u_group};
+use crate::model::formation::u_formation;
+use crate::model::group::{centroid, u_group};
 use crate::scenario::Scenario;
-use crate::shield::cbf_filter;
+use crate::model::shield::cbf_filter;
 use crate::{Real, Vec2};
 
 /// A controller for every robot.

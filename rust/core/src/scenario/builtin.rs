@@ -2,7 +2,7 @@
 //! by `build.rs`. A family file is told apart by its top-level `family` key.
 
 use crate::error::{Error, Result};
-use crate::family::Family;
+use crate::scenario::family::Family;
 use crate::scenario::Scenario;
 
 include!(concat!(env!("OUT_DIR"), "/builtin_envs.rs"));

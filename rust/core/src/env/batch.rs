@@ -13,7 +13,7 @@ use rayon::prelude::*;
 use std::sync::Arc;
 
 use crate::env::{AgentOutputs, Env, EnvOptions};
-use crate::family::Family;
+use crate::scenario::family::Family;
 use crate::error::{Error, Result};
 use crate::scenario::Scenario;
 use crate::Real;

@@ -1,6 +1,6 @@
 //! Distributed formation control, Section III-A of the paper.
 
-use crate::graph::Graph;
+use crate::model::graph::Graph;
 use crate::{Real, Vec2};
 
 /// Eq. (3): uf_i = c_f * sum_{j in N_i} w_ij ((p_j - p_i) - (p*_j - p*_i)).

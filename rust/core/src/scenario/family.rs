@@ -671,7 +671,7 @@ mod tests {
         let mut r = rng();
         for n in 1..40 {
             let e = graph_edges(GraphKind::Random, n, 3, 0.5, &mut r);
-            let g = crate::graph::Graph::new(n, &e, &vec![1.0; e.len()]).expect("connected, no duplicates");
+            let g = crate::model::graph::Graph::new(n, &e, &vec![1.0; e.len()]).expect("connected, no duplicates");
             for i in 0..n {
                 assert!(g.neighbours(i).count() <= 3, "n {n} node {i}");
             }

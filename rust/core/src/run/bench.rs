@@ -8,12 +8,12 @@ use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use rayon::prelude::*;
 use serde::Serialize;
 
-use crate::baseline::Baseline;
+use crate::run::controller::Baseline;
 use crate::error::{Error, Result};
-use crate::family::Family;
-use crate::metrics::Metrics;
+use crate::scenario::family::Family;
+use crate::run::metrics::Metrics;
 use crate::scenario::Scenario;
-use crate::sim::Simulator;
+use crate::run::sim::Simulator;
 use crate::Real;
 
 /// Per-episode results (the CSV columns, in order).

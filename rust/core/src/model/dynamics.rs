@@ -8,9 +8,9 @@
 
 use bytemuck::cast_slice;
 
-use crate::avoidance::{alpha_active, annulus_switch, u_obstacle};
-use crate::formation::u_formation;
-use crate::group::{centroid, gamma_rate, u_group};
+use crate::model::avoidance::{alpha_active, annulus_switch, u_obstacle};
+use crate::model::formation::u_formation;
+use crate::model::group::{centroid, gamma_rate, u_group};
 use crate::scenario::Scenario;
 use crate::{Real, Vec2};
 
@@ -166,8 +166,8 @@ pub fn rhs(sc: &Scenario, y: &[Real], active: &[bool], inputs: &[AgentInput], dy
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::avoidance::{u_alpha, zeta_rate};
-    use crate::builtin;
+    use crate::model::avoidance::{u_alpha, zeta_rate};
+    use crate::scenario::builtin;
 
     #[test]
     fn rhs_matches_the_pure_laws() {
