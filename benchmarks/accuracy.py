@@ -19,9 +19,8 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))
-import reference  # noqa: E402
-
 import formation_gym as fg  # noqa: E402
+import reference  # noqa: E402
 
 
 def regular_cases(n_random: int):

@@ -25,7 +25,6 @@ import json
 import os
 import platform
 import re
-import resource
 import subprocess
 import sys
 import time
@@ -195,11 +194,11 @@ def bench_numpy(n, m, b, substeps, min_time):
 
 def peak_rss_child(b):
     code = (
-        "import resource, numpy as np, formation_gym as fg, sys; sys.path.insert(0, %r);"
+        f"import resource, numpy as np, formation_gym as fg, sys; sys.path.insert(0, {HERE!r});"
         "from throughput import scenario;"
-        "env = fg.BatchEnv(scenario(3, 2), %d, max_cycles=1000); env.reset(seed=0);"
-        "a = np.zeros((%d, 3, 2));\nfor _ in range(3): env.step(a)\n"
-        "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)" % (HERE, b, b)
+        f"env = fg.BatchEnv(scenario(3, 2), {b:d}, max_cycles=1000); env.reset(seed=0);"
+        f"a = np.zeros(({b:d}, 3, 2));\nfor _ in range(3): env.step(a)\n"
+        "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     return int(out.stdout.strip()) * 1024
@@ -207,9 +206,10 @@ def peak_rss_child(b):
 
 def cpu_model():
     try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
     except OSError:
         pass
     return platform.processor()
@@ -238,7 +238,8 @@ def main():
     ap.add_argument("--from-json", help="print (and with --readme write) the tables of a saved run")
     args = ap.parse_args()
     if args.from_json:
-        res = json.load(open(args.from_json))
+        with open(args.from_json) as f:
+            res = json.load(f)
         md = table(res)
         print(md)
         if args.readme:
@@ -297,14 +298,16 @@ def main():
 
 def write_readme(md):
     readme = os.path.join(HERE, "..", "README.md")
-    text = open(readme, encoding="utf-8").read()
+    with open(readme, encoding="utf-8") as f:
+        text = f.read()
     text = re.sub(
         r"<!-- perf:start -->.*<!-- perf:end -->",
         lambda _: "<!-- perf:start -->\n" + md + "\n<!-- perf:end -->",
         text,
         flags=re.S,
     )
-    open(readme, "w", encoding="utf-8").write(text)
+    with open(readme, "w", encoding="utf-8") as f:
+        f.write(text)
 
 
 def table(res):
@@ -340,7 +343,8 @@ def table(res):
         "",
         "N = 3, 2 obstacles, side by side (agent-steps/s, all cores; ratios are formation-gym / peer):",
         "",
-        "| B | formation-gym, 1 substep | formation-gym, default (8) | NumPy same law, 1 substep | NumPy, 8 | VMAS navigation CPU | ratio vs VMAS (1 substep / default) | ratio vs NumPy (same substeps) |",
+        "| B | formation-gym, 1 substep | formation-gym, default (8) | NumPy same law, 1 substep | NumPy, 8 "
+        "| VMAS navigation CPU | ratio vs VMAS (1 substep / default) | ratio vs NumPy (same substeps) |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for b in Bs:
@@ -352,7 +356,8 @@ def table(res):
         rv = (
             "-"
             if not (v and f8)
-            else f"{fmt((f1 or f8)['agent_steps_s'] / v['agent_steps_s']) if f1 else '-'} / {fmt(f8['agent_steps_s'] / v['agent_steps_s'])}"
+            else (fmt((f1 or f8)["agent_steps_s"] / v["agent_steps_s"]) if f1 else "-")
+            + f" / {fmt(f8['agent_steps_s'] / v['agent_steps_s'])}"
         )
         rn = (
             "-"
@@ -360,16 +365,16 @@ def table(res):
             else (f"{fmt(f1['agent_steps_s'] / n1['agent_steps_s'])} / " if (f1 and n1) else "- / ")
             + fmt(f8["agent_steps_s"] / n8["agent_steps_s"])
         )
-        lines.append(
-            f"| {b} | {fmt(f1 and f1['agent_steps_s'])} | {fmt(f8 and f8['agent_steps_s'])} | {fmt(n1 and n1['agent_steps_s'])} | {fmt(n8 and n8['agent_steps_s'])} | {fmt(v and v['agent_steps_s'])} | {rv} | {rn} |"
-        )
+        cells = [fmt(r and r["agent_steps_s"]) for r in (f1, f8, n1, n8, v)]
+        lines.append(f"| {b} | " + " | ".join(cells) + f" | {rv} | {rn} |")
     pe, mp = res["parallel_env"], res["peers"]["mpe2_simple_spread"]
     lines += [
         "",
         f"Single env, Python API included: formation-gym `parallel_env` (N = 3) {fmt(pe['steps_s'])} steps/s "
         f"({pe['us_per_step']:.1f} us/step); MPE2 `simple_spread_v3` "
         + (
-            f"{fmt(mp['steps_s'])} steps/s ({mp['us_per_step']:.1f} us/step): ratio {pe['steps_s'] / mp['steps_s']:.1f}x."
+            f"{fmt(mp['steps_s'])} steps/s ({mp['us_per_step']:.1f} us/step): "
+            f"ratio {pe['steps_s'] / mp['steps_s']:.1f}x."
             if mp
             else "not installed."
         ),

@@ -102,7 +102,7 @@ def solve_reference(d: dict, rtol: float = 1e-12, atol: float = 1e-12, max_event
     while t < m.t_final - 1e-15:
         evs = [make_event(i, kk, active[i, kk]) for i in range(n) for kk in range(k)]
         sol = solve_ivp(
-            lambda tt, yy: m.rhs(tt, yy, active),
+            lambda tt, yy, active=active: m.rhs(tt, yy, active),  # bound now (ruff B023)
             (t, m.t_final),
             y,
             method="DOP853",

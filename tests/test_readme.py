@@ -6,7 +6,8 @@ import re
 import pytest
 
 README = os.path.join(os.path.dirname(__file__), "..", "README.md")
-BLOCKS = re.findall(r"```python\n(.*?)```", open(README, encoding="utf-8").read(), re.S)
+with open(README, encoding="utf-8") as _f:
+    BLOCKS = re.findall(r"```python\n(.*?)```", _f.read(), re.S)
 
 
 def test_readme_has_examples():

@@ -5,7 +5,11 @@ The core implements the plant and the control law of Chan, Jayawardhana & Scherp
 Group Stabilization" (MTNS 2018).
 """
 
+import gymnasium as _gym
+
 from formation_gym._core import __version__
+from formation_gym.batch import BatchEnv, FormationVectorEnv
+from formation_gym.envs.formation_v0 import env, parallel_env
 from formation_gym.errors import ActionError, ScenarioError, SimulationError
 from formation_gym.scenarios import (
     Family,
@@ -17,11 +21,7 @@ from formation_gym.scenarios import (
     sample_scenario,
 )
 from formation_gym.sim import Trajectory, simulate
-from formation_gym.envs.formation_v0 import env, parallel_env
 from formation_gym.single import FormationSingleEnv, make_single
-from formation_gym.batch import BatchEnv, FormationVectorEnv
-
-import gymnasium as _gym
 
 if "formation_gym/Formation-v0" not in _gym.registry:
     _gym.register(

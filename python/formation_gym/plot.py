@@ -21,7 +21,7 @@ def _pyplot():
     return plt
 
 
-def plot_trajectory(tr: "Trajectory", path: str | None = None, ax=None):
+def plot_trajectory(tr: Trajectory, path: str | None = None, ax=None):
     """Trajectories per agent, obstacles filled red, safe annuli blue, start and final shapes.
 
     Args:

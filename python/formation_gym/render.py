@@ -39,8 +39,8 @@ class Renderer:
             c = np.array(o["center"], float)
             rr = o["radius"] + r_safe
             pts.append(np.array([c - rr, c + rr]))
-        pts = np.concatenate(pts)
-        lo, hi = pts.min(axis=0), pts.max(axis=0)
+        corners = np.concatenate(pts)
+        lo, hi = corners.min(axis=0), corners.max(axis=0)
         span = max((hi - lo).max(), 1.0) * 1.25
         mid = (lo + hi) / 2
         self.lo = mid - span / 2

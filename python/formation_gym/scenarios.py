@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import copy
 import os
-from typing import Any, Mapping, Union
+from collections.abc import Mapping
+from typing import Any, Union
 
 from formation_gym import _core
 from formation_gym._core import Family, Scenario
@@ -38,7 +39,7 @@ def family_names() -> list[str]:
     return list(_core.family_names())
 
 
-def load_family(path_or_name: Union[str, "os.PathLike[str]", Family]) -> Family:
+def load_family(path_or_name: str | os.PathLike[str] | Family) -> Family:
     """Load and validate a scenario family (a built-in name such as ``"random_sparse_v0"`` or a
     path to a family JSON file).
 
@@ -54,7 +55,7 @@ def load_family(path_or_name: Union[str, "os.PathLike[str]", Family]) -> Family:
     return Family.builtin(path)
 
 
-def load_source(obj: Union[ScenarioLike, Family]) -> Union[Scenario, Family]:
+def load_source(obj: ScenarioLike | Family) -> Scenario | Family:
     """What an env runs on: a ``Family`` (given, a built-in family name or a family file:
     the env then draws a new layout at every reset) or a ``Scenario`` (``load_scenario``)."""
     if isinstance(obj, (Family, Scenario)):
@@ -70,7 +71,7 @@ def load_source(obj: Union[ScenarioLike, Family]) -> Union[Scenario, Family]:
     return load_scenario(obj)
 
 
-def sample_scenario(family: Union[str, "os.PathLike[str]", Family], seed: int) -> Scenario:
+def sample_scenario(family: str | os.PathLike[str] | Family, seed: int) -> Scenario:
     """The scenario of ``seed`` in a family: the same on every machine and in every face.
 
     Raises:
