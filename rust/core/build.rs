@@ -15,7 +15,9 @@ fn main() {
         })
         .unwrap_or_default();
     entries.sort();
-    let mut code = String::from("/// Built-in scenarios: (name, JSON text), sorted by name.\npub static BUILTIN: &[(&str, &str)] = &[\n");
+    let mut code = String::from(
+        "/// Built-in scenarios: (name, JSON text), sorted by name.\npub static BUILTIN: &[(&str, &str)] = &[\n",
+    );
     for (name, path) in &entries {
         println!("cargo:rerun-if-changed={}", path.display());
         let abs = fs::canonicalize(path).unwrap();

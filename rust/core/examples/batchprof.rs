@@ -33,5 +33,10 @@ fn main() {
         batch.step(&act, out.outputs()).unwrap();
     }
     let el = t.elapsed().as_secs_f64();
-    println!("B {b} threads {threads}: {:.3e} agent-steps/s ({:.1} ns/env-step) checksum {}", (b * k * steps) as f64 / el, el * 1e9 / (b * steps) as f64, out.obs.iter().map(|x| *x as f64).sum::<f64>());
+    println!(
+        "B {b} threads {threads}: {:.3e} agent-steps/s ({:.1} ns/env-step) checksum {}",
+        (b * k * steps) as f64 / el,
+        el * 1e9 / (b * steps) as f64,
+        out.obs.iter().map(|x| *x as f64).sum::<f64>()
+    );
 }

@@ -12,6 +12,8 @@
 //! | `env/` | the RL environment and its batch |
 //! | `run/` | whole runs: simulator, metrics, reference controllers, bench |
 
+#![forbid(unsafe_code)]
+
 pub mod env;
 pub mod error;
 pub mod integrate;

@@ -1,8 +1,8 @@
 //! The RL env and the batch, from Rust: shields, autoreset, batch = singles, thread count.
 
 use formation_core::env::batch::{Autoreset, BatchEnv, OutputBuffers};
-use formation_core::scenario::builtin;
 use formation_core::env::{Env, EnvOptions, Mode, Shield};
+use formation_core::scenario::builtin;
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 

@@ -4,8 +4,8 @@ use std::sync::atomic::{AtomicBool, AtomicUsize};
 use std::time::Instant;
 
 use formation_core::model::avoidance::boundary_distance;
-use formation_core::run::controller::Baseline;
 use formation_core::run::bench::{run_episode, run_jobs, Job};
+use formation_core::run::controller::Baseline;
 use formation_core::scenario::family::{Count, FamilySpec};
 use formation_core::{scenario::builtin, simulate_with, Family};
 
@@ -171,7 +171,10 @@ fn rows_do_not_depend_on_the_thread_count() {
     }
     // A row is its episode: the same as running it alone.
     let alone = run_episode(&fams[1], 2, 102, Baseline::Paper, &AtomicBool::new(false)).unwrap();
-    assert_eq!(one.iter().find(|r| r.family == "corridor_v0" && r.episode == 2 && r.controller == "paper").unwrap(), &alone);
+    assert_eq!(
+        one.iter().find(|r| r.family == "corridor_v0" && r.episode == 2 && r.controller == "paper").unwrap(),
+        &alone
+    );
 }
 
 #[test]
@@ -187,8 +190,8 @@ mod family_envs {
     use std::sync::Arc;
 
     use formation_core::env::batch::{Autoreset, BatchEnv, OutputBuffers};
-    use formation_core::scenario::builtin;
     use formation_core::env::{Env, EnvOptions};
+    use formation_core::scenario::builtin;
 
     fn opts() -> EnvOptions {
         EnvOptions { max_cycles: Some(30), terminate_on_collision: false, ..EnvOptions::default() }
@@ -215,7 +218,12 @@ mod family_envs {
     fn a_family_with_varying_shape_is_refused_by_name() {
         let fam = Arc::new(builtin::family("random_sparse_v0").unwrap());
         let e = Env::from_family(fam, opts()).unwrap_err().to_string();
-        assert!(e.starts_with("agents: an env that draws its layouts from a family needs a fixed number of robots, got [3, 6]"), "{e}");
+        assert!(
+            e.starts_with(
+                "agents: an env that draws its layouts from a family needs a fixed number of robots, got [3, 6]"
+            ),
+            "{e}"
+        );
     }
 
     #[test]

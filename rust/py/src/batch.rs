@@ -104,7 +104,10 @@ impl PyBatchEnv {
     fn step(&mut self, py: Python<'_>, actions: PyReadonlyArray3<'_, f64>) -> PyResult<()> {
         let (b, k) = (self.inner.num_envs(), self.inner.num_agents());
         if actions.shape() != [b, k, 2] {
-            return Err(ActionError::new_err(format!("actions: expected shape ({b}, {k}, 2), got {:?}", actions.shape())));
+            return Err(ActionError::new_err(format!(
+                "actions: expected shape ({b}, {k}, 2), got {:?}",
+                actions.shape()
+            )));
         }
         match actions.as_slice() {
             Ok(s) => self.actions.copy_from_slice(s),

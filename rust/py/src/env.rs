@@ -84,10 +84,7 @@ impl PyEnv {
     fn step(&mut self, py: Python<'_>, actions: PyReadonlyArray2<'_, f64>) -> PyResult<()> {
         let k = self.inner.controlled().len();
         if actions.shape() != [k, 2] {
-            return Err(ActionError::new_err(format!(
-                "actions: expected shape ({k}, 2), got {:?}",
-                actions.shape()
-            )));
+            return Err(ActionError::new_err(format!("actions: expected shape ({k}, 2), got {:?}", actions.shape())));
         }
         for (dst, src) in self.actions.iter_mut().zip(actions.as_array().iter()) {
             *dst = *src;

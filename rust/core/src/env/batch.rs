@@ -13,8 +13,8 @@ use rayon::prelude::*;
 use std::sync::Arc;
 
 use crate::env::{AgentOutputs, Env, EnvOptions};
-use crate::scenario::family::Family;
 use crate::error::{Error, Result};
+use crate::scenario::family::Family;
 use crate::scenario::Scenario;
 use crate::Real;
 
@@ -112,7 +112,13 @@ impl BatchEnv {
 
     /// B envs that each draw a new layout from `family` at every reset ([`Env::from_family`]);
     /// env b's layout after `reset(seeds)` is `family.sample(seeds[b])`.
-    pub fn from_family(family: Family, opts: EnvOptions, num_envs: usize, threads: usize, autoreset: Autoreset) -> Result<Self> {
+    pub fn from_family(
+        family: Family,
+        opts: EnvOptions,
+        num_envs: usize,
+        threads: usize,
+        autoreset: Autoreset,
+    ) -> Result<Self> {
         check_num_envs(num_envs)?;
         Self::from_proto(Env::from_family(Arc::new(family), opts)?, num_envs, threads, autoreset)
     }
@@ -205,7 +211,10 @@ impl BatchEnv {
     pub fn step(&mut self, actions: &[Real], out: Outputs) -> Result<()> {
         let (b, k) = (self.envs.len(), self.k);
         if actions.len() != b * k * 2 {
-            return Err(Error::Action { path: "actions".into(), message: format!("expected {} values (B={b} x {k} agents x 2), got {}", b * k * 2, actions.len()) });
+            return Err(Error::Action {
+                path: "actions".into(),
+                message: format!("expected {} values (B={b} x {k} agents x 2), got {}", b * k * 2, actions.len()),
+            });
         }
         if let Some(pos) = actions.iter().position(|a| !a.is_finite()) {
             let (e, rest) = (pos / (2 * k), pos % (2 * k));
@@ -217,7 +226,10 @@ impl BatchEnv {
         }
         if self.autoreset == Autoreset::Disabled {
             if let Some(e) = self.ended.iter().position(|&x| x) {
-                return Err(Error::Action { path: format!("env {e}"), message: "episode has ended; reset it first".into() });
+                return Err(Error::Action {
+                    path: format!("env {e}"),
+                    message: "episode has ended; reset it first".into(),
+                });
             }
         }
         self.check(&out)?;
@@ -278,9 +290,25 @@ macro_rules! zip_outputs {
             .zip($out.truncated.$iter())
             .zip($out.state.$chunks($sd))
             .enumerate()
-            .map(|(i, (((((((((env, ended), obs), rewards), costs), clearance), reference_action), terminated), truncated), state))| {
-                (i, env, ended, EnvOut { obs, rewards, costs, clearance, reference_action, terminated, truncated, state })
-            })
+            .map(
+                |(
+                    i,
+                    (
+                        (
+                            (((((((env, ended), obs), rewards), costs), clearance), reference_action), terminated),
+                            truncated,
+                        ),
+                        state,
+                    ),
+                )| {
+                    (
+                        i,
+                        env,
+                        ended,
+                        EnvOut { obs, rewards, costs, clearance, reference_action, terminated, truncated, state },
+                    )
+                },
+            )
     };
 }
 

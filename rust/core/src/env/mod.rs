@@ -12,15 +12,15 @@ use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+use crate::error::{Error, Result};
+use crate::integrate::{Crossing, Integrator, Observer, Scratch, WorldState};
 use crate::model::avoidance::{boundary_distance, nearest_boundary_point};
 use crate::model::dynamics::{AgentInput, Layout};
-use crate::error::{Error, Result};
 use crate::model::group::{centroid, u_group};
-use crate::integrate::{Crossing, Integrator, Observer, Scratch, WorldState};
+use crate::model::shield::cbf_filter;
 use crate::run::metrics::{Metrics, Observing, Recorder};
 use crate::scenario::family::Family;
 use crate::scenario::Scenario;
-use crate::model::shield::cbf_filter;
 use crate::{Real, Vec2};
 
 /// How a controlled agent's action becomes u_i.
@@ -259,7 +259,9 @@ impl Env {
         pos("sensing_radius", opts.sensing_radius)?;
         pos("success_tol", opts.success_tol)?;
         pos("cbf_kappa", opts.cbf_kappa)?;
-        for (name, x) in [("cost_margin", opts.cost_margin), ("cbf_margin", opts.cbf_margin), ("reset_noise", opts.reset_noise)] {
+        for (name, x) in
+            [("cost_margin", opts.cost_margin), ("cbf_margin", opts.cbf_margin), ("reset_noise", opts.reset_noise)]
+        {
             if !(x.is_finite() && x >= 0.0) {
                 return Err(opt_err(name, format!("must be finite and >= 0, got {x}")));
             }
@@ -271,7 +273,8 @@ impl Env {
         if opts.shield == Shield::Paper && opts.mode == Mode::Residual {
             return Err(opt_err(
                 "shield",
-                "'paper' adds zeta_i to the policy's u_i, but mode 'residual' already contains it; use mode 'replace'".into(),
+                "'paper' adds zeta_i to the policy's u_i, but mode 'residual' already contains it; use mode 'replace'"
+                    .into(),
             ));
         }
         if opts.max_cycles == Some(0) {
@@ -358,10 +361,23 @@ impl Env {
             x.capacity() * std::mem::size_of::<T>()
         }
         std::mem::size_of::<Env>()
-            + v(&self.init.y) + v(&self.init.active) + v(&self.state.y) + v(&self.state.active)
-            + v(&self.p0) + v(&self.scratch_effort) + v(&self.scratch_min_d) + v(&self.scratch_near)
-            + v(&self.inputs) + v(&self.obs) + v(&self.rewards) + v(&self.terms) + v(&self.costs)
-            + v(&self.clearance) + v(&self.reference_action) + v(&self.cbf_feasible) + v(&self.controlled)
+            + v(&self.init.y)
+            + v(&self.init.active)
+            + v(&self.state.y)
+            + v(&self.state.active)
+            + v(&self.p0)
+            + v(&self.scratch_effort)
+            + v(&self.scratch_min_d)
+            + v(&self.scratch_near)
+            + v(&self.inputs)
+            + v(&self.obs)
+            + v(&self.rewards)
+            + v(&self.terms)
+            + v(&self.costs)
+            + v(&self.clearance)
+            + v(&self.reference_action)
+            + v(&self.cbf_feasible)
+            + v(&self.controlled)
             + self.integ.memory_bytes()
     }
 

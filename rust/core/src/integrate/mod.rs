@@ -13,9 +13,9 @@
 // Index loops over the flat state read more like the tableau they implement than zips.
 #![allow(clippy::needless_range_loop)]
 
+use crate::error::{Error, Result};
 use crate::model::avoidance::annulus_switch;
 use crate::model::dynamics::{active_from_positions, rhs, AgentInput, Layout};
-use crate::error::{Error, Result};
 use crate::scenario::{Method, Scenario};
 use crate::{Real, Vec2};
 
@@ -85,15 +85,8 @@ const A: [[Real; 6]; 7] = [
     [9017.0 / 3168.0, -355.0 / 33.0, 46732.0 / 5247.0, 49.0 / 176.0, -5103.0 / 18656.0, 0.0],
     [35.0 / 384.0, 0.0, 500.0 / 1113.0, 125.0 / 192.0, -2187.0 / 6784.0, 11.0 / 84.0],
 ];
-const E: [Real; 7] = [
-    71.0 / 57600.0,
-    0.0,
-    -71.0 / 16695.0,
-    71.0 / 1920.0,
-    -17253.0 / 339200.0,
-    22.0 / 525.0,
-    -1.0 / 40.0,
-];
+const E: [Real; 7] =
+    [71.0 / 57600.0, 0.0, -71.0 / 16695.0, 71.0 / 1920.0, -17253.0 / 339200.0, 22.0 / 525.0, -1.0 / 40.0];
 
 /// The integrator's work vectors: stage derivatives, trial states, the stage switching state.
 /// Nothing in them outlives a call of `advance` except f0 (see `f0_valid`), so the envs of a
@@ -245,7 +238,11 @@ impl Integrator {
     pub fn memory_bytes(&self) -> usize {
         let s = &self.s;
         8 * (s.k.iter().map(Vec::capacity).sum::<usize>()
-            + s.ytmp.capacity() + s.y1.capacity() + s.yp.capacity() + s.f0.capacity() + s.f1.capacity())
+            + s.ytmp.capacity()
+            + s.y1.capacity()
+            + s.yp.capacity()
+            + s.f0.capacity()
+            + s.f1.capacity())
             + s.stage_active.capacity()
     }
 
@@ -407,7 +404,14 @@ impl Integrator {
     /// The earliest crossing between y0 (derivative f0) and y1 (derivative f1) over a step h:
     /// (pair index, bracket [a, b] in step time), or `Some((pair, 0, 0))` for a pair already on
     /// the wrong side at the start.
-    fn find_crossing(&self, sc: &Scenario, y0: &[Real], y1: &[Real], h: Real, active: &[bool]) -> Option<(usize, Real, Real)> {
+    fn find_crossing(
+        &self,
+        sc: &Scenario,
+        y0: &[Real],
+        y1: &[Real],
+        h: Real,
+        active: &[bool],
+    ) -> Option<(usize, Real, Real)> {
         if self.m == 0 {
             return None;
         }

@@ -15,10 +15,7 @@ pub fn u_formation(i: usize, p: &[Vec2], offsets: &[Vec2], graph: &Graph, c_f: R
 
 /// Eq. (4) as a metric: max over edges of ||(p_j - p_i) - (p*_j - p*_i)||; zero iff in formation.
 pub fn formation_error(p: &[Vec2], offsets: &[Vec2], graph: &Graph) -> Real {
-    graph
-        .edges()
-        .map(|((i, j), _)| ((p[j] - p[i]) - (offsets[j] - offsets[i])).norm())
-        .fold(0.0, Real::max)
+    graph.edges().map(|((i, j), _)| ((p[j] - p[i]) - (offsets[j] - offsets[i])).norm()).fold(0.0, Real::max)
 }
 
 #[cfg(test)]

@@ -31,10 +31,12 @@ pub fn cbf_filter(p: Vec2, u_nom: Vec2, obstacles: &[Obstacle], margin: Real, ka
         (a, -kappa * (dist - o.radius - margin))
     };
     let m = obstacles.len();
-    let ok = |u: Vec2| (0..m).all(|k| {
-        let (a, b) = cons(k);
-        a.dot(&u) >= b - TOL
-    });
+    let ok = |u: Vec2| {
+        (0..m).all(|k| {
+            let (a, b) = cons(k);
+            a.dot(&u) >= b - TOL
+        })
+    };
     if ok(u_nom) {
         return Filtered { u: u_nom, feasible: true };
     }

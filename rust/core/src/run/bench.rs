@@ -8,12 +8,12 @@ use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use rayon::prelude::*;
 use serde::Serialize;
 
-use crate::run::controller::Baseline;
 use crate::error::{Error, Result};
-use crate::scenario::family::Family;
+use crate::run::controller::Baseline;
 use crate::run::metrics::Metrics;
-use crate::scenario::Scenario;
 use crate::run::sim::Simulator;
+use crate::scenario::family::Family;
+use crate::scenario::Scenario;
 use crate::Real;
 
 /// Per-episode results (the CSV columns, in order).
@@ -54,7 +54,15 @@ pub struct EpisodeRow {
 
 impl EpisodeRow {
     /// A row from the metrics of a finished episode.
-    pub fn from_metrics(family: &str, controller: &str, episode: u64, seed: u64, sc: &Scenario, draws: u32, m: &Metrics) -> Self {
+    pub fn from_metrics(
+        family: &str,
+        controller: &str,
+        episode: u64,
+        seed: u64,
+        sc: &Scenario,
+        draws: u32,
+        m: &Metrics,
+    ) -> Self {
         let n = sc.num_agents();
         EpisodeRow {
             family: family.to_string(),
@@ -95,7 +103,13 @@ pub struct Job {
 const CHUNK: usize = 200;
 
 /// Runs one episode of a reference controller on the layout of `seed`.
-pub fn run_episode(family: &Family, episode: u64, seed: u64, controller: Baseline, cancel: &AtomicBool) -> Result<EpisodeRow> {
+pub fn run_episode(
+    family: &Family,
+    episode: u64,
+    seed: u64,
+    controller: Baseline,
+    cancel: &AtomicBool,
+) -> Result<EpisodeRow> {
     let sample = family.sample(seed)?;
     let mut sim = Simulator::with_baseline(&sample.scenario, controller)?;
     let mut error = String::new();
@@ -132,7 +146,10 @@ pub fn run_jobs(
 ) -> Result<Vec<EpisodeRow>> {
     for j in jobs {
         if j.family >= families.len() {
-            return Err(Error::invalid("jobs.family", format!("index {} out of range ({} families)", j.family, families.len())));
+            return Err(Error::invalid(
+                "jobs.family",
+                format!("index {} out of range ({} families)", j.family, families.len()),
+            ));
         }
     }
     let one = |j: &Job| {

@@ -2,12 +2,12 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::model::dynamics::{AgentInput, Layout};
 use crate::error::{Error, Result};
+use crate::model::dynamics::{AgentInput, Layout};
 use crate::model::formation::u_formation;
 use crate::model::group::{centroid, u_group};
-use crate::scenario::Scenario;
 use crate::model::shield::cbf_filter;
+use crate::scenario::Scenario;
 use crate::{Real, Vec2};
 
 /// A controller for every robot.
@@ -44,11 +44,9 @@ impl Baseline {
     }
 
     pub fn from_name(name: &str) -> Result<Self> {
-        NAMES
-            .iter()
-            .position(|n| *n == name)
-            .map(|k| Baseline::ALL[k])
-            .ok_or_else(|| Error::invalid("controller", format!("unknown controller {name:?}; known: {}", NAMES.join(", "))))
+        NAMES.iter().position(|n| *n == name).map(|k| Baseline::ALL[k]).ok_or_else(|| {
+            Error::invalid("controller", format!("unknown controller {name:?}; known: {}", NAMES.join(", ")))
+        })
     }
 
     /// The scenario the controller runs on (c_I = 0 for `paper_no_integral`, else unchanged).

@@ -2,11 +2,11 @@
 
 use serde::Serialize;
 
+use crate::integrate::{Crossing, Observer, Stats};
 use crate::model::avoidance::boundary_distance;
 use crate::model::dynamics::Layout;
 use crate::model::formation::formation_error;
 use crate::model::group::centroid;
-use crate::integrate::{Crossing, Observer, Stats};
 use crate::scenario::Scenario;
 use crate::Real;
 

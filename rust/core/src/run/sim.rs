@@ -1,11 +1,11 @@
 //! Whole runs: a scenario integrated over its horizon, sampled every dt, with metrics.
 
-use crate::run::controller::Baseline;
-use crate::model::dynamics::{law_input, AgentInput, Layout};
-use crate::scenario::LawSampling;
 use crate::error::Result;
 use crate::integrate::{Integrator, WorldState};
+use crate::model::dynamics::{law_input, AgentInput, Layout};
+use crate::run::controller::Baseline;
 use crate::run::metrics::{Metrics, Observing, Recorder};
+use crate::scenario::LawSampling;
 use crate::scenario::Scenario;
 use crate::Real;
 

@@ -14,8 +14,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
 use crate::scenario::{
-    AgentSpec, FormationSpec, Gains, GraphSpec, MetricsSpec, ObstacleSpec, RewardSpec, Scenario, ScenarioSpec,
-    SimSpec,
+    AgentSpec, FormationSpec, Gains, GraphSpec, MetricsSpec, ObstacleSpec, RewardSpec, Scenario, ScenarioSpec, SimSpec,
 };
 use crate::{Real, Vec2};
 
@@ -329,7 +328,10 @@ impl Family {
             ));
         }
         if !(0.0..=1.0).contains(&g.extra_edge_prob) {
-            return Err(Error::invalid("graph.extra_edge_prob", format!("must lie in [0, 1], got {}", g.extra_edge_prob)));
+            return Err(Error::invalid(
+                "graph.extra_edge_prob",
+                format!("must lie in [0, 1], got {}", g.extra_edge_prob),
+            ));
         }
         let o = &spec.obstacles;
         o.count.check("obstacles.count", 0, MAX_COUNT)?;
@@ -338,12 +340,19 @@ impl Family {
         fin("obstacles.lateral", o.lateral, 0.0)?;
         o.along.check("obstacles.along", 0.0, true)?;
         if o.along.bounds().1 > 1.0 {
-            return Err(Error::invalid("obstacles.along", format!("must lie in [0, 1], got upper bound {}", o.along.bounds().1)));
+            return Err(Error::invalid(
+                "obstacles.along",
+                format!("must lie in [0, 1], got upper bound {}", o.along.bounds().1),
+            ));
         }
         match (o.kind, o.width) {
-            (FieldKind::Corridor, None) => return Err(Error::invalid("obstacles.width", "is required for kind corridor")),
+            (FieldKind::Corridor, None) => {
+                return Err(Error::invalid("obstacles.width", "is required for kind corridor"))
+            }
             (FieldKind::Corridor, Some(w)) => w.check("obstacles.width", 0.0, false)?,
-            (FieldKind::Scatter, Some(_)) => return Err(Error::invalid("obstacles.width", "applies to kind corridor only")),
+            (FieldKind::Scatter, Some(_)) => {
+                return Err(Error::invalid("obstacles.width", "applies to kind corridor only"))
+            }
             (FieldKind::Scatter, None) => {}
         }
         for (c, x) in spec.start.center.iter().chain(spec.goal.iter()).enumerate() {
@@ -413,12 +422,8 @@ impl Family {
                 Err(r) => rejects[r as usize] += 1,
             }
         }
-        let reasons: Vec<String> = rejects
-            .iter()
-            .zip(REJECT_NAMES)
-            .filter(|(c, _)| **c > 0)
-            .map(|(c, n)| format!("{c} x {n}"))
-            .collect();
+        let reasons: Vec<String> =
+            rejects.iter().zip(REJECT_NAMES).filter(|(c, _)| **c > 0).map(|(c, n)| format!("{c} x {n}")).collect();
         Err(Error::invalid(
             "family",
             format!(
@@ -466,7 +471,10 @@ impl Family {
             return Err(Reject::GoalTooClose);
         }
         let in_the_way = !obstacles.is_empty()
-            && p0.iter().zip(&pg).any(|(a, b)| obstacles.iter().any(|(c, r)| segment_distance(*a, *b, *c) < r + r_safe));
+            && p0
+                .iter()
+                .zip(&pg)
+                .any(|(a, b)| obstacles.iter().any(|(c, r)| segment_distance(*a, *b, *c) < r + r_safe));
         if !obstacles.is_empty() && !in_the_way {
             return Err(Reject::NotInTheWay);
         }
@@ -511,7 +519,8 @@ impl Family {
                 for _ in 0..count {
                     let mut placed = false;
                     for _ in 0..PLACE_TRIES {
-                        let c = start + o.along.draw(rng) * travel + o.lateral * (2.0 * rng.random::<Real>() - 1.0) * side;
+                        let c =
+                            start + o.along.draw(rng) * travel + o.lateral * (2.0 * rng.random::<Real>() - 1.0) * side;
                         let r = o.radius.draw(rng);
                         if out.iter().all(|(c2, r2)| (c - c2).norm() - r - r2 >= o.min_gap) {
                             out.push((c, r));
