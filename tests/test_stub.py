@@ -247,3 +247,11 @@ def test_function_signatures_match():
 def test_the_stub_is_not_empty():
     # A guard against a parse that finds nothing and so compares nothing.
     assert len(STUB_CLASSES) >= 8 and len(STUB_FUNCTIONS) >= 4, sorted(STUB_NAMES)
+
+
+@pytest.mark.parametrize("name", sorted(MODULE_CLASSES))
+def test_every_class_says_it_lives_in_formation_gym_core(name):
+    # pickle finds a class by __module__; "_core" alone cannot be imported, so an exception
+    # raised in a worker process (vector envs, the Ray backend) could not be sent back.
+    cls = getattr(core, name)
+    assert cls.__module__ == "formation_gym._core", f"{name}.__module__ is {cls.__module__!r}"
