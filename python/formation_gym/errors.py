@@ -1,5 +1,24 @@
-"""Exceptions raised by formation-gym. All scenario and action errors are ``ValueError``s."""
+"""Exceptions raised by formation-gym, one per kind of failure.
 
-from formation_gym._core import ActionError, ScenarioError, SimulationError
+| exception | base | raised when |
+|---|---|---|
+| ``ScenarioError`` | ``ValueError`` | a scenario or family does not parse or breaks a rule (the message names the field, the value and, for a file, the file) |
+| ``OptionsError`` | ``ValueError`` | an env option or a batch/bench setting is unknown, mistyped or out of range |
+| ``ActionError`` | ``ValueError`` | an action has the wrong shape or a non-finite value (the message names the agent) |
+| ``LimitError`` | ``ValueError`` | a size is over a documented limit (``num_envs``, ``k_obstacles``, recorded samples, threads) |
+| ``PreconditionError`` | ``RuntimeError`` | a call in the wrong state, e.g. stepping an episode that has ended |
+| ``SimulationError`` | ``RuntimeError`` | the integration diverged or used up its work budget |
 
-__all__ = ["ScenarioError", "ActionError", "SimulationError"]
+A cancelled long call (Ctrl-C) raises ``KeyboardInterrupt``.
+"""
+
+from formation_gym._core import (
+    ActionError,
+    LimitError,
+    OptionsError,
+    PreconditionError,
+    ScenarioError,
+    SimulationError,
+)
+
+__all__ = ["ScenarioError", "OptionsError", "ActionError", "LimitError", "PreconditionError", "SimulationError"]

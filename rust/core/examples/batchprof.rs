@@ -10,9 +10,9 @@
 //! Arguments: B, steps, threads, scenario file. Prints agent-steps/s and a checksum of the
 //! observations (equal checksums: the same outputs).
 
-use formation_core::env::batch::{Autoreset, BatchEnv, OutputBuffers};
 use formation_core::env::EnvOptions;
 use formation_core::Scenario;
+use formation_core::{Autoreset, BatchEnv};
 fn main() {
     let a: Vec<String> = std::env::args().collect();
     let b: usize = a[1].parse().unwrap();
@@ -24,7 +24,7 @@ fn main() {
     let o = EnvOptions { max_cycles: Some(1000), ..EnvOptions::default() };
     let mut batch = BatchEnv::new(sc, o, b, threads, Autoreset::NextStep).unwrap();
     let k = batch.num_agents();
-    let mut out = OutputBuffers::for_batch(&batch);
+    let mut out = batch.buffers();
     let seeds: Vec<u64> = (0..b as u64).collect();
     batch.reset(&seeds, &[], out.outputs()).unwrap();
     let act: Vec<f64> = (0..b * k * 2).map(|j| ((j * 7919) % 200) as f64 / 100.0 - 1.0).collect();

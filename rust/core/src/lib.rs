@@ -21,7 +21,9 @@ pub mod model;
 pub mod run;
 pub mod scenario;
 
-pub use error::Error;
+pub use env::batch::{Autoreset, BatchEnv};
+pub use env::{Env, EnvOptions, EnvSpec, Mode, ObsPreset, OutputBuffers, Outputs, Shield, Term};
+pub use error::{Error, Kind};
 pub use run::sim::{simulate, simulate_with, Simulator, Trajectory};
 pub use scenario::family::{Family, FamilySpec};
 pub use scenario::{Scenario, ScenarioSpec};

@@ -1,8 +1,8 @@
 //! The RL env and the batch, from Rust: shields, autoreset, batch = singles, thread count.
 
-use formation_core::env::batch::{Autoreset, BatchEnv, OutputBuffers};
 use formation_core::env::{Env, EnvOptions, Mode, Shield};
 use formation_core::scenario::builtin;
+use formation_core::{Autoreset, BatchEnv};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -23,7 +23,7 @@ fn cbf_shield_keeps_a_random_policy_outside_every_obstacle_margin() {
         let mut min_clear = f64::INFINITY;
         for _ in 0..400 {
             env.step(&random_actions(&mut rng, 6)).unwrap();
-            min_clear = env.clearance.iter().copied().fold(min_clear, f64::min);
+            min_clear = env.outputs().clearance.iter().copied().fold(min_clear, f64::min);
         }
         // h = clearance - cbf_margin >= 0, up to rounding.
         assert!(min_clear >= env.options().cbf_margin - 1e-9, "{name}: clearance {min_clear}");
@@ -49,7 +49,7 @@ fn run_batch(threads: usize, steps: usize) -> (Vec<f32>, Vec<f64>, usize) {
     let b = 5;
     let mut batch = BatchEnv::new(sc, o, b, threads, Autoreset::NextStep).unwrap();
     let k = batch.num_agents();
-    let mut out = OutputBuffers::for_batch(&batch);
+    let mut out = batch.buffers();
     let seeds: Vec<u64> = (0..b as u64).collect();
     batch.reset(&seeds, &[], out.outputs()).unwrap();
     let mut rng = ChaCha8Rng::seed_from_u64(9);

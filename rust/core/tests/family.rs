@@ -189,7 +189,7 @@ fn a_cancelled_run_stops_with_an_error() {
 mod family_envs {
     use std::sync::Arc;
 
-    use formation_core::env::batch::{Autoreset, BatchEnv, OutputBuffers};
+    use formation_core::{Autoreset, BatchEnv};
     use formation_core::env::{Env, EnvOptions};
     use formation_core::scenario::builtin;
 
@@ -211,7 +211,7 @@ mod family_envs {
         let first = env.scenario().to_json();
         env.reset(None).unwrap();
         assert_ne!(env.scenario().to_json(), first, "an unseeded reset draws a new layout");
-        assert_eq!(env.obs.len(), 4 * env.obs_dim());
+        assert_eq!(env.outputs().obs.len(), 4 * env.obs_dim());
     }
 
     #[test]
@@ -233,7 +233,7 @@ mod family_envs {
         let mut batch = BatchEnv::from_family(fam.clone(), opts(), b, 2, Autoreset::NextStep).unwrap();
         let mut singles: Vec<Env> = (0..b).map(|_| Env::from_family(Arc::new(fam.clone()), opts()).unwrap()).collect();
         let (k, od) = (batch.num_agents(), batch.obs_dim());
-        let mut out = OutputBuffers::for_batch(&batch);
+        let mut out = batch.buffers();
         let seeds: Vec<u64> = (40..40 + b as u64).collect();
         batch.reset(&seeds, &[], out.outputs()).unwrap();
         for (e, s) in singles.iter_mut().zip(&seeds) {
@@ -252,7 +252,7 @@ mod family_envs {
                     e.step(&a[j * k * 2..(j + 1) * k * 2]).unwrap();
                     ended[j] = e.terminated || e.truncated;
                 }
-                assert_eq!(&out.obs[j * k * od..(j + 1) * k * od], &e.obs[..], "step {step} env {j}");
+                assert_eq!(&out.obs[j * k * od..(j + 1) * k * od], &e.outputs().obs[..], "step {step} env {j}");
                 assert_eq!(batch.env(j).scenario().to_json(), e.scenario().to_json());
                 layouts.insert(e.scenario().to_json());
             }

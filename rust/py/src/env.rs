@@ -1,50 +1,26 @@
-//! One env: `Env`, and the option and scenario arguments shared with the batch.
+//! One env: `Env`, a batch of one in the core (EnvPool's design), so that it returns exactly
+//! what `BatchEnv` does.
 
-use std::sync::Arc;
-
-use formation_core::env::{Env, EnvOptions, N_TERMS, REWARD_TERMS};
 use formation_core::run::bench::EpisodeRow;
-use formation_core::{Error, Family, Scenario};
-use numpy::{IntoPyArray, PyArray1, PyArray2, PyArrayMethods, PyReadonlyArray2, PyUntypedArrayMethods};
+use formation_core::{Autoreset, Term};
+use numpy::PyReadonlyArrayDyn;
 use pyo3::exceptions::{PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
+use pyo3::types::PyDict;
 
-use crate::errors::{to_py, ActionError};
-use crate::scenario::{PyFamily, PyScenario};
-
-pub(crate) enum Source {
-    Scenario(Scenario),
-    Family(Family),
-}
-
-pub(crate) fn source(obj: &Bound<'_, PyAny>) -> PyResult<Source> {
-    if let Ok(sc) = obj.cast::<PyScenario>() {
-        return Ok(Source::Scenario(sc.get().inner.clone()));
-    }
-    if let Ok(f) = obj.cast::<PyFamily>() {
-        return Ok(Source::Family(f.get().inner.clone()));
-    }
-    Err(pyo3::exceptions::PyTypeError::new_err(format!(
-        "scenario: expected a Scenario or a Family, got {}",
-        obj.get_type().name()?
-    )))
-}
-
-pub(crate) fn parse_options(obj: Option<&Bound<'_, PyAny>>) -> PyResult<EnvOptions> {
-    let Some(obj) = obj else { return Ok(EnvOptions::default()) };
-    let mut de = pythonize::Depythonizer::from_object(obj);
-    serde_path_to_error::deserialize(&mut de).map_err(|e| {
-        let path = e.path().to_string();
-        let path = if path == "." { "options".to_string() } else { format!("options.{path}") };
-        to_py(Error::Parse { path, message: e.into_inner().to_string() })
-    })
-}
+use crate::errors::to_py;
+use crate::outputs::seed_arg;
+use crate::scenario::PyScenario;
+use crate::shared::{Core, Shared};
 
 /// One RL environment stepped in the core (see `formation_gym.envs.formation_v0`).
-#[pyclass(module = "formation_gym._core", name = "Env")]
+#[pyclass(module = "formation_gym._core", name = "Env", frozen)]
 pub struct PyEnv {
-    inner: Env,
-    actions: Vec<f64>,
+    core: Shared,
+}
+
+fn json_to_py<'py>(py: Python<'py>, text: &str) -> PyResult<Bound<'py, PyAny>> {
+    py.import("json")?.call_method1("loads", (text,))
 }
 
 #[pymethods]
@@ -52,102 +28,105 @@ impl PyEnv {
     /// `scenario`: a Scenario, or a Family (a new layout at every reset).
     #[new]
     #[pyo3(signature = (scenario, options=None))]
-    fn new(scenario: &Bound<'_, PyAny>, options: Option<&Bound<'_, PyAny>>) -> PyResult<Self> {
-        let opts = parse_options(options)?;
-        let inner = match source(scenario)? {
-            Source::Scenario(sc) => Env::new(sc, opts),
-            Source::Family(f) => Env::from_family(Arc::new(f), opts),
-        }
-        .map_err(to_py)?;
-        let k = inner.controlled().len();
-        Ok(PyEnv { inner, actions: vec![0.0; 2 * k] })
+    fn new(py: Python<'_>, scenario: &Bound<'_, PyAny>, options: Option<&Bound<'_, PyAny>>) -> PyResult<Self> {
+        Ok(PyEnv { core: Shared::new(Core::new(py, scenario, options, 1, 1, Autoreset::Disabled)?) })
     }
 
     /// The resolved options as a dict.
     fn options<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
-        let text = serde_json::to_string(self.inner.options()).map_err(|e| PyValueError::new_err(e.to_string()))?;
-        py.import("json")?.call_method1("loads", (text,))
+        let c = self.core.lock(py)?;
+        let text = serde_json::to_string(c.batch.env(0).options()).map_err(|e| PyValueError::new_err(e.to_string()))?;
+        json_to_py(py, &text)
     }
 
+    /// The spec (agents, observation blocks, array specs, reward terms, outputs) as a dict.
+    fn spec<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        let text = self.core.lock(py)?.batch.spec().to_json();
+        json_to_py(py, &text)
+    }
+
+    /// Resets; `seed` an integer in [0, 2**64) or None (the env's stream continues).
     #[pyo3(signature = (seed=None))]
-    fn reset(&mut self, seed: Option<u64>) -> PyResult<()> {
-        self.inner.reset(seed).map_err(to_py)
+    fn reset(&self, py: Python<'_>, seed: Option<&Bound<'_, PyAny>>) -> PyResult<()> {
+        let seed = seed_arg("seed", seed)?;
+        let seeds: Vec<u64> = seed.into_iter().collect();
+        self.core.lock(py)?.reset(py, &seeds, &[])
     }
 
     /// The current scenario (for a family env, the layout drawn at the last reset).
     #[getter]
-    fn scenario(&self) -> PyScenario {
-        PyScenario { inner: self.inner.scenario().clone() }
+    fn scenario(&self, py: Python<'_>) -> PyResult<PyScenario> {
+        Ok(PyScenario { inner: self.core.lock(py)?.batch.env(0).scenario().clone() })
     }
 
-    /// Steps with actions of shape (n_controlled, 2), float64.
-    fn step(&mut self, py: Python<'_>, actions: PyReadonlyArray2<'_, f64>) -> PyResult<()> {
-        let k = self.inner.controlled().len();
-        if actions.shape() != [k, 2] {
-            return Err(ActionError::new_err(format!("actions: expected shape ({k}, 2), got {:?}", actions.shape())));
-        }
-        for (dst, src) in self.actions.iter_mut().zip(actions.as_array().iter()) {
-            *dst = *src;
-        }
-        let (env, acts) = (&mut self.inner, &self.actions);
-        py.detach(|| env.step(acts)).map_err(to_py)
+    /// Steps with actions of shape (n_controlled, 2), float64; a PreconditionError after the
+    /// episode has ended.
+    fn step(&self, py: Python<'_>, actions: PyReadonlyArrayDyn<'_, f64>) -> PyResult<()> {
+        let mut c = self.core.lock(py)?;
+        let k = c.batch.num_agents();
+        c.step(py, actions, &[k, 2])
+    }
+
+    /// Every output of the last reset or step, by name, with a leading axis of 1 (views that
+    /// the next call overwrites; copy what you keep).
+    fn outputs<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        self.core.lock(py)?.out.dict(py)
     }
 
     #[getter]
-    fn controlled(&self) -> Vec<usize> {
-        self.inner.controlled().to_vec()
+    fn controlled(&self, py: Python<'_>) -> PyResult<Vec<usize>> {
+        Ok(self.core.lock(py)?.batch.spec().controlled.clone())
     }
     #[getter]
-    fn obs_dim(&self) -> usize {
-        self.inner.obs_dim()
+    fn obs_dim(&self, py: Python<'_>) -> PyResult<usize> {
+        Ok(self.core.lock(py)?.batch.obs_dim())
     }
     #[getter]
-    fn state_dim(&self) -> usize {
-        self.inner.state_dim()
+    fn state_dim(&self, py: Python<'_>) -> PyResult<usize> {
+        Ok(self.core.lock(py)?.batch.state_dim())
     }
     #[getter]
-    fn max_cycles(&self) -> usize {
-        self.inner.max_cycles()
+    fn max_cycles(&self, py: Python<'_>) -> PyResult<usize> {
+        Ok(self.core.lock(py)?.batch.env(0).max_cycles())
     }
     #[getter]
-    fn cycles(&self) -> usize {
-        self.inner.cycles()
+    fn cycles(&self, py: Python<'_>) -> PyResult<usize> {
+        Ok(self.core.lock(py)?.batch.env(0).cycles())
     }
     #[getter]
-    fn terminated(&self) -> bool {
-        self.inner.terminated
+    fn terminated(&self, py: Python<'_>) -> PyResult<bool> {
+        Ok(self.core.lock(py)?.batch.env(0).terminated)
     }
     #[getter]
-    fn truncated(&self) -> bool {
-        self.inner.truncated
+    fn truncated(&self, py: Python<'_>) -> PyResult<bool> {
+        Ok(self.core.lock(py)?.batch.env(0).truncated)
     }
     #[getter]
-    fn success(&self) -> bool {
-        self.inner.success
+    fn success(&self, py: Python<'_>) -> PyResult<bool> {
+        Ok(self.core.lock(py)?.batch.env(0).success)
     }
     #[getter]
-    fn collision(&self) -> bool {
-        self.inner.collision
+    fn collision(&self, py: Python<'_>) -> PyResult<bool> {
+        Ok(self.core.lock(py)?.batch.env(0).collision)
     }
     /// Time of the current state, seconds.
     #[getter]
-    fn time(&self) -> f64 {
-        self.inner.state().step as f64 * self.inner.scenario().sim().dt
+    fn time(&self, py: Python<'_>) -> PyResult<f64> {
+        let c = self.core.lock(py)?;
+        let e = c.batch.env(0);
+        Ok(e.state().step as f64 * e.scenario().sim().dt)
     }
-    /// Names of the reward terms, in the column order of `reward_terms()`.
+    /// Names of the reward terms, in the column order of `reward_terms`.
     #[staticmethod]
     fn reward_term_names() -> Vec<&'static str> {
-        REWARD_TERMS.to_vec()
+        Term::ALL.iter().map(|t| t.name()).collect()
     }
 
-    /// (n_controlled, obs_dim) float32.
     /// The episode's metrics so far (as `simulate` reports them), or None without
     /// `record_metrics`.
     fn episode_metrics<'py>(&self, py: Python<'py>) -> PyResult<Option<Bound<'py, PyAny>>> {
-        self.inner
-            .episode_metrics()
-            .map(|m| pythonize::pythonize(py, &m).map_err(|e| PyValueError::new_err(e.to_string())))
-            .transpose()
+        let m = self.core.lock(py)?.batch.env(0).episode_metrics();
+        m.map(|m| pythonize::pythonize(py, &m).map_err(|e| PyValueError::new_err(e.to_string()))).transpose()
     }
 
     /// The per-episode bench row for this env's finished episode (`record_metrics` on).
@@ -161,46 +140,53 @@ impl PyEnv {
         seed: u64,
         draws: u32,
     ) -> PyResult<Bound<'py, PyAny>> {
-        let m = self.inner.episode_metrics().ok_or_else(|| PyRuntimeError::new_err("record_metrics is off"))?;
-        let row = EpisodeRow::from_metrics(family, controller, episode, seed, self.inner.scenario(), draws, &m);
+        let c = self.core.lock(py)?;
+        let e = c.batch.env(0);
+        let m = e.episode_metrics().ok_or_else(|| PyRuntimeError::new_err("record_metrics is off"))?;
+        let row = EpisodeRow::from_metrics(family, controller, episode, seed, e.scenario(), draws, &m);
         pythonize::pythonize(py, &row).map_err(|e| PyValueError::new_err(e.to_string()))
     }
 
-    fn observations<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray2<f32>>> {
-        let k = self.inner.controlled().len();
-        self.inner.obs.clone().into_pyarray(py).reshape([k, self.inner.obs_dim()])
+    /// (n_controlled, obs_dim) float32, a copy.
+    fn observations<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        self.copy_of(py, "obs")
     }
-    fn rewards<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f64>> {
-        PyArray1::from_slice(py, &self.inner.rewards)
+    /// (n_controlled,) float64, a copy.
+    fn rewards<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        self.copy_of(py, "rewards")
     }
-    /// (n_controlled, 5): the weighted reward terms.
-    fn reward_terms<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray2<f64>>> {
-        let k = self.inner.controlled().len();
-        self.inner.terms.clone().into_pyarray(py).reshape([k, N_TERMS])
+    /// (n_controlled, 5): the weighted reward terms, a copy.
+    fn reward_terms<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        self.copy_of(py, "reward_terms")
     }
-    fn costs<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f64>> {
-        PyArray1::from_slice(py, &self.inner.costs)
+    fn costs<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        self.copy_of(py, "costs")
     }
-    fn clearance<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f64>> {
-        PyArray1::from_slice(py, &self.inner.clearance)
+    fn clearance<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        self.copy_of(py, "clearance")
     }
-    fn cbf_feasible(&self) -> Vec<bool> {
-        self.inner.cbf_feasible.clone()
+    fn cbf_feasible<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        self.copy_of(py, "cbf_feasible")
     }
     /// (n_controlled, 2): the paper's u_i at the current state, in action units (unclipped).
-    fn reference_action<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray2<f64>>> {
-        let k = self.inner.controlled().len();
-        self.inner.reference_action.clone().into_pyarray(py).reshape([k, 2])
+    fn reference_action<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        self.copy_of(py, "reference_action")
     }
     /// (state_dim,) float32: p, zeta, gamma, goal, obstacles.
-    fn state<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f32>> {
-        let mut out = vec![0.0f32; self.inner.state_dim()];
-        self.inner.write_state(&mut out);
-        out.into_pyarray(py)
+    fn state<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        self.copy_of(py, "state")
     }
     /// (N, 2) float64 positions.
-    fn positions<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray2<f64>>> {
-        let n = self.inner.scenario().num_agents();
-        self.inner.state().y[..2 * n].to_vec().into_pyarray(py).reshape([n, 2])
+    fn positions<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        self.copy_of(py, "positions")
+    }
+}
+
+impl PyEnv {
+    /// A copy of output `name` without the batch axis.
+    fn copy_of<'py>(&self, py: Python<'py>, name: &str) -> PyResult<Bound<'py, PyAny>> {
+        let d = self.core.lock(py)?.out.dict(py)?;
+        let a = d.get_item(name)?.ok_or_else(|| to_py(formation_core::Error::setting("output", name.to_string())))?;
+        a.get_item(0)?.call_method0("copy")
     }
 }

@@ -5,7 +5,9 @@ mod batch;
 mod bench;
 mod env;
 mod errors;
+mod outputs;
 mod scenario;
+mod shared;
 mod sim;
 
 use pyo3::prelude::*;
@@ -23,9 +25,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(scenario::is_family, m)?)?;
     m.add_function(wrap_pyfunction!(scenario::builtin_names, m)?)?;
     m.add_function(wrap_pyfunction!(scenario::builtin_text, m)?)?;
-    m.add("ScenarioError", m.py().get_type::<errors::ScenarioError>())?;
-    m.add("ActionError", m.py().get_type::<errors::ActionError>())?;
-    m.add("SimulationError", m.py().get_type::<errors::SimulationError>())?;
+    errors::register(m)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())
 }

@@ -1,9 +1,9 @@
 //! Scenarios and families: `Scenario`, `Family` and the built-in names.
 
-use formation_core::{scenario::builtin, Error, Family, Scenario, ScenarioSpec};
+use formation_core::{scenario::builtin, Family, Scenario, ScenarioSpec};
 use pyo3::prelude::*;
 
-use crate::errors::to_py;
+use crate::errors::{depythonize_error, to_py, ScenarioError};
 
 /// A parsed and validated scenario (immutable).
 #[pyclass(module = "formation_gym._core", name = "Scenario", frozen)]
@@ -24,11 +24,8 @@ impl PyScenario {
     #[staticmethod]
     fn from_dict(obj: &Bound<'_, PyAny>) -> PyResult<Self> {
         let mut de = pythonize::Depythonizer::from_object(obj);
-        let spec: ScenarioSpec = serde_path_to_error::deserialize(&mut de).map_err(|e| {
-            let path = e.path().to_string();
-            let path = if path == "." { "scenario".to_string() } else { path };
-            to_py(Error::Parse { path, message: e.into_inner().to_string() })
-        })?;
+        let spec: ScenarioSpec = serde_path_to_error::deserialize(&mut de)
+            .map_err(|e| ScenarioError::new_err(depythonize_error(e, "scenario")))?;
         Ok(PyScenario { inner: Scenario::new(spec).map_err(to_py)? })
     }
 

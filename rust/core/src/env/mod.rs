@@ -3,18 +3,32 @@
 //! All dynamics, observations, rewards, costs and shields live here; the Python PettingZoo and
 //! Gymnasium classes only translate. Actions are in [-1, 1]^2 per controlled agent (clipped,
 //! after a non-finite check), scaled by `u_max`.
+//!
+//! | file | what |
+//! |---|---|
+//! | `options.rs` | the options and their validation |
+//! | `spec.rs` | [`EnvSpec`]: agent names, observation blocks, array specs, reward terms |
+//! | `outputs.rs` | the one output schema ([`Outputs`]), with a leading batch axis |
+//! | `observe.rs` | the observation, written block by block from the spec |
+//! | `batch.rs` | B envs stepped together |
 
 pub mod batch;
+mod observe;
+pub mod options;
+pub mod outputs;
+pub mod spec;
 
 use std::sync::Arc;
 
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use serde::{Deserialize, Serialize};
 
+pub use self::options::{EnvOptions, Mode, ObsPreset, Shield};
+pub use self::outputs::{OutputBuffers, Outputs, CLEARANCE_NONE};
+pub use self::spec::{ArraySpec, EnvSpec, ObsBlock, Term, OBS_BOUND};
 use crate::error::{Error, Result};
 use crate::integrate::{Crossing, Integrator, Observer, Scratch, WorldState};
-use crate::model::avoidance::{boundary_distance, nearest_boundary_point};
+use crate::model::avoidance::boundary_distance;
 use crate::model::dynamics::{AgentInput, Layout};
 use crate::model::group::{centroid, u_group};
 use crate::model::shield::cbf_filter;
@@ -23,123 +37,15 @@ use crate::scenario::family::Family;
 use crate::scenario::Scenario;
 use crate::{Real, Vec2};
 
-/// How a controlled agent's action becomes u_i.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[serde(rename_all = "lowercase")]
-pub enum Mode {
-    /// u_i = u_max * action.
-    #[default]
-    Replace,
-    /// u_i = the paper's u_i (eq. (2)) + u_max * action.
-    Residual,
-}
-
-/// Safety layer on top of the mode.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[serde(rename_all = "lowercase")]
-pub enum Shield {
-    #[default]
-    None,
-    /// Adds the paper's avoidance term zeta_i (eqs. (10), (11)) to the policy's u_i (replace only).
-    Paper,
-    /// CBF-QP filter of u_i ([`crate::model::shield`]); u_i is then held over the env step.
-    Cbf,
-}
-
-/// Observation preset.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[serde(rename_all = "lowercase")]
-pub enum ObsPreset {
-    /// The paper's information structure (relative, neighbours only).
-    #[default]
-    Local,
-    /// Local plus absolute positions of all robots and all obstacles.
-    Global,
-}
-
-/// Env options (the keyword arguments of `parallel_env`).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct EnvOptions {
-    /// Robots driven by the policy (indices); default all.
-    pub controlled: Option<Vec<usize>>,
-    pub mode: Mode,
-    pub shield: Shield,
-    /// Speed of a unit action, m/s.
-    pub u_max: Real,
-    pub observation: ObsPreset,
-    /// Obstacles observed per agent (nearest first, within `sensing_radius`).
-    pub k_obstacles: usize,
-    /// Range of the obstacle sensor, metres from the boundary.
-    pub sensing_radius: Real,
-    /// Truncation after this many steps; default the scenario's t_final / dt.
-    pub max_cycles: Option<usize>,
-    /// End the episode when any robot is inside an obstacle.
-    pub terminate_on_collision: bool,
-    /// Success (termination) when formation error and centroid distance are below this.
-    pub success_tol: Real,
-    /// Safety cost 1 when an agent's clearance is below this (or it is inside an obstacle).
-    pub cost_margin: Real,
-    /// Margin of the CBF barrier h = ||p - c|| - R - margin.
-    pub cbf_margin: Real,
-    /// CBF class-K gain kappa, 1/s (kappa dt <= 1).
-    pub cbf_kappa: Real,
-    /// Std. dev. of a Gaussian jitter of the initial positions at reset, metres (seeded).
-    pub reset_noise: Real,
-    /// End the episode (terminated) on success; off, episodes run to `max_cycles`.
-    pub terminate_on_success: bool,
-    /// Keep the run's metrics ([`Metrics`], as `simulate` reports them) for `episode_metrics`.
-    pub record_metrics: bool,
-}
-
-impl Default for EnvOptions {
-    fn default() -> Self {
-        EnvOptions {
-            controlled: None,
-            mode: Mode::Replace,
-            shield: Shield::None,
-            u_max: 10.0,
-            observation: ObsPreset::Local,
-            k_obstacles: 2,
-            sensing_radius: 3.0,
-            max_cycles: None,
-            terminate_on_collision: true,
-            success_tol: 1e-2,
-            cost_margin: 0.05,
-            cbf_margin: 0.1,
-            cbf_kappa: 20.0,
-            reset_noise: 0.0,
-            terminate_on_success: true,
-            record_metrics: false,
-        }
-    }
-}
-
-/// Per-agent outputs of a step or reset: the env's own buffers, or a batch's slices of its
-/// (B, ...) buffers (`obs` (k, obs_dim), `rewards`, `costs`, `clearance` (k), `reference_action` (k, 2)).
-pub struct AgentOutputs<'a> {
-    pub obs: &'a mut [f32],
-    pub rewards: &'a mut [Real],
-    pub costs: &'a mut [Real],
-    pub clearance: &'a mut [Real],
-    pub reference_action: &'a mut [Real],
-}
-
-/// Number of reward terms, in the order of [`REWARD_TERMS`].
-pub const N_TERMS: usize = 5;
-/// Names of the reward terms (infos carry them as `reward/<name>`).
-pub const REWARD_TERMS: [&str; N_TERMS] = ["formation", "centroid", "progress", "effort", "collision"];
-/// Observations are clipped to [-OBS_BOUND, OBS_BOUND] (the Box bounds).
-pub const OBS_BOUND: f32 = 1e4;
-
-/// One environment: scenario, options, state, and its output buffers.
+/// One environment: scenario, options, state; it writes its outputs into an [`Outputs`] of one
+/// env (its own, or a batch's slice).
 #[derive(Clone, Debug)]
 pub struct Env {
     /// Shared by the envs of a batch: read-only, so B envs read one copy (cache-friendly).
     sc: Arc<Scenario>,
     opts: EnvOptions,
-    controlled: Vec<usize>,
-    max_degree: usize,
+    /// Shared by the envs of a batch.
+    spec: Arc<EnvSpec>,
     max_cycles: usize,
     p0: Vec<Vec2>,
     init: WorldState,
@@ -150,30 +56,27 @@ pub struct Env {
     scratch_min_d: Vec<Real>,
     scratch_near: Vec<(Real, usize)>,
     inputs: Vec<AgentInput>,
+    /// Weighted reward terms per agent, (k, Term::COUNT).
+    terms: Vec<Real>,
+    /// |u applied - u requested| / u_max per agent at the last step.
+    correction: Vec<Real>,
+    cbf_feasible: Vec<bool>,
+    /// Return of the episode so far, per agent.
+    ep_return: Vec<Real>,
+    /// Minimum clearance of any robot over the episode so far.
+    ep_min_clearance: Real,
     cycles: usize,
     prev_centroid_dist: Real,
-    /// Observations, (n_controlled, obs_dim), row-major.
-    pub obs: Vec<f32>,
-    /// Rewards per controlled agent.
-    pub rewards: Vec<Real>,
-    /// Reward terms per controlled agent, (n_controlled, N_TERMS), weighted.
-    pub terms: Vec<Real>,
-    /// Safety cost per controlled agent (0 or 1).
-    pub costs: Vec<Real>,
-    /// Clearance (min distance to any obstacle boundary over the step) per controlled agent.
-    pub clearance: Vec<Real>,
-    /// The paper's u_i at the current state, in action units, (n_controlled, 2).
-    pub reference_action: Vec<Real>,
-    /// Whether the CBF problem was feasible for each controlled agent at the last step.
-    pub cbf_feasible: Vec<bool>,
     /// Episode ended by collision or success.
     pub terminated: bool,
     /// Episode ended by max_cycles.
     pub truncated: bool,
-    /// The episode ended in success.
+    /// Formation error and centroid distance are below `success_tol` now.
     pub success: bool,
     /// Some robot was inside an obstacle during the last step.
     pub collision: bool,
+    /// Outputs of an env stepped on its own ([`Env::step`]); empty in a batch.
+    own: OutputBuffers,
     recorder: Option<Recorder>,
     /// Set for an env that draws a new layout from a family at each reset.
     family: Option<Arc<Family>>,
@@ -214,10 +117,6 @@ thread_local! {
     static SCRATCH: std::cell::RefCell<Box<Scratch>> = std::cell::RefCell::new(Box::default());
 }
 
-fn opt_err(path: &str, msg: String) -> Error {
-    Error::Invalid { path: format!("options.{path}"), message: msg }
-}
-
 impl Env {
     /// Builds an env; option errors name the option (`options.u_max: ...`).
     pub fn new(sc: Scenario, opts: EnvOptions) -> Result<Self> {
@@ -226,99 +125,47 @@ impl Env {
 
     /// An env on a scenario shared with other envs.
     pub fn shared(sc: Arc<Scenario>, opts: EnvOptions) -> Result<Self> {
-        let n = sc.num_agents();
-        let controlled = match &opts.controlled {
-            None => (0..n).collect::<Vec<_>>(),
-            Some(c) => {
-                if c.is_empty() {
-                    return Err(opt_err("controlled", "must name at least one agent".into()));
-                }
-                let mut seen = vec![false; n];
-                for &i in c {
-                    if i >= n {
-                        return Err(opt_err("controlled", format!("agent {i} does not exist ({n} agents)")));
-                    }
-                    if seen[i] {
-                        return Err(opt_err("controlled", format!("agent {i} listed twice")));
-                    }
-                    seen[i] = true;
-                }
-                let mut c = c.clone();
-                c.sort_unstable();
-                c
-            }
-        };
-        let pos = |name: &str, x: Real| {
-            if x.is_finite() && x > 0.0 {
-                Ok(())
-            } else {
-                Err(opt_err(name, format!("must be finite and > 0, got {x}")))
-            }
-        };
-        pos("u_max", opts.u_max)?;
-        pos("sensing_radius", opts.sensing_radius)?;
-        pos("success_tol", opts.success_tol)?;
-        pos("cbf_kappa", opts.cbf_kappa)?;
-        for (name, x) in
-            [("cost_margin", opts.cost_margin), ("cbf_margin", opts.cbf_margin), ("reset_noise", opts.reset_noise)]
-        {
-            if !(x.is_finite() && x >= 0.0) {
-                return Err(opt_err(name, format!("must be finite and >= 0, got {x}")));
-            }
-        }
-        let dt = sc.sim().dt;
-        if opts.cbf_kappa * dt > 1.0 {
-            return Err(opt_err("cbf_kappa", format!("kappa * dt must be <= 1, got {} * {dt}", opts.cbf_kappa)));
-        }
-        if opts.shield == Shield::Paper && opts.mode == Mode::Residual {
-            return Err(opt_err(
-                "shield",
-                "'paper' adds zeta_i to the policy's u_i, but mode 'residual' already contains it; use mode 'replace'"
-                    .into(),
-            ));
-        }
-        if opts.max_cycles == Some(0) {
-            return Err(opt_err("max_cycles", "must be >= 1, got 0".into()));
-        }
-        let max_cycles = opts.max_cycles.unwrap_or(sc.steps);
-        let k = controlled.len();
         let max_degree = sc.graph.max_degree();
+        Env::build(sc, opts, max_degree)
+    }
+
+    fn build(sc: Arc<Scenario>, opts: EnvOptions, max_degree: usize) -> Result<Self> {
+        let r = opts.resolve(&sc)?;
+        let (n, m) = (sc.num_agents(), sc.num_obstacles());
+        let blocks = spec::obs_blocks(max_degree, r.k_obstacles, opts.observation, n, m);
+        let spec = Arc::new(EnvSpec::new(&r.controlled, n, m, sc.sim().dt, r.max_cycles, blocks));
+        let k = r.controlled.len();
         let state = WorldState::initial(&sc);
-        let integ = Integrator::new(&sc);
-        let p0 = sc.initial_positions();
         let mut env = Env {
             init: state.clone(),
             rng: ChaCha8Rng::seed_from_u64(0),
             scratch_effort: vec![0.0; k],
             scratch_min_d: vec![0.0; n],
-            scratch_near: Vec::with_capacity(sc.num_obstacles()),
-            obs: vec![],
-            rewards: vec![0.0; k],
-            terms: vec![0.0; k * N_TERMS],
-            costs: vec![0.0; k],
-            clearance: vec![0.0; k],
-            reference_action: vec![0.0; 2 * k],
+            scratch_near: Vec::with_capacity(m),
+            inputs: vec![AgentInput::Law; n],
+            terms: vec![0.0; k * Term::COUNT],
+            correction: vec![0.0; k],
             cbf_feasible: vec![true; k],
+            ep_return: vec![0.0; k],
+            ep_min_clearance: Real::INFINITY,
+            cycles: 0,
+            prev_centroid_dist: 0.0,
             terminated: false,
             truncated: false,
             success: false,
             collision: false,
+            own: OutputBuffers::new(1, spec.dims()),
             recorder: None,
             family: None,
             layout: (0, 0),
-            inputs: vec![AgentInput::Law; n],
-            cycles: 0,
-            prev_centroid_dist: 0.0,
-            max_cycles,
-            max_degree,
-            p0,
-            controlled,
+            max_cycles: r.max_cycles,
+            p0: sc.initial_positions(),
+            integ: Integrator::new(&sc),
             state,
-            integ,
+            spec,
             opts,
             sc,
         };
-        env.obs = vec![0.0; k * env.obs_dim()];
         env.reset(None)?;
         Ok(env)
     }
@@ -331,9 +178,8 @@ impl Env {
     pub fn from_family(family: Arc<Family>, opts: EnvOptions) -> Result<Self> {
         let (_, _, deg) = family.fixed_shape()?;
         let first = family.sample(0)?;
-        let mut env = Env::shared(Arc::new(first.scenario), opts)?;
-        env.max_degree = env.max_degree.max(deg);
-        env.obs = vec![0.0; env.controlled.len() * env.obs_dim()];
+        let max_degree = first.scenario.graph.max_degree().max(deg);
+        let mut env = Env::build(Arc::new(first.scenario), opts, max_degree)?;
         env.family = Some(family);
         env.reset(Some(0))?;
         Ok(env)
@@ -341,25 +187,22 @@ impl Env {
 
     /// Frees the integrator's work vectors: steps then borrow the stepping thread's (a batch
     /// does this for each env, so that B envs touch B times less memory).
-    pub fn share_scratch(&mut self) {
+    pub(crate) fn share_scratch(&mut self) {
         self.integ.drop_scratch();
     }
 
-    /// Frees the env's own output buffers: a batch env writes into the batch's slices
-    /// ([`Env::step_into`]); `step` and `reset` then reallocate them on first use.
-    pub fn drop_own_outputs(&mut self) {
-        self.obs = Vec::new();
-        self.rewards = Vec::new();
-        self.costs = Vec::new();
-        self.clearance = Vec::new();
-        self.reference_action = Vec::new();
+    /// Frees the env's own output buffers: a batch env writes into the batch's slices.
+    pub(crate) fn drop_own_outputs(&mut self) {
+        self.own = OutputBuffers::default();
     }
 
-    /// Heap and inline bytes this env holds (its scenario, shared in a batch, not counted).
+    /// Heap and inline bytes this env holds (its scenario and spec, shared in a batch, not
+    /// counted).
     pub fn memory_bytes(&self) -> usize {
         fn v<T>(x: &Vec<T>) -> usize {
             x.capacity() * std::mem::size_of::<T>()
         }
+        let o = &self.own;
         std::mem::size_of::<Env>()
             + v(&self.init.y)
             + v(&self.init.active)
@@ -370,14 +213,13 @@ impl Env {
             + v(&self.scratch_min_d)
             + v(&self.scratch_near)
             + v(&self.inputs)
-            + v(&self.obs)
-            + v(&self.rewards)
             + v(&self.terms)
-            + v(&self.costs)
-            + v(&self.clearance)
-            + v(&self.reference_action)
+            + v(&self.correction)
             + v(&self.cbf_feasible)
-            + v(&self.controlled)
+            + v(&self.ep_return)
+            + v(&o.obs)
+            + v(&o.state)
+            + v(&o.positions)
             + self.integ.memory_bytes()
     }
 
@@ -392,7 +234,6 @@ impl Env {
         let sc = s.scenario;
         debug_assert_eq!(sc.num_agents(), self.sc.num_agents());
         debug_assert_eq!(sc.num_obstacles(), self.sc.num_obstacles());
-        debug_assert!(sc.graph.max_degree() <= self.max_degree);
         self.init = WorldState::initial(&sc);
         self.p0 = sc.initial_positions();
         // The integrator's settings and sizes are the family's, the same for every draw.
@@ -410,9 +251,17 @@ impl Env {
     pub fn options(&self) -> &EnvOptions {
         &self.opts
     }
+    /// The spec: agents, observation layout, array specs, outputs.
+    pub fn spec(&self) -> &EnvSpec {
+        &self.spec
+    }
+    /// The spec, shared.
+    pub fn spec_arc(&self) -> Arc<EnvSpec> {
+        self.spec.clone()
+    }
     /// Indices of the controlled robots, ascending.
     pub fn controlled(&self) -> &[usize] {
-        &self.controlled
+        &self.spec.controlled
     }
     /// Truncation horizon.
     pub fn max_cycles(&self) -> usize {
@@ -426,32 +275,49 @@ impl Env {
     pub fn state(&self) -> &WorldState {
         &self.state
     }
-
     /// Length of one agent's observation.
     pub fn obs_dim(&self) -> usize {
-        let local = 2 + 2 + 7 * self.max_degree + 3 * self.opts.k_obstacles;
-        match self.opts.observation {
-            ObsPreset::Local => local,
-            ObsPreset::Global => local + 2 * self.sc.num_agents() + 3 * self.sc.num_obstacles(),
-        }
+        self.spec.obs_dim()
     }
-
     /// Length of the global state: p (2N), zeta (2N), gamma (2), goal (2), obstacles (3m).
     pub fn state_dim(&self) -> usize {
-        4 * self.sc.num_agents() + 4 + 3 * self.sc.num_obstacles()
+        self.spec.state_dim()
+    }
+    /// The outputs of the last [`Env::step`] or [`Env::reset`] (an env stepped on its own).
+    pub fn outputs(&self) -> &OutputBuffers {
+        &self.own
     }
 
     /// Resets to the scenario's initial state, jittered by `reset_noise` with draws from a
     /// ChaCha8 stream: `Some(seed)` reseeds it, `None` continues it (as Gymnasium's autoreset
-    /// does). A family env first draws its new layout ([`Env::from_family`]). Allocation-free
-    /// for a fixed scenario; fails only when a family cannot draw a layout.
+    /// expects). Allocation-free for a fixed scenario; fails only when a family cannot draw a
+    /// layout.
     pub fn reset(&mut self, seed: Option<u64>) -> Result<()> {
         self.with_own_outputs(|env, out| env.reset_into(seed, out))
     }
 
-    /// [`Env::reset`], writing the per-agent outputs into `out` (a batch's slices) instead of
-    /// the env's own buffers.
-    pub fn reset_into(&mut self, seed: Option<u64>, out: &mut AgentOutputs) -> Result<()> {
+    /// One env step with `actions` (n_controlled x 2, action units, row-major); an error
+    /// after the episode has ended.
+    pub fn step(&mut self, actions: &[Real]) -> Result<()> {
+        if self.terminated || self.truncated {
+            return Err(Error::precondition("the episode has ended: call reset()"));
+        }
+        self.with_own_outputs(|env, out| env.step_into(actions, out))
+    }
+
+    fn with_own_outputs<R>(&mut self, f: impl FnOnce(&mut Self, &mut Outputs) -> R) -> R {
+        let mut own = std::mem::take(&mut self.own);
+        if own.obs.is_empty() {
+            // A batch env stepped on its own: allocate its buffers again.
+            own = OutputBuffers::new(1, self.spec.dims());
+        }
+        let r = f(self, &mut own.outputs());
+        self.own = own;
+        r
+    }
+
+    /// [`Env::reset`], writing the outputs into `out` (one env's: its own, or a batch's slice).
+    pub fn reset_into(&mut self, seed: Option<u64>, out: &mut Outputs) -> Result<()> {
         if let Some(s) = seed {
             self.rng = ChaCha8Rng::seed_from_u64(s);
         }
@@ -484,6 +350,10 @@ impl Env {
         self.success = false;
         self.collision = false;
         self.terms.iter_mut().for_each(|r| *r = 0.0);
+        self.correction.iter_mut().for_each(|r| *r = 0.0);
+        self.cbf_feasible.iter_mut().for_each(|f| *f = true);
+        self.ep_return.iter_mut().for_each(|r| *r = 0.0);
+        self.ep_min_clearance = Real::INFINITY;
         let p = Layout { n: self.sc.num_agents() }.p(&self.state.y);
         self.prev_centroid_dist = (centroid(p) - self.sc.goal).norm();
         if self.opts.record_metrics {
@@ -497,25 +367,19 @@ impl Env {
         StepWatch { sc: &self.sc, min_d: &mut min_d, rec: None }.point(0.0, &self.state.y, &self.state.active);
         self.finish_outputs(&min_d, false, out);
         self.scratch_min_d = min_d;
-        self.cbf_feasible.iter_mut().for_each(|f| *f = true);
         Ok(())
     }
 
-    /// One env step with `actions` (n_controlled x 2, action units, row-major).
-    pub fn step(&mut self, actions: &[Real]) -> Result<()> {
-        self.with_own_outputs(|env, out| env.step_into(actions, out))
-    }
-
-    /// [`Env::step`], writing the per-agent outputs into `out` (a batch's slices).
-    pub fn step_into(&mut self, actions: &[Real], out: &mut AgentOutputs) -> Result<()> {
-        let k = self.controlled.len();
+    /// [`Env::step`], writing the outputs into `out` (one env's: its own, or a batch's slice).
+    pub fn step_into(&mut self, actions: &[Real], out: &mut Outputs) -> Result<()> {
+        let k = self.spec.controlled.len();
         if actions.len() != 2 * k {
             return Err(Error::Action {
                 path: "actions".into(),
                 message: format!("expected {} values ({k} agents x 2), got {}", 2 * k, actions.len()),
             });
         }
-        for (c, &i) in self.controlled.iter().enumerate() {
+        for (c, &i) in self.spec.controlled.iter().enumerate() {
             let (ax, ay) = (actions[2 * c], actions[2 * c + 1]);
             if !ax.is_finite() || !ay.is_finite() {
                 return Err(Error::Action {
@@ -532,26 +396,28 @@ impl Env {
         // Eq. (6) once for all agents; eq. (2) per agent only where the mode needs it.
         let ug = u_group(centroid(p), l.gamma_of(&self.state.y), self.sc.goal, g.c_p, g.c_i);
         let residual = self.opts.mode == Mode::Residual;
-        for (c, &i) in self.controlled.iter().enumerate() {
+        for (c, &i) in self.spec.controlled.iter().enumerate() {
             let a = u_max * Vec2::new(actions[2 * c].clamp(-1.0, 1.0), actions[2 * c + 1].clamp(-1.0, 1.0));
             let law = if residual {
                 crate::model::formation::u_formation(i, p, &self.sc.offsets, &self.sc.graph, g.c_f) + ug + zeta[i]
             } else {
                 Vec2::zeros()
             };
-            let (input, u0) = match (self.opts.mode, self.opts.shield) {
-                (Mode::Replace, Shield::None) => (AgentInput::Replace(a), a),
-                (Mode::Residual, Shield::None) => (AgentInput::Residual(a), law + a),
-                (Mode::Replace, Shield::Paper) => (AgentInput::ReplacePlusZeta(a), a + zeta[i]),
-                (Mode::Residual, Shield::Paper) => unreachable!("rejected in Env::new"),
+            // (input, u applied, u requested by the policy)
+            let (input, u0, req) = match (self.opts.mode, self.opts.shield) {
+                (Mode::Replace, Shield::None) => (AgentInput::Replace(a), a, a),
+                (Mode::Residual, Shield::None) => (AgentInput::Residual(a), law + a, law + a),
+                (Mode::Replace, Shield::Paper) => (AgentInput::ReplacePlusZeta(a), a + zeta[i], a),
+                (Mode::Residual, Shield::Paper) => unreachable!("rejected by EnvOptions::resolve"),
                 (mode, Shield::Cbf) => {
                     let u_nom = if mode == Mode::Residual { law + a } else { a };
                     let f = cbf_filter(p[i], u_nom, &self.sc.obstacles, self.opts.cbf_margin, self.opts.cbf_kappa);
                     self.cbf_feasible[c] = f.feasible;
-                    (AgentInput::Replace(f.u), f.u)
+                    (AgentInput::Replace(f.u), f.u, u_nom)
                 }
             };
             effort[c] = u0.norm_squared();
+            self.correction[c] = (u0 - req).norm() / u_max;
             self.inputs[i] = input;
         }
         self.integ.invalidate();
@@ -575,8 +441,9 @@ impl Env {
             if let Some(rec) = self.recorder.as_mut() {
                 rec.sample(&self.sc, self.state.step as Real * self.sc.sim().dt, &self.state.y);
             }
+            let w_effort = self.sc.spec().reward.effort;
             for (c, e) in effort.iter().enumerate() {
-                self.terms[c * N_TERMS + 3] = -self.sc.spec().reward.effort * e;
+                self.terms[c * Term::COUNT + Term::Effort as usize] = -w_effort * e;
             }
             self.finish_outputs(&min_d, true, out);
         }
@@ -585,43 +452,8 @@ impl Env {
         r
     }
 
-    /// Observations, rewards, costs, flags and reference actions at the current state.
-    /// Runs `f` with the env's own output buffers as its outputs (moved out and back: no
-    /// allocation).
-    fn with_own_outputs<R>(&mut self, f: impl FnOnce(&mut Self, &mut AgentOutputs) -> R) -> R {
-        let mut obs = std::mem::take(&mut self.obs);
-        let mut rewards = std::mem::take(&mut self.rewards);
-        let mut costs = std::mem::take(&mut self.costs);
-        let mut clearance = std::mem::take(&mut self.clearance);
-        let mut reference_action = std::mem::take(&mut self.reference_action);
-        let k = self.controlled.len();
-        if obs.is_empty() {
-            // After `drop_own_outputs` (a batch env stepped on its own): allocate them again.
-            obs = vec![0.0; k * self.obs_dim()];
-            rewards = vec![0.0; k];
-            costs = vec![0.0; k];
-            clearance = vec![0.0; k];
-            reference_action = vec![0.0; 2 * k];
-        }
-        let r = f(
-            self,
-            &mut AgentOutputs {
-                obs: &mut obs,
-                rewards: &mut rewards,
-                costs: &mut costs,
-                clearance: &mut clearance,
-                reference_action: &mut reference_action,
-            },
-        );
-        self.obs = obs;
-        self.rewards = rewards;
-        self.costs = costs;
-        self.clearance = clearance;
-        self.reference_action = reference_action;
-        r
-    }
-
-    fn finish_outputs(&mut self, min_d: &[Real], stepped: bool, out: &mut AgentOutputs) {
+    /// Every output at the current state; `stepped` is false after a reset (rewards 0).
+    fn finish_outputs(&mut self, min_d: &[Real], stepped: bool, out: &mut Outputs) {
         let n = self.sc.num_agents();
         let l = Layout { n };
         let y = &self.state.y;
@@ -632,6 +464,7 @@ impl Env {
         let progress = self.prev_centroid_dist - cen_d;
         self.prev_centroid_dist = cen_d;
         self.collision = min_d.iter().any(|&d| d < 0.0);
+        let no_obstacles = self.sc.obstacles.is_empty();
         // Eq. (6) once for all agents; eq. (2) per agent below.
         let g = &self.sc.gains;
         let ug = u_group(p_cen, l.gamma_of(y), self.sc.goal, g.c_p, g.c_i);
@@ -640,7 +473,8 @@ impl Env {
         // (when every agent is controlled) the formation error; same arithmetic as
         // `u_formation` and `formation_error`, so the same bits.
         let mut ferr_seen: Real = 0.0;
-        for (c, &i) in self.controlled.iter().enumerate() {
+        const T: usize = Term::COUNT;
+        for (c, &i) in self.spec.controlled.iter().enumerate() {
             let mut fe = 0.0;
             let mut acc = Vec2::zeros();
             for (j, wij) in self.sc.graph.neighbours(i) {
@@ -650,24 +484,27 @@ impl Env {
                 ferr_seen = ferr_seen.max(en);
                 acc += wij * e;
             }
-            let t = &mut self.terms[c * N_TERMS..(c + 1) * N_TERMS];
+            let t = &mut self.terms[c * T..(c + 1) * T];
             if stepped {
-                t[0] = -w.formation * fe;
-                t[1] = -w.centroid * cen_d;
-                t[2] = w.progress * progress;
-                t[4] = if min_d[i] < 0.0 { -w.collision } else { 0.0 };
+                t[Term::Formation as usize] = -w.formation * fe;
+                t[Term::Centroid as usize] = -w.centroid * cen_d;
+                t[Term::Progress as usize] = w.progress * progress;
+                t[Term::Collision as usize] = if min_d[i] < 0.0 { -w.collision } else { 0.0 };
             } else {
                 t.iter_mut().for_each(|x| *x = 0.0);
             }
             out.rewards[c] = t.iter().sum();
-            out.clearance[c] = min_d[i];
+            out.reward_terms[c * T..(c + 1) * T].copy_from_slice(t);
+            out.clearance[c] = if no_obstacles { CLEARANCE_NONE } else { min_d[i] };
             out.costs[c] = if min_d[i] < self.opts.cost_margin { 1.0 } else { 0.0 };
             let law = g.c_f * acc + ug + zeta[i];
             let u = law / self.opts.u_max;
             out.reference_action[2 * c] = u.x;
             out.reference_action[2 * c + 1] = u.y;
+            out.cbf_feasible[c] = self.cbf_feasible[c];
+            out.shield_correction[c] = self.correction[c];
         }
-        let ferr = if self.controlled.len() == n {
+        let ferr = if self.spec.controlled.len() == n {
             ferr_seen
         } else {
             crate::model::formation::formation_error(p, &self.sc.offsets, &self.sc.graph)
@@ -677,83 +514,33 @@ impl Env {
             self.terminated = (self.opts.terminate_on_collision && self.collision)
                 || (self.opts.terminate_on_success && self.success);
             self.truncated = !self.terminated && self.cycles >= self.max_cycles;
+            for (r, x) in self.ep_return.iter_mut().zip(out.rewards.iter()) {
+                *r += x;
+            }
+            self.ep_min_clearance = min_d.iter().fold(self.ep_min_clearance, |a, &d| a.min(d));
         }
-        self.write_obs(out.obs);
-    }
-
-    fn write_obs(&mut self, obs: &mut [f32]) {
-        let n = self.sc.num_agents();
-        let l = Layout { n };
-        let y = &self.state.y;
-        let p = l.p(y);
-        let zeta = l.zetas(y);
-        let g = &self.sc.gains;
-        let ug = u_group(centroid(p), l.gamma_of(y), self.sc.goal, g.c_p, g.c_i);
-        let dim = self.obs_dim();
-        let kobs = self.opts.k_obstacles;
+        out.terminated[0] = self.terminated;
+        out.truncated[0] = self.truncated;
+        out.success[0] = self.success;
+        out.collision[0] = self.collision;
+        let ended = self.terminated || self.truncated;
+        if ended {
+            out.episode_return.copy_from_slice(&self.ep_return);
+            out.episode_length[0] = self.cycles as u32;
+            out.episode_formation_error[0] = ferr;
+            out.episode_centroid_error[0] = cen_d;
+            out.episode_min_clearance[0] = if no_obstacles { CLEARANCE_NONE } else { self.ep_min_clearance };
+        } else {
+            out.episode_return.iter_mut().for_each(|x| *x = 0.0);
+            out.episode_length[0] = 0;
+            out.episode_formation_error[0] = 0.0;
+            out.episode_centroid_error[0] = 0.0;
+            out.episode_min_clearance[0] = 0.0;
+        }
+        out.positions.copy_from_slice(&y[..2 * n]);
+        self.write_state(out.state);
         let mut near = std::mem::take(&mut self.scratch_near);
-        for (c, &i) in self.controlled.iter().enumerate() {
-            // Every slot is written below (debug-asserted), so no zeroing first.
-            let o = &mut obs[c * dim..(c + 1) * dim];
-            let mut w = 0;
-            let mut put = |o: &mut [f32], v: Real| {
-                o[w] = (v as f32).clamp(-OBS_BOUND, OBS_BOUND);
-                w += 1;
-            };
-            put(o, zeta[i].x);
-            put(o, zeta[i].y);
-            put(o, ug.x);
-            put(o, ug.y);
-            let mut slots = 0;
-            for (j, _) in self.sc.graph.neighbours(i) {
-                let r = p[j] - p[i];
-                let d = self.sc.offsets[j] - self.sc.offsets[i];
-                for v in [r.x, r.y, d.x, d.y, zeta[j].x, zeta[j].y, 1.0] {
-                    put(o, v);
-                }
-                slots += 1;
-            }
-            for _ in slots..self.max_degree {
-                for _ in 0..7 {
-                    put(o, 0.0);
-                }
-            }
-            near.clear();
-            for (k, ob) in self.sc.obstacles.iter().enumerate() {
-                let d = boundary_distance(p[i], ob);
-                if d <= self.opts.sensing_radius {
-                    near.push((d, k));
-                }
-            }
-            near.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-            for s in 0..kobs {
-                match near.get(s) {
-                    Some(&(_, k)) => {
-                        let v = nearest_boundary_point(p[i], &self.sc.obstacles[k]) - p[i];
-                        put(o, v.x);
-                        put(o, v.y);
-                        put(o, 1.0);
-                    }
-                    None => {
-                        put(o, 0.0);
-                        put(o, 0.0);
-                        put(o, 0.0);
-                    }
-                }
-            }
-            if self.opts.observation == ObsPreset::Global {
-                for q in p {
-                    put(o, q.x);
-                    put(o, q.y);
-                }
-                for ob in &self.sc.obstacles {
-                    put(o, ob.center.x);
-                    put(o, ob.center.y);
-                    put(o, ob.radius);
-                }
-            }
-            debug_assert_eq!(w, dim);
-        }
+        observe::write_obs(self, out.obs, &mut near);
         self.scratch_near = near;
     }
 

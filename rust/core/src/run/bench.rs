@@ -146,7 +146,7 @@ pub fn run_jobs(
 ) -> Result<Vec<EpisodeRow>> {
     for j in jobs {
         if j.family >= families.len() {
-            return Err(Error::invalid(
+            return Err(Error::setting(
                 "jobs.family",
                 format!("index {} out of range ({} families)", j.family, families.len()),
             ));
@@ -163,7 +163,7 @@ pub fn run_jobs(
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .build()
-        .map_err(|e| Error::invalid("threads", e.to_string()))?;
+        .map_err(|e| Error::setting("threads", format!("cannot start the thread pool: {e}")))?;
     // One job per task: episode costs differ by 100x (sliding modes), so work stealing balances.
     let rows: Vec<Result<EpisodeRow>> = pool.install(|| jobs.par_iter().with_max_len(1).map(one).collect());
     // Report the first real error rather than the cancellations it caused.

@@ -45,7 +45,7 @@ impl Baseline {
 
     pub fn from_name(name: &str) -> Result<Self> {
         NAMES.iter().position(|n| *n == name).map(|k| Baseline::ALL[k]).ok_or_else(|| {
-            Error::invalid("controller", format!("unknown controller {name:?}; known: {}", NAMES.join(", ")))
+            Error::setting("controller", format!("unknown controller {name:?}; known: {}", NAMES.join(", ")))
         })
     }
 

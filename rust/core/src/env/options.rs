@@ -1,0 +1,190 @@
+//! Env options (the keyword arguments of `parallel_env`) and their validation.
+
+use serde::{Deserialize, Deserializer, Serialize};
+
+use crate::error::{Error, Result};
+use crate::scenario::Scenario;
+use crate::Real;
+
+/// How a controlled agent's action becomes u_i.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum Mode {
+    /// u_i = u_max * action.
+    #[default]
+    Replace,
+    /// u_i = the paper's u_i (eq. (2)) + u_max * action.
+    Residual,
+}
+
+/// Safety layer on top of the mode.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum Shield {
+    #[default]
+    None,
+    /// Adds the paper's avoidance term zeta_i (eqs. (10), (11)) to the policy's u_i (replace only).
+    Paper,
+    /// CBF-QP filter of u_i ([`crate::model::shield`]); u_i is then held over the env step.
+    Cbf,
+}
+
+/// Observation preset.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum ObsPreset {
+    /// The paper's information structure (relative, neighbours only).
+    #[default]
+    Local,
+    /// Local plus absolute positions of all robots and all obstacles.
+    Global,
+}
+
+/// `shield: null` (Python's None) means no shield.
+fn shield_or_null<'de, D: Deserializer<'de>>(d: D) -> std::result::Result<Shield, D::Error> {
+    Ok(Option::<Shield>::deserialize(d)?.unwrap_or_default())
+}
+
+/// Env options (the keyword arguments of `parallel_env`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EnvOptions {
+    /// Robots driven by the policy (indices); default all.
+    pub controlled: Option<Vec<usize>>,
+    pub mode: Mode,
+    #[serde(deserialize_with = "shield_or_null")]
+    pub shield: Shield,
+    /// Speed of a unit action, m/s.
+    pub u_max: Real,
+    pub observation: ObsPreset,
+    /// Obstacles observed per agent (nearest first, within `sensing_radius`); default
+    /// min(2, number of obstacles), at most the number of obstacles.
+    pub k_obstacles: Option<usize>,
+    /// Range of the obstacle sensor, metres from the boundary.
+    pub sensing_radius: Real,
+    /// Truncation after this many steps; default the scenario's t_final / dt.
+    pub max_cycles: Option<usize>,
+    /// End the episode when any robot is inside an obstacle.
+    pub terminate_on_collision: bool,
+    /// Success (termination) when formation error and centroid distance are below this.
+    pub success_tol: Real,
+    /// Safety cost 1 when an agent's clearance is below this (or it is inside an obstacle).
+    pub cost_margin: Real,
+    /// Margin of the CBF barrier h = ||p - c|| - R - margin.
+    pub cbf_margin: Real,
+    /// CBF class-K gain kappa, 1/s (kappa dt <= 1).
+    pub cbf_kappa: Real,
+    /// Std. dev. of a Gaussian jitter of the initial positions at reset, metres (seeded).
+    pub reset_noise: Real,
+    /// End the episode (terminated) on success; off, episodes run to `max_cycles`.
+    pub terminate_on_success: bool,
+    /// Keep the run's metrics ([`crate::run::metrics::Metrics`], as `simulate` reports them).
+    pub record_metrics: bool,
+}
+
+impl Default for EnvOptions {
+    fn default() -> Self {
+        EnvOptions {
+            controlled: None,
+            mode: Mode::Replace,
+            shield: Shield::None,
+            u_max: 10.0,
+            observation: ObsPreset::Local,
+            k_obstacles: None,
+            sensing_radius: 3.0,
+            max_cycles: None,
+            terminate_on_collision: true,
+            success_tol: 1e-2,
+            cost_margin: 0.05,
+            cbf_margin: 0.1,
+            cbf_kappa: 20.0,
+            reset_noise: 0.0,
+            terminate_on_success: true,
+            record_metrics: false,
+        }
+    }
+}
+
+/// Longest episode an env accepts, steps (`max_cycles`): 1e9 steps is 115 days at dt = 10 ms.
+pub const MAX_CYCLES: usize = 1_000_000_000;
+
+/// What the options resolve to on a scenario.
+#[derive(Clone, Debug, PartialEq)]
+pub(crate) struct Resolved {
+    pub controlled: Vec<usize>,
+    pub k_obstacles: usize,
+    pub max_cycles: usize,
+}
+
+impl EnvOptions {
+    /// Checks the options against a scenario; errors name the option (`options.u_max: ...`).
+    pub(crate) fn resolve(&self, sc: &Scenario) -> Result<Resolved> {
+        let n = sc.num_agents();
+        let controlled = match &self.controlled {
+            None => (0..n).collect::<Vec<_>>(),
+            Some(c) => {
+                if c.is_empty() {
+                    return Err(Error::options("controlled", "must name at least one agent"));
+                }
+                let mut seen = vec![false; n];
+                for &i in c {
+                    if i >= n {
+                        return Err(Error::options("controlled", format!("agent {i} does not exist ({n} agents)")));
+                    }
+                    if seen[i] {
+                        return Err(Error::options("controlled", format!("agent {i} listed twice")));
+                    }
+                    seen[i] = true;
+                }
+                let mut c = c.clone();
+                c.sort_unstable();
+                c
+            }
+        };
+        let pos = |name: &str, x: Real| {
+            if x.is_finite() && x > 0.0 {
+                Ok(())
+            } else {
+                Err(Error::options(name, format!("must be finite and > 0, got {x}")))
+            }
+        };
+        pos("u_max", self.u_max)?;
+        pos("sensing_radius", self.sensing_radius)?;
+        pos("success_tol", self.success_tol)?;
+        pos("cbf_kappa", self.cbf_kappa)?;
+        for (name, x) in
+            [("cost_margin", self.cost_margin), ("cbf_margin", self.cbf_margin), ("reset_noise", self.reset_noise)]
+        {
+            if !(x.is_finite() && x >= 0.0) {
+                return Err(Error::options(name, format!("must be finite and >= 0, got {x}")));
+            }
+        }
+        let dt = sc.sim().dt;
+        if self.cbf_kappa * dt > 1.0 {
+            return Err(Error::options("cbf_kappa", format!("kappa * dt must be <= 1, got {} * {dt}", self.cbf_kappa)));
+        }
+        if self.shield == Shield::Paper && self.mode == Mode::Residual {
+            return Err(Error::options(
+                "shield",
+                "'paper' adds zeta_i to the policy's u_i, but mode 'residual' already contains it; use mode 'replace'",
+            ));
+        }
+        let max_cycles = match self.max_cycles {
+            Some(0) => return Err(Error::options("max_cycles", "must be >= 1, got 0")),
+            Some(c) if c > MAX_CYCLES => {
+                return Err(Error::options("max_cycles", format!("must be <= {MAX_CYCLES}, got {c}")))
+            }
+            Some(c) => c,
+            None => sc.steps,
+        };
+        let m = sc.num_obstacles();
+        let k_obstacles = match self.k_obstacles {
+            None => m.min(2),
+            Some(k) if k > m => {
+                return Err(Error::options("k_obstacles", format!("must be <= the number of obstacles ({m}), got {k}")))
+            }
+            Some(k) => k,
+        };
+        Ok(Resolved { controlled, k_obstacles, max_cycles })
+    }
+}

@@ -1,0 +1,285 @@
+//! The env's spec: agent names, the observation layout (named blocks with offsets), the array
+//! specs of observation, action and state, the reward terms and the outputs. Computed once from
+//! scenario and options; every face (PettingZoo, Gymnasium, the vector env, the server, trainer
+//! adapters) builds its spaces from it and from nothing else.
+
+use serde::Serialize;
+
+use crate::env::options::ObsPreset;
+use crate::env::outputs::{DType, Dims, FIELDS};
+
+/// Observations are clipped to [-OBS_BOUND, OBS_BOUND] (the Box bounds).
+pub const OBS_BOUND: f32 = 1e4;
+
+/// A reward term; each agent's reward is the sum of the weighted terms.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Term {
+    /// -sum over the agent's edges of the formation error.
+    Formation,
+    /// -||p_cen - goal|| (shared).
+    Centroid,
+    /// The decrease of that distance over the step (shared).
+    Progress,
+    /// -||u_i||^2.
+    Effort,
+    /// -1 when the agent was inside an obstacle during the step.
+    Collision,
+}
+
+impl Term {
+    /// All terms, in column order.
+    pub const ALL: [Term; 5] = [Term::Formation, Term::Centroid, Term::Progress, Term::Effort, Term::Collision];
+    /// Number of terms.
+    pub const COUNT: usize = Term::ALL.len();
+
+    /// Name in infos (`reward/<name>`) and in the scenario's `reward` section.
+    pub fn name(self) -> &'static str {
+        match self {
+            Term::Formation => "formation",
+            Term::Centroid => "centroid",
+            Term::Progress => "progress",
+            Term::Effort => "effort",
+            Term::Collision => "collision",
+        }
+    }
+}
+
+/// Shape, type and bounds of one array (per env, per agent where it says so).
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct ArraySpec {
+    pub name: String,
+    pub shape: Vec<usize>,
+    /// NumPy's name of the element type.
+    pub dtype: &'static str,
+    /// Elementwise bounds (None: unbounded).
+    pub low: Option<f64>,
+    pub high: Option<f64>,
+    pub doc: String,
+}
+
+/// One named block of an agent's observation.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct ObsBlock {
+    pub name: &'static str,
+    /// Index of its first value in the observation.
+    pub offset: usize,
+    /// Repeated slots (1 for a plain block).
+    pub slots: usize,
+    /// The values of one slot, with their lengths.
+    pub slot: &'static [(&'static str, usize)],
+    pub doc: &'static str,
+}
+
+impl ObsBlock {
+    /// Values in one slot.
+    pub fn slot_len(&self) -> usize {
+        self.slot.iter().map(|s| s.1).sum()
+    }
+    /// Values in the block.
+    pub fn len(&self) -> usize {
+        self.slots * self.slot_len()
+    }
+    /// Whether the block is empty (no slots).
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+    /// Its range in the observation.
+    pub fn range(&self) -> std::ops::Range<usize> {
+        self.offset..self.offset + self.len()
+    }
+}
+
+/// Slot of a neighbour: p_j - p_i, p*_j - p*_i, zeta_j, mask.
+pub(crate) const NEIGHBOUR_SLOT: &[(&str, usize)] = &[("rel_position", 2), ("rel_offset", 2), ("zeta", 2), ("mask", 1)];
+/// Slot of a sensed obstacle: p*_{i,k} - p_i (eq. (9)), mask.
+pub(crate) const OBSTACLE_SLOT: &[(&str, usize)] = &[("rel_boundary_point", 2), ("mask", 1)];
+
+/// The observation layout: blocks in order, each at its offset.
+pub(crate) fn obs_blocks(
+    max_degree: usize,
+    k_obstacles: usize,
+    preset: ObsPreset,
+    n: usize,
+    m: usize,
+) -> Vec<ObsBlock> {
+    let mut blocks = Vec::new();
+    let mut offset = 0;
+    let mut push = |name, slots, slot, doc| {
+        let b = ObsBlock { name, offset, slots, slot, doc };
+        offset += b.len();
+        blocks.push(b);
+    };
+    push("zeta", 1, &[("zeta", 2)], "own avoidance state zeta_i (eq. (10))");
+    push("u_group", 1, &[("u_group", 2)], "the broadcast group command u_g (eq. (6))");
+    push(
+        "neighbours",
+        max_degree,
+        NEIGHBOUR_SLOT,
+        "per neighbour slot (graph order, zero-padded to the maximum degree)",
+    );
+    push(
+        "obstacles",
+        k_obstacles,
+        OBSTACLE_SLOT,
+        "per sensed obstacle, nearest first within sensing_radius, zero-padded",
+    );
+    if preset == ObsPreset::Global {
+        push("positions", n, &[("position", 2)], "absolute positions of all robots");
+        push("obstacle_geometry", m, &[("center", 2), ("radius", 1)], "obstacle centres and radii");
+    }
+    blocks
+}
+
+/// Everything a face needs to build its spaces and to name what a step returns.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct EnvSpec {
+    /// PettingZoo names of the controlled robots (`agent_i`, i the robot index).
+    pub agents: Vec<String>,
+    /// Robot indices of the agents.
+    pub controlled: Vec<usize>,
+    /// Robots in the scenario (controlled or not).
+    pub num_robots: usize,
+    pub num_obstacles: usize,
+    /// Env step, seconds.
+    pub dt: f64,
+    /// Truncation horizon, steps.
+    pub max_cycles: usize,
+    /// One agent's observation: blocks in order.
+    pub obs_blocks: Vec<ObsBlock>,
+    /// One agent's observation (obs_dim,).
+    pub observation: ArraySpec,
+    /// One agent's action (2,): a velocity in units of u_max.
+    pub action: ArraySpec,
+    /// The global state (state_dim,).
+    pub state: ArraySpec,
+    /// Reward term names, in the column order of `reward_terms`.
+    pub reward_terms: Vec<&'static str>,
+    /// Every output of a step, per env (a batch adds a leading B axis).
+    pub outputs: Vec<ArraySpec>,
+}
+
+impl EnvSpec {
+    /// The spec of an env with `controlled` robots, the given observation blocks and sizes.
+    pub(crate) fn new(
+        controlled: &[usize],
+        n: usize,
+        m: usize,
+        dt: f64,
+        max_cycles: usize,
+        obs_blocks: Vec<ObsBlock>,
+    ) -> Self {
+        let obs_dim = obs_blocks.last().map_or(0, |b| b.offset + b.len());
+        let state_dim = state_dim(n, m);
+        let dims = Dims { k: controlled.len(), n, obs: obs_dim, state: state_dim, terms: Term::COUNT };
+        let bound = OBS_BOUND as f64;
+        let outputs = FIELDS
+            .iter()
+            .map(|f| {
+                let (low, high) = match f.name {
+                    "obs" | "state" => (Some(-bound), Some(bound)),
+                    "costs" => (Some(0.0), Some(1.0)),
+                    _ if f.dtype == DType::Bool => (Some(0.0), Some(1.0)),
+                    _ => (None, None),
+                };
+                ArraySpec {
+                    name: f.name.to_string(),
+                    shape: dims.shape(f.dims),
+                    dtype: f.dtype.name(),
+                    low,
+                    high,
+                    doc: f.doc.to_string(),
+                }
+            })
+            .collect();
+        EnvSpec {
+            agents: controlled.iter().map(|i| format!("agent_{i}")).collect(),
+            controlled: controlled.to_vec(),
+            num_robots: n,
+            num_obstacles: m,
+            dt,
+            max_cycles,
+            observation: ArraySpec {
+                name: "observation".into(),
+                shape: vec![obs_dim],
+                dtype: "float32",
+                low: Some(-bound),
+                high: Some(bound),
+                doc: "one agent's observation (see obs_blocks)".into(),
+            },
+            action: ArraySpec {
+                name: "action".into(),
+                shape: vec![2],
+                dtype: "float32",
+                low: Some(-1.0),
+                high: Some(1.0),
+                doc: "one agent's velocity in units of u_max (clipped to the box; non-finite is an error)".into(),
+            },
+            state: ArraySpec {
+                name: "state".into(),
+                shape: vec![state_dim],
+                dtype: "float32",
+                low: Some(-bound),
+                high: Some(bound),
+                doc: "p (2N), zeta (2N), gamma (2), goal (2), obstacles (3m)".into(),
+            },
+            obs_blocks,
+            reward_terms: Term::ALL.iter().map(|t| t.name()).collect(),
+            outputs,
+        }
+    }
+
+    /// Length of one agent's observation.
+    pub fn obs_dim(&self) -> usize {
+        self.observation.shape[0]
+    }
+    /// Length of the global state.
+    pub fn state_dim(&self) -> usize {
+        self.state.shape[0]
+    }
+    /// Sizes of one env's outputs.
+    pub fn dims(&self) -> Dims {
+        Dims {
+            k: self.controlled.len(),
+            n: self.num_robots,
+            obs: self.obs_dim(),
+            state: self.state_dim(),
+            terms: Term::COUNT,
+        }
+    }
+    /// The block named `name`.
+    pub fn block(&self, name: &str) -> Option<&ObsBlock> {
+        self.obs_blocks.iter().find(|b| b.name == name)
+    }
+    /// The spec as JSON text (for the binding and the server).
+    pub fn to_json(&self) -> String {
+        // Serialising plain data with string keys cannot fail.
+        serde_json::to_string(self).expect("EnvSpec serialises")
+    }
+}
+
+/// Length of the global state: p (2N), zeta (2N), gamma (2), goal (2), obstacles (3m).
+pub(crate) fn state_dim(n: usize, m: usize) -> usize {
+    4 * n + 4 + 3 * m
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn blocks_tile_the_observation() {
+        let blocks = obs_blocks(2, 2, ObsPreset::Global, 3, 2);
+        let mut end = 0;
+        for b in &blocks {
+            assert_eq!(b.offset, end, "{} starts at {}", b.name, b.offset);
+            end += b.len();
+        }
+        // zeta 2 + u_g 2 + 2 neighbours x 7 + 2 obstacles x 3 + 3 positions x 2 + 2 x 3.
+        assert_eq!(end, 2 + 2 + 14 + 6 + 6 + 6);
+        let spec = EnvSpec::new(&[0, 2], 3, 2, 0.01, 100, blocks);
+        assert_eq!(spec.obs_dim(), 36);
+        assert_eq!(spec.agents, ["agent_0", "agent_2"]);
+        let obs = spec.outputs.iter().find(|o| o.name == "obs").unwrap();
+        assert_eq!(obs.shape, [2, 36]);
+    }
+}
