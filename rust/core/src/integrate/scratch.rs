@@ -1,0 +1,56 @@
+//! The integrator's work vectors, kept apart from the state and never serialised.
+
+use crate::Real;
+
+/// The integrator's work vectors: stage derivatives, trial states, the stage switching state.
+/// Nothing in them outlives a call of `advance` except f0 (see `Memory::f0_valid`), so the envs
+/// of a batch share one per thread instead of carrying 12 vectors each
+/// ([`super::Integrator::lend_scratch`]).
+#[derive(Clone, Debug, Default)]
+pub(crate) struct Scratch {
+    /// Stage derivatives (RK4 uses k[0..3] for its stages 2-4, Dormand-Prince all 7).
+    pub(crate) k: [Vec<Real>; 7],
+    /// Stage state.
+    pub(crate) ytmp: Vec<Real>,
+    /// End of the trial step.
+    pub(crate) y1: Vec<Real>,
+    /// End of a partial step (event location).
+    pub(crate) yp: Vec<Real>,
+    /// Derivative at the start of the step.
+    pub(crate) f0: Vec<Real>,
+    /// Derivative at the end of the trial step.
+    pub(crate) f1: Vec<Real>,
+    /// Switching state at a stage (the fallback evaluates the switch at each stage).
+    pub(crate) stage_active: Vec<bool>,
+}
+
+impl Scratch {
+    pub(crate) fn sized(len: usize, pairs: usize) -> Self {
+        let z = || vec![0.0; len];
+        Scratch {
+            k: [z(), z(), z(), z(), z(), z(), z()],
+            ytmp: z(),
+            y1: z(),
+            yp: z(),
+            f0: z(),
+            f1: z(),
+            stage_active: vec![false; pairs],
+        }
+    }
+
+    /// Whether it fits a state of length `len` with `pairs` agent-obstacle pairs.
+    pub fn fits(&self, len: usize, pairs: usize) -> bool {
+        self.f0.len() == len && self.stage_active.len() == pairs
+    }
+
+    /// Bytes held.
+    pub(crate) fn memory_bytes(&self) -> usize {
+        8 * (self.k.iter().map(Vec::capacity).sum::<usize>()
+            + self.ytmp.capacity()
+            + self.y1.capacity()
+            + self.yp.capacity()
+            + self.f0.capacity()
+            + self.f1.capacity())
+            + self.stage_active.capacity()
+    }
+}
