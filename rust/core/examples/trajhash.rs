@@ -80,7 +80,7 @@ fn main() {
                         for x in &env.state().y {
                             fnv(&mut h, &x.to_bits().to_le_bytes());
                         }
-                        for x in &env.rewards {
+                        for x in &env.outputs().rewards {
                             fnv(&mut h, &x.to_bits().to_le_bytes());
                         }
                         if env.terminated || env.truncated {
