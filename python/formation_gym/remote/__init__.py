@@ -1,0 +1,16 @@
+"""Clients of formation-gym's environment server (dm_env_rpc v1 over gRPC).
+
+The server is the Rust crate ``formation-server`` (``rust/server``); start it with the
+standalone binary (``formation-server --port 0`` prints the port it bound) or, from Python,
+with :class:`LocalServer`. Any dm_env_rpc client can then create, join and step worlds;
+:func:`connect` is dm_env_rpc's own client without its thread leak.
+
+Needs the ``remote`` extra: ``pip install 'formation-gym[remote]'``.
+"""
+
+from __future__ import annotations
+
+from formation_gym.remote._connection import connect
+from formation_gym.remote._server import LocalServer, find_binary
+
+__all__ = ["LocalServer", "connect", "find_binary"]

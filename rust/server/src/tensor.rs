@@ -1,0 +1,399 @@
+//! Tensors <-> values: specs, checked decoding of actions and settings, encoding of outputs.
+//!
+//! Every size a client declares is checked (by checked multiplication) against the spec and
+//! the payload before anything is allocated from it.
+
+use std::collections::HashMap;
+
+use crate::error::{Failure, Reply};
+use crate::gen::dm_env_rpc::v1::tensor::{self, Payload};
+use crate::gen::dm_env_rpc::v1::tensor_spec::{self, Value};
+use crate::gen::dm_env_rpc::v1::{DataType, Tensor, TensorSpec};
+
+/// The dtypes this server sends.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum DType {
+    Float,
+    Double,
+    Bool,
+    Int64,
+    Uint32,
+    String,
+}
+
+impl DType {
+    fn proto(self) -> DataType {
+        match self {
+            DType::Float => DataType::Float,
+            DType::Double => DataType::Double,
+            DType::Bool => DataType::Bool,
+            DType::Int64 => DataType::Int64,
+            DType::Uint32 => DataType::Uint32,
+            DType::String => DataType::String,
+        }
+    }
+    /// Bytes per element on the wire (about: repeated fields are packed).
+    pub fn size(self) -> usize {
+        match self {
+            DType::Double | DType::Int64 => 8,
+            DType::Bool => 1,
+            _ => 4,
+        }
+    }
+}
+
+/// The dtype of a payload, where it is one this server sends.
+pub fn payload_dtype(p: &Option<Payload>) -> Option<DType> {
+    match p {
+        Some(Payload::Floats(_)) => Some(DType::Float),
+        Some(Payload::Doubles(_)) => Some(DType::Double),
+        Some(Payload::Bools(_)) => Some(DType::Bool),
+        Some(Payload::Int64s(_)) => Some(DType::Int64),
+        Some(Payload::Uint32s(_)) => Some(DType::Uint32),
+        Some(Payload::Strings(_)) => Some(DType::String),
+        _ => None,
+    }
+}
+
+/// One named tensor of fixed shape, with optional scalar bounds.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Spec {
+    pub name: String,
+    pub dtype: DType,
+    pub shape: Vec<usize>,
+    /// Scalar [min, max] of every element (sent in the dtype's payload).
+    pub bounds: Option<(f64, f64)>,
+}
+
+impl Spec {
+    pub fn new(name: impl Into<String>, dtype: DType, shape: &[usize]) -> Self {
+        Spec { name: name.into(), dtype, shape: shape.to_vec(), bounds: None }
+    }
+    pub fn bounded(mut self, lo: f64, hi: f64) -> Self {
+        self.bounds = Some((lo, hi));
+        self
+    }
+    /// Number of elements.
+    pub fn count(&self) -> usize {
+        self.shape.iter().product()
+    }
+
+    /// The TensorSpec; bounds as 1-element arrays of the dtype (what `tensor_spec_utils.bounds` expects).
+    pub fn to_proto(&self) -> TensorSpec {
+        let value = |x: f64| {
+            let payload = match self.dtype {
+                DType::Float => tensor_spec::value::Payload::Floats(tensor::FloatArray { array: vec![x as f32] }),
+                DType::Double => tensor_spec::value::Payload::Doubles(tensor::DoubleArray { array: vec![x] }),
+                DType::Int64 => tensor_spec::value::Payload::Int64s(tensor::Int64Array { array: vec![x as i64] }),
+                DType::Uint32 => tensor_spec::value::Payload::Uint32s(tensor::Uint32Array { array: vec![x as u32] }),
+                DType::Bool | DType::String => return None,
+            };
+            Some(Value { payload: Some(payload) })
+        };
+        TensorSpec {
+            name: self.name.clone(),
+            shape: self.shape.iter().map(|&d| d as i32).collect(),
+            dtype: self.dtype.proto() as i32,
+            min: self.bounds.and_then(|(lo, _)| value(lo)),
+            max: self.bounds.and_then(|(_, hi)| value(hi)),
+        }
+    }
+}
+
+/// The name of a payload's dtype, for messages.
+pub fn payload_name(p: &Option<Payload>) -> &'static str {
+    match p {
+        None => "no payload",
+        Some(Payload::Floats(_)) => "FLOAT",
+        Some(Payload::Doubles(_)) => "DOUBLE",
+        Some(Payload::Int8s(_)) => "INT8",
+        Some(Payload::Int32s(_)) => "INT32",
+        Some(Payload::Int64s(_)) => "INT64",
+        Some(Payload::Uint8s(_)) => "UINT8",
+        Some(Payload::Uint32s(_)) => "UINT32",
+        Some(Payload::Uint64s(_)) => "UINT64",
+        Some(Payload::Bools(_)) => "BOOL",
+        Some(Payload::Strings(_)) => "STRING",
+        Some(Payload::Protos(_)) => "PROTO",
+    }
+}
+
+fn shape_text(shape: &[i32]) -> String {
+    format!("{shape:?}")
+}
+
+/// Resolves a tensor's declared shape against `want` and its payload of `n` elements:
+/// at most one -1 (inferred from `n`), dims equal to `want`'s, and `n` either the product
+/// (computed by checked multiplication) or 1 (a broadcast). An empty shape is a scalar, which
+/// broadcasts too. Returns whether the payload is a broadcast.
+fn check_shape(name: &str, declared: &[i32], n: usize, want: &[usize]) -> Reply<bool> {
+    let count: usize = want.iter().product();
+    if declared.is_empty() {
+        return match n {
+            1 => Ok(count != 1),
+            _ => Err(Failure::invalid(format!(
+                "{name}: a tensor without a shape is a scalar, but it has {n} elements (expected shape {want:?})"
+            ))),
+        };
+    }
+    if declared.len() != want.len() {
+        return Err(Failure::invalid(format!(
+            "{name}: expected shape {want:?}, got {} ({} dimensions instead of {})",
+            shape_text(declared),
+            declared.len(),
+            want.len()
+        )));
+    }
+    let negatives = declared.iter().filter(|&&d| d < 0).count();
+    if negatives > 1 {
+        return Err(Failure::invalid(format!(
+            "{name}: shape {} has {negatives} variable (-1) dimensions, at most 1 is allowed",
+            shape_text(declared)
+        )));
+    }
+    if let Some(d) = declared.iter().find(|&&d| d < -1) {
+        return Err(Failure::invalid(format!("{name}: shape {}: dimension {d} is negative", shape_text(declared))));
+    }
+    // Product of the fixed dimensions, never overflowing whatever the client declares.
+    let mut known: usize = 1;
+    for &d in declared.iter().filter(|&&d| d >= 0) {
+        known = known
+            .checked_mul(d as usize)
+            .ok_or_else(|| Failure::invalid(format!("{name}: shape {} has too many elements", shape_text(declared))))?;
+    }
+    let mut resolved = Vec::with_capacity(declared.len());
+    for (&d, &w) in declared.iter().zip(want) {
+        let d = if d == -1 {
+            if known == 0 || !n.is_multiple_of(known) {
+                return Err(Failure::invalid(format!(
+                    "{name}: shape {} does not divide the {n} elements of the payload",
+                    shape_text(declared)
+                )));
+            }
+            n / known
+        } else {
+            d as usize
+        };
+        resolved.push(d);
+        if d != w {
+            break;
+        }
+    }
+    if resolved != want {
+        return Err(Failure::invalid(format!("{name}: expected shape {want:?}, got {}", shape_text(declared))));
+    }
+    if n == count {
+        Ok(false)
+    } else if n == 1 {
+        Ok(true)
+    } else {
+        Err(Failure::invalid(format!(
+            "{name}: shape {want:?} needs {count} elements (or 1 to broadcast), the payload has {n}"
+        )))
+    }
+}
+
+/// The float32 values of a FLOAT tensor of `spec`'s shape, broadcast to the full count.
+/// Values are not checked here (the world names agents in its messages).
+pub fn decode_floats<'a>(t: &'a Tensor, spec: &Spec, scratch: &'a mut Vec<f32>) -> Reply<&'a [f32]> {
+    let Some(Payload::Floats(a)) = &t.payload else {
+        return Err(Failure::invalid(format!(
+            "{}: expected a FLOAT (float32) tensor, got {}",
+            spec.name,
+            payload_name(&t.payload)
+        )));
+    };
+    let broadcast = check_shape(&spec.name, &t.shape, a.array.len(), &spec.shape)?;
+    if broadcast {
+        scratch.clear();
+        scratch.resize(spec.count(), a.array[0]);
+        Ok(scratch)
+    } else {
+        Ok(&a.array)
+    }
+}
+
+/// One boolean per element of `shape` (a `mask`).
+pub fn decode_bools(name: &str, t: &Tensor, shape: &[usize]) -> Reply<Vec<bool>> {
+    let Some(Payload::Bools(a)) = &t.payload else {
+        return Err(Failure::invalid(format!("{name}: expected a BOOL tensor, got {}", payload_name(&t.payload))));
+    };
+    let broadcast = check_shape(name, &t.shape, a.array.len(), shape)?;
+    Ok(if broadcast { vec![a.array[0]; shape.iter().product()] } else { a.array.clone() })
+}
+
+/// Non-negative integers of any integer dtype (a `seed`, `num_envs`).
+pub fn decode_u64s(name: &str, t: &Tensor) -> Reply<Vec<u64>> {
+    fn conv<T: Copy + TryInto<u64> + std::fmt::Display>(name: &str, xs: &[T]) -> Reply<Vec<u64>> {
+        xs.iter()
+            .map(|&x| x.try_into().map_err(|_| Failure::invalid(format!("{name}: must be >= 0, got {x}"))))
+            .collect()
+    }
+    let out = match &t.payload {
+        Some(Payload::Int32s(a)) => conv(name, &a.array)?,
+        Some(Payload::Int64s(a)) => conv(name, &a.array)?,
+        Some(Payload::Uint32s(a)) => conv(name, &a.array)?,
+        Some(Payload::Uint64s(a)) => a.array.clone(),
+        Some(Payload::Uint8s(a)) => a.array.iter().map(|&b| u64::from(b)).collect(),
+        Some(Payload::Int8s(a)) => conv(name, &a.array.iter().map(|&b| b as i8).collect::<Vec<_>>())?,
+        p => return Err(Failure::invalid(format!("{name}: expected an integer tensor, got {}", payload_name(p)))),
+    };
+    check_declared(name, t, out.len())?;
+    Ok(out)
+}
+
+/// A declared shape must hold exactly the payload's elements (settings take no broadcasts).
+fn check_declared(name: &str, t: &Tensor, n: usize) -> Reply<()> {
+    let mut count: usize = 1;
+    for &d in &t.shape {
+        if d < 0 {
+            return Err(Failure::invalid(format!("{name}: shape {:?} has a negative dimension", t.shape)));
+        }
+        count = count
+            .checked_mul(d as usize)
+            .ok_or_else(|| Failure::invalid(format!("{name}: shape {:?} has too many elements", t.shape)))?;
+    }
+    if count != n {
+        return Err(Failure::invalid(format!(
+            "{name}: shape {:?} needs {count} elements, the payload has {n}",
+            t.shape
+        )));
+    }
+    Ok(())
+}
+
+/// A single value (a tensor with shape [] and one element).
+pub fn scalar_u64(name: &str, t: &Tensor) -> Reply<u64> {
+    let v = decode_u64s(name, t)?;
+    if !t.shape.is_empty() || v.len() != 1 {
+        return Err(Failure::invalid(format!("{name}: expected a scalar, got shape {:?}", t.shape)));
+    }
+    Ok(v[0])
+}
+
+/// A setting as JSON: a scalar for shape [], a list for a 1-D tensor. Any integer or float
+/// dtype is accepted (Python clients pack ints as INT64 and floats as DOUBLE); the core's serde
+/// types then say what is right for each option.
+pub fn setting_json(name: &str, t: &Tensor) -> Reply<serde_json::Value> {
+    use serde_json::Value as J;
+    let num = |x: f64| serde_json::Number::from_f64(x).map(J::Number);
+    let items: Option<Vec<J>> = match &t.payload {
+        Some(Payload::Floats(a)) => a.array.iter().map(|&x| num(x as f64)).collect(),
+        Some(Payload::Doubles(a)) => a.array.iter().map(|&x| num(x)).collect(),
+        Some(Payload::Int8s(a)) => Some(a.array.iter().map(|&x| J::from(x as i8)).collect()),
+        Some(Payload::Uint8s(a)) => Some(a.array.iter().map(|&x| J::from(x)).collect()),
+        Some(Payload::Int32s(a)) => Some(a.array.iter().map(|&x| J::from(x)).collect()),
+        Some(Payload::Int64s(a)) => Some(a.array.iter().map(|&x| J::from(x)).collect()),
+        Some(Payload::Uint32s(a)) => Some(a.array.iter().map(|&x| J::from(x)).collect()),
+        Some(Payload::Uint64s(a)) => Some(a.array.iter().map(|&x| J::from(x)).collect()),
+        Some(Payload::Bools(a)) => Some(a.array.iter().map(|&x| J::from(x)).collect()),
+        Some(Payload::Strings(a)) => Some(a.array.iter().map(|x| J::from(x.as_str())).collect()),
+        p => return Err(Failure::invalid(format!("{name}: a setting cannot be {}", payload_name(p)))),
+    };
+    let items = items.ok_or_else(|| Failure::invalid(format!("{name}: must be finite")))?;
+    check_declared(name, t, items.len())?;
+    match t.shape.len() {
+        0 => Ok(items.into_iter().next().unwrap_or(J::Null)),
+        1 => Ok(J::Array(items)),
+        _ => Err(Failure::invalid(format!("{name}: a setting is a scalar or a list, got shape {:?}", t.shape))),
+    }
+}
+
+/// Settings of a request, by name, as JSON values.
+pub fn settings_json(settings: &HashMap<String, Tensor>) -> Reply<Vec<(String, serde_json::Value)>> {
+    let mut out = Vec::with_capacity(settings.len());
+    for (k, t) in settings {
+        out.push((k.clone(), setting_json(k, t)?));
+    }
+    out.sort_by(|a, b| a.0.cmp(&b.0));
+    Ok(out)
+}
+
+fn shape_i32(shape: &[usize]) -> Vec<i32> {
+    shape.iter().map(|&d| d as i32).collect()
+}
+
+pub fn floats(shape: &[usize], v: Vec<f32>) -> Tensor {
+    Tensor { shape: shape_i32(shape), payload: Some(Payload::Floats(tensor::FloatArray { array: v })) }
+}
+pub fn doubles(shape: &[usize], v: Vec<f64>) -> Tensor {
+    Tensor { shape: shape_i32(shape), payload: Some(Payload::Doubles(tensor::DoubleArray { array: v })) }
+}
+pub fn bools(shape: &[usize], v: Vec<bool>) -> Tensor {
+    Tensor { shape: shape_i32(shape), payload: Some(Payload::Bools(tensor::BoolArray { array: v })) }
+}
+pub fn int64s(shape: &[usize], v: Vec<i64>) -> Tensor {
+    Tensor { shape: shape_i32(shape), payload: Some(Payload::Int64s(tensor::Int64Array { array: v })) }
+}
+pub fn uint32s(shape: &[usize], v: Vec<u32>) -> Tensor {
+    Tensor { shape: shape_i32(shape), payload: Some(Payload::Uint32s(tensor::Uint32Array { array: v })) }
+}
+pub fn strings(shape: &[usize], v: Vec<String>) -> Tensor {
+    Tensor { shape: shape_i32(shape), payload: Some(Payload::Strings(tensor::StringArray { array: v })) }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn ft(shape: &[i32], v: Vec<f32>) -> Tensor {
+        Tensor { shape: shape.to_vec(), payload: Some(Payload::Floats(tensor::FloatArray { array: v })) }
+    }
+
+    #[test]
+    fn shapes_with_one_variable_dimension_and_broadcasts_resolve() {
+        let spec = Spec::new("action", DType::Float, &[3, 2]);
+        let mut s = vec![];
+        assert_eq!(decode_floats(&ft(&[3, 2], vec![0.5; 6]), &spec, &mut s).unwrap().len(), 6);
+        assert_eq!(decode_floats(&ft(&[-1, 2], vec![0.5; 6]), &spec, &mut s).unwrap().len(), 6);
+        assert_eq!(decode_floats(&ft(&[3, 2], vec![0.25]), &spec, &mut s).unwrap(), &[0.25; 6]);
+        assert_eq!(decode_floats(&ft(&[], vec![0.25]), &spec, &mut s).unwrap(), &[0.25; 6]);
+    }
+
+    #[test]
+    fn bad_shapes_are_rejected_with_the_field_named() {
+        let spec = Spec::new("action", DType::Float, &[3, 2]);
+        let mut s = vec![];
+        for (shape, n) in [(vec![3, 2, 1], 6), (vec![-1, -1], 6), (vec![3, 3], 9), (vec![3, 2], 5), (vec![-1, 4], 6)] {
+            let e = decode_floats(&ft(&shape, vec![0.0; n]), &spec, &mut s).unwrap_err();
+            assert_eq!(e.code, tonic::Code::InvalidArgument, "{shape:?}");
+            assert!(e.message.starts_with("action: "), "{}", e.message);
+        }
+    }
+
+    #[test]
+    fn absurd_declared_shapes_fail_by_checked_multiplication() {
+        let spec = Spec::new("action", DType::Float, &[3, 2]);
+        let mut s = vec![];
+        let e = decode_floats(&ft(&[i32::MAX, i32::MAX], vec![0.0]), &spec, &mut s).unwrap_err();
+        assert!(e.message.contains("expected shape [3, 2]"), "{}", e.message);
+        let t = Tensor {
+            shape: vec![i32::MAX, i32::MAX, i32::MAX, i32::MAX],
+            payload: Some(Payload::Int64s(tensor::Int64Array { array: vec![1] })),
+        };
+        let e = decode_u64s("seed", &t).unwrap_err();
+        assert!(e.message.contains("too many elements"), "{}", e.message);
+    }
+
+    #[test]
+    fn wrong_dtypes_are_rejected() {
+        let spec = Spec::new("action", DType::Float, &[3, 2]);
+        let t =
+            Tensor { shape: vec![3, 2], payload: Some(Payload::Doubles(tensor::DoubleArray { array: vec![0.0; 6] })) };
+        let e = decode_floats(&t, &spec, &mut vec![]).unwrap_err();
+        assert_eq!(e.message, "action: expected a FLOAT (float32) tensor, got DOUBLE");
+    }
+
+    #[test]
+    fn settings_become_json() {
+        let t = Tensor { shape: vec![], payload: Some(Payload::Int64s(tensor::Int64Array { array: vec![7] })) };
+        assert_eq!(setting_json("seed", &t).unwrap(), serde_json::json!(7));
+        let t = Tensor { shape: vec![2], payload: Some(Payload::Int64s(tensor::Int64Array { array: vec![0, 2] })) };
+        assert_eq!(setting_json("controlled", &t).unwrap(), serde_json::json!([0, 2]));
+        let t = Tensor {
+            shape: vec![],
+            payload: Some(Payload::Strings(tensor::StringArray { array: vec!["cbf".into()] })),
+        };
+        assert_eq!(setting_json("shield", &t).unwrap(), serde_json::json!("cbf"));
+    }
+}

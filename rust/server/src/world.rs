@@ -1,0 +1,490 @@
+//! The server's only door to formation-core: a world built from CreateWorld settings, its
+//! specs (from the core's `EnvSpec` and its one output schema), its steps and resets, and its
+//! outputs as tensors. A world is one env (`Env`) or a batch of B (`BatchEnv`: a leading B
+//! axis on every tensor, NEXT_STEP autoreset).
+//!
+//! Settings: `scenario` (a built-in scenario or family name, or JSON text; never a path),
+//! `seed` (the first reset's), `num_envs`, `num_threads`, `autoreset`, and every env option by
+//! name, deserialised into the core's `EnvOptions` so that the core validates them.
+//!
+//! Observations are the core's output fields under their schema names (`obs`, `costs`,
+//! `reward_terms`, `positions`, ...), except `rewards`, sent as `reward`: the name dm_env_rpc's
+//! adaptor reads the reward from.
+
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::sync::Arc;
+
+use formation_core::env::batch::{Autoreset, BatchEnv};
+use formation_core::env::{Env, EnvOptions, EnvSpec, OutputBuffers};
+use formation_core::error::{plain_message, plain_path};
+use formation_core::scenario::builtin;
+use formation_core::{Error, Family, Scenario};
+use serde_json::Value as Json;
+use tonic::Code;
+
+use crate::error::{Failure, Reply};
+use crate::gen::dm_env_rpc::v1::Tensor;
+use crate::tensor::{self, DType, Spec};
+
+/// Limits a world must fit in.
+#[derive(Clone, Copy, Debug)]
+pub struct Limits {
+    /// Largest num_envs x robots of one world.
+    pub max_env_agents: usize,
+    /// Largest step response (all observations), bytes.
+    pub max_response_bytes: usize,
+}
+
+/// The core's error as a failure: its kind gives the gRPC code and the client's exception,
+/// its text the message (the same as in process).
+fn failure(e: &Error) -> Failure {
+    let kind = e.kind();
+    let code = match kind.grpc_code() {
+        "INVALID_ARGUMENT" => Code::InvalidArgument,
+        "FAILED_PRECONDITION" => Code::FailedPrecondition,
+        "RESOURCE_EXHAUSTED" => Code::ResourceExhausted,
+        "CANCELLED" => Code::Cancelled,
+        _ => Code::Internal,
+    };
+    Failure::new(code, e.to_string()).with_kind(&format!("{kind:?}"))
+}
+
+/// What an env runs on.
+enum Source {
+    Scenario(Scenario),
+    Family(Family),
+}
+
+/// A built-in scenario or family name, or JSON text; anything else is the core's
+/// unknown-scenario error (the server never reads a file named by a client).
+fn source(text: &str) -> Reply<Source> {
+    let t = text.trim_start();
+    let r = if t.starts_with('{') {
+        let is_family = serde_json::from_str::<Json>(t).is_ok_and(|v| v.get("family").is_some());
+        if is_family {
+            Family::from_json(t).map(Source::Family)
+        } else {
+            Scenario::from_json(t).map(Source::Scenario)
+        }
+    } else if builtin::is_family(text) {
+        builtin::family(text).map(Source::Family)
+    } else {
+        builtin::load(text).map(Source::Scenario)
+    };
+    r.map_err(|e| failure(&e))
+}
+
+/// Settings of CreateWorld that are not env options.
+const WORLD_KEYS: [&str; 5] = ["scenario", "seed", "num_envs", "num_threads", "autoreset"];
+
+fn setting_error(path: &str, message: String) -> Failure {
+    failure(&Error::setting(path, message))
+}
+
+fn as_u64(name: &str, v: &Json) -> Reply<u64> {
+    v.as_u64().ok_or_else(|| setting_error(name, format!("expected a non-negative integer, got {v}")))
+}
+
+/// The observation name of an output field.
+fn observation_name(field: &str) -> &str {
+    match field {
+        "rewards" => "reward",
+        f => f,
+    }
+}
+
+fn dtype(numpy: &str) -> DType {
+    match numpy {
+        "float32" => DType::Float,
+        "float64" => DType::Double,
+        "bool" => DType::Bool,
+        "uint32" => DType::Uint32,
+        // The schema's types are the four above (a test checks every field).
+        _ => DType::Double,
+    }
+}
+
+enum Inner {
+    Single(Box<Env>),
+    Batch { env: BatchEnv, out: Box<OutputBuffers> },
+}
+
+/// A world: the env or batch, its specs and its scratch.
+pub struct World {
+    inner: Inner,
+    /// B for a batched world.
+    num_envs: Option<usize>,
+    spec: Arc<EnvSpec>,
+    scenario_json: String,
+    action: Spec,
+    /// (output field name, observation spec); uid = index + 1.
+    outputs: Vec<(&'static str, Spec)>,
+    actions: Vec<f64>,
+    scratch: Vec<f32>,
+}
+
+/// How a step ended, for a single env.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Ended {
+    No,
+    Terminated,
+    Truncated,
+}
+
+/// A field's values as a tensor of `shape`.
+trait ToTensor: Sized {
+    fn tensor(shape: &[usize], v: &[Self]) -> Tensor;
+}
+impl ToTensor for f32 {
+    fn tensor(shape: &[usize], v: &[f32]) -> Tensor {
+        tensor::floats(shape, v.to_vec())
+    }
+}
+impl ToTensor for f64 {
+    fn tensor(shape: &[usize], v: &[f64]) -> Tensor {
+        tensor::doubles(shape, v.to_vec())
+    }
+}
+impl ToTensor for bool {
+    fn tensor(shape: &[usize], v: &[bool]) -> Tensor {
+        tensor::bools(shape, v.to_vec())
+    }
+}
+impl ToTensor for u32 {
+    fn tensor(shape: &[usize], v: &[u32]) -> Tensor {
+        tensor::uint32s(shape, v.to_vec())
+    }
+}
+
+/// `encode(buffers, field, shape)`: one match arm per field of the core's output schema.
+macro_rules! encoder {
+    ($($name:ident: $ty:ident [$($dim:ident),*] $doc:literal;)*) => {
+        fn encode(buf: &OutputBuffers, field: &str, shape: &[usize]) -> Option<Tensor> {
+            match field {
+                $(stringify!($name) => Some(<$ty as ToTensor>::tensor(shape, &buf.$name)),)*
+                _ => None,
+            }
+        }
+    };
+}
+formation_core::for_each_output!(encoder);
+
+impl World {
+    /// Builds a world from CreateWorld's settings (as JSON values, by name).
+    pub fn create(settings: &[(String, Json)], limits: &Limits) -> Reply<World> {
+        let get = |k: &str| settings.iter().find(|(n, _)| n == k).map(|(_, v)| v);
+        let scenario = match get("scenario") {
+            Some(Json::String(s)) => s.clone(),
+            Some(v) => {
+                return Err(setting_error("scenario", format!("expected a string (a name or JSON text), got {v}")))
+            }
+            None => {
+                return Err(setting_error(
+                    "scenario",
+                    "required setting missing (a built-in scenario or family name, or JSON text)".into(),
+                ))
+            }
+        };
+        let seed = get("seed").map(|v| as_u64("seed", v)).transpose()?;
+        let num_envs = get("num_envs").map(|v| as_u64("num_envs", v)).transpose()?;
+        let num_threads = get("num_threads").map(|v| as_u64("num_threads", v)).transpose()?.unwrap_or(0);
+        let autoreset = match get("autoreset") {
+            None => Autoreset::NextStep,
+            Some(Json::String(s)) if s == "next_step" => Autoreset::NextStep,
+            Some(Json::String(s)) if s == "disabled" => Autoreset::Disabled,
+            Some(v) => return Err(setting_error("autoreset", format!("must be 'next_step' or 'disabled', got {v}"))),
+        };
+        if num_envs.is_none() {
+            for key in ["num_threads", "autoreset"] {
+                if get(key).is_some() {
+                    return Err(setting_error(key, "only a batched world (num_envs set) takes it".into()));
+                }
+            }
+        }
+        let options: serde_json::Map<String, Json> =
+            settings.iter().filter(|(k, _)| !WORLD_KEYS.contains(&k.as_str())).cloned().collect();
+        let opts: EnvOptions = serde_path_to_error::deserialize(Json::Object(options)).map_err(|e| {
+            // The binding's wording (`options.<name>: ...`), so remote errors read as local ones.
+            let path = plain_path(&e.path().to_string(), "");
+            let path = if path.is_empty() { "options".to_string() } else { format!("options.{path}") };
+            failure(&Error::Options { path, message: plain_message(&e.into_inner().to_string()) })
+        })?;
+        let src = source(&scenario)?;
+        let resolved = match &src {
+            Source::Scenario(sc) => sc.to_json(),
+            Source::Family(f) => f.to_json(),
+        };
+        let inner = match num_envs {
+            None => {
+                let mut env = match src {
+                    Source::Scenario(sc) => Env::new(sc, opts),
+                    Source::Family(f) => Env::from_family(Arc::new(f), opts),
+                }
+                .map_err(|e| failure(&e))?;
+                if let Some(s) = seed {
+                    env.reset(Some(s)).map_err(|e| failure(&e))?;
+                }
+                Inner::Single(Box::new(env))
+            }
+            Some(b) => {
+                let b = usize::try_from(b).unwrap_or(usize::MAX);
+                if b == 0 {
+                    return Err(setting_error("num_envs", "must be >= 1, got 0".into()));
+                }
+                let n = match &src {
+                    Source::Scenario(sc) => sc.num_agents(),
+                    Source::Family(f) => f.sample(0).map_err(|e| failure(&e))?.scenario.num_agents(),
+                };
+                if b.checked_mul(n).is_none_or(|x| x > limits.max_env_agents) {
+                    return Err(failure(&Error::limit(
+                        "num_envs",
+                        format!(
+                            "{b} envs x {n} robots is over this server's limit of {} robots per world",
+                            limits.max_env_agents
+                        ),
+                    )));
+                }
+                let threads = usize::try_from(num_threads).unwrap_or(usize::MAX);
+                let env = match src {
+                    Source::Scenario(sc) => BatchEnv::new(sc, opts, b, threads, autoreset),
+                    Source::Family(f) => BatchEnv::from_family(f, opts, b, threads, autoreset),
+                }
+                .map_err(|e| failure(&e))?;
+                let out = Box::new(env.buffers());
+                Inner::Batch { env, out }
+            }
+        };
+        let spec = match &inner {
+            Inner::Single(e) => e.spec_arc(),
+            Inner::Batch { env, .. } => env.env(0).spec_arc(),
+        };
+        let num_envs = num_envs.map(|b| b as usize);
+        let lead = |rest: &[usize]| -> Vec<usize> { num_envs.into_iter().chain(rest.iter().copied()).collect() };
+        let mut outputs = Vec::with_capacity(spec.outputs.len());
+        for a in &spec.outputs {
+            let field = formation_core::env::outputs::field(&a.name).map(|f| f.name).unwrap_or("");
+            let mut s = Spec::new(observation_name(field), dtype(a.dtype), &lead(&a.shape));
+            if let (Some(lo), Some(hi)) = (a.low, a.high) {
+                s = s.bounded(lo, hi);
+            }
+            outputs.push((field, s));
+        }
+        let bytes =
+            outputs.iter().map(|(_, s)| s.count().saturating_mul(s.dtype.size())).fold(0usize, usize::saturating_add);
+        if bytes > limits.max_response_bytes {
+            return Err(failure(&Error::limit(
+                "num_envs",
+                format!(
+                    "a step response of this world would hold {bytes} bytes, over this server's limit of {} bytes",
+                    limits.max_response_bytes
+                ),
+            )));
+        }
+        let k = spec.agents.len();
+        let (lo, hi) = (spec.action.low.unwrap_or(-1.0), spec.action.high.unwrap_or(1.0));
+        let action = Spec::new("action", DType::Float, &lead(&[k, 2])).bounded(lo, hi);
+        let mut world = World {
+            actions: vec![0.0; action.count()],
+            action,
+            inner,
+            num_envs,
+            spec,
+            scenario_json: resolved,
+            outputs,
+            scratch: vec![],
+        };
+        if let Inner::Batch { env, out } = &mut world.inner {
+            let seeds: Vec<u64> = match seed {
+                Some(s) => (0..env.num_envs() as u64).map(|b| s.wrapping_add(b)).collect(),
+                None => vec![],
+            };
+            env.reset(&seeds, &[], out.outputs()).map_err(|e| failure(&e))?;
+        }
+        Ok(world)
+    }
+
+    /// The action spec (uid 1).
+    pub fn action_spec(&self) -> &Spec {
+        &self.action
+    }
+    /// The observation specs; uid = index + 1.
+    pub fn observation_specs(&self) -> impl Iterator<Item = &Spec> {
+        self.outputs.iter().map(|(_, s)| s)
+    }
+    pub fn num_observations(&self) -> usize {
+        self.outputs.len()
+    }
+    pub fn num_envs(&self) -> Option<usize> {
+        self.num_envs
+    }
+    pub fn agents(&self) -> &[String] {
+        &self.spec.agents
+    }
+    pub fn reward_terms(&self) -> &[&'static str] {
+        &self.spec.reward_terms
+    }
+    pub fn scenario_json(&self) -> &str {
+        &self.scenario_json
+    }
+    /// The core's EnvSpec as JSON (observation blocks, bounds, docs).
+    pub fn spec_json(&self) -> String {
+        self.spec.to_json()
+    }
+    pub fn dt(&self) -> f64 {
+        self.spec.dt
+    }
+    pub fn max_cycles(&self) -> usize {
+        self.spec.max_cycles
+    }
+
+    /// Checks an action tensor (dtype, shape, finite, within bounds) into the world's action buffer.
+    pub fn set_action(&mut self, t: &Tensor) -> Reply<()> {
+        let vals = tensor::decode_floats(t, &self.action, &mut self.scratch)?;
+        let (lo, hi) = self.action.bounds.unwrap_or((-1.0, 1.0));
+        let k = self.spec.agents.len();
+        for (pos, &x) in vals.iter().enumerate() {
+            if !(lo..=hi).contains(&f64::from(x)) {
+                let (e, c) = (pos / (2 * k), (pos % (2 * k)) / 2);
+                let pair = [vals[(e * k + c) * 2], vals[(e * k + c) * 2 + 1]];
+                let who = match self.num_envs {
+                    Some(_) => format!("env {e}, {}", self.spec.agents[c]),
+                    None => self.spec.agents[c].clone(),
+                };
+                let what = if x.is_finite() { format!("must be in [{lo}, {hi}]") } else { "must be finite".into() };
+                let e = Error::Action { path: who, message: format!("action {what}, got [{}, {}]", pair[0], pair[1]) };
+                return Err(failure(&e));
+            }
+        }
+        for (d, &x) in self.actions.iter_mut().zip(vals) {
+            *d = f64::from(x);
+        }
+        Ok(())
+    }
+
+    /// Steps with the last set action. A panic inside the core is caught and reported as
+    /// INTERNAL (the caller marks the world broken).
+    pub fn step(&mut self) -> Reply<Ended> {
+        let actions = &self.actions;
+        let inner = &mut self.inner;
+        let r = catch_unwind(AssertUnwindSafe(|| match inner {
+            Inner::Single(env) => env.step(actions).map(|()| {
+                if env.terminated {
+                    Ended::Terminated
+                } else if env.truncated {
+                    Ended::Truncated
+                } else {
+                    Ended::No
+                }
+            }),
+            Inner::Batch { env, out } => env.step(actions, out.outputs()).map(|()| Ended::No),
+        }));
+        match r {
+            Ok(r) => r.map_err(|e| failure(&e)),
+            Err(_) => Err(Failure::internal("the step panicked inside the simulation")),
+        }
+    }
+
+    /// Resets: a single env with `seeds[0]` (none: its stream continues); a batch with env b
+    /// seeded `seeds[b]` (empty: streams continue), where `mask` is true (empty: all).
+    pub fn reset(&mut self, seeds: &[u64], mask: &[bool]) -> Reply<()> {
+        let inner = &mut self.inner;
+        let r = catch_unwind(AssertUnwindSafe(|| match inner {
+            Inner::Single(env) => env.reset(seeds.first().copied()),
+            Inner::Batch { env, out } => env.reset(seeds, mask, out.outputs()),
+        }));
+        match r {
+            Ok(r) => r.map_err(|e| failure(&e)),
+            Err(_) => Err(Failure::internal("the reset panicked inside the simulation")),
+        }
+    }
+
+    /// Observation `uid` (1-based) as a tensor, or None for an unknown uid.
+    pub fn observe(&self, uid: u64) -> Option<Tensor> {
+        let idx = usize::try_from(uid).ok()?.checked_sub(1)?;
+        let (field, spec) = self.outputs.get(idx)?;
+        let buf = match &self.inner {
+            Inner::Single(env) => env.outputs(),
+            Inner::Batch { out, .. } => out,
+        };
+        encode(buf, field, &spec.shape)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const LIMITS: Limits = Limits { max_env_agents: 1 << 22, max_response_bytes: 64 << 20 };
+
+    fn settings(pairs: &[(&str, Json)]) -> Vec<(String, Json)> {
+        pairs.iter().map(|(k, v)| (k.to_string(), v.clone())).collect()
+    }
+
+    #[test]
+    fn every_output_field_is_an_observation_with_its_data() {
+        let w = World::create(&settings(&[("scenario", "paper_fig1_v0".into())]), &LIMITS).unwrap();
+        assert_eq!(w.num_observations(), formation_core::env::outputs::FIELDS.len());
+        for (uid, spec) in (1..).zip(w.observation_specs()) {
+            let t = w.observe(uid).unwrap_or_else(|| panic!("{} has no encoder", spec.name));
+            assert_eq!(t.shape, spec.shape.iter().map(|&d| d as i32).collect::<Vec<_>>(), "{}", spec.name);
+            assert_eq!(tensor::payload_dtype(&t.payload), Some(spec.dtype), "{}", spec.name);
+        }
+        assert!(w.observe(0).is_none() && w.observe(w.num_observations() as u64 + 1).is_none());
+    }
+
+    #[test]
+    fn a_single_world_steps_like_the_core_env() {
+        let mut w =
+            World::create(&settings(&[("scenario", "paper_fig1_v0".into()), ("seed", 3.into())]), &LIMITS).unwrap();
+        let mut env = Env::new(builtin::load("paper_fig1_v0").unwrap(), EnvOptions::default()).unwrap();
+        env.reset(Some(3)).unwrap();
+        let k = env.controlled().len();
+        let t = tensor::floats(&[k, 2], vec![0.25; 2 * k]);
+        for _ in 0..50 {
+            w.set_action(&t).unwrap();
+            w.step().unwrap();
+            env.step(&vec![0.25; 2 * k]).unwrap();
+        }
+        assert_eq!(w.observe(1).unwrap(), tensor::floats(&[k, env.obs_dim()], env.outputs().obs.clone()));
+    }
+
+    #[test]
+    fn bad_settings_fail_with_the_core_message() {
+        let e = World::create(&settings(&[("scenario", "no_such_v0".into())]), &LIMITS).err().unwrap();
+        assert_eq!(e.code, Code::InvalidArgument);
+        assert_eq!(e.message, builtin::load("no_such_v0").err().unwrap().to_string());
+        let e = World::create(&settings(&[("scenario", "paper_fig1_v0".into()), ("u_max", (-1.0).into())]), &LIMITS)
+            .err()
+            .unwrap();
+        assert!(e.message.contains("u_max"), "{}", e.message);
+        let e = World::create(&settings(&[("scenario", "paper_fig1_v0".into()), ("bogus", 1.into())]), &LIMITS)
+            .err()
+            .unwrap();
+        assert!(e.message.contains("bogus"), "{}", e.message);
+        let e = World::create(&settings(&[("u_max", 1.0.into())]), &LIMITS).err().unwrap();
+        assert!(e.message.starts_with("scenario: required"), "{}", e.message);
+    }
+
+    #[test]
+    fn out_of_range_actions_name_agent_and_values() {
+        let mut w = World::create(&settings(&[("scenario", "paper_fig1_v0".into())]), &LIMITS).unwrap();
+        let k = w.agents().len();
+        let mut v = vec![0.0f32; 2 * k];
+        v[3] = 2.0;
+        let e = w.set_action(&tensor::floats(&[k, 2], v)).unwrap_err();
+        assert_eq!(e.message, "agent_1: action must be in [-1, 1], got [0, 2]");
+        let mut v = vec![0.0f32; 2 * k];
+        v[0] = f32::NAN;
+        let e = w.set_action(&tensor::floats(&[k, 2], v)).unwrap_err();
+        assert_eq!(e.message, "agent_0: action must be finite, got [NaN, 0]");
+    }
+
+    #[test]
+    fn oversize_batches_are_resource_exhausted() {
+        let limits = Limits { max_env_agents: 1000, max_response_bytes: 64 << 20 };
+        let e = World::create(&settings(&[("scenario", "paper_fig1_v0".into()), ("num_envs", 1000.into())]), &limits)
+            .err()
+            .unwrap();
+        assert_eq!(e.code, Code::ResourceExhausted);
+    }
+}
