@@ -73,7 +73,9 @@ def test_project_descriptor_equals_official(module):
     _normalise(official)
     _normalise(ours)
     a, b = _fields(official), _fields(ours)
-    assert sorted(a) == sorted(b), f"fields differ: only official {sorted(set(a) - set(b))}, only ours {sorted(set(b) - set(a))}"
+    assert sorted(a) == sorted(b), (
+        f"fields differ: only official {sorted(set(a) - set(b))}, only ours {sorted(set(b) - set(a))}"
+    )
     for key, f in a.items():
         assert b[key] == f, f"{key}: official {f} != ours {b[key]}"
     # Everything else too: enums, services, oneofs, reserved ranges, map entries, options, order.
