@@ -14,6 +14,7 @@ import pytest
 import formation_gym as fg
 from formation_gym import bench
 from formation_gym.cli import main
+from formation_gym.errors import LimitError, OptionsError
 
 FAMILIES = ["random_sparse_v0", "random_dense_v0", "random_large_v0", "corridor_v0"]
 
@@ -252,3 +253,238 @@ def test_paper_no_diffusion_with_dopri5_is_the_converged_sliding_solution():
     assert fine[0] > fine[1] > fine[2]  # converging from above
     assert abs(dp - fine[2]) < 0.005 * dp
     assert fine[0] > 1.5 * dp
+
+
+# --- streaming, resume, interruption (issue 12, items 5 and 6) -------------------------------
+
+
+def journal_rows(out) -> list[dict]:
+    """The finished rows in a run's journal (header and a torn last line left out)."""
+    path = out / "journal.jsonl"
+    if not path.exists():
+        return []
+    return [json.loads(line)["row"] for line in path.read_text().splitlines()[1:] if line.endswith("}")]
+
+
+def zero_policy(obs):
+    return np.zeros((obs.shape[0], 2))
+
+
+class InterruptAt:
+    """A still policy that raises KeyboardInterrupt (as Ctrl-C would) at its n-th call."""
+
+    def __init__(self, n: int) -> None:
+        self.n, self.calls = n, 0
+
+    def __call__(self, obs):
+        self.calls += 1
+        if self.calls == self.n:
+            raise KeyboardInterrupt
+        return zero_policy(obs)
+
+
+RESUME_RUN = dict(families=["corridor_v0"], episodes=4, seed=11, progress=False)
+
+
+def resume_controllers(policy) -> list:
+    return ["paper", "zero", bench.PolicyController("still", policy, shield="cbf")]
+
+
+@pytest.fixture(scope="module")
+def uninterrupted() -> bench.BenchResult:
+    return bench.run(controllers=resume_controllers(zero_policy), **RESUME_RUN)
+
+
+class NotesRowsOnDisk:
+    """A still policy that notes, at the first step of each episode, how many rows are on disk."""
+
+    def __init__(self, out, steps: int) -> None:
+        self.out, self.steps, self.calls, self.on_disk = out, steps, 0, []
+
+    def __call__(self, obs):
+        if self.calls % self.steps == 0:
+            self.on_disk.append(len(journal_rows(self.out)))
+        self.calls += 1
+        return zero_policy(obs)
+
+
+def test_rows_stream_to_the_journal_as_episodes_finish(tmp_path):
+    out = tmp_path / "run"
+    steps = {fg.sample_scenario("corridor_v0", s).steps for s in (11, 12, 13)}
+    assert len(steps) == 1
+    policy = NotesRowsOnDisk(out, steps.pop())
+    res = bench.run(
+        ["corridor_v0"], [bench.PolicyController("still", policy)], episodes=3, seed=11, progress=False, out=str(out)
+    )
+    # Episode e of the policy starts with the rows of episodes 0 .. e-1 on disk.
+    assert policy.on_disk == [0, 1, 2]
+    assert journal_rows(out) == res.rows  # exact, through JSON
+    assert (out / "rows.csv").read_text() == res.csv()  # the last checkpoint is the whole run
+
+
+def test_an_unwritable_out_is_found_before_any_episode_runs(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    calls = []
+
+    def policy(obs):
+        calls.append(1)
+        return zero_policy(obs)
+
+    with pytest.raises(OSError, match=r"out: cannot write to .*file/sub"):
+        bench.run(["corridor_v0"], ["zero", bench.PolicyController("p", policy)], episodes=2, out=str(blocker / "sub"))
+    assert calls == []
+
+
+def test_an_interrupted_run_keeps_its_rows_and_resumes_to_the_same_csv(tmp_path, uninterrupted):
+    out = tmp_path / "run"
+    steps = fg.sample_scenario("corridor_v0", 11).steps
+    with pytest.raises(bench.BenchInterrupted, match=r"interrupted: \d+ of 12 episodes saved in .*journal.jsonl"):
+        # Ctrl-C in the middle of the policy's second episode.
+        bench.run(controllers=resume_controllers(InterruptAt(steps + 100)), out=str(out), **RESUME_RUN)
+    saved = journal_rows(out)
+    assert 1 <= len(saved) < 12
+    by_key = {(r["episode"], r["controller"]): r for r in uninterrupted.rows}
+    assert all(r == by_key[(r["episode"], r["controller"])] for r in saved)
+    assert ("still" in {r["controller"] for r in saved}) and (1, "still") not in {
+        (r["episode"], r["controller"]) for r in saved
+    }
+    # The checkpointed rows.csv is a whole CSV of the finished rows, in job order.
+    partial = list(csv.DictReader((out / "rows.csv").read_text().splitlines()))
+    order = [(r["episode"], r["controller"]) for r in uninterrupted.rows]
+    keys = [(int(r["episode"]), r["controller"]) for r in partial]
+    assert sorted(keys, key=order.index) == keys and len(keys) == len(saved)
+
+    # Starting afresh over it would lose those rows: refused; another run's arguments: refused.
+    with pytest.raises(OptionsError, match=r"holds an unfinished run \(\d+ of 12 episodes done\); resume it"):
+        bench.run(controllers=resume_controllers(zero_policy), out=str(out), **RESUME_RUN)
+    with pytest.raises(OptionsError, match=r"is of another run \(episodes 4 -> 5\)"):
+        bench.run(
+            controllers=resume_controllers(zero_policy), out=str(out), resume=True, **{**RESUME_RUN, "episodes": 5}
+        )
+
+    ran = []
+
+    def counting(obs):
+        ran.append(1)
+        return zero_policy(obs)
+
+    res = bench.run(controllers=resume_controllers(counting), out=str(out), resume=True, **RESUME_RUN)
+    assert res.csv() == uninterrupted.csv()
+    assert res.config["resumed_episodes"] == len(saved)
+    done_still = sum(r["controller"] == "still" for r in saved)
+    assert len(ran) == (4 - done_still) * steps  # finished episodes are not run again
+    res.write(str(out), plots=False)
+    assert (out / "rows.csv").read_text() == uninterrupted.csv()  # byte for byte
+    assert not (out / "journal.jsonl").exists()  # complete and reported
+
+
+def test_a_line_torn_by_a_crash_is_dropped_and_its_episode_rerun(tmp_path, uninterrupted):
+    out = tmp_path / "run"
+    with pytest.raises(KeyboardInterrupt):
+        bench.run(controllers=resume_controllers(InterruptAt(5)), out=str(out), **RESUME_RUN)
+    with open(out / "journal.jsonl", "a") as f:
+        f.write('{"job": 2, "row": {"family": "corr')  # a crash in the middle of a write
+    res = bench.run(controllers=resume_controllers(zero_policy), out=str(out), resume=True, **RESUME_RUN)
+    assert res.csv() == uninterrupted.csv()
+    lines = (out / "journal.jsonl").read_text().splitlines()
+    assert all(json.loads(line) for line in lines)  # the torn line is gone, no line is corrupt
+
+
+def test_resume_without_a_journal_starts_afresh(tmp_path, uninterrupted):
+    res = bench.run(controllers=resume_controllers(zero_policy), out=str(tmp_path / "new"), resume=True, **RESUME_RUN)
+    assert res.csv() == uninterrupted.csv() and res.config["resumed_episodes"] == 0
+
+
+def test_json_reports_are_strict_json(tmp_path):
+    """One episode has no confidence interval (nan): null in summary.json, not NaN."""
+    res = bench.run(["random_sparse_v0"], ["paper"], episodes=1, progress=False)
+    res.write(str(tmp_path), plots=False)
+
+    def refuse(name):
+        raise ValueError(f"non-standard JSON constant {name}")
+
+    for f in ("rows.json", "summary.json", "config.json"):
+        json.loads((tmp_path / f).read_text(), parse_constant=refuse)
+    assert json.loads((tmp_path / "summary.json").read_text())[0]["path_length"][1] is None
+
+
+def test_bench_settings_are_option_errors_with_their_name():
+    for kw, match in [
+        ({"episodes": 0}, r"episodes: must be >= 1, got 0"),
+        ({"episodes": -2}, r"episodes: must be >= 1, got -2"),
+        ({"workers": -1}, r"workers: must be >= 0, got -1"),
+        ({"seed": -1}, r"seed: must be in \[0, 18446744073709551615\], got -1"),
+        ({"seed": 2**64 - 1, "episodes": 2}, r"seed: seed \+ episodes - 1 must be <= "),
+        ({"backend": "dask"}, r"backend: must be 'local' or 'ray'"),
+        ({"resume": True}, r"resume: needs out"),
+    ]:
+        with pytest.raises(OptionsError, match=match):
+            bench.run(["corridor_v0"], ["zero"], **{"episodes": 1, **kw})
+    with pytest.raises(LimitError, match=r"threads: must be <= 256"):
+        bench.run(["corridor_v0"], ["zero"], episodes=1, workers=10**6, progress=False)
+    with pytest.raises(OptionsError, match=r"options.shield"):
+        bench.run(["corridor_v0"], [bench.PolicyController("p", zero_policy, shield="cbff")], episodes=1)
+
+
+# --- policies trained on a family env (issue 11, item 2) -------------------------------------
+
+
+def test_a_policy_trained_on_a_family_env_is_evaluated_in_that_env():
+    """On random_n4_v0 the family env has 31 observations per robot whatever the graph; a
+    layout's own env has 24 on ring graphs. The bench gives a policy the family's layout."""
+    from formation_gym import _core
+
+    fam = fg.load_family("random_n4_v0")
+    own = {_core.Env(fam.sample(s)[0], {}).obs_dim for s in range(20, 26)}
+    family_dim = _core.Env(fam, {}).obs_dim
+    assert family_dim == 31 and own == {24, 31}  # the seeds cover both graph kinds
+    shapes = set()
+    weights = np.zeros((family_dim, 2))  # a linear policy trained on the family env, whose weights are 0
+
+    def trained(obs):
+        shapes.add(obs.shape)
+        return obs @ weights  # fails on 24 observations
+
+    py = bench.run(["random_n4_v0"], [bench.PolicyController("zero", trained)], episodes=6, seed=20, progress=False)
+    assert shapes == {(4, 31)}
+    # The rows are the reference path's, bit for bit (a layout drawn by the env's reset is the
+    # family's sample of that seed).
+    core = bench.run(["random_n4_v0"], ["zero"], episodes=6, seed=20, progress=False)
+    assert py.rows == core.rows
+    # The mode reaches the env: a zero residual on the paper's law is the paper's law (the same
+    # metrics; the integrator's work differs, as the env stops at every step).
+    paper = bench.run(["random_n4_v0"], ["paper"], episodes=2, seed=20, progress=False)
+    residual = bench.run(
+        ["random_n4_v0"],
+        [bench.PolicyController("paper", trained, mode="residual")],
+        episodes=2,
+        seed=20,
+        progress=False,
+    )
+    drop = lambda rows: [{k: v for k, v in r.items() if k != "rhs_evals"} for r in rows]  # noqa: E731
+    assert drop(residual.rows) == drop(paper.rows)
+
+
+def test_a_diverged_policy_episode_is_a_failed_row_not_a_failed_bench(monkeypatch):
+    from formation_gym.bench import episodes
+
+    real = episodes.policy_env
+
+    class Diverging:
+        def __init__(self, env):
+            self.env, self.n = env, 0
+
+        def __getattr__(self, name):
+            return getattr(self.env, name)
+
+        def step(self, a):
+            self.n += 1
+            if self.n == 50:
+                raise fg.SimulationError("integration diverged at t = 0.5: step size underflow")
+            self.env.step(a)
+
+    monkeypatch.setattr(episodes, "policy_env", lambda *a: Diverging(real(*a)))
+    res = bench.run(["corridor_v0"], [bench.PolicyController("p", zero_policy)], episodes=2, progress=False)
+    assert [r["error"] for r in res.rows] == ["integration diverged at t = 0.5: step size underflow"] * 2
+    assert not any(r["success"] for r in res.rows)

@@ -1,4 +1,11 @@
-"""Command line: ``formation-gym run [SCENARIO] [--out DIR]``."""
+"""Command line: ``formation-gym run [SCENARIO] [--out DIR]``, ``formation-gym bench FAMILY ...``,
+``formation-gym list``.
+
+Every failure is one line on stderr, ``formation-gym: error: ...``, and a non-zero exit: 2 for
+bad input (arguments, scenarios, families, options, controllers), 1 for a run that failed
+(integration diverged, a file that cannot be written, a missing extra), 130 for Ctrl-C. Set
+``FORMATION_GYM_DEBUG=1`` to see the traceback of an unexpected error.
+"""
 
 from __future__ import annotations
 
@@ -6,12 +13,39 @@ import argparse
 import json
 import os
 import sys
+from typing import Any
 
-from formation_gym.errors import ScenarioError, SimulationError
-from formation_gym.scenarios import builtin_names
-from formation_gym.sim import simulate
+from formation_gym.scenarios import builtin_names, family_names
 
 DEFAULT_SCENARIO = "paper_fig1_v0"
+
+#: Exit codes.
+EXIT_INPUT, EXIT_FAILED, EXIT_INTERRUPTED = 2, 1, 130
+
+
+class UsageError(Exception):
+    """A command line that argparse refuses (the message is its one-line complaint)."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with its complaint as one line (no usage block), raised instead of exiting."""
+
+    def error(self, message: str):
+        raise UsageError(f"{self.prog}: error: {message} (see {self.prog} --help)")
+
+
+def _int_at_least(low: int):
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if v < low:
+            raise argparse.ArgumentTypeError(f"must be >= {low}, got {v}")
+        return v
+
+    parse.__name__ = f"integer >= {low}"
+    return parse
 
 
 def _summary(m: dict) -> str:
@@ -22,7 +56,7 @@ def _summary(m: dict) -> str:
             "time to converge (tol %g)" % m["converge_tol"],
             "not converged" if m["time_to_converge"] is None else f"{m['time_to_converge']:.2f} s",
         ),
-        ("min clearance to any obstacle", f"{m['min_clearance_overall']:.4f}"),
+        ("min clearance to any obstacle", _num(m["min_clearance_overall"], "{:.4f}")),
         ("annulus entries", str(sum(e["kind"] == "enter" for e in m["annulus_events"]))),
         ("collisions", str(len(m["collisions"]))),
         ("Assumption 2.1 violated for", f"{m['assumption_2_1_violation_time']:.3f} s"),
@@ -38,8 +72,14 @@ def _summary(m: dict) -> str:
     return "\n".join(lines)
 
 
+def _num(x: Any, fmt: str) -> str:
+    return "n/a" if x is None else fmt.format(x)
+
+
 def cmd_run(args: argparse.Namespace) -> int:
-    overrides = {}
+    from formation_gym.sim import simulate
+
+    overrides: dict[str, Any] = {}
     if args.integrator:
         overrides["sim"] = {"integrator": args.integrator}
     tr = simulate(args.scenario, progress=not args.quiet, **overrides)
@@ -66,8 +106,11 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def cmd_bench(args: argparse.Namespace) -> int:
     from formation_gym import bench
+    from formation_gym.bench.reports import check_readme
 
     ctrls = [bench.parse_controller(c.strip()) for c in args.controllers.split(",") if c.strip()]
+    if args.readme:
+        check_readme(args.readme)  # before the run, not after it
     res = bench.run(
         args.families,
         ctrls,
@@ -77,6 +120,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
         backend=args.backend,
         ray_address=args.ray_address,
         progress=not args.quiet,
+        out=args.out,
+        resume=args.resume,
     )
     wrote = res.write(args.out, plots=not args.no_plot, trajectories=0 if args.no_plot else args.trajectories)
     if args.readme:
@@ -88,12 +133,24 @@ def cmd_bench(args: argparse.Namespace) -> int:
         )
         wrote.append(args.readme)
     print(res.markdown())
-    print(f"\n{len(res.rows)} episodes in {res.config['elapsed_s']} s; wrote {', '.join(wrote)} to {args.out}/")
+    resumed = f" ({res.config['resumed_episodes']} from the journal)" if res.config["resumed_episodes"] else ""
+    print(
+        f"\n{len(res.rows)} episodes{resumed} in {res.config['elapsed_s']} s; wrote {', '.join(wrote)} to {args.out}/"
+    )
     return 0
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="formation-gym", description=__doc__)
+def cmd_list(args: argparse.Namespace) -> int:
+    print("\n".join(builtin_names()))
+    print("\n".join(f"{n} (family)" for n in family_names()))
+    return 0
+
+
+def parser() -> argparse.ArgumentParser:
+    """The command line's parser."""
+    from formation_gym.bench import CONTROLLERS
+
+    ap = _Parser(prog="formation-gym", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="command")
     run = sub.add_parser("run", help="simulate a scenario with the paper's law; write trajectory, metrics and plot")
     run.add_argument(
@@ -106,8 +163,6 @@ def main(argv: list[str] | None = None) -> int:
     run.add_argument("--integrator", choices=["rk4", "dopri5"], help="override sim.integrator")
     run.add_argument("--no-plot", action="store_true", help="skip trajectory.png")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
-    from formation_gym.bench import CONTROLLERS
-    from formation_gym.scenarios import family_names
 
     b = sub.add_parser("bench", help="compare controllers on seeded random layouts of scenario families")
     b.add_argument(
@@ -118,39 +173,84 @@ def main(argv: list[str] | None = None) -> int:
         default=",".join(CONTROLLERS),
         help="comma-separated: "
         + ", ".join(CONTROLLERS)
-        + ", or py:module:function[:shield] (default: all reference controllers)",
+        + ", or py:module:function[:shield[:mode]] for a Python policy (shield none/paper/cbf, mode replace/residual;"
+        " the module may be in the current directory) (default: all reference controllers)",
     )
     b.add_argument(
-        "--episodes", type=int, default=100, help="layouts per family (default 100); episode e uses seed SEED + e"
+        "--episodes",
+        type=_int_at_least(1),
+        default=100,
+        help="layouts per family (default 100); episode e uses seed SEED + e",
     )
-    b.add_argument("--seed", type=int, default=0, help="first layout seed (default 0)")
-    b.add_argument("--workers", type=int, default=0, help="threads, 0 = all cores (results do not depend on it)")
+    b.add_argument("--seed", type=_int_at_least(0), default=0, help="first layout seed (default 0)")
+    b.add_argument(
+        "--workers", type=_int_at_least(0), default=0, help="threads, 0 = all cores (results do not depend on it)"
+    )
     b.add_argument("--backend", choices=["local", "ray"], default="local")
     b.add_argument(
         "--ray-address", default=None, help="ray.init(address=...) for --backend ray (default: start a local cluster)"
     )
-    b.add_argument("--out", default="runs/bench", help="output folder (default runs/bench)")
-    b.add_argument("--trajectories", type=int, default=4, help="sample trajectory panels per family (default 4)")
+    b.add_argument(
+        "--out",
+        default="runs/bench",
+        help="output folder (default runs/bench); rows stream to OUT/journal.jsonl as episodes finish",
+    )
+    b.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the interrupted run in OUT (same families, controllers, episodes and seed) without "
+        "rerunning its finished episodes; the CSV is the same as an uninterrupted run's",
+    )
+    b.add_argument(
+        "--trajectories", type=_int_at_least(0), default=4, help="sample trajectory panels per family (default 4)"
+    )
     b.add_argument("--no-plot", action="store_true", help="skip the box plots and trajectory figures")
     b.add_argument("--quiet", action="store_true", help="no progress bar")
     b.add_argument(
         "--readme", default=None, help="also write the summary table between the bench markers of this Markdown file"
     )
     sub.add_parser("list", help="list the built-in scenarios and scenario families")
-    args = ap.parse_args(argv)
-    if args.command is None:
-        args = ap.parse_args(["run", *(argv or [])])
+    return ap
+
+
+COMMANDS = {"run": cmd_run, "bench": cmd_bench, "list": cmd_list}
+
+
+def _one_line(e: BaseException) -> str:
+    """The message of ``e`` on one line (a multi-line message joined)."""
+    return " ".join(str(e).split()) or type(e).__name__
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Runs the command line ``argv`` (default ``sys.argv[1:]``); returns the exit code."""
+    argv = list(sys.argv[1:] if argv is None else argv)
     try:
-        if args.command == "list":
-            print("\n".join(builtin_names()))
-            print("\n".join(f"{n} (family)" for n in family_names()))
-            return 0
-        if args.command == "bench":
-            return cmd_bench(args)
-        return cmd_run(args)
-    except (ScenarioError, SimulationError) as e:
-        print(f"formation-gym: error: {e}", file=sys.stderr)
-        return 2
+        ap = parser()
+        try:
+            args = ap.parse_args(argv)
+            if args.command is None:
+                args = ap.parse_args(["run", *argv])
+        except SystemExit as e:  # --help
+            return e.code if isinstance(e.code, int) else 0
+        return COMMANDS[args.command](args)
+    except UsageError as e:
+        print(_one_line(e), file=sys.stderr)
+        return EXIT_INPUT
+    except KeyboardInterrupt as e:
+        return _fail(_one_line(e) if str(e) else "interrupted", EXIT_INTERRUPTED)
+    except ValueError as e:  # ScenarioError, OptionsError, ActionError, LimitError
+        return _fail(f"error: {_one_line(e)}", EXIT_INPUT)
+    except (RuntimeError, OSError, ImportError) as e:  # SimulationError, PreconditionError, files, extras
+        return _fail(f"error: {_one_line(e)}", EXIT_FAILED)
+    except Exception as e:
+        if os.environ.get("FORMATION_GYM_DEBUG"):
+            raise
+        return _fail(f"internal error: {type(e).__name__}: {_one_line(e)} (FORMATION_GYM_DEBUG=1 shows where)", 1)
+
+
+def _fail(message: str, code: int) -> int:
+    print(f"formation-gym: {message}", file=sys.stderr)
+    return code
 
 
 if __name__ == "__main__":  # pragma: no cover

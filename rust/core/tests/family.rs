@@ -1,10 +1,11 @@
 //! Scenario families, the reference controllers and the bench runner.
 
-use std::sync::atomic::{AtomicBool, AtomicUsize};
-use std::time::Instant;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
 
+use formation_core::env::batch::MAX_THREADS;
 use formation_core::model::avoidance::boundary_distance;
-use formation_core::run::bench::{run_episode, run_jobs, Job};
+use formation_core::run::bench::{run_episode, run_jobs, Finished, Job};
 use formation_core::run::controller::Baseline;
 use formation_core::scenario::family::{Count, FamilySpec};
 use formation_core::{scenario::builtin, simulate_with, Family};
@@ -161,7 +162,7 @@ fn rows_do_not_depend_on_the_thread_count() {
             }
         }
     }
-    let run = |threads| run_jobs(&fams, &jobs, threads, &AtomicUsize::new(0), &AtomicBool::new(false)).unwrap();
+    let run = |threads| run_jobs(&fams, &jobs, threads, &Finished::default(), &AtomicBool::new(false)).unwrap();
     let one = run(1);
     let two = run(2);
     assert_eq!(one, two);
@@ -182,16 +183,80 @@ fn a_cancelled_run_stops_with_an_error() {
     let fams = vec![builtin::family("random_sparse_v0").unwrap()];
     let jobs: Vec<Job> = (0..50).map(|e| Job { family: 0, episode: e, seed: e, controller: Baseline::Paper }).collect();
     let cancel = AtomicBool::new(true);
-    let e = run_jobs(&fams, &jobs, 2, &AtomicUsize::new(0), &cancel).unwrap_err();
+    let finished = Finished::default();
+    let e = run_jobs(&fams, &jobs, 2, &finished, &cancel).unwrap_err();
     assert!(e.to_string().contains("cancelled"), "{e}");
+    assert_eq!(finished.count(), 0);
+}
+
+fn paper_jobs(episodes: u64) -> Vec<Job> {
+    (0..episodes).map(|e| Job { family: 0, episode: e, seed: 300 + e, controller: Baseline::Paper }).collect()
+}
+
+#[test]
+fn rows_are_handed_over_as_they_finish_and_are_the_rows_returned() {
+    let fams = vec![builtin::family("random_sparse_v0").unwrap()];
+    let jobs = paper_jobs(12);
+    let finished = Finished::default();
+    let mut streamed = vec![];
+    let rows = std::thread::scope(|s| {
+        let run = s.spawn(|| run_jobs(&fams, &jobs, 2, &finished, &AtomicBool::new(false)).unwrap());
+        let mut drains = 0;
+        while !run.is_finished() {
+            let got = finished.drain();
+            drains += usize::from(!got.is_empty());
+            streamed.extend(got);
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        streamed.extend(finished.drain());
+        assert!(drains >= 2, "rows came in {drains} batch(es), not as they finished");
+        run.join().unwrap()
+    });
+    assert_eq!(finished.count(), jobs.len());
+    // Each job once, with its index; in job order they are the rows the run returns.
+    streamed.sort_by_key(|(i, _)| *i);
+    assert_eq!(streamed.iter().map(|(i, _)| *i).collect::<Vec<_>>(), (0..jobs.len()).collect::<Vec<_>>());
+    assert_eq!(streamed.into_iter().map(|(_, r)| r).collect::<Vec<_>>(), rows);
+}
+
+#[test]
+fn a_run_cancelled_midway_keeps_the_rows_that_finished() {
+    let fams = vec![builtin::family("random_sparse_v0").unwrap()];
+    let jobs = paper_jobs(40);
+    let (finished, cancel) = (Finished::default(), AtomicBool::new(false));
+    let result = std::thread::scope(|s| {
+        let run = s.spawn(|| run_jobs(&fams, &jobs, 1, &finished, &cancel));
+        while finished.count() < 3 && !run.is_finished() {
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        cancel.store(true, Ordering::Relaxed);
+        run.join().unwrap()
+    });
+    assert!(result.unwrap_err().to_string().contains("cancelled"));
+    let kept = finished.drain();
+    assert!((3..jobs.len()).contains(&kept.len()), "{} rows kept", kept.len());
+    for (i, row) in kept {
+        let j = jobs[i];
+        assert_eq!(row, run_episode(&fams[0], j.episode, j.seed, j.controller, &AtomicBool::new(false)).unwrap());
+    }
+}
+
+#[test]
+fn a_thread_count_over_the_limit_is_refused_at_once() {
+    let fams = vec![builtin::family("random_sparse_v0").unwrap()];
+    let t = Instant::now();
+    let e =
+        run_jobs(&fams, &paper_jobs(1), MAX_THREADS + 1, &Finished::default(), &AtomicBool::new(false)).unwrap_err();
+    assert_eq!(e.to_string(), format!("threads: must be <= {MAX_THREADS} (0 = all cores), got {}", MAX_THREADS + 1));
+    assert!(t.elapsed() < Duration::from_secs(1));
 }
 
 mod family_envs {
     use std::sync::Arc;
 
-    use formation_core::{Autoreset, BatchEnv};
     use formation_core::env::{Env, EnvOptions};
     use formation_core::scenario::builtin;
+    use formation_core::{Autoreset, BatchEnv};
 
     fn opts() -> EnvOptions {
         EnvOptions { max_cycles: Some(30), terminate_on_collision: false, ..EnvOptions::default() }

@@ -1,13 +1,16 @@
 //! Episodes for baseline comparisons: (family, seed, controller) -> one row of metrics.
 //!
 //! An episode's row depends only on its family, seed and controller, so a batch of episodes
-//! gives the same rows in the same order for any number of threads or machines.
+//! gives the same rows in the same order for any number of threads or machines. Rows are also
+//! handed over as they finish ([`Finished`]), so a caller can save them before the run ends.
 
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::Mutex;
 
 use rayon::prelude::*;
 use serde::Serialize;
 
+use crate::env::batch::check_threads;
 use crate::error::{Error, Result};
 use crate::run::controller::Baseline;
 use crate::run::metrics::Metrics;
@@ -135,15 +138,49 @@ pub fn run_episode(
     Ok(row)
 }
 
-/// Runs `jobs` on `threads` workers (0: all cores) with dynamic scheduling; rows come back in
-/// job order. `done` counts finished episodes (for a progress bar); setting `cancel` stops early.
+/// Rows as they finish, in finishing order, for a caller that saves or shows them before the
+/// run ends (the Python bench streams them to disk). Each row is pushed once, with its job index.
+#[derive(Debug, Default)]
+pub struct Finished {
+    rows: Mutex<Vec<(usize, EpisodeRow)>>,
+    count: AtomicUsize,
+}
+
+impl Finished {
+    /// Episodes finished so far (rows pushed, drained or not).
+    pub fn count(&self) -> usize {
+        self.count.load(Ordering::Acquire)
+    }
+
+    /// The rows finished since the last drain, with their job index, in finishing order.
+    pub fn drain(&self) -> Vec<(usize, EpisodeRow)> {
+        std::mem::take(&mut *self.lock())
+    }
+
+    fn push(&self, job: usize, row: EpisodeRow) {
+        self.lock().push((job, row));
+        self.count.fetch_add(1, Ordering::Release);
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, Vec<(usize, EpisodeRow)>> {
+        // A poisoned lock means a thread panicked while pushing a whole row: the rows in it are
+        // still complete, so keep them.
+        self.rows.lock().unwrap_or_else(|e| e.into_inner())
+    }
+}
+
+/// Runs `jobs` on `threads` workers (0: all cores; at most [`crate::env::batch::MAX_THREADS`])
+/// with dynamic scheduling; rows come back in job order, and each is also pushed to `finished`
+/// as soon as its episode ends. Setting `cancel` stops early (episodes in flight are dropped;
+/// the finished ones stay in `finished`).
 pub fn run_jobs(
     families: &[Family],
     jobs: &[Job],
     threads: usize,
-    done: &AtomicUsize,
+    finished: &Finished,
     cancel: &AtomicBool,
 ) -> Result<Vec<EpisodeRow>> {
+    check_threads("threads", threads)?;
     for j in jobs {
         if j.family >= families.len() {
             return Err(Error::setting(
@@ -152,11 +189,11 @@ pub fn run_jobs(
             ));
         }
     }
-    let one = |j: &Job| {
+    let one = |(i, j): (usize, &Job)| {
         let r = run_episode(&families[j.family], j.episode, j.seed, j.controller, cancel);
-        done.fetch_add(1, Ordering::Relaxed);
-        if r.is_err() {
-            cancel.store(true, Ordering::Relaxed);
+        match &r {
+            Ok(row) => finished.push(i, row.clone()),
+            Err(_) => cancel.store(true, Ordering::Relaxed),
         }
         r
     };
@@ -165,7 +202,7 @@ pub fn run_jobs(
         .build()
         .map_err(|e| Error::setting("threads", format!("cannot start the thread pool: {e}")))?;
     // One job per task: episode costs differ by 100x (sliding modes), so work stealing balances.
-    let rows: Vec<Result<EpisodeRow>> = pool.install(|| jobs.par_iter().with_max_len(1).map(one).collect());
+    let rows: Vec<Result<EpisodeRow>> = pool.install(|| jobs.par_iter().enumerate().with_max_len(1).map(one).collect());
     // Report the first real error rather than the cancellations it caused.
     let mut first_cancel = None;
     let mut out = Vec::with_capacity(rows.len());
