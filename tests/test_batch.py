@@ -89,8 +89,32 @@ def test_batch_bad_actions():
     a[2, 1, 0] = np.nan
     with pytest.raises(ActionError, match="env 2, agent_1: action must be finite"):
         env.step(a)
-    with pytest.raises(fg.ScenarioError, match="num_envs"):
+    with pytest.raises(fg.OptionsError, match="num_envs: must be >= 1, got 0"):
         fg.BatchEnv("paper_fig1_v0", 0)
+
+
+def test_sizes_are_checked_before_anything_is_allocated():
+    # Each of these aborted the interpreter or raised a bare OverflowError before.
+    with pytest.raises(fg.LimitError, match="num_envs: 100000000 envs x 3 robots is over the limit"):
+        fg.BatchEnv("paper_fig1_v0", 10**8)
+    with pytest.raises(fg.LimitError, match="num_envs"):
+        fg.BatchEnv("paper_fig1_v0", 2**62)
+    with pytest.raises(fg.OptionsError, match=r"num_envs: must be an integer in \[0, 2\*\*64\), got -1"):
+        fg.BatchEnv("paper_fig1_v0", -1)
+    with pytest.raises(fg.OptionsError, match="num_threads: must be an integer"):
+        fg.BatchEnv("paper_fig1_v0", 2, num_threads=-1)
+    with pytest.raises(fg.LimitError, match="num_threads: must be <= 256"):
+        fg.BatchEnv("paper_fig1_v0", 2, num_threads=10**6)
+    env = fg.BatchEnv("paper_fig1_v0", 2)
+    with pytest.raises(fg.OptionsError, match="seed"):
+        env.reset(seed=2**64 - 1)  # env 1 would get 2**64
+    with pytest.raises(fg.OptionsError, match="seed"):
+        env.reset(seed=-1)
+    par = fg.parallel_env("paper_fig1_v0")
+    with pytest.raises(fg.OptionsError, match=r"seed: must be an integer in \[0, 2\*\*64\), got -1"):
+        par.reset(seed=-1)
+    with pytest.raises(fg.OptionsError, match="seed"):
+        fg.sample_scenario("random_sparse_v0", 2**64)
 
 
 def test_disabled_autoreset_refuses_to_step_an_ended_env():
@@ -98,7 +122,7 @@ def test_disabled_autoreset_refuses_to_step_an_ended_env():
     env.reset()
     for _ in range(2):
         env.step(np.zeros((2, 3, 2)))
-    with pytest.raises(ActionError, match="env 0: episode has ended"):
+    with pytest.raises(fg.PreconditionError, match="env 0: its episode has ended; reset it first"):
         env.step(np.zeros((2, 3, 2)))
 
 

@@ -10,8 +10,9 @@ from gymnasium.utils.env_checker import check_env
 from pettingzoo.test import api_test, max_cycles_test, parallel_api_test, parallel_seed_test, render_test
 
 import formation_gym as fg
-from formation_gym import ActionError, ScenarioError
+from formation_gym import ActionError
 from formation_gym.envs import formation_v0
+from formation_gym.errors import OptionsError, PreconditionError
 
 SCENARIOS = ["paper_fig1_v0", "paper_fig2_v0"]
 MODES = [
@@ -193,16 +194,34 @@ def test_actions_outside_the_box_are_clipped():
 
 
 def test_bad_options_name_the_option():
-    with pytest.raises(ScenarioError, match="options.umax: unknown field `umax`, expected one of `controlled`"):
+    with pytest.raises(OptionsError, match="options.umax: unknown field `umax`, expected one of `controlled`"):
         formation_v0.parallel_env("paper_fig1_v0", umax=3)
-    with pytest.raises(ScenarioError, match="options.controlled: agent 5 does not exist"):
+    with pytest.raises(OptionsError, match="options.controlled: agent 5 does not exist"):
         formation_v0.parallel_env("paper_fig1_v0", controlled=[5])
-    with pytest.raises(ScenarioError, match="options.shield"):
+    with pytest.raises(OptionsError, match="options.shield"):
         formation_v0.parallel_env("paper_fig1_v0", mode="residual", shield="paper")
-    with pytest.raises(ScenarioError, match="options.cbf_kappa"):
+    with pytest.raises(OptionsError, match="options.cbf_kappa"):
         formation_v0.parallel_env("paper_fig1_v0", shield="cbf", cbf_kappa=1000)
-    with pytest.raises(ScenarioError, match="options.mode"):
+    with pytest.raises(OptionsError, match="options.mode"):
         formation_v0.parallel_env("paper_fig1_v0", mode="teleport")
+    with pytest.raises(
+        OptionsError, match=r"options.k_obstacles: must be <= the number of obstacles \(2\), got 1000000000000"
+    ):
+        formation_v0.parallel_env("paper_fig1_v0", k_obstacles=10**12)
+    # No serde or Rust internals in any message.
+    for bad in (dict(u_max="fast"), dict(shield=3), dict(controlled="all"), dict(max_cycles=-1)):
+        with pytest.raises(OptionsError) as e:
+            formation_v0.parallel_env("paper_fig1_v0", **bad)
+        msg = str(e.value)
+        assert msg.startswith("options."), msg
+        for word in ("f64", "usize", "untagged", "enum", "struct", "?:"):
+            assert word not in msg, msg
+
+
+def test_shield_none_means_no_shield():
+    a = formation_v0.parallel_env("paper_fig1_v0", shield=None)
+    b = formation_v0.parallel_env("paper_fig1_v0", shield="none")
+    assert a._core.options()["shield"] == b._core.options()["shield"] == "none"
 
 
 def test_episode_ends_for_all_agents():
@@ -297,3 +316,15 @@ def test_single_agent_env_passes_gymnasium_checks():
     for _ in range(10):
         obs, r, term, trunc, info = env2.step(env2.action_space.sample())
     assert trunc and isinstance(r, float)
+
+
+def test_a_copy_mid_episode_is_refused_not_a_silent_fresh_env():
+    import copy
+
+    env = formation_v0.parallel_env("paper_fig1_v0")
+    env.reset(seed=0)
+    pickle.loads(pickle.dumps(env))  # right after reset: nothing is lost
+    env.step({a: np.zeros(2) for a in env.agents})
+    for f in (copy.copy, copy.deepcopy, lambda e: pickle.loads(pickle.dumps(e))):
+        with pytest.raises(PreconditionError, match="mid-episode"):
+            f(env)

@@ -10,7 +10,14 @@ import gymnasium as _gym
 from formation_gym._core import __version__
 from formation_gym.batch import BatchEnv, FormationVectorEnv
 from formation_gym.envs.formation_v0 import env, parallel_env
-from formation_gym.errors import ActionError, ScenarioError, SimulationError
+from formation_gym.errors import (
+    ActionError,
+    LimitError,
+    OptionsError,
+    PreconditionError,
+    ScenarioError,
+    SimulationError,
+)
 from formation_gym.scenarios import (
     Family,
     Scenario,
@@ -33,6 +40,9 @@ if "formation_gym/Formation-v0" not in _gym.registry:
 __all__ = [
     "__version__",
     "ActionError",
+    "LimitError",
+    "OptionsError",
+    "PreconditionError",
     "BatchEnv",
     "FormationVectorEnv",
     "Scenario",

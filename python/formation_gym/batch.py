@@ -15,40 +15,41 @@ from typing import Any, Sequence
 
 import gymnasium as gym
 import numpy as np
-from gymnasium import spaces
 from gymnasium.vector.utils import batch_space
 
 from formation_gym import _core
-from formation_gym.envs.formation_v0 import OBS_BOUND
-from formation_gym.errors import ActionError
-from formation_gym.scenarios import ScenarioLike, load_source
+from formation_gym import spec as _spec
+from formation_gym.errors import ActionError, OptionsError
+from formation_gym.scenarios import ScenarioLike, load_source, plain
 
 __all__ = ["BatchEnv", "FormationVectorEnv"]
+
+_SEED_END = 2**64
 
 
 def _seeds(seed, b: int):
     if seed is None:
         return None
     if isinstance(seed, (int, np.integer)):
-        return [int(seed) + i for i in range(b)]
-    seeds = [int(s) for s in seed]
+        s = int(seed)
+        if not s >= 0 or s + b > _SEED_END:
+            raise OptionsError(f"seed: env b gets seed + b, so seed must be in [0, 2**64 - {b}], got {s}")
+        return [s + i for i in range(b)]
+    seeds = [int(x) for x in seed]
     if len(seeds) != b:
-        raise ValueError(f"seed: expected an int or {b} seeds, got {len(seeds)}")
+        raise OptionsError(f"seed: expected an int or {b} seeds, got {len(seeds)}")
     return seeds
 
 
 class BatchEnv:
     """B copies of the formation_v0 env, stepped in one call.
 
-    Arrays (k = number of controlled robots, default all N):
-
-    | name | shape, dtype |
-    |---|---|
-    | obs | (B, k, obs_dim) float32, the formation_v0 observation of each agent |
-    | rewards, costs, clearance | (B, k) float64 |
-    | terminated, truncated | (B,) bool |
-    | infos["reference_action"] | (B, k, 2) float64, the paper's u in action units |
-    | infos["state"] | (B, state_dim) float32, the global state |
+    ``reset`` and ``step`` return ``obs`` (B, k, obs_dim) float32, and ``step`` also
+    ``rewards`` (B, k), ``terminated`` and ``truncated`` (B,); every other output of the core's
+    schema is in ``infos`` under its name, with a leading B axis: ``reward_terms``, ``cost``,
+    ``clearance``, ``reference_action``, ``cbf_feasible``, ``shield_correction``, ``success``,
+    ``collision``, ``state``, ``positions`` and the ``episode_*`` statistics (set on the step
+    that ends an episode). ``env.spec`` lists them with shapes, dtypes and meaning.
 
     Zero-copy: these are NumPy views of buffers that the core overwrites on every ``reset`` and
     ``step``; copy what you keep across steps.
@@ -65,8 +66,8 @@ class BatchEnv:
         >>> env = fg.BatchEnv("paper_fig1_v0", num_envs=64, max_cycles=100)
         >>> obs, infos = env.reset(seed=0)
         >>> obs, rew, term, trunc, infos = env.step(np.zeros((64, 3, 2)))
-        >>> obs.shape, rew.shape
-        ((64, 3, 24), (64, 3))
+        >>> obs.shape, rew.shape, infos["success"].shape
+        ((64, 3, 24), (64, 3), (64,))
     """
 
     def __init__(
@@ -79,25 +80,23 @@ class BatchEnv:
         **options: Any,
     ):
         self.scenario = load_source(scenario)  # a Scenario, or a Family (a layout per env and reset)
-        self._core = _core.BatchEnv(self.scenario, num_envs, options, num_threads, autoreset)
-        self.num_envs = num_envs
-        self.agents = [f"agent_{i}" for i in self._core.controlled]
-        self.obs_dim = self._core.obs_dim
-        self.state_dim = self._core.state_dim
+        self._core = _core.BatchEnv(self.scenario, num_envs, plain(options), num_threads, autoreset)
+        #: The core's spec of one env (agents, observation blocks, array specs, outputs).
+        self.spec = self._core.spec()
+        self.num_envs = int(num_envs)
+        self.agents = list(self.spec["agents"])
+        self.obs_dim = self.spec["observation"]["shape"][0]
+        self.state_dim = self.spec["state"]["shape"][0]
         self.num_threads = self._core.num_threads
-        self._infos = {
-            "reference_action": self._core.reference_action,
-            "cost": self._core.costs,
-            "clearance": self._core.clearance,
-            "state": self._core.state,
-        }
+        self._out = self._core.outputs()
+        self._infos = {k: v for k, v in self._out.items() if k not in _spec.OUTPUT_OF_STEP}
 
     def reset(self, seed: int | Sequence[int] | None = None, mask: Sequence[bool] | np.ndarray | None = None):
         """Resets all envs, or those where ``mask`` is true. ``seed``: an int (env b gets
         seed + b), one seed per env, or None (each env's stream continues)."""
         m = None if mask is None else [bool(x) for x in np.asarray(mask).reshape(-1)]
         self._core.reset(_seeds(seed, self.num_envs), m)
-        return self._core.obs, self._infos
+        return self._out["obs"], self._infos
 
     def step(self, actions: np.ndarray):
         """``actions`` (B, k, 2) in [-1, 1] (clipped); returns obs, rewards, terminated,
@@ -107,20 +106,28 @@ class BatchEnv:
         if a.shape != shape:
             raise ActionError(f"actions: expected shape {shape}, got {a.shape}")
         self._core.step(a)
-        c = self._core
-        return c.obs, c.rewards, c.terminated, c.truncated, self._infos
+        o = self._out
+        return o["obs"], o["reward"], o["terminated"], o["truncated"], self._infos
 
     @property
     def obs(self) -> np.ndarray:
         """The current observations (B, k, obs_dim), a view."""
-        return self._core.obs
+        return self._out["obs"]
+
+    @property
+    def outputs(self) -> dict[str, np.ndarray]:
+        """Every output by name, (B, ...) views."""
+        return self._out
 
     @property
     def bytes_per_env(self) -> int:
         return self._core.bytes_per_env
 
     def positions(self, b: int) -> np.ndarray:
-        return self._core.positions(b)
+        """Positions of env b's robots, (N, 2) float64, a copy."""
+        if not 0 <= b < self.num_envs:
+            raise OptionsError(f"b: env {b} does not exist ({self.num_envs} envs)")
+        return self._out["positions"][b].copy()
 
     def scenario_of(self, b: int) -> _core.Scenario:
         """Env b's scenario (for a family, the layout drawn at its last reset)."""
@@ -130,7 +137,8 @@ class BatchEnv:
 class FormationVectorEnv(gym.vector.VectorEnv):
     """Centralised control of all robots in B envs: action (B, 2N), observation the global
     state (B, state_dim), reward the sum over robots; the vector form of
-    ``formation_gym/Formation-v0`` (its ``vector_entry_point``). Returned arrays are copies."""
+    ``formation_gym/Formation-v0`` (its ``vector_entry_point``). Infos hold every output of the
+    schema but the observation (B, ...), and ``is_success``; returned arrays are copies."""
 
     metadata = {"autoreset_mode": gym.vector.AutoresetMode.NEXT_STEP, "render_modes": []}
 
@@ -143,18 +151,18 @@ class FormationVectorEnv(gym.vector.VectorEnv):
         self.num_envs = num_envs
         n = len(self._b.agents)
         self._n = n
-        self.single_action_space = spaces.Box(-1.0, 1.0, (2 * n,), np.float32)
+        spec = self._b.spec
+        self.single_action_space = _spec.box(spec["action"], shape=(2 * n,))
         self.action_space = batch_space(self.single_action_space, num_envs)
-        self.single_observation_space = spaces.Box(-OBS_BOUND, OBS_BOUND, (self._b.state_dim,), np.float32)
+        self.single_observation_space = _spec.box(spec["state"])
         self.observation_space = batch_space(self.single_observation_space, num_envs)
         self.render_mode = None
 
     def _info(self, infos):
-        return {
-            "reference_action": infos["reference_action"].reshape(self.num_envs, -1).copy(),
-            "cost": infos["cost"].max(axis=1),
-            "clearance": infos["clearance"].min(axis=1),
-        }
+        info = {k: v.copy() for k, v in infos.items() if k != "state"}
+        info["reference_action"] = info["reference_action"].reshape(self.num_envs, -1)
+        info["is_success"] = info["success"].copy()
+        return info
 
     def reset(self, *, seed: int | Sequence[int] | None = None, options: dict | None = None):
         mask = None if options is None else options.get("reset_mask")

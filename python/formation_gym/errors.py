@@ -2,12 +2,14 @@
 
 | exception | base | raised when |
 |---|---|---|
-| ``ScenarioError`` | ``ValueError`` | a scenario or family does not parse or breaks a rule (the message names the field, the value and, for a file, the file) |
+| ``ScenarioError`` | ``ValueError`` | a scenario or family does not parse or breaks a rule |
 | ``OptionsError`` | ``ValueError`` | an env option or a batch/bench setting is unknown, mistyped or out of range |
-| ``ActionError`` | ``ValueError`` | an action has the wrong shape or a non-finite value (the message names the agent) |
-| ``LimitError`` | ``ValueError`` | a size is over a documented limit (``num_envs``, ``k_obstacles``, recorded samples, threads) |
-| ``PreconditionError`` | ``RuntimeError`` | a call in the wrong state, e.g. stepping an episode that has ended |
+| ``ActionError`` | ``ValueError`` | an action has the wrong shape or a non-finite value |
+| ``LimitError`` | ``ValueError`` | a size is over a documented limit (envs, recorded samples, threads) |
+| ``PreconditionError`` | ``RuntimeError`` | a call in the wrong state, e.g. stepping an ended episode |
 | ``SimulationError`` | ``RuntimeError`` | the integration diverged or used up its work budget |
+
+Every message names the field (for a file, the file) and the value.
 
 A cancelled long call (Ctrl-C) raises ``KeyboardInterrupt``.
 """

@@ -48,11 +48,43 @@ def load_family(path_or_name: str | os.PathLike[str] | Family) -> Family:
     """
     if isinstance(path_or_name, Family):
         return path_or_name
+    if isinstance(path_or_name, Mapping):
+        import json
+
+        return Family.from_json(json.dumps(plain(path_or_name)))
     path = os.fspath(path_or_name)
     if os.path.isfile(path):
-        with open(path, encoding="utf-8") as f:
-            return Family.from_json(f.read())
+        return _from_file(path, Family.from_json)
     return Family.builtin(path)
+
+
+def plain(obj: Any) -> Any:
+    """``obj`` with NumPy arrays and scalars turned into lists and Python numbers (the core
+    reads plain dicts, lists and numbers)."""
+    import numpy as np
+
+    if isinstance(obj, Mapping):
+        return {k: plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [plain(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    return obj
+
+
+def _from_file(path: str, parse: Any) -> Any:
+    """Reads and parses a file; every error names the file."""
+    try:
+        with open(path, encoding="utf-8") as f:
+            text = f.read()
+    except (OSError, UnicodeDecodeError) as e:
+        raise ScenarioError(f"{path}: cannot read the file: {e}") from None
+    try:
+        return parse(text)
+    except ScenarioError as e:
+        raise ScenarioError(f"{path}: {e}") from None
 
 
 def load_source(obj: ScenarioLike | Family) -> Scenario | Family:
@@ -63,9 +95,7 @@ def load_source(obj: ScenarioLike | Family) -> Scenario | Family:
     if isinstance(obj, (str, os.PathLike)):
         path = os.fspath(obj)
         if os.path.isfile(path):
-            with open(path, encoding="utf-8") as f:
-                text = f.read()
-            return Family.from_json(text) if _is_family_text(text) else Scenario.from_json(text)
+            return _from_file(path, lambda t: Family.from_json(t) if _is_family_text(t) else Scenario.from_json(t))
         if _core.is_family(path):
             return Family.builtin(path)
     return load_scenario(obj)
@@ -112,14 +142,16 @@ def load_scenario(path_or_name: ScenarioLike) -> Scenario:
     if isinstance(path_or_name, Scenario):
         return path_or_name
     if isinstance(path_or_name, Mapping):
-        return Scenario.from_dict(dict(path_or_name))
+        return Scenario.from_dict(plain(path_or_name))
     path = os.fspath(path_or_name)
     if os.path.isfile(path):
-        with open(path, encoding="utf-8") as f:
-            text = f.read()
-        if '"family"' in text and _is_family_text(text):
-            raise ScenarioError(f"{path}: is a scenario family; draw a scenario with sample_scenario({path!r}, seed)")
-        return Scenario.from_json(text)
+
+        def parse(text: str) -> Scenario:
+            if '"family"' in text and _is_family_text(text):
+                raise ScenarioError(f"is a scenario family; draw a scenario with sample_scenario({path!r}, seed)")
+            return Scenario.from_json(text)
+
+        return _from_file(path, parse)
     return Scenario.builtin(path)
 
 

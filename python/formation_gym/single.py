@@ -18,9 +18,9 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-from gymnasium import spaces
 
-from formation_gym.envs.formation_v0 import OBS_BOUND, raw_env
+from formation_gym import spec as _spec
+from formation_gym.envs.formation_v0 import raw_env
 from formation_gym.scenarios import ScenarioLike
 
 
@@ -33,8 +33,8 @@ class FormationSingleEnv(gym.Env):
         self.render_mode = render_mode
         n = len(self._par.possible_agents)
         self._n = n
-        self.action_space = spaces.Box(-1.0, 1.0, (2 * n,), np.float32)
-        self.observation_space = spaces.Box(-OBS_BOUND, OBS_BOUND, (self._par._core.state_dim,), np.float32)
+        self.action_space = _spec.box(self._par.spec["action"], shape=(2 * n,))
+        self.observation_space = _spec.box(self._par.spec["state"])
 
     def _info(self, infos: dict) -> dict:
         k = self._par.possible_agents
@@ -44,6 +44,10 @@ class FormationSingleEnv(gym.Env):
             "clearance": min(infos[a]["clearance"] for a in k),
             "success": infos[k[0]]["success"],
             "collision": infos[k[0]]["collision"],
+            "is_success": bool(infos[k[0]]["success"]),
+            "shield_correction": max(infos[a]["shield_correction"] for a in k),
+            "episode_return": sum(infos[a]["episode_return"] for a in k),
+            "episode_length": infos[k[0]]["episode_length"],
         }
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):

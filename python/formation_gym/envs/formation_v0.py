@@ -87,10 +87,10 @@ from pettingzoo import ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec
 
 from formation_gym import _core
-from formation_gym.errors import ActionError
-from formation_gym.scenarios import ScenarioLike, load_source
+from formation_gym import spec as _spec
+from formation_gym.errors import ActionError, PreconditionError
+from formation_gym.scenarios import ScenarioLike, load_source, plain
 
-OBS_BOUND = 1e4
 REWARD_TERMS = tuple(_core.Env.reward_term_names())
 
 __all__ = ["raw_env", "parallel_env", "env"]
@@ -112,43 +112,59 @@ class raw_env(ParallelEnv):
                 f"render_mode: must be one of {self.metadata['render_modes']} or None, got {render_mode!r}"
             )
         self._scenario = load_source(scenario)  # a Scenario, or a Family (new layout per reset)
-        self._options = dict(options)
+        self._options = plain(dict(options))
         self._core = _core.Env(self._scenario, self._options)
+        #: The core's spec: agents, observation blocks, array specs, reward terms, outputs.
+        self.spec = self._core.spec()
+        self._out = self._core.outputs()  # views of the core's buffers, (1, ...) each
         self.render_mode = render_mode
-        self.possible_agents = [f"agent_{i}" for i in self._core.controlled]
+        self.possible_agents = list(self.spec["agents"])
         self.agents: list[str] = []
         self._index = {a: k for k, a in enumerate(self.possible_agents)}
-        self._obs_space = spaces.Box(-OBS_BOUND, OBS_BOUND, (self._core.obs_dim,), np.float32)
-        self._act_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
-        self.state_space = spaces.Box(-OBS_BOUND, OBS_BOUND, (self._core.state_dim,), np.float32)
+        self._obs_space = _spec.box(self.spec["observation"])
+        self._act_space = _spec.box(self.spec["action"])
+        self.state_space = _spec.box(self.spec["state"])
+        # (info key, output name, per agent, column or None): what every agent's info holds.
+        self._info_plan: list[tuple[str, str, bool, int | None]] = []
+        for o in self.spec["outputs"]:
+            name = o["name"]
+            if name in _spec.OUTPUT_OF_STEP:
+                continue
+            if name == "reward_terms":
+                self._info_plan += [(f"reward/{t}", name, True, j) for j, t in enumerate(self.spec["reward_terms"])]
+            elif o["per_agent"] or o["shape"] == []:
+                self._info_plan.append((name, name, o["per_agent"], None))
+        assert [key for key, *_ in self._info_plan] == _spec.agent_info_keys(self.spec)
+        self._stepped = False
         self._renderer = None
         self._fig = None
         # Informational (pettingzoo's tests assign it); the horizon is the max_cycles option.
         self.max_cycles = self._core.max_cycles
 
     # -- spaces ---------------------------------------------------------------------------
-    @functools.lru_cache(maxsize=None)
+    @functools.lru_cache(maxsize=None)  # noqa: B019 (one env, a few agents: the cache is tiny)
     def observation_space(self, agent: str) -> spaces.Box:
         return self._obs_space
 
-    @functools.lru_cache(maxsize=None)
+    @functools.lru_cache(maxsize=None)  # noqa: B019
     def action_space(self, agent: str) -> spaces.Box:
         return self._act_space
 
     # -- API ------------------------------------------------------------------------------
     def reset(self, seed: int | None = None, options: dict | None = None):
         self._core.reset(seed)
+        self._stepped = False
         self.agents = self.possible_agents[:]
         if isinstance(self._scenario, _core.Family):
             self._renderer = None  # a new layout: rebuild the static layer
         elif self._renderer is not None:
             self._renderer.reset()
-        obs = self._core.observations()
-        return {a: obs[k] for k, a in enumerate(self.agents)}, self._infos()
+        obs = self._out["obs"][0]
+        return {a: obs[k].copy() for k, a in enumerate(self.agents)}, self._infos()
 
     def step(self, actions: dict[str, Any]):
         if not self.agents:
-            raise RuntimeError("the episode has ended: call reset()")
+            raise PreconditionError("the episode has ended: call reset()")
         missing = [a for a in self.agents if a not in actions]
         if missing:
             raise ActionError(f"{missing[0]}: no action given (every live agent needs one)")
@@ -162,11 +178,12 @@ class raw_env(ParallelEnv):
                 raise ActionError(f"{a}: action must have shape (2,), got {v.shape}")
             arr[k] = v
         self._core.step(arr)
-        obs = self._core.observations()
-        rew = self._core.rewards()
-        term, trunc = self._core.terminated, self._core.truncated
+        self._stepped = True
+        out = self._out
+        obs, rew = out["obs"][0], out["reward"][0]
+        term, trunc = bool(out["terminated"][0]), bool(out["truncated"][0])
         agents = self.agents
-        observations = {a: obs[k] for k, a in enumerate(agents)}
+        observations = {a: obs[k].copy() for k, a in enumerate(agents)}
         rewards = {a: float(rew[k]) for k, a in enumerate(agents)}
         terminations = {a: term for a in agents}
         truncations = {a: trunc for a in agents}
@@ -178,25 +195,19 @@ class raw_env(ParallelEnv):
         return observations, rewards, terminations, truncations, infos
 
     def _infos(self) -> dict[str, dict]:
-        ref = self._core.reference_action()
-        terms = self._core.reward_terms()
-        cost = self._core.costs()
-        clr = self._core.clearance()
-        feas = self._core.cbf_feasible()
-        success, collision = float(self._core.success), float(self._core.collision)
         out = {}
         for k, a in enumerate(self.possible_agents):
-            info = {"reference_action": ref[k], "cost": float(cost[k]), "clearance": float(clr[k])}
-            for j, name in enumerate(REWARD_TERMS):
-                info[f"reward/{name}"] = float(terms[k, j])
-            info["success"] = success
-            info["collision"] = collision
-            info["cbf_feasible"] = float(feas[k])
+            info: dict[str, Any] = {}
+            for key, name, per_agent, j in self._info_plan:
+                x = self._out[name][0]
+                if per_agent:
+                    x = x[k] if j is None else x[k, j]
+                info[key] = float(x) if x.ndim == 0 else x.copy()
             out[a] = info
         return out
 
     def state(self) -> np.ndarray:
-        return self._core.state()
+        return self._out["state"][0].copy()
 
     @property
     def scenario(self) -> _core.Scenario:
@@ -205,7 +216,7 @@ class raw_env(ParallelEnv):
 
     def positions(self) -> np.ndarray:
         """Positions of all robots, (N, 2) float64."""
-        return self._core.positions()
+        return self._out["positions"][0].copy()
 
     def render(self):
         if self.render_mode is None:
@@ -215,7 +226,7 @@ class raw_env(ParallelEnv):
 
             sc = self._core.scenario.to_dict()
             self._renderer = Renderer(sc, np.array([a["position"] for a in sc["agents"]], float))
-        frame = self._renderer.frame(self._core.positions())
+        frame = self._renderer.frame(self.positions())
         if self.render_mode == "rgb_array":
             return frame
         from formation_gym.plot import _pyplot
@@ -238,8 +249,14 @@ class raw_env(ParallelEnv):
             _pyplot().close(self._fig)
             self._fig = None
 
-    # Pickling rebuilds from the scenario and the options (state is restored by reset()).
+    # Copies rebuild from the scenario and the options. The episode state is not carried, so
+    # a copy mid-episode is refused instead of silently returning an env that was never reset.
     def __getstate__(self):
+        if self.agents and self._stepped:
+            raise PreconditionError(
+                f"cannot copy or pickle formation_v0 mid-episode (step {self._core.cycles}): the episode state is "
+                "not carried; copy the env before reset() or after its episode has ended"
+            )
         kind = "family" if isinstance(self._scenario, _core.Family) else "scenario"
         return {
             "scenario": self._scenario.to_json(),

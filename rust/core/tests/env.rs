@@ -61,7 +61,7 @@ fn run_batch(threads: usize, steps: usize) -> (Vec<f32>, Vec<f64>, usize) {
         batch.step(&a, out.outputs()).unwrap();
         ends += out.truncated.iter().filter(|&&x| x).count();
         trace_obs.extend_from_slice(&out.obs);
-        trace_rew.extend_from_slice(&out.rewards);
+        trace_rew.extend_from_slice(&out.reward);
     }
     (trace_obs, trace_rew, ends)
 }

@@ -8,37 +8,37 @@ use pyo3::exceptions::{PyKeyboardInterrupt, PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
 
 create_exception!(
-    _core,
+    formation_gym._core,
     ScenarioError,
     PyValueError,
     "A scenario or family that does not parse or breaks a rule; the message names the field and the value."
 );
 create_exception!(
-    _core,
+    formation_gym._core,
     OptionsError,
     PyValueError,
     "An env option or setting that is unknown, mistyped or out of range; the message names it and the value."
 );
 create_exception!(
-    _core,
+    formation_gym._core,
     ActionError,
     PyValueError,
     "An action of the wrong shape or with non-finite values; the message names the agent."
 );
 create_exception!(
-    _core,
+    formation_gym._core,
     LimitError,
     PyValueError,
     "A size over a documented limit (envs, sensed obstacles, recorded samples, threads)."
 );
 create_exception!(
-    _core,
+    formation_gym._core,
     PreconditionError,
     PyRuntimeError,
     "A call in the wrong state, e.g. stepping an episode that has ended."
 );
 create_exception!(
-    _core,
+    formation_gym._core,
     SimulationError,
     PyRuntimeError,
     "The integration diverged (non-finite state, step-size underflow, or its work budget used up)."

@@ -100,7 +100,8 @@ impl PyFamily {
     }
 
     /// The scenario of `seed` and the number of draws it took.
-    fn sample(&self, py: Python<'_>, seed: u64) -> PyResult<(PyScenario, u32)> {
+    fn sample(&self, py: Python<'_>, seed: &Bound<'_, PyAny>) -> PyResult<(PyScenario, u32)> {
+        let seed = crate::outputs::u64_arg("seed", seed)?;
         let s = py.detach(|| self.inner.sample(seed)).map_err(to_py)?;
         Ok((PyScenario { inner: s.scenario }, s.draws))
     }

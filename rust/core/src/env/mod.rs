@@ -493,10 +493,10 @@ impl Env {
             } else {
                 t.iter_mut().for_each(|x| *x = 0.0);
             }
-            out.rewards[c] = t.iter().sum();
+            out.reward[c] = t.iter().sum();
             out.reward_terms[c * T..(c + 1) * T].copy_from_slice(t);
             out.clearance[c] = if no_obstacles { CLEARANCE_NONE } else { min_d[i] };
-            out.costs[c] = if min_d[i] < self.opts.cost_margin { 1.0 } else { 0.0 };
+            out.cost[c] = if min_d[i] < self.opts.cost_margin { 1.0 } else { 0.0 };
             let law = g.c_f * acc + ug + zeta[i];
             let u = law / self.opts.u_max;
             out.reference_action[2 * c] = u.x;
@@ -514,7 +514,7 @@ impl Env {
             self.terminated = (self.opts.terminate_on_collision && self.collision)
                 || (self.opts.terminate_on_success && self.success);
             self.truncated = !self.terminated && self.cycles >= self.max_cycles;
-            for (r, x) in self.ep_return.iter_mut().zip(out.rewards.iter()) {
+            for (r, x) in self.ep_return.iter_mut().zip(out.reward.iter()) {
                 *r += x;
             }
             self.ep_min_clearance = min_d.iter().fold(self.ep_min_clearance, |a, &d| a.min(d));

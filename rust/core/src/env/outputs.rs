@@ -19,9 +19,9 @@ macro_rules! for_each_output {
     ($cb:ident) => {
         $cb! {
             obs: f32 [K, Obs] "observation of each controlled agent, clipped to +-OBS_BOUND";
-            rewards: f64 [K] "reward of each agent: the sum of its reward terms";
+            reward: f64 [K] "reward of each agent: the sum of its reward terms";
             reward_terms: f64 [K, Terms] "weighted reward terms of each agent, in Term order";
-            costs: f64 [K] "safety cost: 1 when the agent's clearance fell below cost_margin during the step";
+            cost: f64 [K] "safety cost: 1 when the agent's clearance fell below cost_margin during the step";
             clearance: f64 [K] "minimum distance to any obstacle boundary during the step, m (1e9 without obstacles)";
             reference_action: f64 [K, Two] "the paper's u_i (eq. (2)) at the current state, in action units";
             cbf_feasible: bool [K] "whether the CBF-QP was feasible for the agent at the last step (true without cbf)";

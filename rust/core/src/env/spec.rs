@@ -54,6 +54,8 @@ pub struct ArraySpec {
     /// Elementwise bounds (None: unbounded).
     pub low: Option<f64>,
     pub high: Option<f64>,
+    /// Whether the first axis is the controlled agents (an output per agent).
+    pub per_agent: bool,
     pub doc: String,
 }
 
@@ -177,7 +179,7 @@ impl EnvSpec {
             .map(|f| {
                 let (low, high) = match f.name {
                     "obs" | "state" => (Some(-bound), Some(bound)),
-                    "costs" => (Some(0.0), Some(1.0)),
+                    "cost" => (Some(0.0), Some(1.0)),
                     _ if f.dtype == DType::Bool => (Some(0.0), Some(1.0)),
                     _ => (None, None),
                 };
@@ -187,6 +189,7 @@ impl EnvSpec {
                     dtype: f.dtype.name(),
                     low,
                     high,
+                    per_agent: f.dims.first() == Some(&crate::env::outputs::Dim::K),
                     doc: f.doc.to_string(),
                 }
             })
@@ -204,6 +207,7 @@ impl EnvSpec {
                 dtype: "float32",
                 low: Some(-bound),
                 high: Some(bound),
+                per_agent: false,
                 doc: "one agent's observation (see obs_blocks)".into(),
             },
             action: ArraySpec {
@@ -212,6 +216,7 @@ impl EnvSpec {
                 dtype: "float32",
                 low: Some(-1.0),
                 high: Some(1.0),
+                per_agent: false,
                 doc: "one agent's velocity in units of u_max (clipped to the box; non-finite is an error)".into(),
             },
             state: ArraySpec {
@@ -220,6 +225,7 @@ impl EnvSpec {
                 dtype: "float32",
                 low: Some(-bound),
                 high: Some(bound),
+                per_agent: false,
                 doc: "p (2N), zeta (2N), gamma (2), goal (2), obstacles (3m)".into(),
             },
             obs_blocks,
