@@ -50,7 +50,10 @@ fn main() {
                         for x in tr.p.iter().chain(&tr.zeta).chain(&tr.gamma) {
                             fnv(&mut h, &x.to_bits().to_le_bytes());
                         }
-                        fnv(&mut h, serde_json::to_string(&tr.metrics).unwrap().as_bytes());
+                        // The metrics without the work counters (a new counter is not a new result).
+                        let mut mj = serde_json::to_value(&tr.metrics).unwrap();
+                        mj.as_object_mut().unwrap().remove("integrator");
+                        fnv(&mut h, mj.to_string().as_bytes());
                         println!(
                             "simulate {name} {m:?}: {h:016x} rhs {} crossings {} fallback {}",
                             tr.metrics.integrator.rhs_evals,

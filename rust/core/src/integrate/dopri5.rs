@@ -103,6 +103,7 @@ impl Stepper<'_> {
         let mut t = ta;
         let mut events = 0;
         while t < tb {
+            self.check_budget(t)?;
             if !self.mem.f0_valid {
                 self.eval_f0(state);
             }

@@ -28,7 +28,7 @@ mod scratch;
 
 pub(crate) use scratch::Scratch;
 
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::model::dynamics::{active_from_positions, rhs, AgentInput, Layout};
 use crate::scenario::{Method, Scenario};
 use crate::Real;
@@ -87,6 +87,8 @@ pub struct Stats {
     pub rejected: u64,
     pub crossings: u64,
     pub fallback_steps: u64,
+    /// The most right-hand-side evaluations used by one env step (see `sim.max_rhs_evals`).
+    pub max_step_rhs_evals: u64,
 }
 
 /// The integrator's settings, from the scenario's `sim` section.
@@ -101,6 +103,8 @@ pub(crate) struct Settings {
     pub(crate) rtol: Real,
     pub(crate) atol: Real,
     pub(crate) max_events: u32,
+    /// `sim.max_rhs_evals`.
+    pub(crate) max_rhs_evals: u64,
 }
 
 /// What the integrator remembers from one step to the next (besides the state itself).
@@ -142,6 +146,8 @@ pub(crate) struct Stepper<'a> {
     pub(crate) s: &'a mut Scratch,
     pub(crate) mem: &'a mut Memory,
     pub(crate) stats: &'a mut Stats,
+    /// `stats.rhs_evals` at the start of the env step.
+    pub(crate) evals_at_start: u64,
 }
 
 impl Integrator {
@@ -158,6 +164,7 @@ impl Integrator {
             rtol: s.rtol,
             atol: s.atol,
             max_events: s.max_events,
+            max_rhs_evals: s.max_rhs_evals,
         };
         Integrator {
             set,
@@ -229,7 +236,9 @@ impl Integrator {
         let set = &self.set;
         let t0 = state.step as Real * set.dt;
         let t1 = (state.step + 1) as Real * set.dt;
-        let mut st = Stepper { set, sc, inputs, s: &mut self.s, mem: &mut self.mem, stats: &mut self.stats };
+        let evals_at_start = self.stats.rhs_evals;
+        let mut st =
+            Stepper { set, sc, inputs, s: &mut self.s, mem: &mut self.mem, stats: &mut self.stats, evals_at_start };
         if !st.mem.f0_valid {
             st.eval_f0(state);
         }
@@ -244,12 +253,33 @@ impl Integrator {
             }
             Method::Dopri5 => st.dopri_segment(state, t0, t1, obs)?,
         }
+        st.check_budget(t1)?;
+        let used = self.stats.rhs_evals - evals_at_start;
+        self.stats.max_step_rhs_evals = self.stats.max_step_rhs_evals.max(used);
         state.step += 1;
         Ok(())
     }
 }
 
 impl Stepper<'_> {
+    /// Err once the env step has used up `sim.max_rhs_evals` (checked at the top of each step
+    /// attempt: the overshoot is at most one step and its event location).
+    pub(crate) fn check_budget(&self, t: Real) -> Result<()> {
+        let used = self.stats.rhs_evals - self.evals_at_start;
+        if used <= self.set.max_rhs_evals {
+            return Ok(());
+        }
+        Err(Error::Diverged {
+            time: t,
+            message: format!(
+                "the env step used {used} right-hand-side evaluations, more than sim.max_rhs_evals = {} \
+                 (the dynamics are too stiff or fast for the integrator at these settings: lower the gains, \
+                 or raise sim.max_rhs_evals)",
+                self.set.max_rhs_evals
+            ),
+        })
+    }
+
     /// f at the current state into `Scratch::f0`.
     fn eval_f0(&mut self, state: &WorldState) {
         self.stats.rhs_evals += 1;

@@ -54,6 +54,7 @@ impl Stepper<'_> {
             if h <= 0.0 {
                 break;
             }
+            self.check_budget(t)?;
             if !self.mem.f0_valid {
                 self.eval_f0(state);
             }
@@ -112,6 +113,7 @@ impl Stepper<'_> {
     ) -> Result<()> {
         let hs = (tb - t) / nsub as Real;
         for j in 0..nsub {
+            self.check_budget(t + j as Real * hs)?;
             self.rk4_switching(&mut state.y, hs);
             let tj = if j + 1 == nsub { tb } else { t + (j + 1) as Real * hs };
             Self::check_finite(&state.y, tj)?;

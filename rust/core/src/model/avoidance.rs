@@ -4,13 +4,23 @@
 //! *inward*, since p_i - p*_{i,k} then points toward the centre. We keep the barrier's intent
 //! instead: alpha is the outward normal over the distance to the boundary, n_k / |d|, the same
 //! formula as in the annulus (where n_k / d equals eq. (8) exactly). At the centre itself,
-//! where n_k is undefined, n_k = +x. |d| is floored at [`MIN_DISTANCE`] so alpha stays finite.
+//! where n_k is undefined, n_k = +x.
+//!
+//! The barrier saturates: |d| is floored at [`MIN_DISTANCE`] = 1 mm, so |alpha| <= 1000 and
+//! alpha is Lipschitz with constant 1e6 everywhere. The paper's 1/d grows without bound at the
+//! boundary, which a robot driven into an obstacle (a policy without a shield) crosses: there
+//! an error-controlled integrator would need steps of order MIN_DISTANCE * 1e-6 / speed, and
+//! with the former floor of 1e-12 m its step size underflowed. The floor changes nothing for a
+//! robot that stays 1 mm or more from every boundary (the law keeps the paper's robots about
+//! 0.4 m away); for one that reaches the boundary it caps the barrier's push on zeta at
+//! c_alpha * 1000 (4e5 m/s^2 at the paper's gains).
 
 use crate::scenario::Obstacle;
 use crate::{Real, Vec2};
 
-/// Floor of |d| in alpha (metres): keeps alpha finite on the boundary itself.
-pub const MIN_DISTANCE: Real = 1e-12;
+/// Floor of |d| in alpha, metres: alpha saturates at 1 / MIN_DISTANCE on and near the boundary
+/// (module docs).
+pub const MIN_DISTANCE: Real = 1e-3;
 
 /// Signed distance d = ||p_i - c_k|| - R_k from p_i to obstacle k's boundary (< 0 inside).
 #[inline]

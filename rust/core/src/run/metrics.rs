@@ -1,6 +1,6 @@
 //! Run metrics, computed on every run from every accepted integration point.
 
-use serde::Serialize;
+use serde::{Serialize, Serializer};
 
 use crate::integrate::{Crossing, Observer, Stats};
 use crate::model::avoidance::boundary_distance;
@@ -9,6 +9,21 @@ use crate::model::formation::formation_error;
 use crate::model::group::centroid;
 use crate::scenario::Scenario;
 use crate::Real;
+
+// Non-finite values serialise as null, so that every serialised form of the metrics (JSON,
+// Python objects through pythonize, then `json.dump`) is valid JSON: `min_clearance_overall`
+// is +inf without obstacles, and a distance can overflow at coordinates near 1e308.
+fn finite_or_null<S: Serializer>(x: &Real, s: S) -> Result<S::Ok, S::Error> {
+    x.is_finite().then_some(*x).serialize(s)
+}
+
+fn finite_or_null_seq<S: Serializer>(v: &[Real], s: S) -> Result<S::Ok, S::Error> {
+    s.collect_seq(v.iter().map(|x| x.is_finite().then_some(*x)))
+}
+
+fn finite_or_null_rows<S: Serializer>(v: &[Vec<Real>], s: S) -> Result<S::Ok, S::Error> {
+    s.collect_seq(v.iter().map(|row| row.iter().map(|x| x.is_finite().then_some(*x)).collect::<Vec<_>>()))
+}
 
 /// Entry into or exit from a safe annulus (the barrier term of eq. (8) switching on or off).
 #[derive(Clone, Debug, PartialEq, Serialize)]
@@ -28,21 +43,28 @@ pub struct Collision {
     /// First accepted point found inside.
     pub time: Real,
     /// Deepest penetration, metres (> 0).
+    #[serde(serialize_with = "finite_or_null")]
     pub depth: Real,
 }
 
-/// Everything measured on one run.
+/// Everything measured on one run. A value that is not finite (`min_clearance_overall` without
+/// obstacles, a distance that overflows) is serialised as null.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct Metrics {
     /// max over edges of ||(p_j - p_i) - (p*_j - p*_i)|| at the last sample.
+    #[serde(serialize_with = "finite_or_null")]
     pub formation_error_final: Real,
     /// Largest formation error over the samples.
+    #[serde(serialize_with = "finite_or_null")]
     pub formation_error_peak: Real,
     /// ||p_cen - g|| at the last sample.
+    #[serde(serialize_with = "finite_or_null")]
     pub centroid_distance_final: Real,
     /// Minimum over the run of each agent's distance to each obstacle boundary, [agent][obstacle].
+    #[serde(serialize_with = "finite_or_null_rows")]
     pub min_clearance: Vec<Vec<Real>>,
-    /// Smallest entry of `min_clearance` (infinite without obstacles).
+    /// Smallest entry of `min_clearance`: +inf without obstacles, serialised as null.
+    #[serde(serialize_with = "finite_or_null")]
     pub min_clearance_overall: Real,
     /// Every entry into / exit from a safe annulus, in time order.
     pub annulus_events: Vec<AnnulusEvent>,
@@ -51,10 +73,13 @@ pub struct Metrics {
     /// Intervals [start, end] during which two or more agents were inside annuli (Assumption 2.1).
     pub assumption_2_1_violations: Vec<[Real; 2]>,
     /// Total time Assumption 2.1 was violated, seconds.
+    #[serde(serialize_with = "finite_or_null")]
     pub assumption_2_1_violation_time: Real,
     /// Distance travelled by each agent (polyline through the accepted points), metres.
+    #[serde(serialize_with = "finite_or_null_seq")]
     pub path_length: Vec<Real>,
     /// Control effort, integral of sum_i ||u_i||^2 dt.
+    #[serde(serialize_with = "finite_or_null")]
     pub control_effort: Real,
     /// First sample time after which formation error and centroid distance stay below
     /// `converge_tol`; null if the run does not end converged.

@@ -1,6 +1,6 @@
 //! Whole runs: a scenario integrated over its horizon, sampled every dt, with metrics.
 
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::integrate::{Integrator, WorldState};
 use crate::model::dynamics::{law_input, AgentInput, Layout};
 use crate::run::controller::Baseline;
@@ -8,6 +8,30 @@ use crate::run::metrics::{Metrics, Observing, Recorder};
 use crate::scenario::LawSampling;
 use crate::scenario::Scenario;
 use crate::Real;
+
+/// Most values a run records, over all its series: (t_final / dt + 1) samples of 4N + 5 values
+/// each (t, p, zeta, gamma, formation error, centroid distance), 400 MB of f64. A longer or
+/// larger run is refused before anything is allocated ([`Error::Limit`] on `sim.t_final`): step
+/// an env instead, which records nothing.
+pub const MAX_RECORDED_VALUES: usize = 50_000_000;
+
+/// The number of values a run of `sc` records, or the limit error.
+pub fn recorded_values(sc: &Scenario) -> Result<usize> {
+    let samples = sc.steps + 1;
+    let per_sample = 4 * sc.num_agents() + 5;
+    match samples.checked_mul(per_sample) {
+        Some(v) if v <= MAX_RECORDED_VALUES => Ok(v),
+        _ => Err(Error::limit(
+            "sim.t_final",
+            format!(
+                "a run records {samples} samples x {per_sample} values ({} robots), more than the limit of \
+                 {MAX_RECORDED_VALUES} values (400 MB); shorten sim.t_final, raise sim.dt, or step an env, \
+                 which records nothing",
+                sc.num_agents()
+            ),
+        )),
+    }
+}
 
 /// A finished run: samples at t_k = k dt, k = 0..=steps, flattened row-major.
 #[derive(Clone, Debug)]
@@ -43,17 +67,19 @@ pub struct Simulator {
 }
 
 impl Simulator {
-    /// Starts a run at the scenario's initial state, under the paper's law.
-    pub fn new(sc: Scenario) -> Self {
+    /// Starts a run at the scenario's initial state, under the paper's law; a run over
+    /// [`MAX_RECORDED_VALUES`] is an error.
+    pub fn new(sc: Scenario) -> Result<Self> {
         Self::build(sc, Baseline::Paper)
     }
 
     /// Starts a run under one of the reference controllers ([`Baseline`]).
     pub fn with_baseline(sc: &Scenario, baseline: Baseline) -> Result<Self> {
-        Ok(Self::build(baseline.scenario(sc)?, baseline))
+        Self::build(baseline.scenario(sc)?, baseline)
     }
 
-    fn build(sc: Scenario, baseline: Baseline) -> Self {
+    fn build(sc: Scenario, baseline: Baseline) -> Result<Self> {
+        recorded_values(&sc)?;
         let state = WorldState::initial(&sc);
         let integ = Integrator::new(&sc);
         let rec = Recorder::new(&sc, &state.y, &state.active);
@@ -73,7 +99,7 @@ impl Simulator {
         };
         s.baseline.inputs(&s.sc, &s.state.y, &mut s.held);
         s.record();
-        s
+        Ok(s)
     }
 
     fn record(&mut self) {
@@ -154,7 +180,7 @@ impl Simulator {
 
 /// Runs a scenario over its horizon.
 pub fn simulate(sc: &Scenario) -> Result<Trajectory> {
-    Simulator::new(sc.clone()).finish()
+    Simulator::new(sc.clone())?.finish()
 }
 
 /// Runs a scenario over its horizon under a reference controller.

@@ -97,6 +97,12 @@ pub struct SimSpec {
     /// (u_i computed at each env step and held over it, as a digital controller or an env
     /// policy that returns the reference action does).
     pub law_sampling: LawSampling,
+    /// Work budget: right-hand-side evaluations allowed in one env step, by either integrator
+    /// (default 200,000, over 20x the most any shipped scenario or family layout uses, 8,743,
+    /// `examples/work_per_step.rs`). A step that needs more fails with a `Diverged` error
+    /// naming this setting: a stiff or ill-posed setting (e.g. `gains.c_f = 1e9` under dopri5)
+    /// fails in well under a second instead of running for hours.
+    pub max_rhs_evals: u64,
 }
 
 /// See [`SimSpec::law_sampling`].
@@ -119,9 +125,13 @@ impl Default for SimSpec {
             atol: 1e-12,
             max_events: 16,
             law_sampling: LawSampling::Continuous,
+            max_rhs_evals: DEFAULT_MAX_RHS_EVALS,
         }
     }
 }
+
+/// Default of [`SimSpec::max_rhs_evals`].
+pub const DEFAULT_MAX_RHS_EVALS: u64 = 200_000;
 
 /// Default RK4 substeps per env step (see the accuracy table in the README).
 pub const DEFAULT_SUBSTEPS: u32 = 8;
