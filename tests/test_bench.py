@@ -113,18 +113,28 @@ def test_same_seed_same_csv_with_one_and_all_workers(small):
     assert float(parsed[0]["min_clearance"]) == small.rows[0]["min_clearance"]  # exact round trip
 
 
-def test_ray_backend_gives_identical_rows(small):
+def test_ray_backend_gives_identical_rows(small, tmp_path):
     ray = pytest.importorskip("ray")
+    pol = bench.PolicyController("still", lambda obs: np.zeros((obs.shape[0], 2)))
+    local = bench.run(["random_sparse_v0"], ["zero", pol], episodes=2, progress=False)
+    # A run interrupted locally, resumed on Ray.
+    out = tmp_path / "r"
+    with pytest.raises(KeyboardInterrupt):
+        steps = fg.sample_scenario("random_sparse_v0", 0).steps
+        interrupted = bench.PolicyController("still", InterruptAt(steps + 100))  # in episode 1
+        bench.run(["random_sparse_v0"], ["zero", interrupted], episodes=2, progress=False, out=str(out))
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:
         res = bench.run(["random_sparse_v0", "corridor_v0"], episodes=3, seed=5, backend="ray", progress=False)
-        pol = bench.PolicyController("still", lambda obs: np.zeros((obs.shape[0], 2)))
         with_py = bench.run(["random_sparse_v0"], ["zero", pol], episodes=2, backend="ray", progress=False)
+        resumed = bench.run(
+            ["random_sparse_v0"], ["zero", pol], episodes=2, backend="ray", progress=False, out=str(out), resume=True
+        )
     finally:
         ray.shutdown()
     assert res.csv() == small.csv()
-    local = bench.run(["random_sparse_v0"], ["zero", pol], episodes=2, progress=False)
     assert with_py.csv() == local.csv()
+    assert resumed.csv() == local.csv() and 0 < resumed.config["resumed_episodes"] < 4
 
 
 def test_a_python_policy_runs_through_the_env_like_the_core_controller():

@@ -72,8 +72,16 @@ def one_line_failure(capsys, argv: list[str], code: int) -> str:
         (["bench", "corridor_v0", "--controllers", "paper,bogus"], 2, "unknown controller 'bogus'"),
         (["bench", "corridor_v0", "--controllers", "py:no_such_module_x:f"], 2, "cannot load 'py:no_such_module_x:f'"),
         (["bench", "corridor_v0", "--controllers", "py:policies:nope"], 2, "has no attribute 'nope'"),
-        (["bench", "corridor_v0", "--controllers", "py:policies:still:cbff"], 2, "shield must be one of"),
-        (["bench", "corridor_v0", "--controllers", "py:policies:still:cbf:blend"], 2, "mode must be one of"),
+        (
+            ["bench", "corridor_v0", "--controllers", "py:policies:still:cbff"],
+            2,
+            "options.shield: unknown value `cbff`, expected one of `none`, `paper`, `cbf`",
+        ),
+        (
+            ["bench", "corridor_v0", "--controllers", "py:policies:still:cbf:blend"],
+            2,
+            "options.mode: unknown value `blend`",
+        ),
         (["bench", "corridor_v0", "--readme", "no_such_readme.md"], 1, "no_such_readme.md"),
         (["frobnicate"], 2, "invalid choice: 'frobnicate'"),
     ],

@@ -25,14 +25,10 @@ from formation_gym import _core
 from formation_gym.errors import ActionError, OptionsError, SimulationError
 from formation_gym.scenarios import Family
 
-__all__ = ["CONTROLLERS", "SHIELDS", "MODES", "PolicyController", "ControllerLike", "Job", "parse_controller"]
+__all__ = ["CONTROLLERS", "PolicyController", "ControllerLike", "Job", "parse_controller"]
 
 #: Reference controllers implemented in the core, in table order.
 CONTROLLERS: tuple[str, ...] = tuple(_core.controller_names())
-
-#: Values of the ``shield`` and ``mode`` env options a ``py:`` controller spec may name.
-SHIELDS: tuple[str, ...] = ("none", "paper", "cbf")
-MODES: tuple[str, ...] = ("replace", "residual")
 
 #: Seconds between checks of the core's pool for finished rows.
 POLL_S = 0.05
@@ -133,6 +129,8 @@ def parse_controller(spec: str) -> ControllerLike:
     is looked up on ``sys.path`` and in the current directory. Its name in the tables is the
     function's, with ``+shield`` and ``+mode`` when they are not the defaults.
 
+    The shield and the mode are env options, checked by the core when the run starts.
+
     Raises:
         OptionsError: an unknown controller, a malformed spec, or a module or function that
             cannot be loaded (the message says why).
@@ -154,10 +152,6 @@ def parse_controller(spec: str) -> ControllerLike:
     module, function = parts[0], parts[1]
     shield = parts[2] if len(parts) > 2 else "none"
     mode = parts[3] if len(parts) > 3 else "replace"
-    if shield not in SHIELDS:
-        raise OptionsError(f"controllers: {spec!r}: shield must be one of {', '.join(SHIELDS)}, got {shield!r}")
-    if mode not in MODES:
-        raise OptionsError(f"controllers: {spec!r}: mode must be one of {', '.join(MODES)}, got {mode!r}")
     try:
         fn = getattr(_import_from_cwd(module), function)
     except Exception as e:  # an import runs arbitrary code: any failure is "cannot load"

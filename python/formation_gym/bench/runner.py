@@ -143,11 +143,11 @@ def run(
     journal = Journal(out, identity, len(jobs), resume=resume) if out is not None else None
     rows: dict[int, dict] = {}
     if journal is not None:
+        keys = [(fams[j.family].name, j.episode, controller_name(j.controller)) for j in jobs]
+        for i, r in journal.rows.items():
+            if not 0 <= i < len(jobs) or (r.get("family"), r.get("episode"), r.get("controller")) != keys[i]:
+                raise OptionsError(f"resume: {journal.path}: the row of job {i} is not this run's; remove the journal")
         rows.update(journal.rows)
-        for i, r in rows.items():
-            j = jobs[i]
-            if (r["family"], r["episode"], r["controller"]) != (fams[j.family].name, j.episode, names[i % len(ctrls)]):
-                raise OptionsError(f"resume: {journal.path}: row of job {i} does not belong to it; remove the journal")
     resumed = len(rows)
     todo = [(i, j) for i, j in enumerate(jobs) if i not in rows]
 
