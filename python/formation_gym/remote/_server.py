@@ -9,6 +9,7 @@ import signal
 import subprocess
 import threading
 from pathlib import Path
+from typing import Any
 
 _REPO = Path(__file__).resolve().parents[3]
 
@@ -43,15 +44,24 @@ class LocalServer:
         binary: the binary (default: :func:`find_binary`).
         timeout: seconds to wait for the port.
         env: environment of the process (default: this one's).
+        stderr: where its stderr goes (``subprocess.Popen``'s argument; default: this one's).
 
     Use as a context manager, or call :meth:`stop`. ``address`` is ``"127.0.0.1:PORT"``.
     """
 
-    def __init__(self, *args: str, binary: str | None = None, timeout: float = 30.0, env: dict | None = None):
+    def __init__(
+        self,
+        *args: str,
+        binary: str | None = None,
+        timeout: float = 30.0,
+        env: dict | None = None,
+        stderr: Any = None,
+    ):
         self.binary = binary or find_binary()
         self.proc = subprocess.Popen(
             [self.binary, "--port", "0", *args],
             stdout=subprocess.PIPE,
+            stderr=stderr,
             text=True,
             env=env,
         )

@@ -470,6 +470,16 @@ impl Session {
                     Spec::new("scenario", DType::String, &[]),
                     "the resolved scenario (or family) as JSON",
                 ),
+                (
+                    "spec".to_string(),
+                    Spec::new("spec", DType::String, &[]),
+                    "the core's EnvSpec as JSON: observation blocks, array specs, outputs",
+                ),
+                (
+                    "reward_terms".to_string(),
+                    Spec::new("reward_terms", DType::String, &[s.world.reward_terms().len()]),
+                    "names of the reward_terms columns",
+                ),
                 ("dt".to_string(), Spec::new("dt", DType::Double, &[]), "env step, s"),
                 ("max_cycles".to_string(), Spec::new("max_cycles", DType::Int64, &[]), "truncation horizon, steps"),
                 (
@@ -483,7 +493,8 @@ impl Session {
     }
 
     fn read_property(&self, key: &str) -> Reply<Tensor> {
-        let world_key = matches!(key, "agents" | "scenario" | "dt" | "max_cycles" | "num_envs");
+        let world_key =
+            matches!(key, "agents" | "scenario" | "spec" | "reward_terms" | "dt" | "max_cycles" | "num_envs");
         match key {
             "server.worlds" => return Ok(tensor::int64s(&[], vec![self.reg.worlds() as i64])),
             "server.connections" => return Ok(tensor::int64s(&[], vec![self.reg.connections() as i64])),
@@ -500,6 +511,10 @@ impl Session {
         Ok(match key {
             "agents" => tensor::strings(&[w.agents().len()], w.agents().to_vec()),
             "scenario" => tensor::strings(&[], vec![w.scenario_json().to_string()]),
+            "spec" => tensor::strings(&[], vec![w.spec_json()]),
+            "reward_terms" => {
+                tensor::strings(&[w.reward_terms().len()], w.reward_terms().iter().map(|t| t.to_string()).collect())
+            }
             "dt" => tensor::doubles(&[], vec![w.dt()]),
             "max_cycles" => tensor::int64s(&[], vec![w.max_cycles() as i64]),
             _ => tensor::int64s(&[], vec![w.num_envs().unwrap_or(0) as i64]),
