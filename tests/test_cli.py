@@ -148,7 +148,8 @@ def test_a_python_policy_in_the_current_directory_is_found(capsys, tmp_path, mon
 # --- Ctrl-C and --resume on the command line (issue 12, item 6) ------------------------------
 
 
-def test_ctrl_c_keeps_the_finished_rows_and_resume_gives_the_same_csv(tmp_path, capsys):
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
+def test_ctrl_c_keeps_the_finished_rows_and_resume_gives_the_same_csv(tmp_path, capsys, sig):
     from formation_gym import bench
 
     out = tmp_path / "b"
@@ -170,7 +171,7 @@ def test_ctrl_c_keeps_the_finished_rows_and_resume_gives_the_same_csv(tmp_path, 
             break
         time.sleep(0.02)
     assert proc.poll() is None, "the run ended before it could be interrupted"
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(sig)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err
     assert len(err.splitlines()) == 1 and "Traceback" not in err, err

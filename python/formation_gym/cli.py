@@ -3,16 +3,20 @@
 
 Every failure is one line on stderr, ``formation-gym: error: ...``, and a non-zero exit: 2 for
 bad input (arguments, scenarios, families, options, controllers), 1 for a run that failed
-(integration diverged, a file that cannot be written, a missing extra), 130 for Ctrl-C. Set
+(integration diverged, a file that cannot be written, a missing extra), 130 for Ctrl-C (or
+SIGTERM, as a scheduler stops a job: ``bench`` keeps the finished rows either way). Set
 ``FORMATION_GYM_DEBUG=1`` to see the traceback of an unexpected error.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
+import signal
 import sys
+import threading
 from typing import Any
 
 from formation_gym.scenarios import builtin_names, family_names
@@ -221,9 +225,30 @@ def _one_line(e: BaseException) -> str:
     return " ".join(str(e).split()) or type(e).__name__
 
 
+@contextlib.contextmanager
+def _sigterm_interrupts():
+    """SIGTERM raises KeyboardInterrupt meanwhile, so a stopped job cleans up as on Ctrl-C."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Runs the command line ``argv`` (default ``sys.argv[1:]``); returns the exit code."""
-    argv = list(sys.argv[1:] if argv is None else argv)
+    with _sigterm_interrupts():
+        return _main(list(sys.argv[1:] if argv is None else argv))
+
+
+def _main(argv: list[str]) -> int:
     try:
         ap = parser()
         try:

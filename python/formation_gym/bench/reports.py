@@ -4,6 +4,7 @@ file in the same folder, then ``os.replace``), so a reader never sees half of on
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import io
@@ -12,7 +13,7 @@ import math
 import os
 import secrets
 import stat
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from typing import Any
 
 from formation_gym.bench.statistics import summarize
@@ -215,15 +216,31 @@ class BenchResult:
 
         wrote = []
         for fam in dict.fromkeys(r["family"] for r in self.rows):
-            p = os.path.join(out, f"box_{fam}.png")
-            plot_bench_boxes([r for r in self.rows if r["family"] == fam], p, title=fam)
-            wrote.append(os.path.basename(p))
+            name = f"box_{fam}.png"
+            with _atomic_path(os.path.join(out, name)) as tmp:
+                plot_bench_boxes([r for r in self.rows if r["family"] == fam], tmp, title=fam)
+            wrote.append(name)
             if trajectories:
                 spec = self.config["family_specs"][self.config["families"].index(fam)]
-                p = os.path.join(out, f"trajectories_{fam}.png")
-                plot_family_samples(Family.from_json(spec), [self.config["seed"] + e for e in range(trajectories)], p)
-                wrote.append(os.path.basename(p))
+                seeds = [self.config["seed"] + e for e in range(trajectories)]
+                name = f"trajectories_{fam}.png"
+                with _atomic_path(os.path.join(out, name)) as tmp:
+                    plot_family_samples(Family.from_json(spec), seeds, tmp)
+                wrote.append(name)
         return wrote
+
+
+@contextlib.contextmanager
+def _atomic_path(path: str) -> Iterator[str]:
+    """A temporary path beside ``path`` (same extension) to write, renamed over ``path`` on success."""
+    folder, name = os.path.split(os.path.abspath(path))
+    tmp = os.path.join(folder, f".{os.getpid()}.{secrets.token_hex(4)}.{name}")
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
 
 
 def check_readme(path: str) -> None:
