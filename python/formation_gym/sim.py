@@ -12,6 +12,10 @@ from formation_gym.scenarios import ScenarioLike, resolve
 
 __all__ = ["Trajectory", "simulate"]
 
+# Env steps per call into the core: small enough that Ctrl-C is honoured within a fraction of a
+# second, large enough that the calls cost nothing (3,000 steps of paper_fig1_v0: 30 calls).
+_CHUNK_STEPS = 256
+
 
 @dataclasses.dataclass(frozen=True)
 class Trajectory:
@@ -73,7 +77,11 @@ def simulate(
 
     Raises:
         ScenarioError: invalid scenario or override.
-        SimulationError: the integration diverged.
+        LimitError: the run would record more than ``MAX_RECORDED_VALUES`` (5e7) values,
+            (t_final / dt + 1) x (4N + 5); checked before anything is allocated.
+        SimulationError: the integration diverged or used up its work budget
+            (``sim.max_rhs_evals`` right-hand-side evaluations per env step).
+        KeyboardInterrupt: Ctrl-C, honoured between chunks of at most 256 steps.
 
     Example:
         >>> import formation_gym
@@ -86,12 +94,18 @@ def simulate(
     sc = resolve(scenario, **overrides)
     sim = _core.Simulator(sc, controller)
     total = sim.total_steps
+    # Always in chunks: the core runs a chunk without the GIL, and Python raises a pending
+    # KeyboardInterrupt between chunks, so Ctrl-C stops a run within one chunk (a chunk's work is
+    # bounded by sim.max_rhs_evals per step).
+    chunk = max(1, min(_CHUNK_STEPS, total // 100))
     if progress:
         from tqdm.auto import tqdm
 
-        chunk = max(1, total // 100)
         with tqdm(total=total, desc=sc.name, unit="step") as bar:
             while sim.steps_done < total:
                 bar.update(sim.run(chunk))
+    else:
+        while sim.steps_done < total:
+            sim.run(chunk)
     out = sim.finish()
     return Trajectory(scenario=sc, **out)
