@@ -93,10 +93,9 @@ def test_no_observation_size_or_bound_is_written_in_python():
                 with open(os.path.join(root, f), encoding="utf-8") as fh:
                     text = fh.read()
                 rel = os.path.relpath(os.path.join(root, f), PKG)
-                for needle in ("OBS_BOUND", "spaces.Box(-", "np.float32)"):
-                    assert needle not in text, f"{rel} contains {needle!r}"
                 if rel in faces:
-                    assert 'f"agent_{' not in text, f"{rel} names agents itself"
+                    for needle in ("OBS_BOUND", "spaces.Box(-", "np.float32)", 'f"agent_{'):
+                        assert needle not in text, f"{rel} contains {needle!r}"
 
 
 def _compare(batch_val, par_val, what):

@@ -57,7 +57,8 @@ error and centroid distance below ``success_tol``). Truncation after ``max_cycle
 ``controlled``, ``mode``, ``shield``, ``u_max`` (10), ``observation`` ("local" / "global"),
 ``k_obstacles`` (2), ``sensing_radius`` (3), ``max_cycles``, ``terminate_on_collision`` (True),
 ``success_tol`` (1e-2), ``cost_margin`` (0.05), ``cbf_margin`` (0.1), ``cbf_kappa`` (20) and
-``reset_noise`` (0). Unknown options are errors.
+``reset_noise`` (0), ``residual_scale`` (mode residual: m/s of a unit residual; default u_max) and
+``action_repeat`` (1: env steps each action is held for; rewards summed). Unknown options are errors.
 
 ``scenario`` may also be a scenario family with a fixed number of robots and obstacles (a
 built-in name such as ``"random_n4_v0"``, a family file or a ``Family``): each reset then draws a

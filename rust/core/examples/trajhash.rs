@@ -83,7 +83,7 @@ fn main() {
                         for x in &env.state().y {
                             fnv(&mut h, &x.to_bits().to_le_bytes());
                         }
-                        for x in &env.outputs().rewards {
+                        for x in &env.outputs().reward {
                             fnv(&mut h, &x.to_bits().to_le_bytes());
                         }
                         if env.terminated || env.truncated {

@@ -83,3 +83,57 @@ fn non_finite_action_is_an_error_naming_the_agent_not_a_panic() {
     let e = env.step(&[0.0, 0.0, f64::NAN, 0.0, 0.0, 0.0]).unwrap_err().to_string();
     assert!(e.contains("agent_1") && e.contains("finite"), "{e}");
 }
+
+#[test]
+fn action_repeat_is_repeating_step_with_rewards_summed_and_flags_ored() {
+    let sc = builtin::load("paper_fig2_v0").unwrap();
+    let base = EnvOptions { reset_noise: 0.1, max_cycles: Some(100), shield: Shield::Cbf, ..EnvOptions::default() };
+    let mut one = Env::new(sc.clone(), base.clone()).unwrap();
+    let mut rep = Env::new(sc, EnvOptions { action_repeat: 3, ..base }).unwrap();
+    one.reset(Some(5)).unwrap();
+    rep.reset(Some(5)).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let mut decisions = 0;
+    while !(rep.terminated || rep.truncated) {
+        let a = random_actions(&mut rng, 6);
+        rep.step(&a).unwrap();
+        let mut sum = vec![0.0; 3];
+        let mut clear = vec![f64::INFINITY; 3];
+        let mut collision = false;
+        for _ in 0..3 {
+            one.step(&a).unwrap();
+            let o = one.outputs();
+            for c in 0..3 {
+                sum[c] += o.reward[c];
+                clear[c] = clear[c].min(o.clearance[c]);
+            }
+            collision |= one.collision;
+            if one.terminated || one.truncated {
+                break;
+            }
+        }
+        decisions += 1;
+        assert_eq!(rep.state().y, one.state().y, "decision {decisions}");
+        assert_eq!(rep.outputs().reward, sum, "decision {decisions}");
+        assert_eq!(rep.outputs().clearance, clear, "decision {decisions}");
+        assert_eq!(rep.collision, collision);
+        assert_eq!(rep.outputs().obs, one.outputs().obs);
+        assert_eq!((rep.terminated, rep.truncated), (one.terminated, one.truncated));
+    }
+    // 100 steps in decisions of 3: the last decision stops at the episode's end (step 100).
+    assert_eq!(decisions, 34);
+    assert_eq!(one.cycles(), 100);
+}
+
+#[test]
+fn residual_scale_sets_the_speed_of_a_unit_residual() {
+    let sc = builtin::load("paper_fig1_v0").unwrap();
+    let o = |s| EnvOptions { mode: Mode::Residual, residual_scale: s, ..EnvOptions::default() };
+    let mut a = Env::new(sc.clone(), o(Some(0.5))).unwrap();
+    let mut b = Env::new(sc.clone(), o(None)).unwrap();
+    a.step(&[1.0, 0.0, 0.0, 0.0, 0.0, 0.0]).unwrap();
+    b.step(&[0.05, 0.0, 0.0, 0.0, 0.0, 0.0]).unwrap();
+    assert_eq!(a.state().y, b.state().y, "0.5 m/s x 1 == 10 m/s x 0.05");
+    let e = Env::new(sc, EnvOptions { residual_scale: Some(1.0), ..EnvOptions::default() }).unwrap_err();
+    assert!(e.to_string().starts_with("options.residual_scale: applies to mode 'residual' only"), "{e}");
+}

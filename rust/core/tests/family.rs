@@ -109,7 +109,7 @@ fn static_spec_errors_name_the_field() {
         (r#""radius": 5"#, r#""radius": -1"#, "obstacles.radius: must be > 0, got -1"),
         (r#""kind": "scatter""#, r#""kind": "corridor""#, "obstacles.width: is required for kind corridor"),
         (r#""shapes": ["polygon"]"#, r#""shapes": []"#, "formation.shapes: must list at least one shape"),
-        (r#""shapes": ["polygon"]"#, r#""shapes": ["hexagon"]"#, "formation.shapes[0]: unknown variant `hexagon`"),
+        (r#""shapes": ["polygon"]"#, r#""shapes": ["hexagon"]"#, "formation.shapes[0]: unknown value `hexagon`"),
         (r#""r_safe": 0.5"#, r#""r_safe": 0.5, "colour": 1"#, "unknown field `colour`"),
         (r#""kinds": ["complete"]"#, r#""kinds": ["random"], "max_degree": 1"#, "graph.max_degree: must be >= 2"),
     ];

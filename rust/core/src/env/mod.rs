@@ -65,6 +65,8 @@ pub struct Env {
     ep_return: Vec<Real>,
     /// Minimum clearance of any robot over the episode so far.
     ep_min_clearance: Real,
+    /// Sums and extremes over the inner steps of one `action_repeat` step (empty without).
+    repeat: OutputBuffers,
     cycles: usize,
     prev_centroid_dist: Real,
     /// Episode ended by collision or success.
@@ -148,6 +150,7 @@ impl Env {
             cbf_feasible: vec![true; k],
             ep_return: vec![0.0; k],
             ep_min_clearance: Real::INFINITY,
+            repeat: if opts.action_repeat > 1 { OutputBuffers::new(1, spec.dims()) } else { OutputBuffers::default() },
             cycles: 0,
             prev_centroid_dist: 0.0,
             terminated: false,
@@ -371,7 +374,56 @@ impl Env {
     }
 
     /// [`Env::step`], writing the outputs into `out` (one env's: its own, or a batch's slice).
+    /// With `action_repeat` > 1, that many env steps with the same action (see the option).
     pub fn step_into(&mut self, actions: &[Real], out: &mut Outputs) -> Result<()> {
+        let rep = self.opts.action_repeat;
+        if rep == 1 {
+            return self.step_once(actions, out);
+        }
+        let mut acc = std::mem::take(&mut self.repeat);
+        let mut result = Ok(());
+        for r in 0..rep {
+            result = self.step_once(actions, out);
+            if result.is_err() {
+                break;
+            }
+            if r == 0 {
+                acc.reward.copy_from_slice(out.reward);
+                acc.reward_terms.copy_from_slice(out.reward_terms);
+                acc.cost.copy_from_slice(out.cost);
+                acc.clearance.copy_from_slice(out.clearance);
+                acc.shield_correction.copy_from_slice(out.shield_correction);
+                acc.cbf_feasible.copy_from_slice(out.cbf_feasible);
+                acc.collision[0] = out.collision[0];
+            } else {
+                acc.reward.iter_mut().zip(out.reward.iter()).for_each(|(a, x)| *a += x);
+                acc.reward_terms.iter_mut().zip(out.reward_terms.iter()).for_each(|(a, x)| *a += x);
+                acc.cost.iter_mut().zip(out.cost.iter()).for_each(|(a, x)| *a = a.max(*x));
+                acc.clearance.iter_mut().zip(out.clearance.iter()).for_each(|(a, x)| *a = a.min(*x));
+                acc.shield_correction.iter_mut().zip(out.shield_correction.iter()).for_each(|(a, x)| *a = a.max(*x));
+                acc.cbf_feasible.iter_mut().zip(out.cbf_feasible.iter()).for_each(|(a, x)| *a &= *x);
+                acc.collision[0] |= out.collision[0];
+            }
+            if self.terminated || self.truncated {
+                break;
+            }
+        }
+        if result.is_ok() {
+            out.reward.copy_from_slice(&acc.reward);
+            out.reward_terms.copy_from_slice(&acc.reward_terms);
+            out.cost.copy_from_slice(&acc.cost);
+            out.clearance.copy_from_slice(&acc.clearance);
+            out.shield_correction.copy_from_slice(&acc.shield_correction);
+            out.cbf_feasible.copy_from_slice(&acc.cbf_feasible);
+            out.collision[0] = acc.collision[0];
+            self.collision = acc.collision[0];
+        }
+        self.repeat = acc;
+        result
+    }
+
+    /// One env step of dt.
+    fn step_once(&mut self, actions: &[Real], out: &mut Outputs) -> Result<()> {
         let k = self.spec.controlled.len();
         if actions.len() != 2 * k {
             return Err(Error::Action {
@@ -389,6 +441,7 @@ impl Env {
             }
         }
         let u_max = self.opts.u_max;
+        let scale = if self.opts.mode == Mode::Residual { self.opts.residual_scale.unwrap_or(u_max) } else { u_max };
         let mut effort = std::mem::take(&mut self.scratch_effort);
         let l = Layout { n: self.sc.num_agents() };
         let (p, zeta) = (l.p(&self.state.y), l.zetas(&self.state.y));
@@ -397,7 +450,7 @@ impl Env {
         let ug = u_group(centroid(p), l.gamma_of(&self.state.y), self.sc.goal, g.c_p, g.c_i);
         let residual = self.opts.mode == Mode::Residual;
         for (c, &i) in self.spec.controlled.iter().enumerate() {
-            let a = u_max * Vec2::new(actions[2 * c].clamp(-1.0, 1.0), actions[2 * c + 1].clamp(-1.0, 1.0));
+            let a = scale * Vec2::new(actions[2 * c].clamp(-1.0, 1.0), actions[2 * c + 1].clamp(-1.0, 1.0));
             let law = if residual {
                 crate::model::formation::u_formation(i, p, &self.sc.offsets, &self.sc.graph, g.c_f) + ug + zeta[i]
             } else {
@@ -493,8 +546,6 @@ impl Env {
             } else {
                 t.iter_mut().for_each(|x| *x = 0.0);
             }
-            out.reward[c] = t.iter().sum();
-            out.reward_terms[c * T..(c + 1) * T].copy_from_slice(t);
             out.clearance[c] = if no_obstacles { CLEARANCE_NONE } else { min_d[i] };
             out.cost[c] = if min_d[i] < self.opts.cost_margin { 1.0 } else { 0.0 };
             let law = g.c_f * acc + ug + zeta[i];
@@ -510,6 +561,14 @@ impl Env {
             crate::model::formation::formation_error(p, &self.sc.offsets, &self.sc.graph)
         };
         self.success = ferr < self.opts.success_tol && cen_d < self.opts.success_tol;
+        // The success term needs the flag, which needs every agent's formation error.
+        let bonus = if stepped && self.success { w.success } else { 0.0 };
+        for c in 0..self.spec.controlled.len() {
+            let t = &mut self.terms[c * T..(c + 1) * T];
+            t[Term::Success as usize] = bonus;
+            out.reward[c] = t.iter().sum();
+            out.reward_terms[c * T..(c + 1) * T].copy_from_slice(t);
+        }
         if stepped {
             self.terminated = (self.opts.terminate_on_collision && self.collision)
                 || (self.opts.terminate_on_success && self.success);

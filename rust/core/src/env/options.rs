@@ -56,6 +56,14 @@ pub struct EnvOptions {
     pub shield: Shield,
     /// Speed of a unit action, m/s.
     pub u_max: Real,
+    /// Speed of a unit residual action in mode `residual`, m/s; default `u_max`. The paper's
+    /// own u_i is about 0.1 u_max, so a smaller scale keeps exploration near the law.
+    pub residual_scale: Option<Real>,
+    /// Env steps (of dt each) an action is held for: one `step` then advances
+    /// `action_repeat * dt`, exactly as that many `step` calls with the same action would,
+    /// with rewards (and reward terms) summed, costs, collision and shield corrections their
+    /// maximum, clearance its minimum, and stopping at the episode's end.
+    pub action_repeat: usize,
     pub observation: ObsPreset,
     /// Obstacles observed per agent (nearest first, within `sensing_radius`); default
     /// min(2, number of obstacles), at most the number of obstacles.
@@ -89,6 +97,8 @@ impl Default for EnvOptions {
             mode: Mode::Replace,
             shield: Shield::None,
             u_max: 10.0,
+            residual_scale: None,
+            action_repeat: 1,
             observation: ObsPreset::Local,
             k_obstacles: None,
             sensing_radius: 3.0,
@@ -104,6 +114,9 @@ impl Default for EnvOptions {
         }
     }
 }
+
+/// Largest `action_repeat`: 1e4 steps (100 s at dt = 10 ms) per decision.
+pub const MAX_ACTION_REPEAT: usize = 10_000;
 
 /// Longest episode an env accepts, steps (`max_cycles`): 1e9 steps is 115 days at dt = 10 ms.
 pub const MAX_CYCLES: usize = 1_000_000_000;
@@ -149,6 +162,21 @@ impl EnvOptions {
             }
         };
         pos("u_max", self.u_max)?;
+        if let Some(r) = self.residual_scale {
+            pos("residual_scale", r)?;
+            if self.mode != Mode::Residual {
+                return Err(Error::options(
+                    "residual_scale",
+                    "applies to mode 'residual' only; use u_max in mode 'replace'",
+                ));
+            }
+        }
+        if self.action_repeat == 0 || self.action_repeat > MAX_ACTION_REPEAT {
+            return Err(Error::options(
+                "action_repeat",
+                format!("must be in 1..={MAX_ACTION_REPEAT}, got {}", self.action_repeat),
+            ));
+        }
         pos("sensing_radius", self.sensing_radius)?;
         pos("success_tol", self.success_tol)?;
         pos("cbf_kappa", self.cbf_kappa)?;

@@ -24,11 +24,14 @@ pub enum Term {
     Effort,
     /// -1 when the agent was inside an obstacle during the step.
     Collision,
+    /// +1 on a step that ends in success (shared).
+    Success,
 }
 
 impl Term {
     /// All terms, in column order.
-    pub const ALL: [Term; 5] = [Term::Formation, Term::Centroid, Term::Progress, Term::Effort, Term::Collision];
+    pub const ALL: [Term; 6] =
+        [Term::Formation, Term::Centroid, Term::Progress, Term::Effort, Term::Collision, Term::Success];
     /// Number of terms.
     pub const COUNT: usize = Term::ALL.len();
 
@@ -40,6 +43,7 @@ impl Term {
             Term::Progress => "progress",
             Term::Effort => "effort",
             Term::Collision => "collision",
+            Term::Success => "success",
         }
     }
 }

@@ -195,11 +195,15 @@ pub struct RewardSpec {
     pub effort: Real,
     /// Times -1 if the agent was inside an obstacle during the step.
     pub collision: Real,
+    /// Times +1 on a step that ends in success (formation and centroid within `success_tol`).
+    pub success: Real,
 }
 
 impl Default for RewardSpec {
     fn default() -> Self {
-        RewardSpec { formation: 0.1, centroid: 0.01, progress: 1.0, effort: 1e-4, collision: 10.0 }
+        // Chosen so that reaching the goal in formation is the best return, idling worse, and
+        // crashing worst, on both paper scenarios and random_n4_v0 (tests/test_reward.py).
+        RewardSpec { formation: 0.05, centroid: 0.001, progress: 1.0, effort: 1e-4, collision: 500.0, success: 50.0 }
     }
 }
 
@@ -381,6 +385,7 @@ impl Scenario {
             ("progress", r.progress),
             ("effort", r.effort),
             ("collision", r.collision),
+            ("success", r.success),
         ] {
             finite(&format!("reward.{name}"), w)?;
         }
