@@ -168,3 +168,54 @@ def test_vector_env_equals_single_env_sequence():
         os_, rs, *_ = s.step(a[1])
         np.testing.assert_array_equal(ov[1], os_)
         assert rv[1] == rs
+
+
+def test_two_threads_sharing_one_env_wait_for_each_other():
+    import threading
+
+    from formation_gym import _core
+
+    env = _core.Env(fg.load_scenario("paper_fig1_v0"), {"max_cycles": 10_000})
+    batch = fg.BatchEnv("paper_fig1_v0", 8, max_cycles=10_000)
+    errors = []
+
+    def work():
+        try:
+            for _ in range(200):
+                env.step(np.zeros((3, 2)))
+                batch.step(np.zeros((8, 3, 2)))
+        except Exception as e:  # any failure of a thread fails the test below
+            errors.append(e)
+
+    threads = [threading.Thread(target=work) for _ in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert errors == []  # was: RuntimeError: Already borrowed
+    assert env.cycles == 400
+
+
+def test_ctrl_c_stops_a_long_batch_step_within_a_bounded_time():
+    import os
+    import signal
+    import threading
+    import time
+
+    # Stiff gains under dopri5 (the law drives every robot in residual mode): one batch step
+    # takes about 5 s on this 2-core machine.
+    sc = fg.load_scenario("paper_fig1_v0").to_dict()
+    sc["sim"] = {"integrator": "dopri5"}
+    sc["gains"]["c_f"] = 3e5
+    env = fg.BatchEnv(sc, 4096, max_cycles=100, mode="residual")
+    env.reset(seed=0)
+    threading.Timer(0.2, lambda: os.kill(os.getpid(), signal.SIGINT)).start()
+    t0 = time.monotonic()
+    with pytest.raises(KeyboardInterrupt):
+        env.step(np.zeros((4096, 3, 2)))
+    assert time.monotonic() - t0 < 1.5
+    with pytest.raises(fg.PreconditionError, match="cancelled part way"):
+        env.step(np.zeros((4096, 3, 2)))
+    env.reset(seed=0, mask=np.arange(4096) < 10)  # a partial reset does not clear it
+    with pytest.raises(fg.PreconditionError):
+        env.step(np.zeros((4096, 3, 2)))

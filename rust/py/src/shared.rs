@@ -1,6 +1,7 @@
 //! What `Env` (a batch of one) and `BatchEnv` share: the core batch, its NumPy outputs and a
 //! lock, so that two Python threads calling one env wait for each other instead of failing.
 
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Mutex, MutexGuard, TryLockError};
 
 use formation_core::{Autoreset, BatchEnv, EnvOptions, Error, Family, Scenario};
@@ -40,7 +41,13 @@ pub(crate) struct Core {
     pub batch: BatchEnv,
     actions: Vec<f64>,
     pub out: PyOutputs,
+    /// Steps that may take long (dopri5, or a large batch) run on a worker thread while this
+    /// thread watches for Ctrl-C; short ones run here (a thread costs tens of microseconds).
+    watched: bool,
 }
+
+/// Robots per batch from which a step runs watched for Ctrl-C.
+const WATCH_FROM_ROBOTS: usize = 16_384;
 
 impl Core {
     pub(crate) fn new(
@@ -60,14 +67,18 @@ impl Core {
             })
             .map_err(to_py)?;
         let out = PyOutputs::new(py, num_envs, batch.dims());
-        let mut core = Core { actions: vec![0.0; num_envs * batch.num_agents() * 2], out, batch };
+        let sc = batch.env(0).scenario();
+        let watched = sc.sim().integrator == formation_core::scenario::Method::Dopri5
+            || num_envs * sc.num_agents() >= WATCH_FROM_ROBOTS;
+        let mut core = Core { actions: vec![0.0; num_envs * batch.num_agents() * 2], out, batch, watched };
         core.reset(py, &[], &[])?;
         Ok(core)
     }
 
     pub(crate) fn reset(&mut self, py: Python<'_>, seeds: &[u64], mask: &[bool]) -> PyResult<()> {
-        let batch = &mut self.batch;
-        self.out.with(py, |out| py.detach(|| batch.reset(seeds, mask, out)).map_err(to_py))
+        let (batch, watched) = (&mut self.batch, self.watched);
+        let cancel = batch.cancel_flag();
+        self.out.with(py, |out| run(py, watched, &cancel, || batch.reset(seeds, mask, out)))
     }
 
     /// Steps with actions of shape `shape` (float64; any layout).
@@ -84,9 +95,57 @@ impl Core {
             Ok(s) => self.actions.copy_from_slice(s),
             Err(_) => self.actions.iter_mut().zip(actions.as_array().iter()).for_each(|(d, s)| *d = *s),
         }
-        let (batch, acts) = (&mut self.batch, &self.actions);
-        self.out.with(py, |out| py.detach(|| batch.step(acts, out)).map_err(to_py))
+        let (batch, acts, watched) = (&mut self.batch, &self.actions, self.watched);
+        let cancel = batch.cancel_flag();
+        self.out.with(py, |out| run(py, watched, &cancel, || batch.step(acts, out)))
     }
+}
+
+/// Runs `work` without the GIL: here, or (`watched`) on a scoped worker thread while this
+/// thread checks for Ctrl-C every 50 ms and, on a signal, sets `cancel` (the batch stops
+/// between envs) and raises the signal's exception.
+fn run(
+    py: Python<'_>,
+    watched: bool,
+    cancel: &AtomicBool,
+    work: impl FnOnce() -> formation_core::error::Result<()> + Send,
+) -> PyResult<()> {
+    if !watched {
+        return py.detach(work).map_err(to_py);
+    }
+    cancel.store(false, Ordering::Relaxed);
+    let finished = (Mutex::new(false), std::sync::Condvar::new());
+    std::thread::scope(|s| {
+        let fin = &finished;
+        let worker = s.spawn(move || {
+            let r = work();
+            *fin.0.lock().unwrap_or_else(|e| e.into_inner()) = true;
+            fin.1.notify_all();
+            r
+        });
+        loop {
+            let done = py.detach(|| {
+                let g = finished.0.lock().unwrap_or_else(|e| e.into_inner());
+                let (g, _) = finished
+                    .1
+                    .wait_timeout_while(g, std::time::Duration::from_millis(50), |d| !*d)
+                    .unwrap_or_else(|e| e.into_inner());
+                *g
+            });
+            if done {
+                break;
+            }
+            if let Err(e) = py.check_signals() {
+                cancel.store(true, Ordering::Relaxed);
+                let _ = py.detach(|| worker.join());
+                return Err(e);
+            }
+        }
+        match py.detach(|| worker.join()) {
+            Ok(r) => r.map_err(to_py),
+            Err(_) => Err(PyRuntimeError::new_err("a step panicked inside the core (a bug: please report it)")),
+        }
+    })
 }
 
 /// A [`Core`] behind a lock.

@@ -10,6 +10,7 @@
 //! started on first use. Envs are independent, so results do not depend on the number of
 //! threads.
 
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, OnceLock};
 
 use crate::env::outputs::Dims;
@@ -54,6 +55,10 @@ pub struct BatchEnv {
     pool: OnceLock<std::result::Result<rayon::ThreadPool, String>>,
     spec: Arc<EnvSpec>,
     dims: Dims,
+    /// Set from another thread to stop a step between envs ([`BatchEnv::cancel_flag`]).
+    cancel: Arc<AtomicBool>,
+    /// A step was cancelled part way: some envs stepped, others not, until a reset of all.
+    interrupted: bool,
 }
 
 impl BatchEnv {
@@ -91,6 +96,8 @@ impl BatchEnv {
             autoreset,
             threads,
             pool: OnceLock::new(),
+            cancel: Arc::new(AtomicBool::new(false)),
+            interrupted: false,
         })
     }
 
@@ -127,6 +134,14 @@ impl BatchEnv {
     pub fn env(&self, b: usize) -> &Env {
         &self.envs[b]
     }
+    /// A flag that stops the current step or reset between envs when set, with
+    /// [`Error::Cancelled`]; for Ctrl-C from a thread that watches for signals. Every call
+    /// clears it when it starts. A cancelled step leaves the batch half stepped: the next step
+    /// is refused until a reset of every env.
+    pub fn cancel_flag(&self) -> Arc<AtomicBool> {
+        self.cancel.clone()
+    }
+
     /// Zeroed output buffers for this batch (for Rust callers).
     pub fn buffers(&self) -> OutputBuffers {
         OutputBuffers::new(self.envs.len(), self.dims)
@@ -148,6 +163,9 @@ impl BatchEnv {
             return Err(Error::setting("mask", format!("expected {b} flags, got {}", mask.len())));
         }
         out.check(b, self.dims)?;
+        if mask.is_empty() || mask.iter().all(|&m| m) {
+            self.interrupted = false;
+        }
         self.run(out, &|b_idx, env, ended, o| {
             if mask.is_empty() || mask[b_idx] {
                 env.reset_into(seeds.get(b_idx).copied(), o)?;
@@ -173,6 +191,9 @@ impl BatchEnv {
                 path: format!("env {e}, agent_{i}"),
                 message: format!("action must be finite, got {}", actions[pos]),
             });
+        }
+        if self.interrupted {
+            return Err(Error::precondition("a step of this batch was cancelled part way: reset every env first"));
         }
         if self.autoreset == Autoreset::Disabled {
             if let Some(e) = self.ended.iter().position(|&x| x) {
@@ -203,17 +224,23 @@ impl BatchEnv {
         let d = self.dims;
         let parallel = self.threads != 1 && self.envs.len() >= INLINE_BELOW;
         let (envs, ended) = (&mut self.envs[..], &mut self.ended[..]);
-        if !parallel {
-            return leaf(0, envs, ended, out, d, f);
+        let cancel = &*self.cancel;
+        let r = if !parallel {
+            leaf(0, envs, ended, out, d, f, cancel)
+        } else {
+            let threads = self.threads;
+            let pool = self.pool.get_or_init(|| {
+                rayon::ThreadPoolBuilder::new().num_threads(threads).build().map_err(|e| e.to_string())
+            });
+            match pool {
+                Ok(pool) => pool.install(|| split(0, envs, ended, out, d, f, cancel)),
+                Err(e) => Err(Error::setting("num_threads", format!("cannot start the thread pool: {e}"))),
+            }
+        };
+        if r == Err(Error::Cancelled) {
+            self.interrupted = true;
         }
-        let threads = self.threads;
-        let pool = self
-            .pool
-            .get_or_init(|| rayon::ThreadPoolBuilder::new().num_threads(threads).build().map_err(|e| e.to_string()));
-        match pool {
-            Ok(pool) => pool.install(|| split(0, envs, ended, out, d, f)),
-            Err(e) => Err(Error::setting("num_threads", format!("cannot start the thread pool: {e}"))),
-        }
+        r
     }
 }
 
@@ -239,9 +266,20 @@ fn check_size(num_envs: usize, n: usize, threads: usize) -> Result<()> {
 }
 
 /// The envs one after another, each with its slice of the outputs.
-fn leaf(first: usize, envs: &mut [Env], ended: &mut [bool], mut out: Outputs, d: Dims, f: &EnvFn<'_>) -> Result<()> {
+fn leaf(
+    first: usize,
+    envs: &mut [Env],
+    ended: &mut [bool],
+    mut out: Outputs,
+    d: Dims,
+    f: &EnvFn<'_>,
+    cancel: &AtomicBool,
+) -> Result<()> {
     let mut result = Ok(());
     for (j, (env, e)) in envs.iter_mut().zip(ended.iter_mut()).enumerate() {
+        if cancel.load(Ordering::Relaxed) {
+            return Err(Error::Cancelled);
+        }
         let (mut one, rest) = out.split_at(1, d);
         out = rest;
         if let Err(err) = f(first + j, env, e, &mut one) {
@@ -254,14 +292,24 @@ fn leaf(first: usize, envs: &mut [Env], ended: &mut [bool], mut out: Outputs, d:
 }
 
 /// Halves envs and outputs down to leaves of [`LEAF`] envs, in parallel.
-fn split(first: usize, envs: &mut [Env], ended: &mut [bool], out: Outputs, d: Dims, f: &EnvFn<'_>) -> Result<()> {
+fn split(
+    first: usize,
+    envs: &mut [Env],
+    ended: &mut [bool],
+    out: Outputs,
+    d: Dims,
+    f: &EnvFn<'_>,
+    cancel: &AtomicBool,
+) -> Result<()> {
     if envs.len() <= LEAF {
-        return leaf(first, envs, ended, out, d, f);
+        return leaf(first, envs, ended, out, d, f, cancel);
     }
     let mid = envs.len() / 2;
     let (ea, eb) = envs.split_at_mut(mid);
     let (da, db) = ended.split_at_mut(mid);
     let (oa, ob) = out.split_at(mid, d);
-    let (ra, rb) = rayon::join(|| split(first, ea, da, oa, d, f), || split(first + mid, eb, db, ob, d, f));
+    let (ra, rb) =
+        rayon::join(|| split(first, ea, da, oa, d, f, cancel), || split(first + mid, eb, db, ob, d, f, cancel));
+    // The first error in env order; a cancellation wins over nothing else.
     ra.and(rb)
 }
