@@ -633,13 +633,31 @@ const LIST_DOCUMENT: &str = "a_scenario_written_as_a_list_is_an_error_naming_the
 /// [`a_tiny_u_max_gives_finite_reference_actions`].
 const OVERFLOW: &str = "huge_or_tiny_numbers_give_finite_outputs";
 
+/// Reproducer: [`an_impossible_family_with_a_huge_max_draws_fails_in_bounded_time`].
+const HUGE_MAX_DRAWS: &str = "an_impossible_family_with_a_huge_max_draws_fails_in_bounded_time";
+/// Reproducer: [`a_family_of_10000_robots_on_a_complete_graph_is_refused_or_fast`].
+const MANY_ROBOTS: &str = "a_family_of_10000_robots_on_a_complete_graph_is_refused_or_fast";
+
 /// Whether the fuzz targets skip this document as a known bug (counted).
 fn known_bug(doc: &Value) -> bool {
-    if doc.is_array() {
-        count_known(LIST_DOCUMENT);
-        return true;
+    let big = |v: &Value, limit: f64| match v {
+        Value::Number(n) => n.as_f64().is_some_and(|x| x > limit),
+        Value::Array(a) => a.iter().any(|x| x.as_f64().is_some_and(|x| x > limit)),
+        _ => false,
+    };
+    let bug = if doc.is_array() {
+        Some(LIST_DOCUMENT)
+    } else if doc.get("family").is_some() && big(&doc["max_draws"], 1e5) {
+        Some(HUGE_MAX_DRAWS)
+    } else if doc.get("family").is_some() && big(&doc["agents"], 200.0) {
+        Some(MANY_ROBOTS)
+    } else {
+        None
+    };
+    if let Some(b) = bug {
+        count_known(b);
     }
-    false
+    bug.is_some()
 }
 
 /// A number past f32 (the state output) or whose square overflows or underflows: |x| > 1e30
@@ -759,11 +777,13 @@ fn parse_options(v: &Value) -> std::result::Result<EnvOptions, Error> {
 }
 
 /// Names of the env options, in the order of [`valid_option`] and [`bad_option`].
-const OPTION_NAMES: [&str; 17] = [
+const OPTION_NAMES: [&str; 19] = [
     "controlled",
     "mode",
     "shield",
     "u_max",
+    "residual_scale",
+    "action_repeat",
     "observation",
     "k_obstacles",
     "sensing_radius",
@@ -788,6 +808,8 @@ fn valid_option(i: usize) -> BoxedStrategy<Value> {
         "mode" => pick(vec![json!("replace"), json!("residual")]),
         "shield" => pick(vec![json!("none"), json!("paper"), json!("cbf"), json!(null)]),
         "u_max" => real(0.1, 20.0),
+        "residual_scale" => prop_oneof![Just(json!(null)), (0.1f64..10.0).prop_map(|x| json!(x))].boxed(),
+        "action_repeat" => (1u64..4).prop_map(|x| json!(x)).boxed(),
         "observation" => pick(vec![json!("local"), json!("global")]),
         "k_obstacles" => (0u64..3).prop_map(|x| json!(x)).boxed(),
         "sensing_radius" => real(0.1, 10.0),
@@ -839,7 +861,7 @@ fn bad_option(i: usize) -> BoxedStrategy<Value> {
         ])
         .boxed(),
         "mode" | "shield" | "observation" => word.boxed(),
-        "k_obstacles" | "max_cycles" => int.boxed(),
+        "k_obstacles" | "max_cycles" | "action_repeat" => int.boxed(),
         "terminate_on_collision" | "terminate_on_success" | "record_metrics" => {
             prop::sample::select(vec![json!(0), json!("true"), json!(null), json!([])]).boxed()
         }
@@ -1073,6 +1095,14 @@ fn short_runs_of_extreme_scenarios_are_finite_or_a_documented_error() {
         });
         tolerate(r, extreme)
     });
+}
+
+#[test]
+fn every_env_option_is_fuzzed() {
+    let all = serde_json::to_value(EnvOptions::default()).unwrap();
+    for name in all.as_object().unwrap().keys() {
+        assert!(OPTION_NAMES.contains(&name.as_str()), "option {name} is missing from OPTION_NAMES");
+    }
 }
 
 #[test]
