@@ -6,7 +6,7 @@ use std::time::{Duration, Instant};
 use formation_core::env::batch::MAX_THREADS;
 use formation_core::model::avoidance::boundary_distance;
 use formation_core::run::bench::{run_episode, run_jobs, Finished, Job};
-use formation_core::run::controller::Baseline;
+use formation_core::run::controller::Controller;
 use formation_core::scenario::family::{Count, FamilySpec};
 use formation_core::{scenario::builtin, simulate_with, Family};
 
@@ -127,22 +127,22 @@ fn baselines_behave_as_named() {
     let sc = fam.sample(2).unwrap().scenario;
     let n = sc.num_agents();
 
-    let zero = simulate_with(&sc, Baseline::Zero).unwrap();
+    let zero = simulate_with(&sc, Controller::Zero).unwrap();
     assert_eq!(&zero.p[zero.p.len() - 2 * n..], &zero.p[..2 * n], "zero: robots stay");
     assert_eq!(zero.metrics.control_effort, 0.0);
 
-    let nd = simulate_with(&sc, Baseline::PaperNoDiffusion).unwrap();
+    let nd = simulate_with(&sc, Controller::PaperNoDiffusion).unwrap();
     assert!(nd.zeta.iter().all(|z| *z == 0.0), "no diffusion: zeta stays 0");
 
-    let ni = Baseline::PaperNoIntegral.scenario(&sc).unwrap();
+    let ni = Controller::PaperNoIntegral.scenario(&sc).unwrap();
     assert_eq!(ni.gains.c_i, 0.0);
-    let ni = simulate_with(&sc, Baseline::PaperNoIntegral).unwrap();
+    let ni = simulate_with(&sc, Controller::PaperNoIntegral).unwrap();
     assert!(ni.gamma.iter().any(|g| *g != 0.0), "gamma still integrates, with no effect");
 
     // CBF held over each step keeps h = d - margin >= 0 at every accepted point (convexity).
     for seed in 0..15 {
         let sc = fam.sample(seed).unwrap().scenario;
-        let tr = simulate_with(&sc, Baseline::NominalCbf).unwrap();
+        let tr = simulate_with(&sc, Controller::NominalCbf).unwrap();
         assert!(
             tr.metrics.min_clearance_overall >= formation_core::run::controller::CBF_MARGIN - 1e-9,
             "seed {seed}: clearance {}",
@@ -157,7 +157,7 @@ fn rows_do_not_depend_on_the_thread_count() {
     let mut jobs = vec![];
     for f in 0..2 {
         for e in 0..3u64 {
-            for c in Baseline::ALL {
+            for c in Controller::ALL {
                 jobs.push(Job { family: f, episode: e, seed: 100 + e, controller: c });
             }
         }
@@ -171,7 +171,7 @@ fn rows_do_not_depend_on_the_thread_count() {
         assert_eq!((r.episode, r.seed, r.controller.as_str()), (j.episode, j.seed, j.controller.name()));
     }
     // A row is its episode: the same as running it alone.
-    let alone = run_episode(&fams[1], 2, 102, Baseline::Paper, &AtomicBool::new(false)).unwrap();
+    let alone = run_episode(&fams[1], 2, 102, Controller::Paper, &AtomicBool::new(false)).unwrap();
     assert_eq!(
         one.iter().find(|r| r.family == "corridor_v0" && r.episode == 2 && r.controller == "paper").unwrap(),
         &alone
@@ -181,7 +181,7 @@ fn rows_do_not_depend_on_the_thread_count() {
 #[test]
 fn a_cancelled_run_stops_with_an_error() {
     let fams = vec![builtin::family("random_sparse_v0").unwrap()];
-    let jobs: Vec<Job> = (0..50).map(|e| Job { family: 0, episode: e, seed: e, controller: Baseline::Paper }).collect();
+    let jobs: Vec<Job> = (0..50).map(|e| Job { family: 0, episode: e, seed: e, controller: Controller::Paper }).collect();
     let cancel = AtomicBool::new(true);
     let finished = Finished::default();
     let e = run_jobs(&fams, &jobs, 2, &finished, &cancel).unwrap_err();
@@ -190,7 +190,7 @@ fn a_cancelled_run_stops_with_an_error() {
 }
 
 fn paper_jobs(episodes: u64) -> Vec<Job> {
-    (0..episodes).map(|e| Job { family: 0, episode: e, seed: 300 + e, controller: Baseline::Paper }).collect()
+    (0..episodes).map(|e| Job { family: 0, episode: e, seed: 300 + e, controller: Controller::Paper }).collect()
 }
 
 #[test]

@@ -5,7 +5,7 @@ use std::sync::Arc;
 
 use formation_core::env::batch::check_threads;
 use formation_core::run::bench::{self, EpisodeRow, Finished, Job};
-use formation_core::run::controller::Baseline;
+use formation_core::run::controller::Controller;
 use formation_core::{self as core, Error, Family};
 use pyo3::exceptions::{PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
@@ -36,7 +36,7 @@ impl PyBenchRun {
         let fams: Vec<Family> = families.iter().map(|f| f.inner.clone()).collect();
         let jobs = jobs
             .into_iter()
-            .map(|(family, episode, seed, c)| Ok(Job { family, episode, seed, controller: Baseline::from_name(&c)? }))
+            .map(|(family, episode, seed, c)| Ok(Job { family, episode, seed, controller: Controller::from_name(&c)? }))
             .collect::<core::error::Result<Vec<_>>>()
             .map_err(to_py)?;
         let finished = Arc::new(Finished::default());

@@ -1,6 +1,6 @@
 //! Whole runs: `Simulator`.
 
-use formation_core::run::controller::Baseline;
+use formation_core::run::controller::Controller;
 use formation_core::{self as core};
 use numpy::{IntoPyArray, PyArray1, PyArrayMethods};
 use pyo3::exceptions::{PyRuntimeError, PyValueError};
@@ -28,8 +28,8 @@ impl PySimulator {
     #[new]
     #[pyo3(signature = (scenario, controller="paper"))]
     fn new(scenario: &PyScenario, controller: &str) -> PyResult<Self> {
-        let b = Baseline::from_name(controller).map_err(to_py)?;
-        Ok(PySimulator { inner: Some(core::Simulator::with_baseline(&scenario.inner, b).map_err(to_py)?) })
+        let b = Controller::from_name(controller).map_err(to_py)?;
+        Ok(PySimulator { inner: Some(core::Simulator::with_controller(&scenario.inner, b).map_err(to_py)?) })
     }
 
     /// Advances up to k env steps without the GIL; returns how many were done.

@@ -12,7 +12,7 @@ use serde::Serialize;
 
 use crate::env::batch::check_threads;
 use crate::error::{Error, Result};
-use crate::run::controller::Baseline;
+use crate::run::controller::Controller;
 use crate::run::metrics::Metrics;
 use crate::run::sim::Simulator;
 use crate::scenario::family::Family;
@@ -99,7 +99,7 @@ pub struct Job {
     pub family: usize,
     pub episode: u64,
     pub seed: u64,
-    pub controller: Baseline,
+    pub controller: Controller,
 }
 
 /// Steps between checks of the cancel flag.
@@ -110,11 +110,11 @@ pub fn run_episode(
     family: &Family,
     episode: u64,
     seed: u64,
-    controller: Baseline,
+    controller: Controller,
     cancel: &AtomicBool,
 ) -> Result<EpisodeRow> {
     let sample = family.sample(seed)?;
-    let mut sim = Simulator::with_baseline(&sample.scenario, controller)?;
+    let mut sim = Simulator::with_controller(&sample.scenario, controller)?;
     let mut error = String::new();
     while sim.steps_done() < sim.total_steps() {
         if cancel.load(Ordering::Relaxed) {

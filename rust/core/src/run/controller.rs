@@ -13,7 +13,7 @@ use crate::{Real, Vec2};
 /// A controller for every robot.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
-pub enum Baseline {
+pub enum Controller {
     /// The paper's law, eq. (2), in continuous time.
     Paper,
     /// Eq. (8) applied directly at each agent, uo_i = ualpha_i, without the zeta diffusion of
@@ -28,30 +28,30 @@ pub enum Baseline {
     Zero,
 }
 
-/// Names accepted by [`Baseline::from_name`], in the order of the summary tables.
+/// Names accepted by [`Controller::from_name`], in the order of the summary tables.
 pub const NAMES: [&str; 5] = ["paper", "paper_no_diffusion", "paper_no_integral", "nominal_cbf", "zero"];
 
 /// CBF settings of `nominal_cbf` (the env's defaults: margin 0.1 m, kappa 20 1/s).
 pub const CBF_MARGIN: Real = 0.1;
 pub const CBF_KAPPA: Real = 20.0;
 
-impl Baseline {
-    pub const ALL: [Baseline; 5] =
-        [Baseline::Paper, Baseline::PaperNoDiffusion, Baseline::PaperNoIntegral, Baseline::NominalCbf, Baseline::Zero];
+impl Controller {
+    pub const ALL: [Controller; 5] =
+        [Controller::Paper, Controller::PaperNoDiffusion, Controller::PaperNoIntegral, Controller::NominalCbf, Controller::Zero];
 
     pub fn name(self) -> &'static str {
-        NAMES[Baseline::ALL.iter().position(|b| *b == self).expect("listed")]
+        NAMES[Controller::ALL.iter().position(|b| *b == self).expect("listed")]
     }
 
     pub fn from_name(name: &str) -> Result<Self> {
-        NAMES.iter().position(|n| *n == name).map(|k| Baseline::ALL[k]).ok_or_else(|| {
+        NAMES.iter().position(|n| *n == name).map(|k| Controller::ALL[k]).ok_or_else(|| {
             Error::setting("controller", format!("unknown controller {name:?}; known: {}", NAMES.join(", ")))
         })
     }
 
     /// The scenario the controller runs on (c_I = 0 for `paper_no_integral`, else unchanged).
     pub fn scenario(self, sc: &Scenario) -> Result<Scenario> {
-        if self == Baseline::PaperNoIntegral {
+        if self == Controller::PaperNoIntegral {
             let mut spec = sc.spec().clone();
             spec.gains.c_i = 0.0;
             Scenario::new(spec)
@@ -62,16 +62,16 @@ impl Baseline {
 
     /// Whether the input is recomputed and held at each env step (else it is continuous).
     pub fn held(self) -> bool {
-        matches!(self, Baseline::NominalCbf | Baseline::Zero)
+        matches!(self, Controller::NominalCbf | Controller::Zero)
     }
 
     /// Writes each agent's input for the coming env step at state y.
     pub fn inputs(self, sc: &Scenario, y: &[Real], out: &mut [AgentInput]) {
         match self {
-            Baseline::Paper | Baseline::PaperNoIntegral => out.iter_mut().for_each(|u| *u = AgentInput::Law),
-            Baseline::PaperNoDiffusion => out.iter_mut().for_each(|u| *u = AgentInput::LawNoDiffusion),
-            Baseline::Zero => out.iter_mut().for_each(|u| *u = AgentInput::Replace(Vec2::zeros())),
-            Baseline::NominalCbf => {
+            Controller::Paper | Controller::PaperNoIntegral => out.iter_mut().for_each(|u| *u = AgentInput::Law),
+            Controller::PaperNoDiffusion => out.iter_mut().for_each(|u| *u = AgentInput::LawNoDiffusion),
+            Controller::Zero => out.iter_mut().for_each(|u| *u = AgentInput::Replace(Vec2::zeros())),
+            Controller::NominalCbf => {
                 let l = Layout { n: sc.num_agents() };
                 let p = l.p(y);
                 let g = &sc.gains;

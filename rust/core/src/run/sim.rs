@@ -3,7 +3,7 @@
 use crate::error::{Error, Result};
 use crate::integrate::{Integrator, WorldState};
 use crate::model::dynamics::{law_input, AgentInput, Layout};
-use crate::run::controller::Baseline;
+use crate::run::controller::Controller;
 use crate::run::metrics::{Metrics, Observing, Recorder};
 use crate::scenario::LawSampling;
 use crate::scenario::Scenario;
@@ -63,22 +63,22 @@ pub struct Simulator {
     zeta: Vec<Real>,
     gamma: Vec<Real>,
     held: Vec<AgentInput>,
-    baseline: Baseline,
+    controller: Controller,
 }
 
 impl Simulator {
     /// Starts a run at the scenario's initial state, under the paper's law; a run over
     /// [`MAX_RECORDED_VALUES`] is an error.
     pub fn new(sc: Scenario) -> Result<Self> {
-        Self::build(sc, Baseline::Paper)
+        Self::build(sc, Controller::Paper)
     }
 
-    /// Starts a run under one of the reference controllers ([`Baseline`]).
-    pub fn with_baseline(sc: &Scenario, baseline: Baseline) -> Result<Self> {
-        Self::build(baseline.scenario(sc)?, baseline)
+    /// Starts a run under one of the reference controllers ([`Controller`]).
+    pub fn with_controller(sc: &Scenario, controller: Controller) -> Result<Self> {
+        Self::build(controller.scenario(sc)?, controller)
     }
 
-    fn build(sc: Scenario, baseline: Baseline) -> Result<Self> {
+    fn build(sc: Scenario, controller: Controller) -> Result<Self> {
         recorded_values(&sc)?;
         let state = WorldState::initial(&sc);
         let integ = Integrator::new(&sc);
@@ -91,13 +91,13 @@ impl Simulator {
             zeta: Vec::with_capacity(cap * 2 * n),
             gamma: Vec::with_capacity(cap * 2),
             held: vec![AgentInput::Law; n],
-            baseline,
+            controller,
             sc,
             state,
             integ,
             rec,
         };
-        s.baseline.inputs(&s.sc, &s.state.y, &mut s.held);
+        s.controller.inputs(&s.sc, &s.state.y, &mut s.held);
         s.record();
         Ok(s)
     }
@@ -128,15 +128,15 @@ impl Simulator {
         let todo = k.min(self.sc.steps - self.steps_done());
         // `law_sampling` applies to the paper's law; held baselines recompute at each step.
         let hold_law = self.sc.sim().law_sampling == LawSampling::ZeroOrderHold
-            && matches!(self.baseline, Baseline::Paper | Baseline::PaperNoIntegral);
+            && matches!(self.controller, Controller::Paper | Controller::PaperNoIntegral);
         for _ in 0..todo {
             if hold_law {
                 for i in 0..self.sc.num_agents() {
                     self.held[i] = AgentInput::Replace(law_input(&self.sc, &self.state.y, i));
                 }
                 self.integ.invalidate();
-            } else if self.baseline.held() {
-                self.baseline.inputs(&self.sc, &self.state.y, &mut self.held);
+            } else if self.controller.held() {
+                self.controller.inputs(&self.sc, &self.state.y, &mut self.held);
                 self.integ.invalidate();
             }
             let mut obs = Observing { sc: &self.sc, rec: &mut self.rec };
@@ -184,6 +184,6 @@ pub fn simulate(sc: &Scenario) -> Result<Trajectory> {
 }
 
 /// Runs a scenario over its horizon under a reference controller.
-pub fn simulate_with(sc: &Scenario, baseline: Baseline) -> Result<Trajectory> {
-    Simulator::with_baseline(sc, baseline)?.finish()
+pub fn simulate_with(sc: &Scenario, controller: Controller) -> Result<Trajectory> {
+    Simulator::with_controller(sc, controller)?.finish()
 }
