@@ -1,0 +1,998 @@
+"""Property-based tests of every public face (issue 12, "What must be shown").
+
+Whatever a user passes (scenario dicts, family dicts, env options, seeds, settings) and whatever
+a policy sends (actions of any value, shape, dtype or container), every call returns, or raises
+one of the documented exceptions of ``formation_gym.errors`` (``TypeError`` only where the
+argument's own Python type is wrong), with a message that names the field or the option and
+holds no Rust, serde or Python internals; every returned number is finite; every example ends
+within hypothesis' deadline.
+
+Inputs start from the shipped files and are mutated: values of the wrong type, NaN, inf, huge,
+tiny and negative numbers, integers past 2**64, NumPy scalars and arrays, missing and extra keys,
+lists of the wrong length. The examples are derandomized (CI is reproducible); set
+``FG_FUZZ_SCALE`` to run more of each (``benchmarks/reliability.py`` does) and ``FG_FUZZ_REPORT``
+to a path to get the number of examples per target as JSON.
+
+Bugs these tests found and that are not fixed yet are kept as strict xfail reproducers at the
+end of the file; the fuzz targets skip exactly those inputs (``known_bug``) and count them as
+hypothesis events (``pytest --hypothesis-show-statistics``).
+"""
+
+from __future__ import annotations
+
+import atexit
+import collections
+import copy
+import json
+import math
+import os
+import re
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, Phase, event, given, settings
+from hypothesis import strategies as st
+
+import formation_gym as fg
+from formation_gym import _core
+from formation_gym.errors import (
+    ActionError,
+    LimitError,
+    OptionsError,
+    PreconditionError,
+    ScenarioError,
+    SimulationError,
+)
+
+# hypothesis' pytest plugin imports libcst (and so mypy_extensions, deprecated) to write a patch
+# of the failing examples when a target fails; third-party, hypothesis 6.173 / mypy_extensions 1.1.
+pytestmark = pytest.mark.filterwarnings("ignore:mypy_extensions.TypedDict is deprecated:DeprecationWarning")
+
+DOCUMENTED = (ScenarioError, OptionsError, ActionError, LimitError, PreconditionError, SimulationError)
+
+SCALE = float(os.environ.get("FG_FUZZ_SCALE", "1"))
+EXAMPLES: collections.Counter[str] = collections.Counter()
+
+if os.environ.get("FG_FUZZ_REPORT"):
+
+    @atexit.register
+    def _write_report() -> None:
+        with open(os.environ["FG_FUZZ_REPORT"], "w", encoding="utf-8") as f:
+            json.dump(dict(EXAMPLES), f, indent=1, sort_keys=True)
+
+
+def fuzz(n: int):
+    """Settings of a target of ``n`` examples (times ``FG_FUZZ_SCALE``)."""
+    return settings(
+        max_examples=max(1, int(n * SCALE)),
+        deadline=2000,
+        derandomize=True,
+        database=None,
+        print_blob=False,
+        # No explain phase: it writes patch files into the work tree.
+        phases=[Phase.explicit, Phase.reuse, Phase.generate, Phase.shrink],
+        # Inputs are built from whole scenario files, and many are rejected on purpose.
+        suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large, HealthCheck.filter_too_much],
+    )
+
+
+# -- invariants ---------------------------------------------------------------------------------
+
+#: ``agents[1].position``, ``options.u_max``, ``env 3, agent_1``, ``'agent_9'``, ``seed``.
+PATH = re.compile(r"""^(env \d+, )?['"]?[A-Za-z_0-9][\w.\[\]'"-]*: """)
+INTERNALS = re.compile(
+    r"\b(f64|f32|usize|u64|u32|i64|i32|u8)\b|untagged|\bstruct\b|\benum\b|serde|newtype|unit value"
+    r"|borrowed string|tuple of size|invalid type:|invalid value:|\?:|\?\.|\.\?|panicked"
+    r"|\b[A-Za-z]+Error\b|not an instance of|NoneType|\bPy[A-Z]\w*"
+)
+CAMEL = re.compile(r"\b(?!NaN\b)\w*[a-z][A-Z]\w*\b")
+
+
+def check_error(e: BaseException, *, type_ok: bool = False, names: tuple[str, ...] = ()) -> None:
+    """``e`` is documented (``TypeError`` only if ``type_ok``), plainly worded, names a field."""
+    msg = str(e)
+    documented = isinstance(e, DOCUMENTED) or (type_ok and isinstance(e, TypeError))
+    assert documented, f"undocumented {type(e).__name__}: {msg}"
+    leak = INTERNALS.search(msg) or CAMEL.search(msg)
+    assert leak is None, f"{type(e).__name__} leaks {leak.group(0)!r}: {msg}"
+    if isinstance(e, (PreconditionError, SimulationError)):
+        return
+    assert PATH.match(msg) or any(n in msg for n in names), f"{type(e).__name__} names no field: {msg}"
+
+
+def attempt(fn, *, type_ok: bool = False, names: tuple[str, ...] = ()):
+    """``(True, fn())``, or ``(False, exception)`` for an exception that passes ``check_error``
+    or is a known bug (counted as a hypothesis event)."""
+    try:
+        return True, fn()
+    except KeyboardInterrupt:
+        raise
+    except Exception as e:  # noqa: BLE001 (every exception is checked here)
+        bug = known_error(e, names)
+        if bug:
+            event(f"known bug: {bug}")
+        else:
+            check_error(e, type_ok=type_ok, names=names)
+        return False, e
+
+
+def non_finite(x, where: str = "") -> str | None:
+    """Where ``x`` holds a NaN or an infinity, or None."""
+    if isinstance(x, dict):
+        for k, v in x.items():
+            w = non_finite(v, f"{where}[{k!r}]")
+            if w:
+                return w
+        return None
+    if isinstance(x, (list, tuple)):
+        for i, v in enumerate(x):
+            w = non_finite(v, f"{where}[{i}]")
+            if w:
+                return w
+        return None
+    if isinstance(x, (np.ndarray, np.generic)):
+        if x.dtype.kind in "fc" and not np.isfinite(x).all():
+            return f"{where} = {x!r}"
+        return None
+    if isinstance(x, float) and not math.isfinite(x):
+        return f"{where} = {x!r}"
+    return None
+
+
+def finite(x, where: str) -> None:
+    w = non_finite(x, where)
+    assert w is None, f"non-finite output: {w}"
+
+
+def extreme(x) -> bool:
+    """A finite number past f32 or whose square overflows or underflows (|x| > 1e30 or
+    0 < |x| < 1e-30), anywhere in ``x``."""
+    if isinstance(x, dict):
+        return any(extreme(v) for v in x.values())
+    if isinstance(x, (list, tuple)):
+        return any(extreme(v) for v in x)
+    if isinstance(x, np.ndarray) and x.dtype.kind in "fiu":
+        return any(extreme(float(v)) for v in x.reshape(-1)[:64])
+    if isinstance(x, (bool, np.bool_)):
+        return False
+    if isinstance(x, (int, np.integer)):
+        return abs(int(x)) > 10**30
+    if isinstance(x, (float, np.floating)):
+        v = float(x)
+        return math.isfinite(v) and (abs(v) > 1e30 or 0 < abs(v) < 1e-30)
+    return False
+
+
+#: Reproducers of the bugs the targets skip (see the end of the file).
+OVERFLOW = "test_huge_coordinates_and_tiny_u_max_give_finite_outputs"
+
+
+def tolerate_overflow(doc, fn) -> None:
+    """Runs ``fn``; a non-finite output from an input with an extreme number is the known bug
+    ``OVERFLOW`` (counted), every other failure stands."""
+    try:
+        fn()
+    except AssertionError as e:
+        if "non-finite output" in str(e) and extreme(doc):
+            event(f"known bug: {OVERFLOW}")
+            return
+        raise
+
+
+# -- inputs -------------------------------------------------------------------------------------
+
+NUMBERS = [
+    0,
+    -1,
+    -0.0,
+    1,
+    2,
+    0.5,
+    1.5,
+    -2.5,
+    1e308,
+    -1e308,
+    1e-300,
+    5e-324,
+    1e12,
+    2**32,
+    2**53 + 1,
+    2**63,
+    2**64 - 1,
+    2**64,
+    10**30,
+    -(2**63) - 1,
+    math.nan,
+    math.inf,
+    -math.inf,
+]
+NUMPY = [
+    np.float32(1.5),
+    np.float64(math.nan),
+    np.int64(3),
+    np.int64(-1),
+    np.uint64(2**64 - 1),
+    np.bool_(True),
+    np.float16(1.0),
+    np.array(5.0),
+    np.array([1.0, 2.0]),
+    np.array([math.inf, 0.0]),
+    np.array([[0, 0], [0, 3], [-2, 0]]),
+    np.array([], dtype=float),
+    np.array([1, 2, 3], dtype=np.int32),
+]
+STRINGS = ["", "x", "1.0", "nan", "rk4", "dopri5", "polygon", "complete", "scatter", "corridor", "zero_order_hold"]
+OTHER = [None, True, False, {}, {"x": 1}, (1.0, 2.0), [[0, 0]], ["a", "b"], b"x", 1 + 2j, {1, 2}]
+
+number = st.one_of(st.sampled_from(NUMBERS), st.floats(-20, 20), st.integers(0, 12))
+value = st.one_of(
+    number,
+    number,
+    st.sampled_from(NUMPY),
+    st.sampled_from(STRINGS),
+    st.sampled_from(OTHER),
+    st.lists(number, max_size=4),
+)
+
+
+def paths(x, here=()):
+    """Every node of a document, as key paths (pre-order)."""
+    yield here
+    if isinstance(x, dict):
+        for k, v in x.items():
+            yield from paths(v, (*here, k))
+    elif isinstance(x, list):
+        for i, v in enumerate(x):
+            yield from paths(v, (*here, i))
+
+
+def get(x, path):
+    for k in path:
+        x = x[k]
+    return x
+
+
+@st.composite
+def mutated(draw, base, numeric_only: bool = False):
+    """``base`` with one to three changes: a node replaced (by a value of any kind, or by the same
+    list as a NumPy array or a tuple), deleted, given an extra key, lengthened or shortened."""
+    doc = copy.deepcopy(base)
+    for _ in range(draw(st.integers(1, 3))):
+        # Not the document itself: a document of the wrong type is test_a_document_of_the_wrong_type_...
+        nodes = list(paths(doc))[1:]
+        if numeric_only:
+            nodes = [p for p in nodes if isinstance(get(doc, p), (int, float)) and not isinstance(get(doc, p), bool)]
+            if not nodes:
+                break
+        path = draw(st.sampled_from(nodes))
+        node = get(doc, path) if path else doc
+        op = (
+            "replace"
+            if numeric_only
+            else draw(st.sampled_from(["replace"] * 6 + ["delete", "add", "push", "cut", "numpy"]))
+        )
+        if op == "replace":
+            new = copy.deepcopy(draw(number if numeric_only else value))
+        elif op == "delete" and path:
+            parent = get(doc, path[:-1])
+            del parent[path[-1]]
+            continue
+        elif op == "add" and isinstance(node, dict):
+            node[draw(st.sampled_from(["bogus", "c_q", "dt", "radius", "name"]))] = copy.deepcopy(draw(value))
+            continue
+        elif op == "push" and isinstance(node, list):
+            node.append(copy.deepcopy(node[0]) if node else copy.deepcopy(draw(value)))
+            continue
+        elif op == "cut" and isinstance(node, list):
+            del node[len(node) // 2 :]
+            continue
+        elif op == "numpy" and isinstance(node, list):
+            new = np.asarray(node) if all(isinstance(v, (int, float, list)) for v in node) else tuple(node)
+        else:
+            new = copy.deepcopy(draw(value))
+        if path:
+            get(doc, path[:-1])[path[-1]] = new
+        else:
+            doc = new
+    return doc
+
+
+SCENARIOS = {name: fg.load_scenario(name).to_dict() for name in ("paper_fig1_v0", "paper_fig2_v0")}
+FAMILIES = {name: json.loads(_core.Family.builtin(name).to_json()) for name in fg.family_names()}
+OPTION_NAMES = list(_core.Env(fg.load_scenario("paper_fig1_v0")).options())
+
+SEEDS = st.one_of(
+    st.integers(0, 100),
+    st.sampled_from([None, -1, 2**64 - 1, 2**64, 2**64 - 2, 10**30, 1.5, "3", True, np.uint64(5), np.int64(-1)]),
+    st.sampled_from([np.array(3), np.array([1, 2]), [0, 1], math.nan]),
+)
+
+
+def valid_option(name: str):
+    """A value option ``name`` accepts on some scenario."""
+    real = st.floats
+    table = {
+        "controlled": st.sampled_from([None, [0], [1, 2], [0, 1, 2], [2], (0, 1), np.array([0, 2])]),
+        "mode": st.sampled_from(["replace", "residual"]),
+        "shield": st.sampled_from(["none", "paper", "cbf", None]),
+        "u_max": real(0.1, 20),
+        "residual_scale": st.one_of(st.none(), real(0.1, 10)),
+        "action_repeat": st.integers(1, 3),
+        "observation": st.sampled_from(["local", "global"]),
+        "k_obstacles": st.integers(0, 2),
+        "sensing_radius": real(0.1, 10),
+        "max_cycles": st.integers(1, 6),
+        "success_tol": real(1e-3, 1),
+        "cost_margin": real(0, 1),
+        "cbf_margin": real(0, 0.5),
+        "cbf_kappa": real(1, 100),
+        "reset_noise": real(0, 0.5),
+    }
+    return table.get(name, st.booleans() if name.startswith(("terminate", "record")) else real(0, 2))
+
+
+BAD_OPTION = st.one_of(
+    st.sampled_from(NUMBERS),
+    st.sampled_from(NUMPY),
+    st.sampled_from([None, "x", "", "Replace", "CBF", [], [0, 0], [5], [-1], [1.5], "0", {"0": 1}, b"x", 1 + 2j]),
+)
+
+
+@st.composite
+def options(draw):
+    """A few valid options and, in most examples, one bad one (any option, or an unknown one)."""
+    opts = {}
+    for name in draw(st.lists(st.sampled_from(OPTION_NAMES), max_size=3, unique=True)):
+        opts[name] = draw(valid_option(name))
+    if draw(st.booleans()) or draw(st.booleans()):
+        opts[draw(st.sampled_from([*OPTION_NAMES, "bogus_option"]))] = draw(BAD_OPTION)
+    return opts
+
+
+ACTION_FLOAT = st.one_of(
+    st.floats(-1, 1),
+    st.floats(-1, 1),
+    st.floats(-1e3, 1e3),
+    st.sampled_from([math.nan, math.inf, -math.inf, 1e308, -1e308, 5e-324, -0.0]),
+)
+ACTION = st.one_of(
+    st.tuples(st.floats(-1, 1), st.floats(-1, 1)).map(np.array),
+    st.lists(ACTION_FLOAT, min_size=2, max_size=2).map(np.array),
+    st.lists(ACTION_FLOAT, min_size=2, max_size=2),
+    st.tuples(ACTION_FLOAT, ACTION_FLOAT),
+    st.sampled_from(
+        [
+            np.zeros(3),
+            np.zeros(()),
+            np.zeros((2, 1)),
+            np.zeros((1, 2)),
+            np.zeros(0),
+            [],
+            [[0.0, 0.0]],
+            0.5,
+            np.zeros(2, np.float32),
+            np.zeros(2, np.int64),
+            np.zeros(2, bool),
+            np.zeros(2, np.float16),
+            np.zeros(2, object),
+            np.array([0.5, -0.5], dtype=np.float128) if hasattr(np, "float128") else np.zeros(2),
+        ]
+    ),
+)
+#: Action values of the wrong Python type: ``TypeError`` is allowed (naming the agent).
+BAD_TYPED_ACTION = st.sampled_from(
+    ["x", None, {"a": 1}, b"xx", np.array(["a", "b"]), np.array([1 + 1j, 0]), [1, "a"], np.array([None, None])]
+)
+
+
+def step_finitely(env, steps: int, actions=None) -> None:
+    """Resets and steps a parallel env; every output finite."""
+    obs, infos = env.reset(seed=0)
+    finite((obs, infos, env.state()), "reset")
+    for s in range(steps):
+        if not env.agents:
+            break
+        acts = actions or {a: np.full(2, [0.0, 1.0][s % 2]) for a in env.agents}
+        out = env.step(acts)
+        finite((*out, env.state()), "step")
+
+
+# -- known bugs, skipped by the targets (reproducers at the end) -------------------------------
+
+SLOW_FAMILY = "test_a_family_with_a_huge_max_draws_or_many_robots_fails_in_bounded_time"
+
+
+def known_bug(doc) -> str | None:
+    """The reproducer of a known bug this input would hit, or None."""
+
+    def big(x, limit):
+        try:
+            return any(float(v) > limit for v in np.asarray(x, dtype=object).reshape(-1))
+        except (TypeError, ValueError):
+            return False
+
+    if isinstance(doc, dict) and "family" in doc and (big(doc.get("max_draws", 0), 1e5) or big(doc.get("agents"), 200)):
+        return SLOW_FAMILY
+    return None
+
+
+#: (reproducer, exception types, message pattern): the errors of known bugs, recognised narrowly.
+KNOWN_ERRORS = [
+    (
+        "test_binding_messages_have_no_python_internals",
+        (ScenarioError, OptionsError),
+        r": (unexpected type: '\w+'( object)? is not an instance of '\w+'|OverflowError: |TypeError: )",
+    ),
+    (
+        "test_an_action_of_the_wrong_type_is_an_action_error_naming_the_agent",
+        (ValueError, TypeError, np.exceptions.ComplexWarning),
+        r"^(could not convert string to float: |float\(\) argument must be a string or a real number, not "
+        r"|Casting complex values to real discards the imaginary part$)",
+    ),
+    (
+        "test_a_seed_of_the_wrong_type_is_an_error_naming_the_seed",
+        (ValueError, TypeError),
+        r"^(int\(\) argument must be a string, a bytes-like object or a real number, not '(NoneType|list)'"
+        r"|cannot convert float NaN to integer|only 0-dimensional arrays can be converted to Python scalars"
+        r"|'float' object is not iterable|iteration over a 0-d array)$",
+    ),
+    (
+        "test_a_family_dict_with_a_value_json_cannot_hold_is_a_scenario_error",
+        (TypeError,),
+        r"^Object of type \w+ is not JSON serializable$",
+    ),
+    (
+        "test_batch_env_settings_of_the_wrong_type_name_the_setting",
+        (TypeError,),
+        r"^'\w+'( object)? is not an instance of 'str'$",
+    ),
+    (
+        "test_vector_env_actions_of_the_wrong_size_are_action_errors",
+        (ValueError,),
+        r"^cannot reshape array of size \d+ into shape",
+    ),
+]
+
+
+def known_error(e: BaseException, names: tuple[str, ...]) -> str | None:
+    """The reproducer of the known bug that raised ``e``, or None."""
+    for bug, types, pattern in KNOWN_ERRORS:
+        if type(e) in types and re.search(pattern, str(e)):
+            if bug.startswith("test_a_seed") and "seed" not in names:
+                continue
+            return bug
+    return None
+
+
+def skip_known(doc) -> bool:
+    bug = known_bug(doc)
+    if bug:
+        event(f"known bug: {bug}")
+    return bug is not None
+
+
+# -- targets ------------------------------------------------------------------------------------
+
+
+@fuzz(500)
+@given(st.sampled_from(sorted(SCENARIOS)).flatmap(lambda n: mutated(SCENARIOS[n])))
+def test_scenario_dicts_load_or_name_the_field(doc):
+    EXAMPLES["scenario dicts"] += 1
+    ok, sc = attempt(lambda: fg.load_scenario(doc))
+    event("valid" if ok else type(sc).__name__)
+    if ok:
+
+        def run():
+            made, env = attempt(lambda: fg.parallel_env(sc))
+            if made:
+                attempt(lambda: step_finitely(env, 2))
+
+        tolerate_overflow(doc, run)
+
+
+@fuzz(300)
+@given(st.sampled_from(sorted(SCENARIOS)).flatmap(lambda n: mutated(SCENARIOS[n], numeric_only=True)))
+def test_scenarios_with_extreme_numbers_validate_or_name_the_field_and_step_finitely(doc):
+    EXAMPLES["scenario numbers"] += 1
+    ok, sc = attempt(lambda: fg.load_scenario(doc))
+    event("valid" if ok else type(sc).__name__)
+    if ok:
+
+        def run():
+            made, env = attempt(lambda: fg.parallel_env(sc, max_cycles=3))
+            if made:
+                attempt(lambda: step_finitely(env, 3))
+
+        tolerate_overflow(doc, run)
+
+
+@fuzz(150)
+@given(
+    st.sampled_from(sorted(SCENARIOS)),
+    st.dictionaries(st.sampled_from(["gains", "sim", "goal", "r_safe", "obstacles", "reward"]), value, max_size=2),
+)
+def test_simulate_with_overrides_is_finite_or_names_the_field(name, overrides):
+    EXAMPLES["simulate overrides"] += 1
+    sim = overrides.get("sim")
+    overrides["sim"] = {"t_final": 0.05, **(sim if isinstance(sim, dict) else {})}
+    ok, tr = attempt(lambda: fg.simulate(name, **overrides))
+    event("ran" if ok else type(tr).__name__)
+    if ok:
+        tolerate_overflow(
+            overrides,
+            lambda: finite((tr.t, tr.p, tr.zeta, tr.gamma, tr.formation_error, tr.centroid_distance), "simulate"),
+        )
+        json.dumps(tr.metrics, allow_nan=False)
+
+
+@fuzz(300)
+@given(st.sampled_from(sorted(FAMILIES)).flatmap(lambda n: mutated(FAMILIES[n])), SEEDS)
+def test_family_dicts_load_and_sample_or_name_the_field(doc, seed):
+    EXAMPLES["family dicts"] += 1
+    if skip_known(doc):
+        return
+    ok, fam = attempt(lambda: fg.load_family(doc))
+    event("valid" if ok else type(fam).__name__)
+    if not ok:
+        return
+    for s in (0, seed):
+        typed = s is None or isinstance(s, (str, float, list, np.ndarray))
+        drawn, sc = attempt(lambda s=s: fg.sample_scenario(fam, s), type_ok=typed, names=("seed",))
+        if drawn and sc.num_agents <= 40:
+            tolerate_overflow(doc, lambda sc=sc: attempt(lambda: step_finitely(fg.parallel_env(sc, max_cycles=2), 2)))
+    made, env = attempt(lambda: fg.parallel_env(fam, max_cycles=2))
+    if made:
+        tolerate_overflow(doc, lambda: attempt(lambda: step_finitely(env, 2)))
+
+
+@fuzz(150)
+@given(SEEDS)
+def test_seeds_are_accepted_or_an_error_naming_the_seed(seed):
+    EXAMPLES["seeds"] += 1
+    typed = seed is None or isinstance(seed, (str, float, list, np.ndarray))
+    attempt(lambda: fg.sample_scenario("random_sparse_v0", seed), type_ok=typed, names=("seed",))
+    env = fg.parallel_env("paper_fig1_v0")
+    ok, out = attempt(lambda: env.reset(seed=seed), type_ok=typed, names=("seed",))
+    if ok:
+        finite(out, "reset")
+    batch = fg.BatchEnv("paper_fig1_v0", num_envs=2)
+    ok, out = attempt(lambda: batch.reset(seed=seed), type_ok=typed, names=("seed",))
+    if ok:
+        finite(out, "reset")
+
+
+@fuzz(500)
+@given(st.sampled_from(["paper_fig1_v0", "paper_fig2_v0", "random_n4_v0"]), options(), SEEDS)
+def test_parallel_env_options_are_accepted_or_name_the_option(name, opts, seed):
+    EXAMPLES["parallel_env options"] += 1
+    names = tuple(opts) + ("options",)
+    ok, env = attempt(lambda: fg.parallel_env(name, **opts), names=names)
+    event("built" if ok else type(env).__name__)
+    if not ok:
+        return
+
+    def run():
+        typed = seed is None or isinstance(seed, (str, float, list, np.ndarray))
+        reset, out = attempt(lambda: env.reset(seed=seed), type_ok=typed, names=("seed",))
+        if reset:
+            finite(out, "reset")
+        for _ in range(2):
+            if not env.agents:
+                break
+            acts = {a: env.action_space(a).sample() for a in env.agents}
+            stepped, out = attempt(lambda acts=acts: env.step(acts))
+            if not stepped and isinstance(out, SimulationError) and extreme(opts):
+                event(f"known bug: {OVERFLOW} (diverged)")
+                return
+            assert stepped, f"step failed: {out}"
+            finite((*out, env.state()), "step")
+
+    tolerate_overflow(opts, run)
+
+
+NUM_ENVS = st.one_of(
+    st.integers(1, 9),
+    st.sampled_from([0, -1, 10**8, 2**62, 2**64, 2**64 + 1, 1.5, "2", None, np.int64(3), np.uint64(2), np.array(2)]),
+)
+NUM_THREADS = st.one_of(
+    st.integers(0, 3),
+    st.sampled_from([-1, 257, 10**6, 2**64, 1.5, "1", None, np.int64(1)]),
+)
+AUTORESET = st.sampled_from(["next_step", "disabled", "x", "", None, 1, "NEXT_STEP"])
+
+
+@fuzz(300)
+@given(
+    st.sampled_from(["paper_fig1_v0", "random_n4_v0"]),
+    NUM_ENVS,
+    NUM_THREADS,
+    AUTORESET,
+    options(),
+    SEEDS,
+)
+def test_batch_env_settings_are_accepted_or_name_the_setting(name, num_envs, num_threads, autoreset, opts, seed):
+    EXAMPLES["BatchEnv settings"] += 1
+    typed = any(isinstance(x, (str, float, list, np.ndarray)) or x is None for x in (num_envs, num_threads))
+    typed = typed or not isinstance(autoreset, str)
+    names = (*opts, "options", "num_envs", "num_threads", "autoreset")
+    ok, env = attempt(
+        lambda: fg.BatchEnv(name, num_envs=num_envs, num_threads=num_threads, autoreset=autoreset, **opts),
+        type_ok=typed,
+        names=names,
+    )
+    event("built" if ok else type(env).__name__)
+    if not ok:
+        return
+
+    def run():
+        seed_typed = seed is None or isinstance(seed, (str, float, list, np.ndarray))
+        reset, out = attempt(lambda: env.reset(seed=seed), type_ok=seed_typed, names=("seed",))
+        if reset:
+            finite(out, "reset")
+        b, k = env.num_envs, len(env.agents)
+        rng = np.random.default_rng(0)
+        for _ in range(2):
+            stepped, out = attempt(lambda: env.step(rng.uniform(-1, 1, (b, k, 2))))
+            if not stepped:
+                assert isinstance(out, PreconditionError) and autoreset == "disabled", out
+                env.reset(mask=out_mask(env))
+                continue
+            finite(out, "step")
+
+    tolerate_overflow(opts, run)
+
+
+def out_mask(env) -> np.ndarray:
+    return np.asarray(env.outputs["terminated"]) | np.asarray(env.outputs["truncated"])
+
+
+@st.composite
+def action_dicts(draw, agents):
+    """Actions for some agents (most often all), of any value, shape, dtype or container; now and
+    then an extra key, or one value of the wrong Python type (``typed``)."""
+    acts = {}
+    typed = False
+    for a in agents:
+        if draw(st.integers(0, 19)) == 0:
+            continue  # missing
+        if draw(st.integers(0, 11)) == 0:
+            acts[a] = draw(BAD_TYPED_ACTION)
+            typed = True
+        else:
+            acts[a] = draw(ACTION)
+    if draw(st.integers(0, 15)) == 0:
+        acts[draw(st.sampled_from(["agent_9", "bogus", 0, "agent_-1"]))] = np.zeros(2)
+    return acts, typed
+
+
+@fuzz(500)
+@given(st.sampled_from(["paper_fig1_v0", "paper_fig2_v0", "random_n4_v0"]), st.data())
+def test_parallel_env_actions_step_finitely_or_name_the_agent(name, data):
+    EXAMPLES["parallel_env actions"] += 1
+    env = fg.parallel_env(name, max_cycles=4)
+    env.reset(seed=0)
+    for _ in range(3):
+        if not env.agents:
+            break
+        acts, typed = data.draw(action_dicts(env.agents))
+        ok, out = attempt(lambda acts=acts: env.step(acts), type_ok=typed)
+        event("stepped" if ok else type(out).__name__)
+        if ok:
+            finite((*out, env.state()), "step")
+        else:
+            assert isinstance(out, (ActionError, TypeError)) or known_error(out, ()), out
+
+
+BATCH_ACTIONS = st.one_of(
+    st.just("good"),
+    st.just("good"),
+    st.sampled_from(["nan", "inf", "huge", "list", "float32", "int", "bool", "fortran", "strided", "object"]),
+    st.sampled_from(["short", "long", "flat", "4d", "scalar", "empty"]),
+    st.sampled_from(["str", "none", "complex", "strings", "dict"]),
+)
+
+
+def batch_actions(kind: str, b: int, k: int):
+    """An action array of the given kind for B envs of k agents; whether its Python type is wrong."""
+    a = np.random.default_rng(1).uniform(-1, 1, (b, k, 2))
+    table = {
+        "good": a,
+        "nan": np.where(a > 0.9, np.nan, a),
+        "inf": np.where(a > 0.9, np.inf, a),
+        "huge": a * 1e308,
+        "list": a.tolist(),
+        "float32": a.astype(np.float32),
+        "int": np.zeros((b, k, 2), np.int64),
+        "bool": np.ones((b, k, 2), bool),
+        "fortran": np.asfortranarray(a),
+        "strided": np.repeat(a, 2, axis=2)[:, :, ::2],
+        "object": a.astype(object),
+        "short": a[:, :, :1],
+        "long": np.zeros((b + 1, k, 2)),
+        "flat": a.reshape(-1),
+        "4d": a[..., None],
+        "scalar": 0.5,
+        "empty": np.zeros((0, k, 2)),
+        "str": "x",
+        "none": None,
+        "complex": a.astype(complex),
+        "strings": a.astype(str),
+        "dict": {"agent_0": a},
+    }
+    return table[kind], kind in ("str", "none", "complex", "strings", "dict")
+
+
+@fuzz(300)
+@given(
+    st.sampled_from(["paper_fig1_v0", "random_n4_v0"]),
+    st.integers(1, 9),
+    st.lists(BATCH_ACTIONS, min_size=1, max_size=3),
+)
+def test_batch_env_actions_step_finitely_or_name_the_actions(name, b, kinds):
+    EXAMPLES["BatchEnv actions"] += 1
+    env = fg.BatchEnv(name, num_envs=b, num_threads=1 + b % 2, max_cycles=3)
+    env.reset(seed=0)
+    for kind in kinds:
+        acts, typed = batch_actions(kind, b, len(env.agents))
+        ok, out = attempt(lambda acts=acts: env.step(acts), type_ok=typed)
+        event(f"{kind}: {'stepped' if ok else type(out).__name__}")
+        if ok:
+            finite(out, "step")
+        else:
+            assert isinstance(out, (ActionError, TypeError)) or known_error(out, ()), out
+
+
+@fuzz(150)
+@given(st.sampled_from(["good", "nan", "short", "long", "list", "str", "none", "complex"]), st.integers(1, 3))
+def test_single_and_vector_env_actions_step_finitely_or_name_the_actions(kind, b):
+    EXAMPLES["single and vector env actions"] += 1
+    single = fg.make_single("paper_fig1_v0", max_cycles=3)
+    obs, info = single.reset(seed=0)
+    finite((obs, info), "reset")
+    acts, typed = batch_actions(kind, 1, 3)
+    acts = np.asarray(acts).reshape(-1) if isinstance(acts, np.ndarray) and acts.dtype.kind in "fcib" else acts
+    ok, out = attempt(lambda: single.step(acts), type_ok=typed)
+    if ok:
+        finite(out, "single step")
+    vec = fg.FormationVectorEnv(b, "paper_fig1_v0", max_cycles=3)
+    obs, info = vec.reset(seed=0)
+    finite((obs, info), "vector reset")
+    acts, typed = batch_actions(kind, b, 3)
+    acts = np.asarray(acts).reshape(b, -1) if isinstance(acts, np.ndarray) and acts.size == b * 6 else acts
+    ok, out = attempt(lambda: vec.step(acts), type_ok=typed)
+    if ok:
+        finite(out, "vector step")
+
+
+# -- reproducers of bugs found by the targets above (strict xfail until fixed) -----------------
+
+FIG1 = SCENARIOS["paper_fig1_v0"]
+
+
+def with_value(doc: dict, path: tuple, value) -> dict:
+    doc = copy.deepcopy(doc)
+    get(doc, path[:-1])[path[-1]] = value
+    return doc
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="binding messages leak pythonize/Python internals ('is not an instance of', 'OverflowError:', "
+    "'TypeError:'): rust/py (depythonize_error in rust/py/src/errors.rs), binding owner",
+)
+@pytest.mark.parametrize(
+    "call",
+    [
+        pytest.param(lambda: fg.load_scenario(with_value(FIG1, ("name",), 0)), id="name=0"),
+        pytest.param(lambda: fg.load_scenario(with_value(FIG1, ("gains",), None)), id="gains=None"),
+        pytest.param(lambda: fg.load_scenario(with_value(FIG1, ("graph", "edges", 0, 0), -1)), id="edge=-1"),
+        pytest.param(lambda: fg.parallel_env(controlled=0), id="controlled=0"),
+        pytest.param(lambda: fg.parallel_env(k_obstacles=-1), id="k_obstacles=-1"),
+        pytest.param(lambda: fg.parallel_env(max_cycles=2**64), id="max_cycles=2**64"),
+        pytest.param(lambda: fg.parallel_env(u_max="1"), id="u_max='1'"),
+    ],
+)
+def test_binding_messages_have_no_python_internals(call):
+    with pytest.raises((ScenarioError, OptionsError)) as e:
+        call()
+    check_error(e.value)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="an action of the wrong type raises a bare ValueError/TypeError without the agent, or a "
+    "ComplexWarning (the imaginary part silently dropped outside pytest): "
+    "python/formation_gym/envs/formation_v0.py (raw_env.step) and python/formation_gym/batch.py "
+    "(BatchEnv.step), Python faces owner",
+)
+@pytest.mark.parametrize(
+    "value",
+    [
+        pytest.param("x", id="str"),
+        pytest.param({"a": 1}, id="dict"),
+        pytest.param(np.array([1 + 1j, 0]), id="complex"),
+        pytest.param("batch-str", id="batch-str"),
+        pytest.param("batch-complex", id="batch-complex"),
+    ],
+)
+def test_an_action_of_the_wrong_type_is_an_action_error_naming_the_agent(value):
+    if isinstance(value, str) and value.startswith("batch"):
+        env = fg.BatchEnv("paper_fig1_v0", num_envs=2)
+        acts = "x" if value == "batch-str" else np.zeros((2, 3, 2), complex)
+        with pytest.raises((ActionError, TypeError)) as e:
+            env.step(acts)
+        assert str(e.value).startswith("actions: "), e.value
+        return
+    env = fg.parallel_env("paper_fig1_v0")
+    env.reset(seed=0)
+    with pytest.raises((ActionError, TypeError)) as e:
+        env.step({"agent_0": value, "agent_1": np.zeros(2), "agent_2": np.zeros(2)})
+    assert str(e.value).startswith("agent_0: "), e.value
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="seeds of the wrong type: bare TypeError/ValueError without 'seed', 1.5 silently truncated, "
+    "'3' read as a list of seeds: python/formation_gym/scenarios.py (sample_scenario) and "
+    "python/formation_gym/batch.py (_seeds), Python faces owner",
+)
+@pytest.mark.parametrize(
+    "call",
+    [
+        pytest.param(lambda: fg.sample_scenario("random_sparse_v0", None), id="sample-None"),
+        pytest.param(lambda: fg.sample_scenario("random_sparse_v0", math.nan), id="sample-nan"),
+        pytest.param(lambda: fg.sample_scenario("random_sparse_v0", 1.5), id="sample-1.5"),
+        pytest.param(lambda: fg.sample_scenario("random_sparse_v0", [0, 1]), id="sample-list"),
+        pytest.param(lambda: fg.BatchEnv("paper_fig1_v0", num_envs=2).reset(seed=1.5), id="batch-1.5"),
+        pytest.param(lambda: fg.BatchEnv("paper_fig1_v0", num_envs=2).reset(seed=np.array(3)), id="batch-0d"),
+        pytest.param(lambda: fg.BatchEnv("paper_fig1_v0", num_envs=2).reset(seed="3"), id="batch-str"),
+    ],
+)
+def test_a_seed_of_the_wrong_type_is_an_error_naming_the_seed(call):
+    with pytest.raises((OptionsError, TypeError)) as e:
+        call()
+    assert str(e.value).startswith("seed: ") and "must be an integer" in str(e.value), e.value
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="load_family(dict) runs json.dumps: bytes give a bare TypeError, NaN becomes the token NaN: "
+    "python/formation_gym/scenarios.py (load_family), Python faces owner",
+)
+def test_a_family_dict_with_a_value_json_cannot_hold_is_a_scenario_error():
+    fam = FAMILIES["random_sparse_v0"]
+    with pytest.raises(ScenarioError, match=r"^family: "):
+        fg.load_family(with_value(fam, ("family",), b"x"))
+    with pytest.raises(ScenarioError, match=r"^r_safe: "):
+        fg.load_family(with_value(fam, ("r_safe",), math.nan))
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="BatchEnv(autoreset=None or 1) raises TypeError \"'None' is not an instance of 'str'\" without "
+    "the setting: python/formation_gym/batch.py or rust/py/src/batch.rs, binding owner",
+)
+@pytest.mark.parametrize("autoreset", [None, 1])
+def test_batch_env_settings_of_the_wrong_type_name_the_setting(autoreset):
+    with pytest.raises((OptionsError, TypeError), match=r"^autoreset: "):
+        fg.BatchEnv("paper_fig1_v0", num_envs=2, autoreset=autoreset)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="FormationVectorEnv.step reshapes first: a wrong size is a bare ValueError "
+    "('cannot reshape array'): python/formation_gym/batch.py (FormationVectorEnv.step), Python faces owner",
+)
+def test_vector_env_actions_of_the_wrong_size_are_action_errors():
+    env = fg.FormationVectorEnv(2, "paper_fig1_v0")
+    env.reset(seed=0)
+    with pytest.raises(ActionError, match=r"^actions: "):
+        env.step(np.zeros(3))
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="load_scenario(0) / load_family(0) raise os.fspath's TypeError, which names no argument: "
+    "python/formation_gym/scenarios.py, Python faces owner",
+)
+@pytest.mark.parametrize("load", [fg.load_scenario, fg.load_family])
+def test_a_document_of_the_wrong_type_names_the_argument(load):
+    with pytest.raises((TypeError, ScenarioError)) as e:
+        load(0)
+    assert re.match(r"^(scenario|family|path_or_name): ", str(e.value)), e.value
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="numbers past ~1e30 validate, then outputs overflow (clearance, state, reward, reference_action "
+    "inf); u_max = 1e-320 gives reference_action inf, u_max = 1e200 makes every step diverge: "
+    "rust/core/src/scenario/mod.rs and rust/core/src/env/options.rs (documented bounds), core owner",
+)
+@pytest.mark.parametrize(
+    "scenario, options",
+    [
+        pytest.param(with_value(FIG1, ("agents", 0, "position", 0), 1e200), {}, id="position=1e200"),
+        pytest.param(with_value(FIG1, ("obstacles", 0, "center", 1), 1e200), {}, id="center=1e200"),
+        pytest.param(with_value(FIG1, ("goal", 0), 1e200), {}, id="goal=1e200"),
+        pytest.param(with_value(FIG1, ("gains", "c_p"), 1e308), {}, id="c_p=1e308"),
+        pytest.param(with_value(FIG1, ("reward", "centroid"), 1e308), {}, id="reward.centroid=1e308"),
+        pytest.param(FIG1, {"u_max": 1e-320}, id="u_max=1e-320"),
+        pytest.param(FIG1, {"u_max": 1e200}, id="u_max=1e200"),
+        pytest.param(FIG1, {"reset_noise": 1e200}, id="reset_noise=1e200"),
+    ],
+)
+def test_huge_coordinates_and_tiny_u_max_give_finite_outputs(scenario, options):
+    try:
+        env = fg.parallel_env(scenario, **options)
+    except (ScenarioError, OptionsError) as e:
+        check_error(e)
+        return
+    step_finitely(env, 3)
+
+
+def run_python(code: str, timeout: float, memory_gb: float = 8) -> subprocess.CompletedProcess:
+    """``code`` in a fresh interpreter with its address space capped (an abort or a hang there
+    cannot take the test run down)."""
+    import resource
+
+    def cap():
+        limit = int(memory_gb * 2**30)
+        resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
+
+    return subprocess.run(
+        [sys.executable, "-c", textwrap.dedent(code)],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        preexec_fn=cap,  # noqa: PLW1509 (no threads are started before the fork here)
+    )
+
+
+@pytest.mark.xfail(
+    strict=True,
+    raises=subprocess.TimeoutExpired,
+    reason="an impossible family with max_draws = 2**32 - 1 samples for hours (no cap, no Ctrl-C); a "
+    "family of 10,000 robots on a complete graph takes minutes and GBs: rust/core/src/scenario/family.rs, core owner",
+)
+def test_a_family_with_a_huge_max_draws_or_many_robots_fails_in_bounded_time():
+    code = """
+        import json, formation_gym as fg
+        from formation_gym import _core
+        fam = json.loads(_core.Family.builtin("random_sparse_v0").to_json())
+        fam["max_draws"] = 2**32 - 1
+        fam["obstacles"]["radius"] = [30, 40]
+        try:
+            fg.sample_scenario(fg.load_family(fam), 0)
+        except fg.ScenarioError as e:
+            print(e)
+        """
+    r = run_python(code, timeout=8)
+    assert r.returncode == 0, r.stderr
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="BatchEnv checks num_envs x N but not the output size: 4000 envs of a 1000-robot complete graph "
+    "are accepted and the 112 GB observation buffer aborts the interpreter (exit -6): "
+    "rust/core/src/env/batch.rs (check_size) and rust/py/src/outputs.rs, binding owner",
+)
+def test_a_batch_whose_outputs_cannot_be_allocated_is_a_limit_error_not_an_abort():
+    code = """
+        import json, formation_gym as fg
+        from formation_gym import _core
+        fam = json.loads(_core.Family.builtin("random_sparse_v0").to_json())
+        fam["agents"] = 1000
+        fam["graph"]["kinds"] = ["complete"]
+        sc = fg.sample_scenario(fg.load_family(fam), 0)
+        try:
+            fg.BatchEnv(sc, num_envs=4000, num_threads=1)
+        except fg.LimitError as e:
+            print(e)
+        else:
+            raise SystemExit("accepted")
+        """
+    r = run_python(code, timeout=60)
+    assert r.returncode == 0, (r.returncode, r.stderr[-500:])
