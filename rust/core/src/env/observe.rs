@@ -7,7 +7,7 @@ use crate::model::dynamics::Layout;
 use crate::model::group::{centroid, u_group};
 use crate::Real;
 
-use super::spec::OBS_BOUND;
+use super::spec::{BlockKind, OBS_BOUND};
 
 /// Writes values into a block's range, clipped to the observation bounds.
 struct Put<'a> {
@@ -45,16 +45,16 @@ pub(super) fn write_obs(env: &Env, obs: &mut [f32], near: &mut Vec<(Real, usize)
         let row = &mut obs[c * dim..(c + 1) * dim];
         for b in &spec.obs_blocks {
             let mut o = Put { o: &mut row[b.range()], w: 0 };
-            match b.name {
-                "zeta" => {
+            match b.kind {
+                BlockKind::Zeta => {
                     o.put(zeta[i].x);
                     o.put(zeta[i].y);
                 }
-                "u_group" => {
+                BlockKind::UGroup => {
                     o.put(ug.x);
                     o.put(ug.y);
                 }
-                "neighbours" => {
+                BlockKind::Neighbours => {
                     for (j, _) in sc.graph.neighbours(i) {
                         let r = p[j] - p[i];
                         let d = sc.offsets[j] - sc.offsets[i];
@@ -64,7 +64,7 @@ pub(super) fn write_obs(env: &Env, obs: &mut [f32], near: &mut Vec<(Real, usize)
                     }
                     o.pad();
                 }
-                "obstacles" => {
+                BlockKind::Obstacles => {
                     near.clear();
                     for (k, ob) in sc.obstacles.iter().enumerate() {
                         let d = boundary_distance(p[i], ob);
@@ -81,22 +81,19 @@ pub(super) fn write_obs(env: &Env, obs: &mut [f32], near: &mut Vec<(Real, usize)
                     }
                     o.pad();
                 }
-                "positions" => {
+                BlockKind::Positions => {
                     for q in p {
                         o.put(q.x);
                         o.put(q.y);
                     }
                 }
-                "obstacle_geometry" => {
+                BlockKind::ObstacleGeometry => {
                     for ob in &sc.obstacles {
                         o.put(ob.center.x);
                         o.put(ob.center.y);
                         o.put(ob.radius);
                     }
                 }
-                // The spec's blocks are the ones above (spec::obs_blocks); a new block must be
-                // written here, which the tile test of every face checks.
-                other => unreachable!("no writer for observation block {other:?}"),
             }
             debug_assert_eq!(o.w, b.len(), "block {}", b.name);
         }

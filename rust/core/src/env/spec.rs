@@ -63,9 +63,36 @@ pub struct ArraySpec {
     pub doc: String,
 }
 
+/// What a block of the observation holds.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum BlockKind {
+    Zeta,
+    UGroup,
+    Neighbours,
+    Obstacles,
+    Positions,
+    ObstacleGeometry,
+}
+
+impl BlockKind {
+    /// The block's name in the spec.
+    pub fn name(self) -> &'static str {
+        match self {
+            BlockKind::Zeta => "zeta",
+            BlockKind::UGroup => "u_group",
+            BlockKind::Neighbours => "neighbours",
+            BlockKind::Obstacles => "obstacles",
+            BlockKind::Positions => "positions",
+            BlockKind::ObstacleGeometry => "obstacle_geometry",
+        }
+    }
+}
+
 /// One named block of an agent's observation.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct ObsBlock {
+    #[serde(skip)]
+    pub kind: BlockKind,
     pub name: &'static str,
     /// Index of its first value in the observation.
     pub offset: usize,
@@ -110,28 +137,28 @@ pub(crate) fn obs_blocks(
 ) -> Vec<ObsBlock> {
     let mut blocks = Vec::new();
     let mut offset = 0;
-    let mut push = |name, slots, slot, doc| {
-        let b = ObsBlock { name, offset, slots, slot, doc };
+    let mut push = |kind: BlockKind, slots, slot, doc| {
+        let b = ObsBlock { kind, name: kind.name(), offset, slots, slot, doc };
         offset += b.len();
         blocks.push(b);
     };
-    push("zeta", 1, &[("zeta", 2)], "own avoidance state zeta_i (eq. (10))");
-    push("u_group", 1, &[("u_group", 2)], "the broadcast group command u_g (eq. (6))");
+    push(BlockKind::Zeta, 1, &[("zeta", 2)], "own avoidance state zeta_i (eq. (10))");
+    push(BlockKind::UGroup, 1, &[("u_group", 2)], "the broadcast group command u_g (eq. (6))");
     push(
-        "neighbours",
+        BlockKind::Neighbours,
         max_degree,
         NEIGHBOUR_SLOT,
         "per neighbour slot (graph order, zero-padded to the maximum degree)",
     );
     push(
-        "obstacles",
+        BlockKind::Obstacles,
         k_obstacles,
         OBSTACLE_SLOT,
         "per sensed obstacle, nearest first within sensing_radius, zero-padded",
     );
     if preset == ObsPreset::Global {
-        push("positions", n, &[("position", 2)], "absolute positions of all robots");
-        push("obstacle_geometry", m, &[("center", 2), ("radius", 1)], "obstacle centres and radii");
+        push(BlockKind::Positions, n, &[("position", 2)], "absolute positions of all robots");
+        push(BlockKind::ObstacleGeometry, m, &[("center", 2), ("radius", 1)], "obstacle centres and radii");
     }
     blocks
 }
