@@ -65,3 +65,15 @@ fn t_final_must_be_a_multiple_of_dt() {
     v["sim"]["dt"] = json!(0.01);
     assert!(err(v).contains("sim.t_final"));
 }
+
+#[test]
+fn coordinates_beyond_the_documented_bound_are_refused_not_overflowed() {
+    let mut spec = builtin::load("paper_fig1_v0").unwrap().spec().clone();
+    spec.agents[0].position = [1e308, 0.0];
+    let e = Scenario::new(spec).unwrap_err().to_string();
+    assert_eq!(e, "agents[0].position[0]: must be within +-1e6, got 1e308");
+    let mut spec = builtin::load("paper_fig1_v0").unwrap().spec().clone();
+    spec.obstacles[0].radius = 1e300;
+    let e = Scenario::new(spec).unwrap_err().to_string();
+    assert!(e.starts_with("obstacles[0].radius: must be <= 1e6"), "{e}");
+}
