@@ -480,7 +480,7 @@ def skip_known(doc) -> bool:
 @fuzz(500)
 @given(st.sampled_from(sorted(SCENARIOS)).flatmap(lambda n: mutated(SCENARIOS[n])))
 def test_scenario_dicts_load_or_name_the_field(doc):
-    EXAMPLES["scenario dicts"] += 1
+    EXAMPLES["test_scenario_dicts_load_or_name_the_field"] += 1
     ok, sc = attempt(lambda: fg.load_scenario(doc))
     event("valid" if ok else type(sc).__name__)
     if ok:
@@ -496,7 +496,7 @@ def test_scenario_dicts_load_or_name_the_field(doc):
 @fuzz(300)
 @given(st.sampled_from(sorted(SCENARIOS)).flatmap(lambda n: mutated(SCENARIOS[n], numeric_only=True)))
 def test_scenarios_with_extreme_numbers_validate_or_name_the_field_and_step_finitely(doc):
-    EXAMPLES["scenario numbers"] += 1
+    EXAMPLES["test_scenarios_with_extreme_numbers_validate_or_name_the_field_and_step_finitely"] += 1
     ok, sc = attempt(lambda: fg.load_scenario(doc))
     event("valid" if ok else type(sc).__name__)
     if ok:
@@ -515,7 +515,7 @@ def test_scenarios_with_extreme_numbers_validate_or_name_the_field_and_step_fini
     st.dictionaries(st.sampled_from(["gains", "sim", "goal", "r_safe", "obstacles", "reward"]), value, max_size=2),
 )
 def test_simulate_with_overrides_is_finite_or_names_the_field(name, overrides):
-    EXAMPLES["simulate overrides"] += 1
+    EXAMPLES["test_simulate_with_overrides_is_finite_or_names_the_field"] += 1
     sim = overrides.get("sim")
     overrides["sim"] = {"t_final": 0.05, **(sim if isinstance(sim, dict) else {})}
     ok, tr = attempt(lambda: fg.simulate(name, **overrides))
@@ -531,7 +531,7 @@ def test_simulate_with_overrides_is_finite_or_names_the_field(name, overrides):
 @fuzz(300)
 @given(st.sampled_from(sorted(FAMILIES)).flatmap(lambda n: mutated(FAMILIES[n])), SEEDS)
 def test_family_dicts_load_and_sample_or_name_the_field(doc, seed):
-    EXAMPLES["family dicts"] += 1
+    EXAMPLES["test_family_dicts_load_and_sample_or_name_the_field"] += 1
     if skip_known(doc):
         return
     ok, fam = attempt(lambda: fg.load_family(doc))
@@ -551,7 +551,7 @@ def test_family_dicts_load_and_sample_or_name_the_field(doc, seed):
 @fuzz(150)
 @given(SEEDS)
 def test_seeds_are_accepted_or_an_error_naming_the_seed(seed):
-    EXAMPLES["seeds"] += 1
+    EXAMPLES["test_seeds_are_accepted_or_an_error_naming_the_seed"] += 1
     typed = seed is None or isinstance(seed, (str, float, list, np.ndarray))
     attempt(lambda: fg.sample_scenario("random_sparse_v0", seed), type_ok=typed, names=("seed",))
     env = fg.parallel_env("paper_fig1_v0")
@@ -567,7 +567,7 @@ def test_seeds_are_accepted_or_an_error_naming_the_seed(seed):
 @fuzz(500)
 @given(st.sampled_from(["paper_fig1_v0", "paper_fig2_v0", "random_n4_v0"]), options(), SEEDS)
 def test_parallel_env_options_are_accepted_or_name_the_option(name, opts, seed):
-    EXAMPLES["parallel_env options"] += 1
+    EXAMPLES["test_parallel_env_options_are_accepted_or_name_the_option"] += 1
     names = tuple(opts) + ("options",)
     ok, env = attempt(lambda: fg.parallel_env(name, **opts), names=names)
     event("built" if ok else type(env).__name__)
@@ -614,7 +614,7 @@ AUTORESET = st.sampled_from(["next_step", "disabled", "x", "", None, 1, "NEXT_ST
     SEEDS,
 )
 def test_batch_env_settings_are_accepted_or_name_the_setting(name, num_envs, num_threads, autoreset, opts, seed):
-    EXAMPLES["BatchEnv settings"] += 1
+    EXAMPLES["test_batch_env_settings_are_accepted_or_name_the_setting"] += 1
     typed = any(isinstance(x, (str, float, list, np.ndarray)) or x is None for x in (num_envs, num_threads))
     typed = typed or not isinstance(autoreset, str)
     names = (*opts, "options", "num_envs", "num_threads", "autoreset")
@@ -671,7 +671,7 @@ def action_dicts(draw, agents):
 @fuzz(500)
 @given(st.sampled_from(["paper_fig1_v0", "paper_fig2_v0", "random_n4_v0"]), st.data())
 def test_parallel_env_actions_step_finitely_or_name_the_agent(name, data):
-    EXAMPLES["parallel_env actions"] += 1
+    EXAMPLES["test_parallel_env_actions_step_finitely_or_name_the_agent"] += 1
     env = fg.parallel_env(name, max_cycles=4)
     env.reset(seed=0)
     for _ in range(3):
@@ -732,7 +732,7 @@ def batch_actions(kind: str, b: int, k: int):
     st.lists(BATCH_ACTIONS, min_size=1, max_size=3),
 )
 def test_batch_env_actions_step_finitely_or_name_the_actions(name, b, kinds):
-    EXAMPLES["BatchEnv actions"] += 1
+    EXAMPLES["test_batch_env_actions_step_finitely_or_name_the_actions"] += 1
     env = fg.BatchEnv(name, num_envs=b, num_threads=1 + b % 2, max_cycles=3)
     env.reset(seed=0)
     for kind in kinds:
@@ -748,7 +748,7 @@ def test_batch_env_actions_step_finitely_or_name_the_actions(name, b, kinds):
 @fuzz(150)
 @given(st.sampled_from(["good", "nan", "short", "long", "list", "str", "none", "complex"]), st.integers(1, 3))
 def test_single_and_vector_env_actions_step_finitely_or_name_the_actions(kind, b):
-    EXAMPLES["single and vector env actions"] += 1
+    EXAMPLES["test_single_and_vector_env_actions_step_finitely_or_name_the_actions"] += 1
     single = fg.make_single("paper_fig1_v0", max_cycles=3)
     obs, info = single.reset(seed=0)
     finite((obs, info), "reset")
@@ -996,3 +996,15 @@ def test_a_batch_whose_outputs_cannot_be_allocated_is_a_limit_error_not_an_abort
         """
     r = run_python(code, timeout=60)
     assert r.returncode == 0, (r.returncode, r.stderr[-500:])
+
+
+@pytest.mark.slow
+def test_the_quick_reliability_run_passes(tmp_path):
+    """``benchmarks/reliability.py --quick``: fuzz, soak, cycles, adversarial policy, bench resume."""
+    script = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks", "reliability.py")
+    out = tmp_path / "reliability.json"
+    r = subprocess.run(
+        [sys.executable, script, "--quick", "--out", str(out)], capture_output=True, text=True, timeout=1800
+    )
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-2000:]
+    assert json.loads(out.read_text())["ok"]

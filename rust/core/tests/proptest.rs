@@ -6,7 +6,7 @@
 //! Inputs start from the shipped files and are mutated: values of the wrong type, non-finite,
 //! huge, negative or zero numbers, missing and extra keys, lists of the wrong length, and
 //! byte-level damage to the JSON text. The runner's seed is fixed (CI is reproducible); set
-//! `PROPTEST_CASES` to run more cases of every target (`benchmarks/reliability.py` does).
+//! `FG_FUZZ_SCALE` to multiply the cases of every target (`benchmarks/reliability.py` does).
 //!
 //! Bugs found by these tests and not yet fixed are kept as `#[ignore]`d reproducers at the end
 //! of the file, each named after its claim; the fuzz targets skip exactly those inputs
@@ -200,7 +200,9 @@ fn kind_name(e: &Error) -> &'static str {
 const LIMIT: Duration = Duration::from_secs(20);
 
 fn config(cases: u32) -> Config {
-    let cases = std::env::var("PROPTEST_CASES").ok().and_then(|s| s.parse().ok()).unwrap_or(cases);
+    // FG_FUZZ_SCALE multiplies every target's cases (benchmarks/reliability.py sets it).
+    let scale: f64 = std::env::var("FG_FUZZ_SCALE").ok().and_then(|s| s.parse().ok()).unwrap_or(1.0);
+    let cases = ((cases as f64 * scale).round() as u32).max(1);
     Config {
         cases,
         failure_persistence: None,
