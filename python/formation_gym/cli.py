@@ -1,5 +1,5 @@
 """Command line: ``formation-gym run [SCENARIO] [--out DIR]``, ``formation-gym bench FAMILY ...``,
-``formation-gym list``.
+``formation-gym train FAMILY ...``, ``formation-gym list``.
 
 Every failure is one line on stderr, ``formation-gym: error: ...``, and a non-zero exit: 2 for
 bad input (arguments, scenarios, families, options, controllers), 1 for a run that failed
@@ -144,6 +144,53 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_train(args: argparse.Namespace) -> int:
+    from formation_gym.train.trainer import TrainConfig
+
+    cfg = TrainConfig(
+        family=args.family,
+        mode=args.mode,
+        shield=args.shield,
+        steps=args.steps,
+        seed=args.seed,
+        max_minutes=args.max_minutes,
+        eval_every=args.eval_every,
+        eval_episodes=args.eval_episodes,
+        num_envs=args.num_envs,
+    )
+    for name in ("residual_scale", "action_repeat", "log_std_init", "residual_gate", "learning_rate", "n_steps"):
+        v = getattr(args, name)
+        if v is not None:
+            setattr(cfg, name, v)
+    if args.backend == "rllib":
+        from formation_gym.train import rllib
+
+        run = rllib.train(cfg, args.out, ray_address=args.ray_address, progress=not args.quiet)
+    else:
+        from formation_gym.train.trainer import train
+
+        run = train(cfg, args.out, progress=not args.quiet)
+    print(
+        f"{run['env_steps']} env steps in {run['wall_s']} s ({run['env_steps_per_s']:.0f} env steps/s); "
+        f"best eval success {run['best']['eval_success']:.2f} at {run['best']['env_steps']} env steps; "
+        f"wrote checkpoint/, last/, curve.csv, learning_curve.png, run.json to {args.out}/\n"
+        f"evaluate it: formation-gym bench {cfg.family} --controllers paper,nominal_cbf,policy:{args.out}/checkpoint"
+        " --episodes 200 --seed 1000000"
+    )
+    return 0
+
+
+def _number(text: str) -> int:
+    """An integer that may be written 2e7."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (v >= 1 and v == int(v)):
+        raise argparse.ArgumentTypeError(f"must be a whole number >= 1, got {text!r}")
+    return int(v)
+
+
 def cmd_list(args: argparse.Namespace) -> int:
     print("\n".join(builtin_names()))
     print("\n".join(f"{n} (family)" for n in family_names()))
@@ -177,8 +224,9 @@ def parser() -> argparse.ArgumentParser:
         default=",".join(CONTROLLERS),
         help="comma-separated: "
         + ", ".join(CONTROLLERS)
-        + ", or py:module:function[:shield[:mode]] for a Python policy (shield none/paper/cbf, mode replace/residual;"
-        " the module may be in the current directory) (default: all reference controllers)",
+        + ", py:module:function[:shield[:mode]] for a Python policy (shield none/paper/cbf, mode replace/residual;"
+        " the module may be in the current directory), or policy:DIR for a checkpoint of formation-gym train"
+        " (default: all reference controllers)",
     )
     b.add_argument(
         "--episodes",
@@ -213,11 +261,35 @@ def parser() -> argparse.ArgumentParser:
     b.add_argument(
         "--readme", default=None, help="also write the summary table between the bench markers of this Markdown file"
     )
+    t = sub.add_parser(
+        "train",
+        help="train shared-parameter PPO (Stable-Baselines3; the train extra) on a family; write a checkpoint the"
+        " bench runs as policy:DIR, curve.csv and learning_curve.png",
+    )
+    t.add_argument("family", help="built-in family name or family JSON path with a fixed shape (e.g. random_n4_v0)")
+    t.add_argument("--mode", choices=["residual", "replace"], default="residual")
+    t.add_argument("--shield", choices=["none", "paper", "cbf"], default="cbf")
+    t.add_argument("--steps", type=_number, default=50_000_000, help="env steps of dt (default 5e7)")
+    t.add_argument("--seed", type=_int_at_least(0), default=0)
+    t.add_argument("--out", default="runs/train", help="output folder (default runs/train)")
+    t.add_argument("--max-minutes", type=float, default=0.0, help="stop after this wall time (0: no limit)")
+    t.add_argument("--eval-every", type=_number, default=2_000_000, help="env steps between evaluations")
+    t.add_argument("--eval-episodes", type=_int_at_least(1), default=50, help="held-out layouts of the curve")
+    t.add_argument("--num-envs", type=_int_at_least(1), default=32, help="envs B (B x robots SB3 sub-envs)")
+    t.add_argument("--residual-scale", type=float, help="m/s of a unit residual (default 2)")
+    t.add_argument("--action-repeat", type=_int_at_least(1), help="env steps per decision (default 10)")
+    t.add_argument("--log-std-init", type=float, help="initial log std of the Gaussian policy (default -1.5)")
+    t.add_argument("--residual-gate", type=float, help="m/s of |u_g| below which the residual fades (default 1)")
+    t.add_argument("--learning-rate", type=float, help="Adam step size (default 3e-4)")
+    t.add_argument("--n-steps", type=_int_at_least(1), help="decisions per env per rollout (default 64)")
+    t.add_argument("--backend", choices=["sb3", "rllib"], default="sb3")
+    t.add_argument("--ray-address", default=None, help="ray.init(address=...) for --backend rllib")
+    t.add_argument("--quiet", action="store_true", help="no progress bar")
     sub.add_parser("list", help="list the built-in scenarios and scenario families")
     return ap
 
 
-COMMANDS = {"run": cmd_run, "bench": cmd_bench, "list": cmd_list}
+COMMANDS = {"run": cmd_run, "bench": cmd_bench, "train": cmd_train, "list": cmd_list}
 
 
 def _one_line(e: BaseException) -> str:

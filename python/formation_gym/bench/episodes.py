@@ -67,7 +67,7 @@ class PolicyController:
     """
 
     name: str
-    policy: Callable[[np.ndarray], Any]
+    policy: Callable[..., Any]
     shield: str = "none"
     mode: str = "replace"
     options: dict = dataclasses.field(default_factory=dict)
@@ -120,12 +120,14 @@ def check_reference(name: str, also: str = "") -> None:
 
 
 PY_SPEC = "py:module:function[:shield[:mode]]"
+POLICY_SPEC = "policy:DIR"
 
 
 def parse_controller(spec: str) -> ControllerLike:
     """A controller from its command-line name: a reference controller, or
     ``py:module:function[:shield[:mode]]`` for a Python policy (shield ``none``, ``paper`` or
-    ``cbf``, default ``none``; mode ``replace`` or ``residual``, default ``replace``). The module
+    ``cbf``, default ``none``; mode ``replace`` or ``residual``, default ``replace``), or
+    ``policy:DIR`` for a checkpoint of ``formation-gym train`` (``checkpoint_controller``). The module
     is looked up on ``sys.path`` and in the current directory. Its name in the tables is the
     function's, with ``+shield`` and ``+mode`` when they are not the defaults.
 
@@ -143,8 +145,10 @@ def parse_controller(spec: str) -> ControllerLike:
         >>> c.name, c.shield, c.mode
         ('zeros_like+cbf+residual', 'cbf', 'residual')
     """
+    if spec.startswith("policy:"):
+        return checkpoint_controller(spec[len("policy:") :])
     if not spec.startswith("py:"):
-        check_reference(spec, f", or {PY_SPEC}")
+        check_reference(spec, f", {PY_SPEC} or {POLICY_SPEC}")
         return spec
     parts = spec[3:].split(":")
     if not 2 <= len(parts) <= 4 or not all(parts):
@@ -160,6 +164,29 @@ def parse_controller(spec: str) -> ControllerLike:
         raise OptionsError(f"controllers: cannot load {spec!r}: {module}.{function} is not callable")
     name = function + (f"+{shield}" if shield != "none" else "") + (f"+{mode}" if mode != "replace" else "")
     return PolicyController(name=name, policy=fn, shield=shield, mode=mode)
+
+
+def checkpoint_controller(path: str) -> PolicyController:
+    """The controller of a checkpoint folder written by ``formation-gym train`` (``policy:DIR``):
+    its NumPy policy with the shield, mode and env options it was trained with. Its name in the
+    tables is ``policy:`` and the folder's name (the run's, when DIR ends in ``checkpoint``).
+
+    Raises:
+        OptionsError: ``path`` is not a checkpoint folder.
+    """
+    from formation_gym.train import checkpoint
+
+    if not path:
+        raise OptionsError(f"controllers: {POLICY_SPEC} needs a folder")
+    try:
+        pol = checkpoint.load(path)
+    except (OSError, ValueError, KeyError) as e:
+        raise OptionsError(f"controllers: cannot load policy:{path}: {type(e).__name__}: {e}") from e
+    opts = dict(pol.env_options)
+    shield, mode = opts.pop("shield", "none"), opts.pop("mode", "replace")
+    parts = os.path.normpath(os.path.abspath(path)).split(os.sep)
+    label = parts[-2] if parts[-1] in ("checkpoint", "last") and len(parts) > 1 else parts[-1]
+    return PolicyController(name=f"policy:{label}", policy=pol, shield=shield, mode=mode, options=opts)
 
 
 def _import_from_cwd(module: str) -> Any:
@@ -205,9 +232,16 @@ def policy_episode(family: Family, episode: int, seed: int, ctrl: PolicyControll
     draws = family.sample(seed)[1]
     n = len(env.controlled)
     error = ""
+    # A policy with ``wants_reference_action`` (a gated residual checkpoint) gets the paper's
+    # command too: ``policy(obs, reference_action)``, (N, 2) in action units.
+    wants_reference = bool(getattr(ctrl.policy, "wants_reference_action", False))
     while not (env.terminated or env.truncated):
         try:
-            a = np.asarray(ctrl.policy(env.observations()), dtype=np.float64).reshape(n, 2)
+            if wants_reference:
+                a = ctrl.policy(env.observations(), env.reference_action())
+            else:
+                a = ctrl.policy(env.observations())
+            a = np.asarray(a, dtype=np.float64).reshape(n, 2)
         except Exception as e:
             where = f"{family.name} episode {episode} (seed {seed}), step {env.cycles}"
             raise ActionError(f"controllers: policy {ctrl.name!r} failed on {where}: {type(e).__name__}: {e}") from e
