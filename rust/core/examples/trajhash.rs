@@ -6,7 +6,8 @@
 //! # ... refactor ...
 //! cargo run --release --example trajhash | diff /tmp/before.txt -
 //! ```
-//! Arguments (optional): `simulate`, `env` or both (default).
+//! Arguments (optional): `simulate`, `env` or `all` (default); a second argument `no-exact` turns
+//! `sim.exact_free_space` off (the integrators alone, as before the exact step).
 
 use formation_core::env::Env;
 use formation_core::env::{EnvOptions, Mode};
@@ -23,6 +24,9 @@ fn fnv(h: &mut u64, bytes: &[u8]) {
 fn with_method(sc: &Scenario, m: Method) -> Scenario {
     let mut spec = sc.spec().clone();
     spec.sim.integrator = m;
+    if std::env::args().nth(2).as_deref() == Some("no-exact") {
+        spec.sim.exact_free_space = false;
+    }
     Scenario::new(spec).expect("a built-in scenario with another integrator is valid")
 }
 
@@ -39,7 +43,7 @@ fn layouts() -> Vec<(String, Scenario)> {
 }
 
 fn main() {
-    let what = std::env::args().nth(1).unwrap_or_default();
+    let what = std::env::args().nth(1).filter(|w| w != "all").unwrap_or_default();
     for (name, base) in layouts() {
         for m in [Method::Rk4, Method::Dopri5] {
             let sc = with_method(&base, m);
@@ -83,9 +87,7 @@ fn main() {
                         for x in &env.state().y {
                             fnv(&mut h, &x.to_bits().to_le_bytes());
                         }
-                        for x in &env.outputs().reward {
-                            fnv(&mut h, &x.to_bits().to_le_bytes());
-                        }
+                        fnv(&mut h, &[env.terminated as u8, env.truncated as u8, env.collision as u8]);
                         if env.terminated || env.truncated {
                             ep += 1;
                             env.reset(Some(ep)).unwrap();

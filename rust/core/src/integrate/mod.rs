@@ -15,6 +15,7 @@
 //! | `mod.rs` | [`Integrator`] (settings, memory between steps, work counters) and [`Stepper`], the pipeline of one env step |
 //! | `rk4.rs` | classic RK4 at a fixed substep, and the switch-at-every-stage fallback |
 //! | `dopri5.rs` | error-controlled Dormand-Prince 5(4) |
+//! | `exact.rs` | the exact step where no robot can reach a safe annulus: the closed loop is linear there |
 //! | `events.rs` | crossing detection (Hermite interpolant), location (Illinois), the shared crossing handler |
 //! | `scratch.rs` | the work vectors ([`Scratch`]) |
 
@@ -23,10 +24,15 @@
 
 mod dopri5;
 mod events;
+mod exact;
 mod rk4;
 mod scratch;
 
 pub(crate) use scratch::Scratch;
+
+use exact::ExactStep;
+
+use std::sync::Arc;
 
 use crate::error::{Error, Result};
 use crate::model::dynamics::{active_from_positions, rhs, AgentInput, Layout};
@@ -89,6 +95,8 @@ pub struct Stats {
     pub fallback_steps: u64,
     /// The most right-hand-side evaluations used by one env step (see `sim.max_rhs_evals`).
     pub max_step_rhs_evals: u64,
+    /// Env steps taken in closed form (no robot could reach a safe annulus; `exact.rs`).
+    pub exact_steps: u64,
 }
 
 /// The integrator's settings, from the scenario's `sim` section.
@@ -105,6 +113,8 @@ pub(crate) struct Settings {
     pub(crate) max_events: u32,
     /// `sim.max_rhs_evals`.
     pub(crate) max_rhs_evals: u64,
+    /// `sim.exact_free_space`.
+    pub(crate) exact_free_space: bool,
 }
 
 /// What the integrator remembers from one step to the next (besides the state itself).
@@ -133,6 +143,8 @@ pub(crate) struct Integrator {
     /// Boxed, so that lending it to a batch env swaps a pointer, not 13 vectors.
     s: Box<Scratch>,
     mem: Memory,
+    /// The exponential of the exact step for the current scenario and input kinds (shared).
+    exact: Option<Arc<ExactStep>>,
     /// Work done so far.
     pub stats: Stats,
 }
@@ -165,11 +177,13 @@ impl Integrator {
             atol: s.atol,
             max_events: s.max_events,
             max_rhs_evals: s.max_rhs_evals,
+            exact_free_space: s.exact_free_space,
         };
         Integrator {
             set,
             s: Box::new(Scratch::sized(layout.len(), layout.n * sc.num_obstacles())),
             mem: Memory::new(s.dt),
+            exact: None,
             stats: Stats::default(),
         }
     }
@@ -179,9 +193,11 @@ impl Integrator {
     }
 
     /// Back to the state of a new integrator (work counters, step-size memory), without
-    /// reallocating.
+    /// reallocating. Drops the exact step's exponential: a family env draws a new layout (a
+    /// new graph) at each reset.
     pub fn reset(&mut self) {
         self.mem = Memory::new(self.set.dt);
+        self.exact = None;
         self.stats = Stats::default();
     }
 
@@ -239,6 +255,10 @@ impl Integrator {
         let evals_at_start = self.stats.rhs_evals;
         let mut st =
             Stepper { set, sc, inputs, s: &mut self.s, mem: &mut self.mem, stats: &mut self.stats, evals_at_start };
+        if set.exact_free_space && !state.active.iter().any(|&a| a) && st.exact(&mut self.exact, state, t1, obs)? {
+            state.step += 1;
+            return Ok(());
+        }
         if !st.mem.f0_valid {
             st.eval_f0(state);
         }
@@ -278,6 +298,33 @@ impl Stepper<'_> {
                 self.set.max_rhs_evals
             ),
         })
+    }
+
+    /// The whole env step in closed form, if no robot can reach a safe annulus within it
+    /// (`exact.rs`); false leaves everything as it was.
+    fn exact<O: Observer>(
+        &mut self,
+        cache: &mut Option<Arc<ExactStep>>,
+        state: &mut WorldState,
+        t1: Real,
+        obs: &mut O,
+    ) -> Result<bool> {
+        let s = &mut *self.s;
+        exact::kinds_of(self.inputs, self.set.layout.n, &mut s.kinds, &mut s.vs);
+        let e = match cache {
+            Some(e) if e.fits(&s.kinds) => e,
+            _ => cache.insert(ExactStep::get(self.sc, &s.kinds, self.set.dt)),
+        };
+        if !e.step(self.sc, &state.y, &s.vs, &mut s.ez, &mut s.y1) {
+            return Ok(false);
+        }
+        std::mem::swap(&mut state.y, &mut s.y1);
+        self.stats.exact_steps += 1;
+        self.mem.f0_valid = false;
+        self.mem.just_toggled = None;
+        Self::check_finite(&state.y, t1)?;
+        obs.point(t1, &state.y, &state.active);
+        Ok(true)
     }
 
     /// f at the current state into `Scratch::f0`.

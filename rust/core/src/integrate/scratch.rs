@@ -1,6 +1,7 @@
 //! The integrator's work vectors, kept apart from the state and never serialised.
 
-use crate::Real;
+use super::exact::Kind;
+use crate::{Real, Vec2};
 
 /// The integrator's work vectors: stage derivatives, trial states, the stage switching state.
 /// Nothing in them outlives a call of `advance` except f0 (see `Memory::f0_valid`), so the envs
@@ -22,6 +23,12 @@ pub(crate) struct Scratch {
     pub(crate) f1: Vec<Real>,
     /// Switching state at a stage (the fallback evaluates the switch at each stage).
     pub(crate) stage_active: Vec<bool>,
+    /// The exact step's augmented state and its derivative, both axes (`exact.rs`).
+    pub(crate) ez: Vec<Real>,
+    /// The input kind of each agent in the current step (`exact.rs`).
+    pub(crate) kinds: Vec<Kind>,
+    /// The held input v of each agent in the current step (`exact.rs`).
+    pub(crate) vs: Vec<Vec2>,
 }
 
 impl Scratch {
@@ -35,6 +42,11 @@ impl Scratch {
             f0: z(),
             f1: z(),
             stage_active: vec![false; pairs],
+            // len = 4N + 3; the exact step's state has 2 (4N + 2) values (both axes), its
+            // derivative 2 (2N + 1).
+            ez: vec![0.0; 3 * len - 3],
+            kinds: Vec::with_capacity((len - 3) / 4),
+            vs: Vec::with_capacity((len - 3) / 4),
         }
     }
 
@@ -50,7 +62,10 @@ impl Scratch {
             + self.y1.capacity()
             + self.yp.capacity()
             + self.f0.capacity()
-            + self.f1.capacity())
+            + self.f1.capacity()
+            + self.ez.capacity())
+            + 16 * self.vs.capacity()
+            + self.kinds.capacity()
             + self.stage_active.capacity()
     }
 }

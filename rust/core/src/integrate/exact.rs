@@ -1,0 +1,468 @@
+//! Exact free-space steps: away from every safe annulus the closed loop is linear.
+//!
+//! With every annulus term off (alpha = 0 in eq. (8)), eqs. (1)-(11) are linear and
+//! time-invariant and separate into identical x and y parts. Per axis, with the augmented state
+//!
+//! ```text
+//! z = [p (N) | zeta (N) | gamma (1) | p* (N) | g (1) | v (N)]        (4N + 2 values)
+//! dp_i/dt    = u_i,   u_i = c_f sum_j w_ij ((p_j - p_i) - (p*_j - p*_i)) - c_P (p_cen - g)
+//!                           + c_I gamma + zeta_i                        (eqs. (2)-(7), (11))
+//! dzeta_i/dt = c_zeta sum_j w_ij (zeta_j - zeta_i)                      (eq. (10), alpha = 0)
+//! dgamma/dt  = g - p_cen                                                (eq. (6))
+//! d(p*, g, v)/dt = 0
+//! ```
+//!
+//! (u_i as the input mode says: `Replace` u_i = v_i, `Residual` the law plus v_i,
+//! `ReplacePlusZeta` v_i + zeta_i, `LawNoDiffusion` the law without zeta_i, and zeta_i held),
+//! z' = A z, so a step of size h is z(h) = e^{A h} z(0): the formation offsets, the goal and a
+//! policy's zero-order-hold input v enter as constant states, so one matrix serves both axes,
+//! every layout with the same graph and gains, and every action. The control effort
+//! int sum_i |u_i|^2 dt over the step is the quadratic form z(0)' W z(0),
+//! W = int_0^h e^{A't} C'C e^{At} dt (C the rows of u), from the same exponential by Van Loan's
+//! block method: exp([[-A', C'C], [0, A]] h) = [[., F12], [0, e^{Ah}]], W = e^{Ah}' F12.
+//!
+//! The step is taken only when a bound proves that no robot reaches any safe annulus within
+//! it (else the event-locating integrator takes it, as before). With z_d the dynamic part
+//! (p, zeta, gamma) and A_d its block, z_d'' = e^{A_d t} z_d''(0) (the constant states drop out
+//! of the second derivative), so |p_i''(t)| <= e^{|A_d| h} |z_d''(0)| in the max norm, and p_i
+//! stays within rho = h^2 / 8 e^{|A_d| h} |(z_x'', z_y'')(0)| of the chord from p_i(0) to p_i(h)
+//! (the error bound of linear interpolation). The step is exact when that tube keeps a margin
+//! from every annulus boundary.
+
+use std::sync::{Arc, Mutex};
+
+use nalgebra::DMatrix;
+
+use crate::model::dynamics::{AgentInput, Layout};
+use crate::scenario::Scenario;
+use crate::{Real, Vec2};
+
+/// Distance the certified tube must keep from every annulus boundary, on top of the bound:
+/// covers the rounding of the exponential and of the chord test (metres, plus 1e-12 relative).
+const MARGIN: Real = 1e-9;
+
+/// The input mode of one agent, as a matrix structure.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+#[repr(u8)]
+pub(crate) enum Kind {
+    Law,
+    Replace,
+    Residual,
+    ReplacePlusZeta,
+    LawNoDiffusion,
+}
+
+impl Kind {
+    fn of(input: AgentInput) -> (Kind, Vec2) {
+        match input {
+            AgentInput::Law => (Kind::Law, Vec2::zeros()),
+            AgentInput::Replace(v) => (Kind::Replace, v),
+            AgentInput::Residual(v) => (Kind::Residual, v),
+            AgentInput::ReplacePlusZeta(v) => (Kind::ReplacePlusZeta, v),
+            AgentInput::LawNoDiffusion => (Kind::LawNoDiffusion, Vec2::zeros()),
+        }
+    }
+}
+
+/// The exponential of one (graph, gains, step, input kinds): shared by every env that has them.
+#[derive(Debug)]
+pub(crate) struct ExactStep {
+    n: usize,
+    kinds: Vec<Kind>,
+    /// Rows of e^{Ah} for the dynamic states, (2N + 1) x (4N + 2), row-major.
+    phi: Vec<Real>,
+    /// Rows of A for the dynamic states, sparse: row r's nonzeros are
+    /// `a_entries[a_start[r]..a_start[r + 1]]`, (column, value).
+    a_start: Vec<usize>,
+    a_entries: Vec<(usize, Real)>,
+    /// The effort form W (symmetrised), its upper triangle row by row with the off-diagonal
+    /// entries doubled: z' W z = sum_{r <= c} w_upper * z_r z_c.
+    w_upper: Vec<Real>,
+    /// h^2 / 8 e^{|A_d| h}: the tube radius per unit of |z_d''(0)|.
+    tube: Real,
+}
+
+/// Dimensions of the augmented per-axis state.
+#[derive(Clone, Copy)]
+struct Dims {
+    n: usize,
+}
+
+impl Dims {
+    const fn dim(self) -> usize {
+        4 * self.n + 2
+    }
+    const fn dynamic(self) -> usize {
+        2 * self.n + 1
+    }
+    const fn zeta(self) -> usize {
+        self.n
+    }
+    const fn gamma(self) -> usize {
+        2 * self.n
+    }
+    const fn offsets(self) -> usize {
+        2 * self.n + 1
+    }
+    const fn goal(self) -> usize {
+        3 * self.n + 1
+    }
+    const fn input(self) -> usize {
+        3 * self.n + 2
+    }
+}
+
+/// Most exponentials kept for reuse (a batch on a fixed scenario needs one, a family a few per
+/// graph); the oldest is dropped beyond it.
+const CACHE_SIZE: usize = 64;
+
+type Key = Vec<u64>;
+
+static CACHE: Mutex<Vec<(Key, Arc<ExactStep>)>> = Mutex::new(Vec::new());
+
+fn key(sc: &Scenario, kinds: &[Kind], h: Real) -> Key {
+    let g = &sc.gains;
+    let n = sc.num_agents();
+    let mut k = vec![n as u64, h.to_bits(), g.c_f.to_bits(), g.c_p.to_bits(), g.c_i.to_bits(), g.c_zeta.to_bits()];
+    k.extend(kinds.iter().map(|&c| c as u64));
+    for i in 0..n {
+        for (j, w) in sc.graph.neighbours(i) {
+            k.extend([i as u64, j as u64, w.to_bits()]);
+        }
+    }
+    k
+}
+
+impl ExactStep {
+    /// The exponential for `sc`'s graph and gains, step h and these input kinds, from the
+    /// process-wide cache or computed (a pure function of the key: sharing changes no bit).
+    pub(crate) fn get(sc: &Scenario, kinds: &[Kind], h: Real) -> Arc<ExactStep> {
+        let k = key(sc, kinds, h);
+        // A poisoned lock only means another thread panicked while holding it; the cache itself
+        // is always a valid list.
+        if let Some((_, e)) = CACHE.lock().unwrap_or_else(|p| p.into_inner()).iter().find(|(kk, _)| *kk == k) {
+            return e.clone();
+        }
+        let e = Arc::new(ExactStep::build(sc, kinds, h));
+        let mut c = CACHE.lock().unwrap_or_else(|p| p.into_inner());
+        if !c.iter().any(|(kk, _)| *kk == k) {
+            if c.len() >= CACHE_SIZE {
+                c.remove(0);
+            }
+            c.push((k, e.clone()));
+        }
+        e
+    }
+
+    /// The continuous-time matrix A of the augmented per-axis system.
+    fn matrix(sc: &Scenario, kinds: &[Kind]) -> DMatrix<Real> {
+        let n = sc.num_agents();
+        let d = Dims { n };
+        let g = &sc.gains;
+        let mut a = DMatrix::<Real>::zeros(d.dim(), d.dim());
+        for (i, &kind) in kinds.iter().enumerate() {
+            let law = matches!(kind, Kind::Law | Kind::Residual | Kind::LawNoDiffusion);
+            if law {
+                // Eq. (3): c_f sum_j w_ij ((p_j - p_i) - (p*_j - p*_i)).
+                for (j, w) in sc.graph.neighbours(i) {
+                    a[(i, j)] += g.c_f * w;
+                    a[(i, i)] -= g.c_f * w;
+                    a[(i, d.offsets() + j)] -= g.c_f * w;
+                    a[(i, d.offsets() + i)] += g.c_f * w;
+                }
+                // Eq. (6): -c_P (p_cen - g) + c_I gamma.
+                for j in 0..n {
+                    a[(i, j)] -= g.c_p / n as Real;
+                }
+                a[(i, d.goal())] += g.c_p;
+                a[(i, d.gamma())] += g.c_i;
+            }
+            if matches!(kind, Kind::Law | Kind::Residual | Kind::ReplacePlusZeta) {
+                a[(i, d.zeta() + i)] += 1.0; // eq. (11)
+            }
+            if matches!(kind, Kind::Replace | Kind::Residual | Kind::ReplacePlusZeta) {
+                a[(i, d.input() + i)] += 1.0;
+            }
+            if kind != Kind::LawNoDiffusion {
+                // Eq. (10) with alpha = 0.
+                for (j, w) in sc.graph.neighbours(i) {
+                    a[(d.zeta() + i, d.zeta() + j)] += g.c_zeta * w;
+                    a[(d.zeta() + i, d.zeta() + i)] -= g.c_zeta * w;
+                }
+            }
+        }
+        for j in 0..n {
+            a[(d.gamma(), j)] -= 1.0 / n as Real;
+        }
+        a[(d.gamma(), d.goal())] += 1.0;
+        a
+    }
+
+    fn build(sc: &Scenario, kinds: &[Kind], h: Real) -> ExactStep {
+        let n = sc.num_agents();
+        let d = Dims { n };
+        let (dim, dy) = (d.dim(), d.dynamic());
+        let a = Self::matrix(sc, kinds);
+        // Van Loan: exp([[-A', C'C], [0, A]] h) with C the rows of u (the p rows of A).
+        let c = a.rows(0, n).into_owned();
+        let q = c.transpose() * &c;
+        let mut big = DMatrix::<Real>::zeros(2 * dim, 2 * dim);
+        big.view_mut((0, 0), (dim, dim)).copy_from(&(-a.transpose() * h));
+        big.view_mut((0, dim), (dim, dim)).copy_from(&(&q * h));
+        big.view_mut((dim, dim), (dim, dim)).copy_from(&(&a * h));
+        let f = big.exp();
+        let phi_full = f.view((dim, dim), (dim, dim)).into_owned();
+        let f12 = f.view((0, dim), (dim, dim)).into_owned();
+        let w = phi_full.transpose() * f12;
+        let w = (&w + w.transpose()) * 0.5;
+        let row_major = |m: &DMatrix<Real>, rows: usize| -> Vec<Real> {
+            (0..rows).flat_map(|r| (0..m.ncols()).map(move |c| m[(r, c)])).collect()
+        };
+        // |A_d| in the max norm: the largest absolute row sum of the dynamic block.
+        let norm = (0..dy).map(|r| (0..dy).map(|c| a[(r, c)].abs()).sum::<Real>()).fold(0.0, Real::max);
+        let (mut a_start, mut a_entries) = (vec![0], vec![]);
+        for r in 0..dy {
+            a_entries.extend((0..dim).filter(|&c| a[(r, c)] != 0.0).map(|c| (c, a[(r, c)])));
+            a_start.push(a_entries.len());
+        }
+        let mut w_upper = Vec::with_capacity(dim * (dim + 1) / 2);
+        for r in 0..dim {
+            w_upper.push(w[(r, r)]);
+            w_upper.extend((r + 1..dim).map(|c| 2.0 * w[(r, c)]));
+        }
+        ExactStep {
+            n,
+            kinds: kinds.to_vec(),
+            phi: row_major(&phi_full, dy),
+            a_start,
+            a_entries,
+            w_upper,
+            tube: h * h / 8.0 * (norm * h).exp(),
+        }
+    }
+
+    /// Whether this exponential was built for these input kinds.
+    pub(crate) fn fits(&self, kinds: &[Kind]) -> bool {
+        self.kinds == kinds
+    }
+
+    /// The exact step from y, written into `out` (p, zeta, gamma, effort), if no robot can
+    /// reach a safe annulus within it; false (and `out` unspecified) otherwise. `z` is scratch of
+    /// 2 (4N + 2) + 2 (2N + 1) values; both axes are processed together (x, y interleaved).
+    pub(crate) fn step(&self, sc: &Scenario, y: &[Real], vs: &[Vec2], z: &mut [Real], out: &mut [Real]) -> bool {
+        let n = self.n;
+        let d = Dims { n };
+        let (dim, dy) = (d.dim(), d.dynamic());
+        let l = Layout { n };
+        let (z, zd) = z.split_at_mut(2 * dim);
+        // The augmented state, z[2 c + axis]: p, zeta, gamma as in y; then p*, g, v.
+        z[..2 * dy].copy_from_slice(&y[..2 * dy]);
+        for i in 0..n {
+            z[2 * (d.offsets() + i)] = sc.offsets[i].x;
+            z[2 * (d.offsets() + i) + 1] = sc.offsets[i].y;
+            z[2 * (d.input() + i)] = vs[i].x;
+            z[2 * (d.input() + i) + 1] = vs[i].y;
+        }
+        z[2 * d.goal()] = sc.goal.x;
+        z[2 * d.goal() + 1] = sc.goal.y;
+        // z_d(h) = rows of e^{Ah} z (the dynamic part of y has the layout of z's first rows).
+        for r in 0..dy {
+            let pr = &self.phi[r * dim..(r + 1) * dim];
+            let (mut sx, mut sy) = (0.0, 0.0);
+            for c in 0..dim {
+                sx += pr[c] * z[2 * c];
+                sy += pr[c] * z[2 * c + 1];
+            }
+            out[2 * r] = sx;
+            out[2 * r + 1] = sy;
+        }
+        // Effort: z' W z on each axis.
+        let mut effort = 0.0;
+        let mut k = 0;
+        for r in 0..dim {
+            let (mut sx, mut sy) = (0.0, 0.0);
+            for c in r..dim {
+                sx += self.w_upper[k] * z[2 * c];
+                sy += self.w_upper[k] * z[2 * c + 1];
+                k += 1;
+            }
+            effort += z[2 * r] * sx + z[2 * r + 1] * sy;
+        }
+        out[l.effort()] = y[l.effort()] + effort;
+        if sc.obstacles.is_empty() {
+            return true;
+        }
+        // z_d'(0) = rows of A z, then |z_d''(0)| = |A_d z_d'(0)| per axis.
+        for r in 0..dy {
+            let (mut sx, mut sy) = (0.0, 0.0);
+            for &(c, a) in &self.a_entries[self.a_start[r]..self.a_start[r + 1]] {
+                sx += a * z[2 * c];
+                sy += a * z[2 * c + 1];
+            }
+            zd[2 * r] = sx;
+            zd[2 * r + 1] = sy;
+        }
+        let (mut mx, mut my) = (0.0, 0.0);
+        for r in 0..dy {
+            let (mut sx, mut sy) = (0.0, 0.0);
+            for &(c, a) in &self.a_entries[self.a_start[r]..self.a_start[r + 1]] {
+                if c < dy {
+                    sx += a * zd[2 * c];
+                    sy += a * zd[2 * c + 1];
+                }
+            }
+            mx = Real::max(mx, sx.abs());
+            my = Real::max(my, sy.abs());
+        }
+        let rho = self.tube * (mx * mx + my * my).sqrt();
+        if !rho.is_finite() {
+            return false;
+        }
+        let (p0s, p1s) = (l.p(y), l.p(out));
+        for i in 0..n {
+            let (p0, p1) = (p0s[i], p1s[i]);
+            let seg = p1 - p0;
+            let len2 = seg.norm_squared();
+            for o in &sc.obstacles {
+                // Distance from the centre to the chord.
+                let t = if len2 > 0.0 { ((o.center - p0).dot(&seg) / len2).clamp(0.0, 1.0) } else { 0.0 };
+                let dist = (p0 + t * seg - o.center).norm();
+                let clear = dist - o.radius - sc.r_safe;
+                let margin = MARGIN + 1e-12 * (o.center.norm() + p0.norm() + p1.norm());
+                // Written so that a NaN anywhere refuses the step.
+                let certified = clear > rho + margin;
+                if !certified {
+                    return false;
+                }
+            }
+        }
+        true
+    }
+}
+
+/// The input kinds and held inputs of a step (`inputs` empty: every agent on the law).
+pub(crate) fn kinds_of(inputs: &[AgentInput], n: usize, kinds: &mut Vec<Kind>, vs: &mut Vec<Vec2>) {
+    kinds.clear();
+    vs.clear();
+    for i in 0..n {
+        let (k, v) = Kind::of(inputs.get(i).copied().unwrap_or_default());
+        kinds.push(k);
+        vs.push(v);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::integrate::{Integrator, NoObserver, WorldState};
+    use crate::scenario::{builtin, Method};
+
+    /// paper_fig1_v0 with its obstacles moved 100 m away: every step is free.
+    fn free_space(exact: bool) -> Scenario {
+        let mut spec = builtin::load("paper_fig1_v0").unwrap().spec().clone();
+        for o in &mut spec.obstacles {
+            o.center = [o.center[0] - 100.0, o.center[1] - 100.0];
+        }
+        spec.sim.exact_free_space = exact;
+        spec.sim.integrator = Method::Dopri5;
+        spec.sim.rtol = 1e-13;
+        spec.sim.atol = 1e-15;
+        Scenario::new(spec).unwrap()
+    }
+
+    #[test]
+    fn the_exact_step_matches_dopri5_at_rtol_1e_13_in_every_input_mode() {
+        let (sx, sr) = (free_space(true), free_space(false));
+        let v = |i: usize| Vec2::new(1.5 - i as Real, 0.5 * i as Real - 2.0);
+        type Make = fn(Vec2) -> AgentInput;
+        let modes: [(&str, Make); 5] = [
+            ("law", |_| AgentInput::Law),
+            ("replace", AgentInput::Replace),
+            ("residual", AgentInput::Residual),
+            ("replace_plus_zeta", AgentInput::ReplacePlusZeta),
+            ("law_no_diffusion", |_| AgentInput::LawNoDiffusion),
+        ];
+        for (name, mk) in modes {
+            // A mixed assignment too: agent 0 in the mode, the others on the law.
+            for mixed in [false, true] {
+                let inputs: Vec<AgentInput> =
+                    (0..3).map(|i| if mixed && i > 0 { AgentInput::Law } else { mk(v(i)) }).collect();
+                let (mut ix, mut ir) = (Integrator::new(&sx), Integrator::new(&sr));
+                let mut yx = WorldState::initial(&sx);
+                // Start with zeta and gamma away from zero, so every term acts.
+                for (k, x) in yx.y[6..14].iter_mut().enumerate() {
+                    *x = 0.3 * k as Real - 1.0;
+                }
+                let mut yr = yx.clone();
+                for _ in 0..200 {
+                    ix.advance(&sx, &mut yx, &inputs, &mut NoObserver).unwrap();
+                    ir.advance(&sr, &mut yr, &inputs, &mut NoObserver).unwrap();
+                }
+                assert_eq!(ix.stats.exact_steps, 200, "{name}");
+                assert_eq!(ir.stats.exact_steps, 0);
+                for (k, (a, b)) in yx.y.iter().zip(&yr.y).enumerate() {
+                    let tol = 1e-10 * (1.0 + b.abs());
+                    assert!((a - b).abs() < tol, "{name} mixed={mixed}: y[{k}] = {a} vs dopri5 {b}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn the_tube_never_lets_a_crossing_through() {
+        // Robots shot at an annulus from every direction and speed, under Replace inputs (p moves
+        // on a straight line, so every method follows it exactly): the crossings with exact
+        // steps on are the crossings without, at the same times.
+        let base = builtin::load("paper_fig1_v0").unwrap();
+        let o = base.obstacles[0];
+        let mut checked = 0;
+        for dir in 0..16 {
+            for speed in [0.5, 3.0, 10.0, 40.0] {
+                let th = dir as Real * std::f64::consts::PI / 8.0 + 0.1;
+                // Aim past the centre by a miss distance from 0 (head-on) to 1.3 m (a graze:
+                // R + R_safe = 1.25).
+                for miss in [0.0, 0.9, 1.2, 1.249, 1.26] {
+                    let mut crossings = vec![];
+                    for exact in [true, false] {
+                        let mut spec = base.spec().clone();
+                        spec.sim.exact_free_space = exact;
+                        let sc = Scenario::new(spec).unwrap();
+                        let mut integ = Integrator::new(&sc);
+                        let mut st = WorldState::initial(&sc);
+                        let (u, n) = (Vec2::new(th.cos(), th.sin()), Vec2::new(-th.sin(), th.cos()));
+                        let start = o.center - 4.0 * u + miss * n;
+                        st.y[0] = start.x;
+                        st.y[1] = start.y;
+                        st.active.iter_mut().for_each(|a| *a = false);
+                        let inputs = [AgentInput::Replace(speed * u), AgentInput::Law, AgentInput::Law];
+                        let mut obs = Log::default();
+                        let steps = (8.0 / speed / 0.01) as usize + 1;
+                        for _ in 0..steps.min(400) {
+                            integ.advance(&sc, &mut st, &inputs, &mut obs).unwrap();
+                        }
+                        crossings.push(obs.0);
+                    }
+                    let (a, b) = (&crossings[0], &crossings[1]);
+                    assert_eq!(a.len(), b.len(), "dir {dir} speed {speed} miss {miss}: {a:?} vs {b:?}");
+                    for (x, y) in a.iter().zip(b) {
+                        assert!(x.agent == y.agent && x.obstacle == y.obstacle && x.entering == y.entering);
+                        assert!((x.time - y.time).abs() < 1e-9, "dir {dir} speed {speed} miss {miss}: {x:?} vs {y:?}");
+                    }
+                    checked += a.len();
+                }
+            }
+        }
+        assert!(checked > 200, "{checked} crossings compared");
+    }
+
+    #[derive(Default)]
+    struct Log(Vec<crate::integrate::Crossing>);
+    impl crate::integrate::Observer for Log {
+        fn point(&mut self, _: Real, _: &[Real], _: &[bool]) {}
+        fn crossing(&mut self, c: crate::integrate::Crossing) {
+            if c.agent == 0 {
+                self.0.push(c);
+            }
+        }
+    }
+}
