@@ -248,13 +248,33 @@ fn finite(path: &str, x: Real) -> Result<Real> {
     }
 }
 
+/// Largest coordinate, offset, length or zeta value a scenario may hold, metres (m/s for
+/// zeta): far beyond any layout, and small enough that distances and their squares never
+/// overflow.
+pub const MAX_COORDINATE: Real = 1e6;
+
 fn finite2(path: &str, a: [Real; 2]) -> Result<Vec2> {
     for (c, x) in a.iter().enumerate() {
         if !x.is_finite() {
             return Err(Error::invalid(format!("{path}[{c}]"), format!("must be a finite number, got {x}")));
         }
+        if x.abs() > MAX_COORDINATE {
+            return Err(Error::invalid(
+                format!("{path}[{c}]"),
+                format!("must be within +-{MAX_COORDINATE:e}, got {x:e}"),
+            ));
+        }
     }
     Ok(v(a))
+}
+
+/// A positive length no larger than [`MAX_COORDINATE`].
+fn length(path: &str, x: Real) -> Result<Real> {
+    positive(path, x)?;
+    if x > MAX_COORDINATE {
+        return Err(Error::invalid(path, format!("must be <= {MAX_COORDINATE:e}, got {x:e}")));
+    }
+    Ok(x)
 }
 
 fn positive(path: &str, x: Real) -> Result<Real> {
@@ -331,14 +351,14 @@ impl Scenario {
         }
         positive("gains.c_alpha", g.c_alpha)?;
         positive("gains.c_zeta", g.c_zeta)?;
-        let r_safe = positive("r_safe", spec.r_safe)?;
+        let r_safe = length("r_safe", spec.r_safe)?;
         let goal = finite2("goal", spec.goal)?;
         finite2("gamma", spec.gamma)?;
 
         let mut obstacles = Vec::with_capacity(spec.obstacles.len());
         for (k, o) in spec.obstacles.iter().enumerate() {
             let center = finite2(&format!("obstacles[{k}].center"), o.center)?;
-            let radius = positive(&format!("obstacles[{k}].radius"), o.radius)?;
+            let radius = length(&format!("obstacles[{k}].radius"), o.radius)?;
             obstacles.push(Obstacle { center, radius });
         }
         for (i, p) in p0.iter().enumerate() {
