@@ -3,7 +3,8 @@
 The server is the Rust crate ``formation-server`` (``rust/server``); start it with the
 standalone binary (``formation-server --port 0`` prints the port it bound) or, from Python,
 with :class:`LocalServer`. Any dm_env_rpc client can then create, join and step worlds;
-:func:`connect` is dm_env_rpc's own client without its thread leak.
+:func:`connect` is dm_env_rpc's own client without its thread leak, and
+:func:`parallel_env` and :class:`BatchEnv` are the in-process faces over a server world.
 
 Needs the ``remote`` extra: ``pip install 'formation-gym[remote]'``.
 """
@@ -11,6 +12,17 @@ Needs the ``remote`` extra: ``pip install 'formation-gym[remote]'``.
 from __future__ import annotations
 
 from formation_gym.remote._connection import connect
+from formation_gym.remote._envs import BatchEnv, RemoteParallelEnv, parallel_env
 from formation_gym.remote._server import LocalServer, find_binary
+from formation_gym.remote._world import RemoteError, RemoteWorld
 
-__all__ = ["LocalServer", "connect", "find_binary"]
+__all__ = [
+    "BatchEnv",
+    "LocalServer",
+    "RemoteError",
+    "RemoteParallelEnv",
+    "RemoteWorld",
+    "connect",
+    "find_binary",
+    "parallel_env",
+]

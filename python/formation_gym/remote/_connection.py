@@ -3,12 +3,14 @@
 dm_env_rpc's ``Connection.close()`` drops the request queue without ending it, so the gRPC
 thread that consumes it blocks forever (one leaked thread per connection). Here ``close()``
 first ends the queue, which half-closes the stream (the server sees it at once and frees the
-connection's worlds), then closes the channel.
+connection's worlds), then closes the channel (in the background: grpcio's connectivity
+poller would hold ``close()`` for up to 0.2 s).
 """
 
 from __future__ import annotations
 
 import importlib
+import threading
 from typing import Any
 
 
@@ -44,7 +46,9 @@ def connect(address: str, *, timeout: float = 10.0, token: str | None = None, cr
             if stream is not None:
                 stream._requests.put(None)  # ends the request iterator: the stream half-closes
             super().close()
-            channel.close()
+            # grpcio's connectivity poller (started by channel_ready_future) makes close()
+            # wait up to 0.2 s for its next poll: close in the background instead.
+            threading.Thread(target=channel.close, daemon=True).start()
 
         def __del__(self) -> None:
             self.close()
