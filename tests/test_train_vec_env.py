@@ -151,14 +151,15 @@ def test_unseeded_processes_draw_different_layouts():
     assert len(set(outs[0].split())) == 2
 
 
-def test_residual_gate_scales_actions_by_the_paper_command():
-    venv = make(1, residual_gate=0.1)
+def test_residual_gate_bounds_the_residual_by_beta_times_the_paper_command():
+    venv = make(1, residual_gate=0.9, residual_scale=2.0)
     venv.seed(0)
     venv.reset()
     ref = venv.batch.outputs["reference_action"].copy()
     a = np.full((4, 2), 0.5, np.float32)
     venv.step_async(a)
-    g = gate(ref, 10.0, 0.1).reshape(4)
-    np.testing.assert_allclose(venv._actions, (a * g[:, None]).reshape(1, 4, 2))
-    u = np.array([[3e-4, 4e-4], [3e-3, 4e-3], [0.3, 0.4]])  # 5e-3, 5e-2, 5 m/s at u_max 10
-    np.testing.assert_allclose(gate(u, 10.0, 0.1), [2.5e-3, 0.25, 1.0])
+    np.testing.assert_allclose(venv._actions, gate(a.reshape(1, 4, 2), ref, 10.0, 2.0, 0.9))
+    # |u_i| = 0.005, 0.05 and 5 m/s at u_max 10; a unit action of norm sqrt(2) is clipped to the disc
+    u = np.array([[3e-4, 4e-4], [3e-3, 4e-3], [0.3, 0.4]])
+    r = gate(np.ones((3, 2)), u, 10.0, 2.0, 0.9) * 2.0  # m/s
+    np.testing.assert_allclose(np.hypot(r[:, 0], r[:, 1]), [0.0045, 0.045, 2.0])

@@ -279,7 +279,9 @@ def parser() -> argparse.ArgumentParser:
     t.add_argument("--residual-scale", type=float, help="m/s of a unit residual (default 2)")
     t.add_argument("--action-repeat", type=_int_at_least(1), help="env steps per decision (default 10)")
     t.add_argument("--log-std-init", type=float, help="initial log std of the Gaussian policy (default -1.5)")
-    t.add_argument("--residual-gate", type=float, help="m/s of |u_g| below which the residual fades (default 1)")
+    t.add_argument(
+        "--residual-gate", type=float, help="beta: residual speed <= beta x the paper's command (default 0.9; 0 = off)"
+    )
     t.add_argument("--learning-rate", type=float, help="Adam step size (default 3e-4)")
     t.add_argument("--n-steps", type=_int_at_least(1), help="decisions per env per rollout (default 64)")
     t.add_argument("--backend", choices=["sb3", "rllib"], default="sb3")

@@ -8,8 +8,8 @@ family, the env options the policy was trained with (``mode``, ``shield``, ``res
 training settings and the run's statistics. ``CheckpointPolicy`` computes the deterministic
 action in NumPy exactly as SB3's ``predict(deterministic=True)`` behind ``VecNormalize`` does
 (normalise, clip, MLP, clip to [-1, 1]), then the residual gate if the run had one
-(``config["residual_gate"]``: the residual times min(1, (|u_i| / scale)^2), u_i the
-paper's command, see ``gate``).
+(``config["residual_gate"]``: the residual bounded by beta times the paper's command u_i,
+see ``gate``).
 """
 
 from __future__ import annotations
@@ -54,7 +54,7 @@ class CheckpointPolicy:
         self._std = np.sqrt(np.asarray(arrays["obs_var"], np.float64) + config["normalizer"]["epsilon"])
         self._clip = float(config["normalizer"]["clip_obs"])
         g = config.get("residual_gate") or {}
-        self._gate = (float(g["u_max"]), float(g["scale"])) if g else None
+        self._gate = (float(g["u_max"]), float(g["residual_scale"]), float(g["beta"])) if g else None
         #: The bench passes the paper's command to a policy that asks for it.
         self.wants_reference_action = self._gate is not None
 
@@ -77,22 +77,27 @@ class CheckpointPolicy:
         if self._gate is not None:
             if reference_action is None:
                 raise ValueError("this residual policy is gated by the paper's command: pass reference_action")
-            a = a * gate(np.asarray(reference_action).reshape(-1, 2), *self._gate)[:, None]
+            a = gate(a, np.asarray(reference_action).reshape(-1, 2), *self._gate)
         return a
 
 
-def gate(reference_action: np.ndarray, u_max: float, scale: float) -> np.ndarray:
-    """min(1, (|u_i| / scale)^2) per robot, u_i the paper's command (``reference_action``, in
-    action units; times ``u_max`` in m/s), ``scale`` in m/s.
+def gate(actions: np.ndarray, reference_action: np.ndarray, u_max: float, residual_scale: float, beta: float):
+    """Residual actions bounded by ``beta`` times the paper's command, per robot.
 
-    A residual scaled by it is free while the law moves the robots (a deadlock keeps |u_i|
-    at 0.3-1.7 m/s: the robots oscillate in front of the obstacle) and fades as the law
-    converges (|u_i| decays to 0), faster than the law's own command, so it cannot hold the
-    robots off the goal: the bench's convergence to 1e-3 m tolerates a steady residual of
-    about 1e-2 m/s only (training.md, probe), which an unconstrained network does not learn.
+    Each action is clipped to the unit disc and scaled by min(1, beta |u_i| / residual_scale),
+    u_i the paper's command (``reference_action`` times ``u_max``, m/s), so the residual's speed
+    is at most min(residual_scale, beta |u_i|). With beta < 1 the law plus the residual moves
+    wherever the law moves (|u_i + r_i| >= (1 - beta) |u_i|), so the closed loop has no
+    equilibrium but the law's own: an unbounded residual learns to hold the robots off the goal
+    by cancelling the law (a fixed point r_i = -u_i, formation error about 0.02 m, which the
+    env's reward barely sees), and the bench's convergence to 1e-3 m never happens. In a
+    deadlock the robots oscillate with |u_i| of 0.3-1.7 m/s, so the residual keeps its say there.
     """
+    a = np.asarray(actions, np.float64)
+    norm = np.hypot(a[..., 0], a[..., 1])
     u = np.asarray(reference_action, np.float64) * u_max
-    return np.minimum(1.0, (np.hypot(u[..., 0], u[..., 1]) / scale) ** 2)
+    f = np.minimum(1.0, beta * np.hypot(u[..., 0], u[..., 1]) / residual_scale) / np.maximum(1.0, norm)
+    return a * f[..., None]
 
 
 def save_arrays(path: str, arrays: dict[str, np.ndarray], config: dict[str, Any]) -> None:

@@ -86,7 +86,8 @@ class TrainConfig:
     vf_coef: float = 0.5
     max_grad_norm: float = 0.5
     log_std_init: float = -1.5
-    residual_gate: float = 0.1
+    residual_gate: float = 0.9
+    success_tol: float = 1e-3
     net_arch: tuple[int, ...] = (64, 64)
     clip_obs: float = 10.0
     eval_every: int = 2_000_000
@@ -97,6 +98,8 @@ class TrainConfig:
     def env_options(self) -> dict[str, Any]:
         """The env options of training, of the checkpoint and of its evaluation."""
         opts: dict[str, Any] = {"mode": self.mode, "shield": self.shield, "action_repeat": self.action_repeat}
+        if self.success_tol != 1e-2:  # the env's default
+            opts["success_tol"] = self.success_tol
         if self.mode == "residual":
             opts["residual_scale"] = self.residual_scale
         return opts
@@ -137,7 +140,7 @@ def _gate_config(cfg: TrainConfig, venv_norm) -> dict[str, Any] | None:
     raw = venv_norm.venv
     if raw.residual_gate <= 0:
         return None
-    return {"u_max": raw.u_max, "scale": raw.residual_gate}
+    return {"u_max": raw.u_max, "residual_scale": raw.residual_scale, "beta": raw.residual_gate}
 
 
 def evaluate(policy, cfg: TrainConfig, episodes: int, seed: int, name: str = "policy"):

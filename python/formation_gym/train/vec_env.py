@@ -59,9 +59,8 @@ class BatchVecEnv(VecEnv):
         scenario: a scenario or family name (as ``BatchEnv``), e.g. ``"random_n4_v0"``.
         num_envs: B (the SB3 ``num_envs`` is B * k).
         num_threads: the core's threads (0 = all cores).
-        residual_gate: m/s; > 0 scales each robot's action by
-            ``checkpoint.gate(reference_action, u_max, residual_gate)`` before the core adds it
-            to the paper's law (0: off).
+        residual_gate: beta > 0 bounds each robot's residual by beta times the paper's command
+            (``checkpoint.gate``) before the core adds it to the law (0: off).
         copy: return fresh observation arrays (default). ``copy=False`` returns the core's
             zero-copy view, overwritten by the next step: safe only when a wrapper that makes
             new arrays (``VecNormalize``) sits between this env and the algorithm, because
@@ -94,11 +93,11 @@ class BatchVecEnv(VecEnv):
         self.copy = copy
         spec = self.batch.spec
         self.render_mode = None  # SB3 asks every VecEnv for it; BatchEnv does not render
-        #: ``residual_gate`` (m/s, mode residual): the residual is scaled by
-        #: min(1, (|u_i| / residual_gate)^2), u_i the paper's command, so it fades as the law
-        #: converges (see ``checkpoint.gate``); 0 = off.
+        #: ``residual_gate`` beta (mode residual): the residual's speed is at most beta times
+        #: the paper's command (see ``checkpoint.gate``); 0 = off.
         self.residual_gate = float(residual_gate)
         self.u_max = float(options.get("u_max", 10.0))
+        self.residual_scale = float(options.get("residual_scale") or self.u_max)
         super().__init__(self.B * self.k, _spec.box(spec["observation"]), _spec.box(spec["action"]))
         self._actions = np.zeros((self.B, self.k, 2))
         self._t0 = time.time()
@@ -137,7 +136,7 @@ class BatchVecEnv(VecEnv):
         a = np.asarray(actions, dtype=np.float64).reshape(self.B, self.k, 2)
         if self.residual_gate > 0:
             ref = self.batch.outputs["reference_action"]
-            a = np.clip(a, -1.0, 1.0) * gate(ref, self.u_max, self.residual_gate)[..., None]
+            a = gate(np.clip(a, -1.0, 1.0), ref, self.u_max, self.residual_scale, self.residual_gate)
         self._actions = a
 
     def step_wait(self):
