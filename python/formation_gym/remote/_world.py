@@ -99,6 +99,28 @@ def _pack(name: str, value: Any) -> Any:
     raise OptionsError(f"options.{name}: cannot send {value!r} to the server (a number, string, bool or list)")
 
 
+def _varint(x: int) -> bytes:
+    out = bytearray()
+    while True:
+        b, x = x & 0x7F, x >> 7
+        if x:
+            out.append(b | 0x80)
+        else:
+            out.append(b)
+            return bytes(out)
+
+
+def _float_tensor_bytes(a: np.ndarray, shape: list[int]) -> bytes:
+    """The wire bytes of ``Tensor(floats=FloatArray(array=a), shape=shape)``, written directly:
+    protobuf's Python API copies a NumPy array element by element (3 ms for 24k floats), this
+    is one copy (20 us). Field 1 (floats: field 1, packed float32 little-endian), field 15
+    (shape, packed int32)."""
+    raw = np.ascontiguousarray(a, dtype="<f4").tobytes()
+    floats = b"\x0a" + _varint(len(raw)) + raw
+    dims = b"".join(_varint(d) for d in shape)
+    return b"\x0a" + _varint(len(floats)) + floats + b"\x7a" + _varint(len(dims)) + dims
+
+
 _NUMPY = {"float32": np.float32, "float64": np.float64, "bool": np.bool_, "uint32": np.uint32}
 _PAYLOAD = {"float32": "floats", "float64": "doubles", "bool": "bools", "uint32": "uint32s"}
 
@@ -182,8 +204,7 @@ class RemoteWorld:
     def step(self, actions: np.ndarray) -> None:
         """``actions`` float32 of the action shape, already within bounds."""
         pb = self._pb
-        a = np.ascontiguousarray(actions, dtype=np.float32).reshape(-1)
-        tensor = pb.Tensor(floats=pb.Tensor.FloatArray(array=a), shape=self._action_shape)
+        tensor = pb.Tensor.FromString(_float_tensor_bytes(actions, self._action_shape))
         self._read(self._send("step", pb.StepRequest(actions={1: tensor}, requested_observations=self._requested)))
 
     def close(self) -> None:
