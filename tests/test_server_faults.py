@@ -22,6 +22,7 @@ from dm_env_rpc.v1 import tensor_utils as tu  # noqa: E402
 from dm_env_rpc.v1.extensions import properties  # noqa: E402
 
 import formation_gym  # noqa: E402
+import formation_gym.remote  # noqa: E402
 from formation_gym.remote import connect  # noqa: E402
 from test_server_support import REPO, SERVER, server_binary, start  # noqa: E402
 
@@ -244,3 +245,118 @@ def test_sigterm_mid_stream_ends_streams_and_exits_0():
     finally:
         c.close()
         server.stop()
+
+
+def _rss_kb(pid: int) -> int:
+    with open(f"/proc/{pid}/status") as f:
+        return next(int(line.split()[1]) for line in f if line.startswith("VmRSS:"))
+
+
+def test_a_half_open_peer_is_dropped_by_keepalive():
+    server = start("--keepalive", "1")
+    script = textwrap.dedent(
+        f"""
+        import time
+        from formation_gym.remote import connect
+        from dm_env_rpc.v1 import dm_env_rpc_pb2 as pb, tensor_utils as tu
+        c = connect({server.address!r})
+        w = c.send(pb.CreateWorldRequest(settings={{"scenario": tu.pack_tensor("paper_fig1_v0")}})).world_name
+        c.send(pb.JoinWorldRequest(world_name=w))
+        print("ready", flush=True)
+        time.sleep(60)
+        """
+    )
+    try:
+        with subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True) as p:
+            try:
+                assert p.stdout is not None and p.stdout.readline().strip() == "ready"
+                p.send_signal(signal.SIGSTOP)  # alive for TCP, silent for HTTP/2 pings
+                c = connect(server.address)
+                try:
+                    ext = properties.PropertiesExtension(c)
+                    assert int(ext["server.worlds"]) == 1
+                    deadline = time.monotonic() + 5
+                    while int(ext["server.worlds"]) and time.monotonic() < deadline:
+                        time.sleep(0.1)
+                    assert int(ext["server.worlds"]) == 0
+                finally:
+                    c.close()
+            finally:
+                p.send_signal(signal.SIGKILL)
+                p.send_signal(signal.SIGCONT)
+                p.wait()
+    finally:
+        server.stop()
+
+
+def test_a_slow_reader_holds_the_server_to_bounded_memory():
+    server = start()
+    try:
+        c = connect(server.address)
+        world, specs = open_world(c, num_envs=1024, num_threads=1)
+        c.send(pb.StepRequest())
+        act = tu.pack_tensor(np.zeros((1024, 3, 2), np.float32))
+        req = pb.EnvironmentRequest(
+            step=pb.StepRequest(actions={1: act}, requested_observations=list(specs.observations))
+        )
+        before = _rss_kb(server.proc.pid)
+        stream = c._stream
+        for _ in range(300):  # about 250 MB of replies if they were all buffered
+            stream.write(req)
+        time.sleep(2.0)
+        grown = (_rss_kb(server.proc.pid) - before) / 1024
+        replies = [stream.read() for _ in range(300)]
+        assert all(r.WhichOneof("payload") == "step" for r in replies)
+        assert grown < 64, f"server RSS grew {grown:.0f} MB"
+        c.close()
+    finally:
+        server.stop()
+
+
+def test_a_server_killed_under_a_client_is_a_clear_error():
+    server = start()
+    env = formation_gym.remote.parallel_env(server.address, "paper_fig1_v0")
+    env.reset(seed=0)
+    server.proc.kill()
+    server.proc.wait()
+    t0 = time.monotonic()
+    with pytest.raises(formation_gym.remote.RemoteError, match="UNAVAILABLE"):
+        for _ in range(10):
+            env.step({a: np.zeros(2, np.float32) for a in env.agents})
+    assert time.monotonic() - t0 < 5
+    env.close()
+    server.stop()
+
+
+def test_sigterm_with_4_streams_mid_step_delivers_replies_then_unavailable():
+    server = start()
+    errors: list[Exception] = []
+    steps = [0] * 4
+    ready = threading.Barrier(5)
+
+    def client(i):
+        env = formation_gym.remote.BatchEnv(server.address, "paper_fig1_v0", 512, num_threads=1)
+        env.reset(seed=i)
+        a = np.zeros((512, 3, 2), np.float32)
+        ready.wait()
+        try:
+            while True:
+                env.step(a)
+                steps[i] += 1
+        except Exception as e:  # the end of the stream
+            errors.append(e)
+
+    threads = [threading.Thread(target=client, args=(i,)) for i in range(4)]
+    for t in threads:
+        t.start()
+    ready.wait()
+    time.sleep(0.3)
+    t0 = time.monotonic()
+    server.proc.send_signal(signal.SIGTERM)
+    for t in threads:
+        t.join(timeout=10)
+    assert server.proc.wait(timeout=5) == 0
+    assert time.monotonic() - t0 < 4
+    assert len(errors) == 4 and all(s > 0 for s in steps)
+    assert all(isinstance(e, formation_gym.remote.RemoteError) and e.code == "UNAVAILABLE" for e in errors), errors
+    server.stop()
