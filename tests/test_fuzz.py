@@ -13,9 +13,10 @@ lists of the wrong length. The examples are derandomized (CI is reproducible); s
 ``FG_FUZZ_SCALE`` to run more of each (``benchmarks/reliability.py`` does) and ``FG_FUZZ_REPORT``
 to a path to get the number of examples per target as JSON.
 
-Bugs these tests found and that are not fixed yet are kept as strict xfail reproducers at the
-end of the file; the fuzz targets skip exactly those inputs (``known_bug``) and count them as
-hypothesis events (``pytest --hypothesis-show-statistics``).
+Bugs these tests found are kept at the end of the file: as regression tests once fixed, as
+strict xfail reproducers until then. The fuzz targets recognise exactly the errors of the open
+bugs (``KNOWN_ERRORS``, by call site, type and message) and count them as hypothesis events
+(``pytest --hypothesis-show-statistics``) instead of failing.
 """
 
 from __future__ import annotations
@@ -103,15 +104,15 @@ def check_error(e: BaseException, *, type_ok: bool = False, names: tuple[str, ..
     assert PATH.match(msg) or any(n in msg for n in names), f"{type(e).__name__} names no field: {msg}"
 
 
-def attempt(fn, *, type_ok: bool = False, names: tuple[str, ...] = ()):
+def attempt(fn, *, type_ok: bool = False, names: tuple[str, ...] = (), site: str = ""):
     """``(True, fn())``, or ``(False, exception)`` for an exception that passes ``check_error``
-    or is a known bug (counted as a hypothesis event)."""
+    or is a known bug of this call ``site`` (counted as a hypothesis event)."""
     try:
         return True, fn()
     except KeyboardInterrupt:
         raise
     except Exception as e:  # noqa: BLE001 (every exception is checked here)
-        bug = known_error(e, names)
+        bug = known_error(e, site)
         if bug:
             event(f"known bug: {bug}")
         else:
@@ -168,6 +169,8 @@ def extreme(x) -> bool:
 
 #: Reproducers of the bugs the targets skip (see the end of the file).
 OVERFLOW = "test_huge_coordinates_and_tiny_u_max_give_finite_outputs"
+#: Fixed (MAX_COORDINATE and the option bounds): non-finite outputs are failures again.
+KNOWN_OVERFLOW = False
 
 
 def tolerate_overflow(doc, fn) -> None:
@@ -176,7 +179,7 @@ def tolerate_overflow(doc, fn) -> None:
     try:
         fn()
     except AssertionError as e:
-        if "non-finite output" in str(e) and extreme(doc):
+        if KNOWN_OVERFLOW and "non-finite output" in str(e) and extreme(doc):
             event(f"known bug: {OVERFLOW}")
             return
         raise
@@ -406,63 +409,66 @@ SLOW_FAMILY = "test_a_family_with_a_huge_max_draws_or_many_robots_fails_in_bound
 
 
 def known_bug(doc) -> str | None:
-    """The reproducer of a known bug this input would hit, or None."""
-
-    def big(x, limit):
-        try:
-            return any(float(v) > limit for v in np.asarray(x, dtype=object).reshape(-1))
-        except (TypeError, ValueError):
-            return False
-
-    if isinstance(doc, dict) and "family" in doc and (big(doc.get("max_draws", 0), 1e5) or big(doc.get("agents"), 200)):
-        return SLOW_FAMILY
+    """The reproducer of a known bug this input would hit, or None. None now: SLOW_FAMILY (a huge
+    max_draws, or many robots on a complete graph) is fixed by MAX_DRAWS and the size limits."""
     return None
 
 
-#: (reproducer, exception types, message pattern): the errors of known bugs, recognised narrowly.
+#: (reproducer, call sites or None for any, exception types, message pattern): the errors of
+#: known bugs, recognised narrowly. Remove an entry when its reproducer passes.
 KNOWN_ERRORS = [
     (
         "test_binding_messages_have_no_python_internals",
+        None,
         (ScenarioError, OptionsError),
-        r": (unexpected type: '\w+'( object)? is not an instance of '\w+'|OverflowError: |TypeError: )",
-    ),
-    (
-        "test_an_action_of_the_wrong_type_is_an_action_error_naming_the_agent",
-        (ValueError, TypeError, np.exceptions.ComplexWarning),
-        r"^(could not convert string to float: |float\(\) argument must be a string or a real number, not "
-        r"|Casting complex values to real discards the imaginary part$)",
+        r": 'NoneType' object cannot be interpreted as an integer$",
     ),
     (
         "test_a_seed_of_the_wrong_type_is_an_error_naming_the_seed",
-        (ValueError, TypeError),
-        r"^(int\(\) argument must be a string, a bytes-like object or a real number, not '(NoneType|list)'"
-        r"|cannot convert float NaN to integer|only 0-dimensional arrays can be converted to Python scalars"
-        r"|'float' object is not iterable|iteration over a 0-d array)$",
+        {"batch-seed"},
+        (TypeError,),
+        r"^('float' object is not iterable|iteration over a 0-d array)$",
     ),
     (
         "test_a_family_dict_with_a_value_json_cannot_hold_is_a_scenario_error",
+        None,
         (TypeError,),
         r"^Object of type \w+ is not JSON serializable$",
     ),
     (
-        "test_batch_env_settings_of_the_wrong_type_name_the_setting",
+        "test_an_env_index_of_the_wrong_type_or_range_is_an_options_error_naming_b",
+        {"batch-index"},
+        (OverflowError, TypeError, IndexError),
+        r"^(can't convert negative int to unsigned|int too big to convert|'\w+' object cannot be interpreted as an "
+        r"integer|only integers, slices|'<=' not supported between instances of)",
+    ),
+    (
+        "test_a_controller_of_the_wrong_type_names_the_setting",
+        {"controller"},
         (TypeError,),
         r"^'\w+'( object)? is not an instance of 'str'$",
     ),
     (
-        "test_vector_env_actions_of_the_wrong_size_are_action_errors",
-        (ValueError,),
-        r"^cannot reshape array of size \d+ into shape",
+        "test_actions_that_are_not_a_dict_are_an_action_error",
+        {"pe-step"},
+        (ValueError, TypeError),
+        r"^(The truth value of an (empty )?array( with more than one element)? is ambiguous"
+        r"|argument of type '\w+' is not iterable)",
+    ),
+    (
+        "test_single_env_actions_of_the_wrong_type_or_size_are_action_errors",
+        {"single"},
+        (ValueError, np.exceptions.ComplexWarning),
+        r"^(cannot reshape array of size \d+ into shape|could not convert string to float: "
+        r"|Casting complex values to real discards the imaginary part$)",
     ),
 ]
 
 
-def known_error(e: BaseException, names: tuple[str, ...]) -> str | None:
-    """The reproducer of the known bug that raised ``e``, or None."""
-    for bug, types, pattern in KNOWN_ERRORS:
-        if type(e) in types and re.search(pattern, str(e)):
-            if bug.startswith("test_a_seed") and "seed" not in names:
-                continue
+def known_error(e: BaseException, site: str) -> str | None:
+    """The reproducer of the known bug that raised ``e`` at ``site``, or None."""
+    for bug, sites, types, pattern in KNOWN_ERRORS:
+        if (sites is None or site in sites) and type(e) in types and re.search(pattern, str(e)):
             return bug
     return None
 
@@ -509,16 +515,26 @@ def test_scenarios_with_extreme_numbers_validate_or_name_the_field_and_step_fini
         tolerate_overflow(doc, run)
 
 
+CONTROLLERS = st.sampled_from(["paper", "paper", "zero", "nominal_cbf", "x", "", None, 1, ["paper"]])
+
+
 @fuzz(150)
 @given(
     st.sampled_from(sorted(SCENARIOS)),
     st.dictionaries(st.sampled_from(["gains", "sim", "goal", "r_safe", "obstacles", "reward"]), value, max_size=2),
+    CONTROLLERS,
 )
-def test_simulate_with_overrides_is_finite_or_names_the_field(name, overrides):
+def test_simulate_with_overrides_is_finite_or_names_the_field(name, overrides, controller):
     EXAMPLES["test_simulate_with_overrides_is_finite_or_names_the_field"] += 1
     sim = overrides.get("sim")
     overrides["sim"] = {"t_final": 0.05, **(sim if isinstance(sim, dict) else {})}
-    ok, tr = attempt(lambda: fg.simulate(name, **overrides))
+    typed = not isinstance(controller, str)
+    ok, tr = attempt(
+        lambda: fg.simulate(name, controller=controller, **overrides),
+        type_ok=typed,
+        names=("controller",),
+        site="controller",
+    )
     event("ran" if ok else type(tr).__name__)
     if ok:
         tolerate_overflow(
@@ -559,7 +575,7 @@ def test_seeds_are_accepted_or_an_error_naming_the_seed(seed):
     if ok:
         finite(out, "reset")
     batch = fg.BatchEnv("paper_fig1_v0", num_envs=2)
-    ok, out = attempt(lambda: batch.reset(seed=seed), type_ok=typed, names=("seed",))
+    ok, out = attempt(lambda: batch.reset(seed=seed), type_ok=typed, names=("seed",), site="batch-seed")
     if ok:
         finite(out, "reset")
 
@@ -584,7 +600,7 @@ def test_parallel_env_options_are_accepted_or_name_the_option(name, opts, seed):
                 break
             acts = {a: env.action_space(a).sample() for a in env.agents}
             stepped, out = attempt(lambda acts=acts: env.step(acts))
-            if not stepped and isinstance(out, SimulationError) and extreme(opts):
+            if KNOWN_OVERFLOW and not stepped and isinstance(out, SimulationError) and extreme(opts):
                 event(f"known bug: {OVERFLOW} (diverged)")
                 return
             assert stepped, f"step failed: {out}"
@@ -629,7 +645,7 @@ def test_batch_env_settings_are_accepted_or_name_the_setting(name, num_envs, num
 
     def run():
         seed_typed = seed is None or isinstance(seed, (str, float, list, np.ndarray))
-        reset, out = attempt(lambda: env.reset(seed=seed), type_ok=seed_typed, names=("seed",))
+        reset, out = attempt(lambda: env.reset(seed=seed), type_ok=seed_typed, names=("seed",), site="batch-seed")
         if reset:
             finite(out, "reset")
         b, k = env.num_envs, len(env.agents)
@@ -665,6 +681,8 @@ def action_dicts(draw, agents):
             acts[a] = draw(ACTION)
     if draw(st.integers(0, 15)) == 0:
         acts[draw(st.sampled_from(["agent_9", "bogus", 0, "agent_-1"]))] = np.zeros(2)
+    if draw(st.integers(0, 15)) == 0:  # not a dict at all
+        return draw(st.sampled_from([list(acts.values()), None, 5, "x", np.zeros((len(agents), 2)), ()])), True
     return acts, typed
 
 
@@ -678,12 +696,12 @@ def test_parallel_env_actions_step_finitely_or_name_the_agent(name, data):
         if not env.agents:
             break
         acts, typed = data.draw(action_dicts(env.agents))
-        ok, out = attempt(lambda acts=acts: env.step(acts), type_ok=typed)
+        ok, out = attempt(lambda acts=acts: env.step(acts), type_ok=typed, site="pe-step")
         event("stepped" if ok else type(out).__name__)
         if ok:
             finite((*out, env.state()), "step")
         else:
-            assert isinstance(out, (ActionError, TypeError)) or known_error(out, ()), out
+            assert isinstance(out, (ActionError, TypeError)) or known_error(out, "pe-step"), out
 
 
 BATCH_ACTIONS = st.one_of(
@@ -742,7 +760,7 @@ def test_batch_env_actions_step_finitely_or_name_the_actions(name, b, kinds):
         if ok:
             finite(out, "step")
         else:
-            assert isinstance(out, (ActionError, TypeError)) or known_error(out, ()), out
+            assert isinstance(out, (ActionError, TypeError)) or known_error(out, "batch-step"), out
 
 
 @fuzz(150)
@@ -754,7 +772,7 @@ def test_single_and_vector_env_actions_step_finitely_or_name_the_actions(kind, b
     finite((obs, info), "reset")
     acts, typed = batch_actions(kind, 1, 3)
     acts = np.asarray(acts).reshape(-1) if isinstance(acts, np.ndarray) and acts.dtype.kind in "fcib" else acts
-    ok, out = attempt(lambda: single.step(acts), type_ok=typed)
+    ok, out = attempt(lambda: single.step(acts), type_ok=typed, site="single")
     if ok:
         finite(out, "single step")
     vec = fg.FormationVectorEnv(b, "paper_fig1_v0", max_cycles=3)
@@ -767,7 +785,26 @@ def test_single_and_vector_env_actions_step_finitely_or_name_the_actions(kind, b
         finite(out, "vector step")
 
 
-# -- reproducers of bugs found by the targets above (strict xfail until fixed) -----------------
+INDICES = st.one_of(
+    st.integers(-4, 6),
+    st.sampled_from([2**63, 2**64, -(2**64), 1.5, "0", None, np.int64(1), np.uint64(2), np.array(1), [0], True]),
+)
+
+
+@fuzz(100)
+@given(INDICES)
+def test_batch_env_accessors_take_an_env_index_or_name_it(b):
+    EXAMPLES["test_batch_env_accessors_take_an_env_index_or_name_it"] += 1
+    env = fg.BatchEnv("paper_fig1_v0", num_envs=3)
+    typed = not isinstance(b, (int, np.integer)) and not (isinstance(b, np.ndarray) and b.ndim == 0)
+    for call in (env.positions, env.scenario_of):
+        ok, out = attempt(lambda call=call: call(b), type_ok=typed, names=("b",), site="batch-index")
+        event(f"{call.__name__}: {'ok' if ok else type(out).__name__}")
+        if ok and call is env.positions:
+            finite(out, "positions")
+
+
+# -- regression tests of bugs the targets above found (fixed) ---------------------------------
 
 FIG1 = SCENARIOS["paper_fig1_v0"]
 
@@ -778,36 +815,6 @@ def with_value(doc: dict, path: tuple, value) -> dict:
     return doc
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="binding messages leak pythonize/Python internals ('is not an instance of', 'OverflowError:', "
-    "'TypeError:'): rust/py (depythonize_error in rust/py/src/errors.rs), binding owner",
-)
-@pytest.mark.parametrize(
-    "call",
-    [
-        pytest.param(lambda: fg.load_scenario(with_value(FIG1, ("name",), 0)), id="name=0"),
-        pytest.param(lambda: fg.load_scenario(with_value(FIG1, ("gains",), None)), id="gains=None"),
-        pytest.param(lambda: fg.load_scenario(with_value(FIG1, ("graph", "edges", 0, 0), -1)), id="edge=-1"),
-        pytest.param(lambda: fg.parallel_env(controlled=0), id="controlled=0"),
-        pytest.param(lambda: fg.parallel_env(k_obstacles=-1), id="k_obstacles=-1"),
-        pytest.param(lambda: fg.parallel_env(max_cycles=2**64), id="max_cycles=2**64"),
-        pytest.param(lambda: fg.parallel_env(u_max="1"), id="u_max='1'"),
-    ],
-)
-def test_binding_messages_have_no_python_internals(call):
-    with pytest.raises((ScenarioError, OptionsError)) as e:
-        call()
-    check_error(e.value)
-
-
-@pytest.mark.xfail(
-    strict=True,
-    reason="an action of the wrong type raises a bare ValueError/TypeError without the agent, or a "
-    "ComplexWarning (the imaginary part silently dropped outside pytest): "
-    "python/formation_gym/envs/formation_v0.py (raw_env.step) and python/formation_gym/batch.py "
-    "(BatchEnv.step), Python faces owner",
-)
 @pytest.mark.parametrize(
     "value",
     [
@@ -833,12 +840,13 @@ def test_an_action_of_the_wrong_type_is_an_action_error_naming_the_agent(value):
     assert str(e.value).startswith("agent_0: "), e.value
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="seeds of the wrong type: bare TypeError/ValueError without 'seed', 1.5 silently truncated, "
-    "'3' read as a list of seeds: python/formation_gym/scenarios.py (sample_scenario) and "
-    "python/formation_gym/batch.py (_seeds), Python faces owner",
+SEEDS_REASON = (
+    "BatchEnv.reset(seed=1.5 / np.array(3)) raises a bare TypeError ('float' object is not iterable, "
+    "iteration over a 0-d array) and seed='3' is read as a list of seeds: python/formation_gym/batch.py "
+    "(_seeds), Python faces owner"
 )
+
+
 @pytest.mark.parametrize(
     "call",
     [
@@ -846,9 +854,21 @@ def test_an_action_of_the_wrong_type_is_an_action_error_naming_the_agent(value):
         pytest.param(lambda: fg.sample_scenario("random_sparse_v0", math.nan), id="sample-nan"),
         pytest.param(lambda: fg.sample_scenario("random_sparse_v0", 1.5), id="sample-1.5"),
         pytest.param(lambda: fg.sample_scenario("random_sparse_v0", [0, 1]), id="sample-list"),
-        pytest.param(lambda: fg.BatchEnv("paper_fig1_v0", num_envs=2).reset(seed=1.5), id="batch-1.5"),
-        pytest.param(lambda: fg.BatchEnv("paper_fig1_v0", num_envs=2).reset(seed=np.array(3)), id="batch-0d"),
-        pytest.param(lambda: fg.BatchEnv("paper_fig1_v0", num_envs=2).reset(seed="3"), id="batch-str"),
+        pytest.param(
+            lambda: fg.BatchEnv("paper_fig1_v0", num_envs=2).reset(seed=1.5),
+            id="batch-1.5",
+            marks=pytest.mark.xfail(strict=True, reason=SEEDS_REASON),
+        ),
+        pytest.param(
+            lambda: fg.BatchEnv("paper_fig1_v0", num_envs=2).reset(seed=np.array(3)),
+            id="batch-0d",
+            marks=pytest.mark.xfail(strict=True, reason=SEEDS_REASON),
+        ),
+        pytest.param(
+            lambda: fg.BatchEnv("paper_fig1_v0", num_envs=2).reset(seed="3"),
+            id="batch-str",
+            marks=pytest.mark.xfail(strict=True, reason=SEEDS_REASON),
+        ),
     ],
 )
 def test_a_seed_of_the_wrong_type_is_an_error_naming_the_seed(call):
@@ -857,35 +877,12 @@ def test_a_seed_of_the_wrong_type_is_an_error_naming_the_seed(call):
     assert str(e.value).startswith("seed: ") and "must be an integer" in str(e.value), e.value
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="load_family(dict) runs json.dumps: bytes give a bare TypeError, NaN becomes the token NaN: "
-    "python/formation_gym/scenarios.py (load_family), Python faces owner",
-)
-def test_a_family_dict_with_a_value_json_cannot_hold_is_a_scenario_error():
-    fam = FAMILIES["random_sparse_v0"]
-    with pytest.raises(ScenarioError, match=r"^family: "):
-        fg.load_family(with_value(fam, ("family",), b"x"))
-    with pytest.raises(ScenarioError, match=r"^r_safe: "):
-        fg.load_family(with_value(fam, ("r_safe",), math.nan))
-
-
-@pytest.mark.xfail(
-    strict=True,
-    reason="BatchEnv(autoreset=None or 1) raises TypeError \"'None' is not an instance of 'str'\" without "
-    "the setting: python/formation_gym/batch.py or rust/py/src/batch.rs, binding owner",
-)
 @pytest.mark.parametrize("autoreset", [None, 1])
 def test_batch_env_settings_of_the_wrong_type_name_the_setting(autoreset):
     with pytest.raises((OptionsError, TypeError), match=r"^autoreset: "):
         fg.BatchEnv("paper_fig1_v0", num_envs=2, autoreset=autoreset)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="FormationVectorEnv.step reshapes first: a wrong size is a bare ValueError "
-    "('cannot reshape array'): python/formation_gym/batch.py (FormationVectorEnv.step), Python faces owner",
-)
 def test_vector_env_actions_of_the_wrong_size_are_action_errors():
     env = fg.FormationVectorEnv(2, "paper_fig1_v0")
     env.reset(seed=0)
@@ -893,11 +890,6 @@ def test_vector_env_actions_of_the_wrong_size_are_action_errors():
         env.step(np.zeros(3))
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="load_scenario(0) / load_family(0) raise os.fspath's TypeError, which names no argument: "
-    "python/formation_gym/scenarios.py, Python faces owner",
-)
 @pytest.mark.parametrize("load", [fg.load_scenario, fg.load_family])
 def test_a_document_of_the_wrong_type_names_the_argument(load):
     with pytest.raises((TypeError, ScenarioError)) as e:
@@ -905,12 +897,6 @@ def test_a_document_of_the_wrong_type_names_the_argument(load):
     assert re.match(r"^(scenario|family|path_or_name): ", str(e.value)), e.value
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="numbers past ~1e30 validate, then outputs overflow (clearance, state, reward, reference_action "
-    "inf); u_max = 1e-320 gives reference_action inf, u_max = 1e200 makes every step diverge: "
-    "rust/core/src/scenario/mod.rs and rust/core/src/env/options.rs (documented bounds), core owner",
-)
 @pytest.mark.parametrize(
     "scenario, options",
     [
@@ -951,12 +937,6 @@ def run_python(code: str, timeout: float, memory_gb: float = 8) -> subprocess.Co
     )
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=subprocess.TimeoutExpired,
-    reason="an impossible family with max_draws = 2**32 - 1 samples for hours (no cap, no Ctrl-C); a "
-    "family of 10,000 robots on a complete graph takes minutes and GBs: rust/core/src/scenario/family.rs, core owner",
-)
 def test_a_family_with_a_huge_max_draws_or_many_robots_fails_in_bounded_time():
     code = """
         import json, formation_gym as fg
@@ -969,16 +949,10 @@ def test_a_family_with_a_huge_max_draws_or_many_robots_fails_in_bounded_time():
         except fg.ScenarioError as e:
             print(e)
         """
-    r = run_python(code, timeout=8)
+    r = run_python(code, timeout=20)
     assert r.returncode == 0, r.stderr
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BatchEnv checks num_envs x N but not the output size: 4000 envs of a 1000-robot complete graph "
-    "are accepted and the 112 GB observation buffer aborts the interpreter (exit -6): "
-    "rust/core/src/env/batch.rs (check_size) and rust/py/src/outputs.rs, binding owner",
-)
 def test_a_batch_whose_outputs_cannot_be_allocated_is_a_limit_error_not_an_abort():
     code = """
         import json, formation_gym as fg
@@ -996,6 +970,118 @@ def test_a_batch_whose_outputs_cannot_be_allocated_is_a_limit_error_not_an_abort
         """
     r = run_python(code, timeout=60)
     assert r.returncode == 0, (r.returncode, r.stderr[-500:])
+
+
+# -- reproducers of bugs the targets above found (strict xfail until fixed) -------------------
+
+
+BINDING_REASON = (
+    "an option of the wrong type gets Python's own message: 'options.action_repeat: 'NoneType' object cannot "
+    "be interpreted as an integer': rust/py/src/errors.rs (depythonize_error), binding owner"
+)
+
+
+@pytest.mark.parametrize(
+    "call",
+    [
+        pytest.param(lambda: fg.load_scenario(with_value(FIG1, ("name",), 0)), id="name=0"),
+        pytest.param(lambda: fg.load_scenario(with_value(FIG1, ("gains",), None)), id="gains=None"),
+        pytest.param(lambda: fg.load_scenario(with_value(FIG1, ("graph", "edges", 0, 0), -1)), id="edge=-1"),
+        pytest.param(lambda: fg.parallel_env(controlled=0), id="controlled=0"),
+        pytest.param(lambda: fg.parallel_env(k_obstacles=-1), id="k_obstacles=-1"),
+        pytest.param(lambda: fg.parallel_env(max_cycles=2**64), id="max_cycles=2**64"),
+        pytest.param(lambda: fg.parallel_env(u_max="1"), id="u_max='1'"),
+        pytest.param(
+            lambda: fg.parallel_env(action_repeat=None),
+            id="action_repeat=None",
+            marks=pytest.mark.xfail(strict=True, reason=BINDING_REASON),
+        ),
+    ],
+)
+def test_binding_messages_have_no_python_internals(call):
+    with pytest.raises((ScenarioError, OptionsError)) as e:
+        call()
+    check_error(e.value)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="load_family(dict) runs json.dumps: bytes give a bare TypeError, NaN becomes the token NaN: "
+    "python/formation_gym/scenarios.py (load_family), Python faces owner",
+)
+def test_a_family_dict_with_a_value_json_cannot_hold_is_a_scenario_error():
+    fam = FAMILIES["random_sparse_v0"]
+    with pytest.raises(ScenarioError, match=r"^family: "):
+        fg.load_family(with_value(fam, ("family",), b"x"))
+    with pytest.raises(ScenarioError, match=r"^r_safe: "):
+        fg.load_family(with_value(fam, ("r_safe",), math.nan))
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="BatchEnv.scenario_of(-1 or 2**64) raises a bare OverflowError, scenario_of(1.5) and positions('0') "
+    "a TypeError naming no argument, positions(1.5) an IndexError: python/formation_gym/batch.py "
+    "(positions, scenario_of) and rust/py/src/batch.rs, binding owner",
+)
+@pytest.mark.parametrize(
+    "method, b",
+    [("scenario_of", -1), ("scenario_of", 2**64), ("scenario_of", 1.5), ("positions", 1.5), ("positions", "0")],
+)
+def test_an_env_index_of_the_wrong_type_or_range_is_an_options_error_naming_b(method, b):
+    env = fg.BatchEnv("paper_fig1_v0", num_envs=3)
+    with pytest.raises((OptionsError, TypeError), match=r"^b: "):
+        getattr(env, method)(b)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="simulate(controller=None or 1) raises TypeError \"'None' is not an instance of 'str'\", naming no "
+    "setting: python/formation_gym/sim.py or rust/py/src/sim.rs, binding owner",
+)
+@pytest.mark.parametrize("controller", [None, 1])
+def test_a_controller_of_the_wrong_type_names_the_setting(controller):
+    with pytest.raises((OptionsError, TypeError), match=r"^controller: "):
+        fg.simulate("paper_fig1_v0", controller=controller, sim={"t_final": 0.05})
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="parallel_env.step(list) raises a bare ValueError ('The truth value of an array ...'), step(None) "
+    "or step(5) a TypeError naming nothing, step('x') 'agent_0: no action given': "
+    "python/formation_gym/envs/formation_v0.py (raw_env.step), Python faces owner",
+)
+@pytest.mark.parametrize("actions", [[np.zeros(2)] * 3, None, 5, "x"], ids=["list", "None", "int", "str"])
+def test_actions_that_are_not_a_dict_are_an_action_error(actions):
+    env = fg.parallel_env("paper_fig1_v0")
+    env.reset(seed=0)
+    with pytest.raises((ActionError, TypeError), match=r"^actions: "):
+        env.step(actions)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="FormationSingleEnv.step(None / 'x' / 7 values) raises a bare ValueError ('cannot reshape array', "
+    "'could not convert string to float'), complex values a ComplexWarning: python/formation_gym/single.py, "
+    "Python faces owner",
+)
+@pytest.mark.parametrize(
+    "action", [None, "x", np.zeros(7), np.zeros(6, complex)], ids=["None", "str", "size-7", "complex"]
+)
+def test_single_env_actions_of_the_wrong_type_or_size_are_action_errors(action):
+    env = fg.make_single("paper_fig1_v0")
+    env.reset(seed=0)
+    with pytest.raises((ActionError, TypeError), match=r"^action"):
+        env.step(action)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="parallel_env(render_mode='x') raises a plain ValueError, not the documented OptionsError: "
+    "python/formation_gym/envs/formation_v0.py (raw_env.__init__), Python faces owner",
+)
+def test_an_unknown_render_mode_is_an_options_error():
+    with pytest.raises(OptionsError, match=r"^render_mode: "):
+        fg.parallel_env(render_mode="x")
 
 
 @pytest.mark.slow

@@ -667,9 +667,9 @@ fn known_bug(doc: &Value) -> bool {
     };
     let bug = if doc.is_array() {
         Some(LIST_DOCUMENT)
-    } else if doc.get("family").is_some() && big(&doc["max_draws"], 1e5) {
+    } else if KNOWN_SLOW_FAMILIES && doc.get("family").is_some() && big(&doc["max_draws"], 1e5) {
         Some(HUGE_MAX_DRAWS)
-    } else if doc.get("family").is_some() && big(&doc["agents"], 200.0) {
+    } else if KNOWN_SLOW_FAMILIES && doc.get("family").is_some() && big(&doc["agents"], 200.0) {
         Some(MANY_ROBOTS)
     } else {
         None
@@ -689,6 +689,12 @@ fn known_list_text(text: &str) -> bool {
     list
 }
 
+/// Whether [`OVERFLOW`] is still a known bug (fixed: MAX_COORDINATE and the option bounds).
+const KNOWN_OVERFLOW: bool = false;
+/// Whether [`HUGE_MAX_DRAWS`] and [`MANY_ROBOTS`] are still known bugs (fixed: MAX_DRAWS and
+/// the limits on observation size).
+const KNOWN_SLOW_FAMILIES: bool = false;
+
 /// A number past f32 (the state output) or whose square overflows or underflows: |x| > 1e30
 /// or 0 < |x| < 1e-30. Numbers up to 1e12 in any field give finite outputs today.
 fn has_extreme_number(v: &Value) -> bool {
@@ -704,7 +710,11 @@ fn has_extreme_number(v: &Value) -> bool {
 /// bug [`OVERFLOW`] (counted); every other failure stands.
 fn tolerate(r: std::result::Result<(), TestCaseError>, extreme: bool) -> std::result::Result<(), TestCaseError> {
     match r {
-        Err(e) if extreme && (e.to_string().contains("non-finite value") || e.to_string().contains("diverged")) => {
+        Err(e)
+            if KNOWN_OVERFLOW
+                && extreme
+                && (e.to_string().contains("non-finite value") || e.to_string().contains("diverged")) =>
+        {
             count_known(OVERFLOW);
             Ok(())
         }
@@ -1294,7 +1304,6 @@ fn a_scenario_written_as_a_list_is_an_error_naming_the_root() {
 }
 
 #[test]
-#[ignore = "bug: coordinates of 1e200 validate, then clearance/state/reward/reference_action are inf"]
 fn huge_coordinates_are_rejected_or_give_finite_outputs() {
     for (path, field) in [
         (&["agents", "0", "position", "0"][..], "agents[0].position"),
@@ -1308,13 +1317,13 @@ fn huge_coordinates_are_rejected_or_give_finite_outputs() {
     d["formation"]["spacing"] = json!([1.5, 1e200]);
     let f = Family::from_json(&d.to_string()).unwrap();
     match f.sample(0) {
-        Err(e) => assert!(e.to_string().starts_with("formation.spacing"), "{e}"),
+        // Every draw fails validation (coordinates past MAX_COORDINATE): an error naming the family.
+        Err(e) => assert_eq!(e.kind(), Kind::Scenario, "{e}"),
         Ok(s) => step_scenario(s.scenario, EnvOptions::default(), 0, 2, false).unwrap(),
     }
 }
 
 #[test]
-#[ignore = "bug: gains.c_p = 1e308 gives reference_action -inf; reward.centroid or reward.effort = 1e308 give reward -inf"]
 fn huge_gains_and_reward_weights_are_rejected_or_give_finite_outputs() {
     for path in [&["gains", "c_p"][..], &["reward", "centroid"], &["reward", "effort"]] {
         let field = path.join(".");
@@ -1323,7 +1332,6 @@ fn huge_gains_and_reward_weights_are_rejected_or_give_finite_outputs() {
 }
 
 #[test]
-#[ignore = "bug: u_max = 1e-320 gives reference_action inf, u_max = 1e200 makes every step diverge, reset_noise = 1e200 gives clearance inf"]
 fn u_max_and_reset_noise_out_of_scale_are_option_errors() {
     let sc = builtin::load("paper_fig1_v0").unwrap();
     for (name, x) in [("u_max", 1e-320), ("u_max", 1e200), ("reset_noise", 1e200)] {
@@ -1336,7 +1344,6 @@ fn u_max_and_reset_noise_out_of_scale_are_option_errors() {
 }
 
 #[test]
-#[ignore = "bug: Family::sample of an impossible family with max_draws = 4294967295 runs for hours (no cap, no cancel)"]
 fn an_impossible_family_with_a_huge_max_draws_fails_in_bounded_time() {
     let mut d = resolved_family("random_sparse_v0");
     d["max_draws"] = json!(u32::MAX);
@@ -1353,7 +1360,6 @@ fn an_impossible_family_with_a_huge_max_draws_fails_in_bounded_time() {
 }
 
 #[test]
-#[ignore = "bug: a family of 10,000 robots on a complete graph (within MAX_COUNT) takes > 20 s to sample, and one env's observations need 2.8 GB"]
 fn a_family_of_10000_robots_on_a_complete_graph_is_refused_or_fast() {
     let mut d = resolved_family("random_sparse_v0");
     d["agents"] = json!(10_000);
@@ -1373,7 +1379,6 @@ fn a_family_of_10000_robots_on_a_complete_graph_is_refused_or_fast() {
 }
 
 #[test]
-#[ignore = "bug: BatchEnv checks num_envs x N but not the output size: 4000 envs of a 1000-robot complete graph is accepted, and its buffers (112 GB of observations) abort the process"]
 fn a_batch_whose_outputs_cannot_be_allocated_is_a_limit_error() {
     let mut d = resolved_family("random_sparse_v0");
     d["agents"] = json!(1000);
