@@ -435,6 +435,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--soak-agent-steps", type=float, default=None, help="default 1e8 (1e6 with --quick)")
     ap.add_argument("--cycles", type=int, default=None, help="default 20000 (1000 with --quick)")
     ap.add_argument("--out", default=None, help="JSON path (default benchmarks/results/reliability[_quick].json)")
+    ap.add_argument("--merge", action="store_true", help="update these parts in an existing JSON, keep the others")
     args = ap.parse_args(argv)
     parts = [p.strip() for p in args.parts.split(",") if p.strip()]
     unknown = [p for p in parts if p not in PARTS]
@@ -465,8 +466,16 @@ def main(argv: list[str] | None = None) -> int:
         print(f"== {p}", flush=True)
         res[p] = run_guarded(runs[p])
         print(f"   {'ok' if res[p]['ok'] else 'FAILED'} in {res[p]['seconds']} s", flush=True)
-    res["ok"] = all(res[p]["ok"] for p in parts)
     out = args.out or os.path.join(HERE, "results", "reliability_quick.json" if q else "reliability.json")
+    if args.merge and os.path.exists(out):
+        with open(out, encoding="utf-8") as f:
+            old = json.load(f)
+        res = {
+            **old,
+            **{k: v for k, v in res.items() if k in parts},
+            "commands": [*old.get("commands", [old.get("command")]), res["command"]],
+        }
+    res["ok"] = all(res[p]["ok"] for p in PARTS if p in res)
     os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
     with open(out, "w", encoding="utf-8") as f:
         json.dump(res, f, indent=1, default=str)
