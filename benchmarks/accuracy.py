@@ -1,11 +1,16 @@
 """Accuracy of the core against an independent scipy solution, and error against step size.
 
-Usage: python benchmarks/accuracy.py [--random 20] [--json out.json]
+Usage: python benchmarks/accuracy.py [--random 20] [--json out.json] [--free-space-only]
 
 For the two paper scenarios and seeded random scenarios (tests/reference.py) in the regular
 regime (the core reports no sliding-mode fallback and fewer than 1,000 crossings; the
 reference cannot follow a sliding mode), prints the max position error over the dt grid of
-dopri5 and of RK4 at several steps h = dt / substeps.
+dopri5 and of RK4 at several steps h = dt / substeps, each with the exact free-space step on
+(the default) and, for dopri5 and the default RK4, off (`sim.exact_free_space = false`).
+
+Then the exact free-space step alone: the same random scenarios with every obstacle moved
+1,000 m away (no annulus is ever reachable, so every step is exact), against dopri5 at
+rtol 1e-12 with the exact step off: positions, zeta, gamma and the control effort.
 """
 
 from __future__ import annotations
@@ -36,11 +41,38 @@ def regular_cases(n_random: int):
     return cases, seed
 
 
+def free_space(n_random: int) -> None:
+    """The exact step against dopri5 at rtol 1e-12 on runs where every step is exact."""
+    print("\n| scenario | N | exact steps | max dp | max dzeta | max dgamma | effort, relative |")
+    print("|---|---|---|---|---|---|---|")
+    worst = 0.0
+    for seed in range(n_random):
+        d = reference.random_scenario(seed)
+        for o in d["obstacles"]:
+            o["center"] = [o["center"][0] + 1000.0, o["center"][1] + 1000.0]
+        ex = fg.simulate(d, sim={"integrator": "rk4"})
+        ref = fg.simulate(d, sim={"integrator": "dopri5", "rtol": 1e-12, "atol": 1e-14, "exact_free_space": False})
+        errs = [float(np.abs(getattr(ex, k) - getattr(ref, k)).max()) for k in ("p", "zeta", "gamma")]
+        e_ref = ref.metrics["control_effort"]
+        de = abs(ex.metrics["control_effort"] - e_ref) / e_ref
+        worst = max(worst, errs[0])
+        steps = ex.metrics["integrator"]["exact_steps"]
+        print(
+            f"| {d['name']} | {len(d['agents'])} | {steps} / {len(ex.t) - 1} | {errs[0]:.1e} | {errs[1]:.1e} "
+            f"| {errs[2]:.1e} | {de:.1e} |"
+        )
+    print(f"\nworst position difference, exact vs dopri5 at rtol 1e-12: {worst:.1e}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--random", type=int, default=20)
     ap.add_argument("--json", default=None)
+    ap.add_argument("--free-space-only", action="store_true")
     args = ap.parse_args()
+    if args.free_space_only:
+        free_space(args.random)
+        return
     cases, seeds = regular_cases(args.random)
     substeps = [1, 2, 4, 8]
     rows = []
@@ -49,9 +81,13 @@ def main() -> None:
         _, pref, nev = reference.solve_reference(d)
         row = {"name": d["name"], "n": len(d["agents"]), "m": len(d["obstacles"]), "crossings": nev}
         row["dopri5"] = float(np.abs(fg.simulate(d, sim={"integrator": "dopri5"}).p - pref).max())
+        off = {"integrator": "dopri5", "exact_free_space": False}
+        row["dopri5_no_exact"] = float(np.abs(fg.simulate(d, sim=off).p - pref).max())
         for s in substeps:
             tr = fg.simulate(d, sim={"integrator": "rk4", "substeps": s})
             row[f"rk4_h{d['sim']['dt'] / s:g}"] = float(np.abs(tr.p - pref).max())
+        tr = fg.simulate(d, sim={"integrator": "rk4", "exact_free_space": False})
+        row[f"rk4_h{d['sim']['dt'] / 8:g}_no_exact"] = float(np.abs(tr.p - pref).max())
         rows.append(row)
         print(json.dumps(row), flush=True)
     keys = [k for k in rows[0] if k.startswith(("dopri", "rk4"))]
@@ -66,6 +102,7 @@ def main() -> None:
     if args.json:
         with open(args.json, "w") as f:
             json.dump(rows, f, indent=1)
+    free_space(args.random)
 
 
 if __name__ == "__main__":

@@ -4,10 +4,16 @@ Usage:
     pip install ".[bench]"                   # vmas with torch, mpe2
     python benchmarks/throughput.py          # full grid (long: about 10 min on 2 cores)
     python benchmarks/throughput.py --quick  # a small grid, a minute
+    python benchmarks/throughput.py --workloads-only  # the honest workloads alone, a few minutes
 Writes benchmarks/results/throughput.json and the Markdown table that the README's
 "Performance" section shows (between its markers, with --readme).
 
 Measured, all with random actions and time per step only (action generation excluded):
+- the headline, honest workloads: `BatchEnv` B = 4096 on the paper scenarios (obstacles in the
+  robots' path) and on the families (a new layout at every reset), random actions (a fresh draw
+  each step from a pool) and the paper's law (mode residual, zero actions), autoreset on, with
+  the exact free-space step on (the default) and off (`sim.exact_free_space = false`: the
+  integrators alone, as before), 1 thread and all cores; the free-space layout as a labelled row;
 - formation-gym BatchEnv: B x N x obstacles, default integrator settings (RK4, 8 substeps) and
   the 1-substep figure, with 1 thread and all cores; env-steps/s and agent-steps/s;
 - formation-gym parallel_env (one env, Python dicts included): steps/s, us/step;
@@ -85,6 +91,120 @@ def bench_batch(n, m, b, threads, substeps, min_time):
     a = np.random.default_rng(0).uniform(-1, 1, (b, n, 2))
     s = timeit(lambda: env.step(a), min_time)
     return {"env_steps_s": b / s, "agent_steps_s": b * n / s, "bytes_per_env": env.bytes_per_env}
+
+
+WORKLOADS = [
+    "paper_fig1_v0",
+    "paper_fig2_v0",
+    "random_n4_v0",
+    "random_sparse_v0",
+    "random_dense_v0",
+    "corridor_v0",
+    "random_large_v0",
+    "free_space_n3_m2",
+]
+
+# A batch needs one robot and obstacle count: families that draw them get them fixed (robots
+# at 4, or 20 for random_large_v0; obstacles at the family's largest count).
+FIXED_N = {"random_sparse_v0": 4, "random_dense_v0": 4, "corridor_v0": 4, "random_large_v0": 20}
+
+
+def workload_source(name: str, exact: bool):
+    """The scenario or family `name` with `sim.exact_free_space` set; `free_space_n3_m2` is the
+    layout of `scenario(3, 2)`, whose obstacles are out of the robots' reach."""
+    import formation_gym as fg
+
+    if name == "free_space_n3_m2":
+        d = scenario(3, 2)
+    else:
+        with open(os.path.join(HERE, "..", "envs", f"{name}.json"), encoding="utf-8") as f:
+            d = json.load(f)
+    if name in FIXED_N:
+        d["agents"] = FIXED_N[name]
+        count = d["obstacles"]["count"]
+        d["obstacles"]["count"] = max(count) if isinstance(count, list) else count
+    d.setdefault("sim", {})["exact_free_space"] = exact
+    text = json.dumps(d)
+    return fg.scenarios.Family.from_json(text) if "family" in d else fg.Scenario.from_json(text)
+
+
+def bench_workload(name, b, threads, policy, exact, min_time):
+    """Agent-steps/s of BatchEnv on a workload: `policy` "random" (a fresh uniform action per
+    step, from a pool of 16 draws) or "law" (mode residual, zero actions: the paper's law)."""
+    import formation_gym as fg
+
+    opts = {"mode": "residual"} if policy == "law" else {}
+    env = fg.BatchEnv(workload_source(name, exact), b, num_threads=threads, max_cycles=1000, **opts)
+    env.reset(seed=0)
+    k = len(env.agents)
+    rng = np.random.default_rng(0)
+    pool = [rng.uniform(-1, 1, (b, k, 2)) for _ in range(16)] if policy == "random" else [np.zeros((b, k, 2))]
+    it = [0]
+
+    def step():
+        env.step(pool[it[0] % len(pool)])
+        it[0] += 1
+
+    # Warm up past the first episodes' starts, so that the timing sees the steady mix of
+    # free-space steps, annulus passes and resets.
+    for _ in range(100):
+        step()
+    s = timeit(step, min_time, repeats=2)
+    return {"env_steps_s": b / s, "agent_steps_s": b * k / s}
+
+
+def bench_workloads(b, threads_list, min_time, names=WORKLOADS):
+    """The paper scenarios and the free-space layout with both policies and thread counts; the
+    families (a new layout at every reset) with random actions on all cores."""
+    rows = []
+    for name in names:
+        family = name.startswith(("random_", "corridor_"))
+        for policy in ("random",) if family else ("random", "law"):
+            for th in threads_list[-1:] if family else threads_list:
+                for exact in (True, False):
+                    r = bench_workload(name, b, th, policy, exact, min_time)
+                    rows.append({"workload": name, "policy": policy, "b": b, "threads": th, "exact": exact, **r})
+                    print(json.dumps(rows[-1]), flush=True)
+    return rows
+
+
+def workloads_table(rows, cores):
+    def get(**kw):
+        for r in rows:
+            if all(r.get(k) == v for k, v in kw.items()):
+                return r
+        return None
+
+    b = rows[0]["b"]
+    lines = [
+        f"Agent-steps/s of `BatchEnv`, B = {b}, default integrator settings, autoreset on; exact "
+        "free-space steps on (the default) / off (the integrators alone, as before), 1 thread and "
+        f"{cores} cores:",
+        "",
+        "| workload | policy | 1 thread, exact / off | speed-up | all cores, exact / off | speed-up |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name in dict.fromkeys(r["workload"] for r in rows):
+        for policy in ("random", "law"):
+            cells = []
+            for th in (1, cores):
+                on, off = (
+                    get(workload=name, policy=policy, threads=th, exact=True),
+                    get(workload=name, policy=policy, threads=th, exact=False),
+                )
+                if not (on and off):
+                    cells += ["-", "-"]
+                    continue
+                cells += [
+                    f"{fmt(on['agent_steps_s'])} / {fmt(off['agent_steps_s'])}",
+                    f"{on['agent_steps_s'] / off['agent_steps_s']:.2f}x",
+                ]
+            if name.startswith("free_space"):
+                label = name + " (free space, obstacles out of reach)"
+            else:
+                label = name + (f" (N = {FIXED_N[name]}, obstacles fixed)" if name in FIXED_N else "")
+            lines.append(f"| {label} | {policy} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
 
 
 def bench_parallel_env(min_time):
@@ -236,7 +356,20 @@ def main():
     ap.add_argument("--readme", action="store_true", help="write the table into README.md")
     ap.add_argument("--min-time", type=float, default=None)
     ap.add_argument("--from-json", help="print (and with --readme write) the tables of a saved run")
+    ap.add_argument("--workloads-only", action="store_true", help="only the honest workloads (B = 4096)")
+    ap.add_argument("--workloads", nargs="+", default=WORKLOADS, choices=WORKLOADS, help="with --workloads-only")
     args = ap.parse_args()
+    if args.workloads_only:
+        cores = os.cpu_count() or 1
+        t0 = time.time()
+        rows = bench_workloads(4096, sorted({1, cores}), args.min_time or 0.5, args.workloads)
+        res = {"cpu": cpu_model(), "cores": cores, "versions": versions(), "workloads": rows}
+        res["seconds"] = time.time() - t0
+        os.makedirs(os.path.join(HERE, "results"), exist_ok=True)
+        with open(os.path.join(HERE, "results", "throughput_workloads.json"), "w") as f:
+            json.dump(res, f, indent=1)
+        print(workloads_table(rows, cores))
+        return
     if args.from_json:
         with open(args.from_json) as f:
             res = json.load(f)
@@ -253,6 +386,9 @@ def main():
     Ms = [2] if quick else [2, 16]
     res = {"cpu": cpu_model(), "cores": cores, "versions": versions(), "batch": [], "peers": {}}
     t_start = time.time()
+    res["workloads"] = bench_workloads(
+        1024 if quick else 4096, sorted({1, cores}), min_time, WORKLOADS[:1] + WORKLOADS[-1:] if quick else WORKLOADS
+    )
     try:
         from tqdm import tqdm
     except ImportError:  # pragma: no cover
@@ -324,6 +460,8 @@ def table(res):
         + f". Run: {res['seconds']:.0f} s.",
         "",
     ]
+    if res.get("workloads"):
+        lines += [workloads_table(res["workloads"], cores), ""]
     lines += [
         "Agent-steps/s of `BatchEnv` (default RK4, 8 substeps; random actions), 1 thread / all cores:",
         "",

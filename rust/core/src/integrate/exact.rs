@@ -24,10 +24,11 @@
 //! The step is taken only when a bound proves that no robot reaches any safe annulus within
 //! it (else the event-locating integrator takes it, as before). With z_d the dynamic part
 //! (p, zeta, gamma) and A_d its block, z_d'' = e^{A_d t} z_d''(0) (the constant states drop out
-//! of the second derivative), so |p_i''(t)| <= e^{|A_d| h} |z_d''(0)| in the max norm, and p_i
-//! stays within rho = h^2 / 8 e^{|A_d| h} |(z_x'', z_y'')(0)| of the chord from p_i(0) to p_i(h)
-//! (the error bound of linear interpolation). The step is exact when that tube keeps a margin
-//! from every annulus boundary.
+//! of the second derivative), so |p_i''(t)| <= e^{|A_d| h} |z_d''(0)| in the max norm, and by
+//! Taylor's theorem p_i stays within rho = h^2 / 2 e^{|A_d| h} |(z_x'', z_y'')(0)| of the
+//! segment p_i(0) + t p_i'(0), t in [0, h]. The step is exact when that tube keeps a margin from
+//! every annulus boundary. The certificate needs only A (sparse), not the exponential, so a
+//! refused step costs a few dozen multiplications.
 
 use std::sync::{Arc, Mutex};
 
@@ -64,22 +65,48 @@ impl Kind {
     }
 }
 
-/// The exponential of one (graph, gains, step, input kinds): shared by every env that has them.
-#[derive(Debug)]
+/// The linear system of one (graph, gains, step, input kinds) for one env: A's dynamic rows and
+/// the certificate's constants. Cheap to build (no exponential); the exponential itself
+/// ([`Exponential`]) is fetched only once the env has had enough certified steps to pay for it.
+#[derive(Debug, Clone)]
 pub(crate) struct ExactStep {
     n: usize,
+    h: Real,
     kinds: Vec<Kind>,
-    /// Rows of e^{Ah} for the dynamic states, (2N + 1) x (4N + 2), row-major.
-    phi: Vec<Real>,
+    key: Key,
     /// Rows of A for the dynamic states, sparse: row r's nonzeros are
     /// `a_entries[a_start[r]..a_start[r + 1]]`, (column, value).
     a_start: Vec<usize>,
     a_entries: Vec<(usize, Real)>,
+    /// h^2 / 2 e^{|A_d| h}: the radius, per unit of |z_d''(0)|, of the tube around the segment
+    /// from p_i(0) along h p_i'(0) that holds p_i over the step (Taylor's remainder).
+    tube: Real,
+    /// Certified steps before the exponential is fetched (see [`threshold`]).
+    threshold: u32,
+    /// Certified steps seen so far with this system.
+    certified: u32,
+    exp: Option<Arc<Exponential>>,
+}
+
+/// e^{Ah} and the effort form of one key, shared by every env that has it.
+#[derive(Debug)]
+pub(crate) struct Exponential {
+    /// Rows of e^{Ah} for the dynamic states, (2N + 1) x (4N + 2), row-major.
+    phi: Vec<Real>,
     /// The effort form W (symmetrised), its upper triangle row by row with the off-diagonal
     /// entries doubled: z' W z = sum_{r <= c} w_upper * z_r z_c.
     w_upper: Vec<Real>,
-    /// h^2 / 8 e^{|A_d| h}: the tube radius per unit of |z_d''(0)|.
-    tube: Real,
+}
+
+/// Certified steps an env waits for before it computes (or fetches) the exponential: about the
+/// steps whose savings pay for one exponential of the 2 (4N + 2) Van Loan matrix (0.07 ms at
+/// N = 3, 6 ms at N = 20 on the reference machine, against 1 to 15 us saved per step), so that
+/// a family env whose layout (graph) changes at every reset and whose episodes are short or
+/// crowded does not pay more for exponentials than it saves. 10 at N = 3, 21 at N = 4, 270 at
+/// N = 10, 2,000 at N = 20. A pure function of N: every env decides alone, deterministically.
+fn threshold(n: usize) -> u32 {
+    let dim = (4 * n + 2) as Real;
+    (10.0 * (dim / 14.0).powi(3)).ceil().max(1.0) as u32
 }
 
 /// Dimensions of the augmented per-axis state.
@@ -112,13 +139,13 @@ impl Dims {
     }
 }
 
-/// Most exponentials kept for reuse (a batch on a fixed scenario needs one, a family a few per
-/// graph); the oldest is dropped beyond it.
-const CACHE_SIZE: usize = 64;
+/// Most exponentials kept for reuse (a batch on a fixed scenario needs one, a family one per
+/// graph it draws); the oldest is dropped beyond it.
+const CACHE_SIZE: usize = 256;
 
 type Key = Vec<u64>;
 
-static CACHE: Mutex<Vec<(Key, Arc<ExactStep>)>> = Mutex::new(Vec::new());
+static CACHE: Mutex<Vec<(Key, Arc<Exponential>)>> = Mutex::new(Vec::new());
 
 fn key(sc: &Scenario, kinds: &[Kind], h: Real) -> Key {
     let g = &sc.gains;
@@ -133,76 +160,75 @@ fn key(sc: &Scenario, kinds: &[Kind], h: Real) -> Key {
     k
 }
 
-impl ExactStep {
-    /// The exponential for `sc`'s graph and gains, step h and these input kinds, from the
-    /// process-wide cache or computed (a pure function of the key: sharing changes no bit).
-    pub(crate) fn get(sc: &Scenario, kinds: &[Kind], h: Real) -> Arc<ExactStep> {
-        let k = key(sc, kinds, h);
-        // A poisoned lock only means another thread panicked while holding it; the cache itself
-        // is always a valid list.
-        if let Some((_, e)) = CACHE.lock().unwrap_or_else(|p| p.into_inner()).iter().find(|(kk, _)| *kk == k) {
+/// The continuous-time matrix A of the augmented per-axis system.
+fn matrix(sc: &Scenario, kinds: &[Kind]) -> DMatrix<Real> {
+    let n = sc.num_agents();
+    let d = Dims { n };
+    let g = &sc.gains;
+    let mut a = DMatrix::<Real>::zeros(d.dim(), d.dim());
+    for (i, &kind) in kinds.iter().enumerate() {
+        let law = matches!(kind, Kind::Law | Kind::Residual | Kind::LawNoDiffusion);
+        if law {
+            // Eq. (3): c_f sum_j w_ij ((p_j - p_i) - (p*_j - p*_i)).
+            for (j, w) in sc.graph.neighbours(i) {
+                a[(i, j)] += g.c_f * w;
+                a[(i, i)] -= g.c_f * w;
+                a[(i, d.offsets() + j)] -= g.c_f * w;
+                a[(i, d.offsets() + i)] += g.c_f * w;
+            }
+            // Eq. (6): -c_P (p_cen - g) + c_I gamma.
+            for j in 0..n {
+                a[(i, j)] -= g.c_p / n as Real;
+            }
+            a[(i, d.goal())] += g.c_p;
+            a[(i, d.gamma())] += g.c_i;
+        }
+        if matches!(kind, Kind::Law | Kind::Residual | Kind::ReplacePlusZeta) {
+            a[(i, d.zeta() + i)] += 1.0; // eq. (11)
+        }
+        if matches!(kind, Kind::Replace | Kind::Residual | Kind::ReplacePlusZeta) {
+            a[(i, d.input() + i)] += 1.0;
+        }
+        if kind != Kind::LawNoDiffusion {
+            // Eq. (10) with alpha = 0.
+            for (j, w) in sc.graph.neighbours(i) {
+                a[(d.zeta() + i, d.zeta() + j)] += g.c_zeta * w;
+                a[(d.zeta() + i, d.zeta() + i)] -= g.c_zeta * w;
+            }
+        }
+    }
+    for j in 0..n {
+        a[(d.gamma(), j)] -= 1.0 / n as Real;
+    }
+    a[(d.gamma(), d.goal())] += 1.0;
+    a
+}
+
+impl Exponential {
+    /// From the process-wide cache, or computed: a pure function of the key, so sharing
+    /// changes no bit.
+    fn get(sc: &Scenario, kinds: &[Kind], h: Real, k: &Key) -> Arc<Exponential> {
+        // A poisoned lock only means another thread panicked while holding it; the list itself
+        // is always valid.
+        if let Some((_, e)) = CACHE.lock().unwrap_or_else(|p| p.into_inner()).iter().find(|(kk, _)| kk == k) {
             return e.clone();
         }
-        let e = Arc::new(ExactStep::build(sc, kinds, h));
+        let e = Arc::new(Exponential::build(sc, kinds, h));
         let mut c = CACHE.lock().unwrap_or_else(|p| p.into_inner());
-        if !c.iter().any(|(kk, _)| *kk == k) {
+        if !c.iter().any(|(kk, _)| kk == k) {
             if c.len() >= CACHE_SIZE {
                 c.remove(0);
             }
-            c.push((k, e.clone()));
+            c.push((k.clone(), e.clone()));
         }
         e
     }
 
-    /// The continuous-time matrix A of the augmented per-axis system.
-    fn matrix(sc: &Scenario, kinds: &[Kind]) -> DMatrix<Real> {
-        let n = sc.num_agents();
-        let d = Dims { n };
-        let g = &sc.gains;
-        let mut a = DMatrix::<Real>::zeros(d.dim(), d.dim());
-        for (i, &kind) in kinds.iter().enumerate() {
-            let law = matches!(kind, Kind::Law | Kind::Residual | Kind::LawNoDiffusion);
-            if law {
-                // Eq. (3): c_f sum_j w_ij ((p_j - p_i) - (p*_j - p*_i)).
-                for (j, w) in sc.graph.neighbours(i) {
-                    a[(i, j)] += g.c_f * w;
-                    a[(i, i)] -= g.c_f * w;
-                    a[(i, d.offsets() + j)] -= g.c_f * w;
-                    a[(i, d.offsets() + i)] += g.c_f * w;
-                }
-                // Eq. (6): -c_P (p_cen - g) + c_I gamma.
-                for j in 0..n {
-                    a[(i, j)] -= g.c_p / n as Real;
-                }
-                a[(i, d.goal())] += g.c_p;
-                a[(i, d.gamma())] += g.c_i;
-            }
-            if matches!(kind, Kind::Law | Kind::Residual | Kind::ReplacePlusZeta) {
-                a[(i, d.zeta() + i)] += 1.0; // eq. (11)
-            }
-            if matches!(kind, Kind::Replace | Kind::Residual | Kind::ReplacePlusZeta) {
-                a[(i, d.input() + i)] += 1.0;
-            }
-            if kind != Kind::LawNoDiffusion {
-                // Eq. (10) with alpha = 0.
-                for (j, w) in sc.graph.neighbours(i) {
-                    a[(d.zeta() + i, d.zeta() + j)] += g.c_zeta * w;
-                    a[(d.zeta() + i, d.zeta() + i)] -= g.c_zeta * w;
-                }
-            }
-        }
-        for j in 0..n {
-            a[(d.gamma(), j)] -= 1.0 / n as Real;
-        }
-        a[(d.gamma(), d.goal())] += 1.0;
-        a
-    }
-
-    fn build(sc: &Scenario, kinds: &[Kind], h: Real) -> ExactStep {
+    fn build(sc: &Scenario, kinds: &[Kind], h: Real) -> Exponential {
         let n = sc.num_agents();
         let d = Dims { n };
         let (dim, dy) = (d.dim(), d.dynamic());
-        let a = Self::matrix(sc, kinds);
+        let a = matrix(sc, kinds);
         // Van Loan: exp([[-A', C'C], [0, A]] h) with C the rows of u (the p rows of A).
         let c = a.rows(0, n).into_owned();
         let q = c.transpose() * &c;
@@ -211,45 +237,58 @@ impl ExactStep {
         big.view_mut((0, dim), (dim, dim)).copy_from(&(&q * h));
         big.view_mut((dim, dim), (dim, dim)).copy_from(&(&a * h));
         let f = big.exp();
-        let phi_full = f.view((dim, dim), (dim, dim)).into_owned();
+        let phi = f.view((dim, dim), (dim, dim)).into_owned();
         let f12 = f.view((0, dim), (dim, dim)).into_owned();
-        let w = phi_full.transpose() * f12;
+        let w = phi.transpose() * f12;
         let w = (&w + w.transpose()) * 0.5;
-        let row_major = |m: &DMatrix<Real>, rows: usize| -> Vec<Real> {
-            (0..rows).flat_map(|r| (0..m.ncols()).map(move |c| m[(r, c)])).collect()
-        };
-        // |A_d| in the max norm: the largest absolute row sum of the dynamic block.
-        let norm = (0..dy).map(|r| (0..dy).map(|c| a[(r, c)].abs()).sum::<Real>()).fold(0.0, Real::max);
-        let (mut a_start, mut a_entries) = (vec![0], vec![]);
-        for r in 0..dy {
-            a_entries.extend((0..dim).filter(|&c| a[(r, c)] != 0.0).map(|c| (c, a[(r, c)])));
-            a_start.push(a_entries.len());
-        }
         let mut w_upper = Vec::with_capacity(dim * (dim + 1) / 2);
         for r in 0..dim {
             w_upper.push(w[(r, r)]);
             w_upper.extend((r + 1..dim).map(|c| 2.0 * w[(r, c)]));
         }
+        Exponential { phi: (0..dy).flat_map(|r| (0..dim).map(move |c| (r, c))).map(|rc| phi[rc]).collect(), w_upper }
+    }
+}
+
+impl ExactStep {
+    /// The system of `sc`'s graph and gains, step h and these input kinds.
+    pub(crate) fn new(sc: &Scenario, kinds: &[Kind], h: Real) -> ExactStep {
+        let n = sc.num_agents();
+        let d = Dims { n };
+        let (dim, dy) = (d.dim(), d.dynamic());
+        let a = matrix(sc, kinds);
+        let (mut a_start, mut a_entries) = (vec![0], vec![]);
+        for r in 0..dy {
+            a_entries.extend((0..dim).filter(|&c| a[(r, c)] != 0.0).map(|c| (c, a[(r, c)])));
+            a_start.push(a_entries.len());
+        }
+        // |A_d| in the max norm: the largest absolute row sum of the dynamic block.
+        let norm = (0..dy).map(|r| (0..dy).map(|c| a[(r, c)].abs()).sum::<Real>()).fold(0.0, Real::max);
         ExactStep {
             n,
+            h,
             kinds: kinds.to_vec(),
-            phi: row_major(&phi_full, dy),
+            key: key(sc, kinds, h),
             a_start,
             a_entries,
-            w_upper,
-            tube: h * h / 8.0 * (norm * h).exp(),
+            tube: h * h / 2.0 * (norm * h).exp(),
+            threshold: threshold(n),
+            certified: 0,
+            exp: None,
         }
     }
 
-    /// Whether this exponential was built for these input kinds.
-    pub(crate) fn fits(&self, kinds: &[Kind]) -> bool {
-        self.kinds == kinds
+    /// Whether this system is the one of `sc` with these input kinds (`check_key`: compare the
+    /// graph and gains too, after a reset, where a family env may have drawn a new layout).
+    pub(crate) fn fits(&self, sc: &Scenario, kinds: &[Kind], check_key: bool) -> bool {
+        self.kinds == kinds && (!check_key || self.key == key(sc, kinds, self.h))
     }
 
     /// The exact step from y, written into `out` (p, zeta, gamma, effort), if no robot can
-    /// reach a safe annulus within it; false (and `out` unspecified) otherwise. `z` is scratch of
-    /// 2 (4N + 2) + 2 (2N + 1) values; both axes are processed together (x, y interleaved).
-    pub(crate) fn step(&self, sc: &Scenario, y: &[Real], vs: &[Vec2], z: &mut [Real], out: &mut [Real]) -> bool {
+    /// reach a safe annulus within it and the exponential is at hand; false (`out`
+    /// unspecified) otherwise. `z` is scratch of 2 (4N + 2) + 2 (2N + 1) values; both axes are
+    /// processed together (x, y interleaved).
+    pub(crate) fn step(&mut self, sc: &Scenario, y: &[Real], vs: &[Vec2], z: &mut [Real], out: &mut [Real]) -> bool {
         let n = self.n;
         let d = Dims { n };
         let (dim, dy) = (d.dim(), d.dynamic());
@@ -265,9 +304,21 @@ impl ExactStep {
         }
         z[2 * d.goal()] = sc.goal.x;
         z[2 * d.goal() + 1] = sc.goal.y;
+        if !sc.obstacles.is_empty() && !self.certify(sc, y, z, zd) {
+            return false;
+        }
+        self.certified = self.certified.saturating_add(1);
+        if self.exp.is_none() {
+            if self.certified < self.threshold {
+                return false;
+            }
+            self.exp = Some(Exponential::get(sc, &self.kinds, self.h, &self.key));
+        }
+        // Set just above (the threshold is reached and the exponential fetched).
+        let Some(e) = self.exp.as_deref() else { return false };
         // z_d(h) = rows of e^{Ah} z (the dynamic part of y has the layout of z's first rows).
         for r in 0..dy {
-            let pr = &self.phi[r * dim..(r + 1) * dim];
+            let pr = &e.phi[r * dim..(r + 1) * dim];
             let (mut sx, mut sy) = (0.0, 0.0);
             for c in 0..dim {
                 sx += pr[c] * z[2 * c];
@@ -282,17 +333,22 @@ impl ExactStep {
         for r in 0..dim {
             let (mut sx, mut sy) = (0.0, 0.0);
             for c in r..dim {
-                sx += self.w_upper[k] * z[2 * c];
-                sy += self.w_upper[k] * z[2 * c + 1];
+                sx += e.w_upper[k] * z[2 * c];
+                sy += e.w_upper[k] * z[2 * c + 1];
                 k += 1;
             }
             effort += z[2 * r] * sx + z[2 * r + 1] * sy;
         }
         out[l.effort()] = y[l.effort()] + effort;
-        if sc.obstacles.is_empty() {
-            return true;
-        }
-        // z_d'(0) = rows of A z, then |z_d''(0)| = |A_d z_d'(0)| per axis.
+        true
+    }
+
+    /// The certificate: with z_d'(0) = rows of A z and z_d''(0) = A_d z_d'(0), every robot
+    /// stays within tube |z_d''(0)| of the segment p_i(0) + t p_i'(0), t in [0, h], and that
+    /// tube keeps clear of every safe annulus.
+    fn certify(&self, sc: &Scenario, y: &[Real], z: &[Real], zd: &mut [Real]) -> bool {
+        let n = self.n;
+        let dy = Dims { n }.dynamic();
         for r in 0..dy {
             let (mut sx, mut sy) = (0.0, 0.0);
             for &(c, a) in &self.a_entries[self.a_start[r]..self.a_start[r + 1]] {
@@ -318,17 +374,17 @@ impl ExactStep {
         if !rho.is_finite() {
             return false;
         }
-        let (p0s, p1s) = (l.p(y), l.p(out));
+        let p0s = Layout { n }.p(y);
         for i in 0..n {
-            let (p0, p1) = (p0s[i], p1s[i]);
-            let seg = p1 - p0;
+            let p0 = p0s[i];
+            let seg = self.h * Vec2::new(zd[2 * i], zd[2 * i + 1]);
             let len2 = seg.norm_squared();
             for o in &sc.obstacles {
-                // Distance from the centre to the chord.
+                // Distance from the centre to the segment.
                 let t = if len2 > 0.0 { ((o.center - p0).dot(&seg) / len2).clamp(0.0, 1.0) } else { 0.0 };
                 let dist = (p0 + t * seg - o.center).norm();
                 let clear = dist - o.radius - sc.r_safe;
-                let margin = MARGIN + 1e-12 * (o.center.norm() + p0.norm() + p1.norm());
+                let margin = MARGIN + 1e-12 * (o.center.norm() + p0.norm() + seg.norm());
                 // Written so that a NaN anywhere refuses the step.
                 let certified = clear > rho + margin;
                 if !certified {
@@ -398,7 +454,9 @@ mod tests {
                     ix.advance(&sx, &mut yx, &inputs, &mut NoObserver).unwrap();
                     ir.advance(&sr, &mut yr, &inputs, &mut NoObserver).unwrap();
                 }
-                assert_eq!(ix.stats.exact_steps, 200, "{name}");
+                // All but the first threshold(3) - 1 = 9 (integrated while the env "decides"
+                // whether the exponential pays).
+                assert_eq!(ix.stats.exact_steps, 200 - (threshold(3) as u64 - 1), "{name}");
                 assert_eq!(ir.stats.exact_steps, 0);
                 for (k, (a, b)) in yx.y.iter().zip(&yr.y).enumerate() {
                     let tol = 1e-10 * (1.0 + b.abs());

@@ -6,21 +6,35 @@
 //! formula as in the annulus (where n_k / d equals eq. (8) exactly). At the centre itself,
 //! where n_k is undefined, n_k = +x.
 //!
-//! The barrier saturates: |d| is floored at [`MIN_DISTANCE`] = 1 mm, so |alpha| <= 1000 and
-//! alpha is Lipschitz with constant 1e6 everywhere. The paper's 1/d grows without bound at the
-//! boundary, which a robot driven into an obstacle (a policy without a shield) crosses: there
-//! an error-controlled integrator would need steps of order MIN_DISTANCE * 1e-6 / speed, and
-//! with the former floor of 1e-12 m its step size underflowed. The floor changes nothing for a
-//! robot that stays 1 mm or more from every boundary (the law keeps the paper's robots about
-//! 0.4 m away); for one that reaches the boundary it caps the barrier's push on zeta at
-//! c_alpha * 1000 (4e5 m/s^2 at the paper's gains).
+//! The barrier saturates: within [`MIN_DISTANCE`] = 1 mm of the boundary, on either side, 1/|d|
+//! is replaced by the even quadratic (3 - (d / d_min)^2) / (2 d_min), which meets 1/|d| at
+//! |d| = d_min with the same slope. So |alpha| <= 1.5 / d_min = 1500, and alpha is continuously
+//! differentiable across the boundary (Lipschitz constant 1 / d_min^2 = 1e6). The paper's 1/d
+//! grows without bound at the boundary, which a robot driven into an obstacle (a policy without
+//! a shield) crosses: with the former floor of 1e-12 m (and its kink) an error-controlled
+//! integrator's step size underflowed there. The saturation changes nothing for a robot that
+//! stays 1 mm or more from every boundary (the law keeps the paper's robots about 0.4 m away):
+//! there alpha is computed exactly as before; for one that reaches the boundary it caps the
+//! barrier's push on zeta at 1.5 c_alpha / d_min (6e5 m/s^2 at the paper's gains; in the
+//! `paper_no_diffusion` mode, where alpha drives p directly, 6e5 m/s).
 
 use crate::scenario::Obstacle;
 use crate::{Real, Vec2};
 
-/// Floor of |d| in alpha, metres: alpha saturates at 1 / MIN_DISTANCE on and near the boundary
-/// (module docs).
+/// Distance to the boundary within which alpha saturates, metres (module docs).
 pub const MIN_DISTANCE: Real = 1e-3;
+
+/// n / |d| with the saturation of the module docs: exactly n / |d| for |d| >= MIN_DISTANCE.
+#[inline]
+fn barrier(n: Vec2, d: Real) -> Vec2 {
+    let a = d.abs();
+    if a >= MIN_DISTANCE {
+        n / a
+    } else {
+        let r = d / MIN_DISTANCE;
+        n * ((3.0 - r * r) / (2.0 * MIN_DISTANCE))
+    }
+}
 
 /// Signed distance d = ||p_i - c_k|| - R_k from p_i to obstacle k's boundary (< 0 inside).
 #[inline]
@@ -61,7 +75,7 @@ pub fn alpha(p_i: Vec2, obstacle: &Obstacle, r_safe: Real) -> Vec2 {
     if d > r_safe {
         Vec2::zeros()
     } else {
-        n / d.abs().max(MIN_DISTANCE)
+        barrier(n, d)
     }
 }
 
@@ -70,7 +84,7 @@ pub fn alpha(p_i: Vec2, obstacle: &Obstacle, r_safe: Real) -> Vec2 {
 #[inline]
 pub fn alpha_active(p_i: Vec2, obstacle: &Obstacle) -> Vec2 {
     let (n, dist) = outward_normal(p_i, obstacle);
-    n / (dist - obstacle.radius).abs().max(MIN_DISTANCE)
+    barrier(n, dist - obstacle.radius)
 }
 
 /// Eq. (8) summed over obstacles in range: ualpha_i = c_alpha sum_k alpha_i^k(p_i).
@@ -145,6 +159,22 @@ mod tests {
         let a = alpha(p, &O, 0.5);
         assert!(a.y > 0.0 && (a.norm() - 4.0).abs() < 1e-12, "{a:?}");
         assert!(alpha(O.center, &O, 0.5).norm().is_finite());
+    }
+
+    #[test]
+    fn the_barrier_saturates_smoothly_within_a_millimetre_of_the_boundary() {
+        let at = |d: Real| alpha(Vec2::new(4.0, 7.0 + 0.75 + d), &O, 0.5).y;
+        // Unchanged from 1 mm on; bounded by 1.5 / MIN_DISTANCE; even in d; C1 at +-1 mm.
+        assert_eq!(at(2e-3), 1.0 / (7.0 + 0.75 + 2e-3 - 7.0 - 0.75));
+        assert!((at(0.0) - 1.5 / MIN_DISTANCE).abs() < 1e-9, "{}", at(0.0));
+        assert!((at(5e-4) - at(-5e-4)).abs() < 1e-6);
+        let e = 1e-9;
+        let slope = |d: Real| (at(d + e) - at(d - e)) / (2.0 * e);
+        for d in [MIN_DISTANCE, -MIN_DISTANCE] {
+            let (lo, hi) = (slope(d - 1e-7), slope(d + 1e-7));
+            assert!((lo - hi).abs() < 1e-2 * lo.abs(), "slope at {d}: {lo} vs {hi}");
+        }
+        assert!(at(-0.3) > 0.0, "outward inside");
     }
 
     #[test]
