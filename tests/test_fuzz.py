@@ -804,6 +804,63 @@ def test_batch_env_accessors_take_an_env_index_or_name_it(b):
             finite(out, "positions")
 
 
+MASKS = st.sampled_from([None, "all", "ones", "ints", "short", "str", 5, "nan", "2d"])
+
+
+@fuzz(60)
+@given(st.integers(1, 5), MASKS)
+def test_batch_env_reset_masks_are_accepted_or_name_the_mask(b, kind):
+    EXAMPLES["test_batch_env_reset_masks_are_accepted_or_name_the_mask"] += 1
+    env = fg.BatchEnv("paper_fig1_v0", num_envs=b, max_cycles=3)
+    env.reset(seed=0)
+    mask = {
+        "all": [True] * b,
+        "ones": np.ones(b, bool),
+        "ints": [1, 0] * b,
+        "short": [True] * (b + 1),
+        "str": "ab",
+        "nan": np.full(b, np.nan),
+        "2d": np.ones((1, b), bool),
+    }.get(kind, kind)
+    typed = isinstance(mask, (str, int))
+    ok, out = attempt(lambda: env.reset(mask=mask), type_ok=typed, names=("mask",))
+    if ok:
+        finite(out, "reset(mask)")
+
+
+def test_two_threads_sharing_one_env_wait_for_each_other():
+    """Issue 12, item 5 ('Already borrowed'): concurrent calls on one env are serialised."""
+    import threading
+
+    envs = [fg.BatchEnv("paper_fig1_v0", num_envs=16, max_cycles=50), fg.parallel_env("paper_fig1_v0", max_cycles=50)]
+    for env in envs:
+        env.reset(seed=0)
+        errors = []
+
+        def work(env=env, errors=errors):
+            rng = np.random.default_rng(threading.get_ident() % 2**32)
+            for _ in range(100):
+                try:
+                    if isinstance(env, fg.BatchEnv):
+                        out = env.step(rng.uniform(-1, 1, (16, 3, 2)))
+                    else:
+                        if not env.agents:
+                            env.reset()
+                        out = env.step({a: rng.uniform(-1, 1, 2) for a in env.possible_agents})
+                    assert non_finite(out[:2]) is None
+                except (PreconditionError, ActionError) as exc:
+                    check_error(exc)  # the other thread ended or reset the episode in between
+                except Exception as exc:  # noqa: BLE001 (collected, asserted below)
+                    errors.append(exc)
+
+        threads = [threading.Thread(target=work) for _ in range(2)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        assert not errors, [f"{type(x).__name__}: {x}" for x in errors[:3]]
+
+
 # -- regression tests of bugs the targets above found (fixed) ---------------------------------
 
 FIG1 = SCENARIOS["paper_fig1_v0"]
