@@ -418,12 +418,6 @@ def known_bug(doc) -> str | None:
 #: known bugs, recognised narrowly. Remove an entry when its reproducer passes.
 KNOWN_ERRORS = [
     (
-        "test_binding_messages_have_no_python_internals",
-        None,
-        (ScenarioError, OptionsError),
-        r": 'NoneType' object cannot be interpreted as an integer$",
-    ),
-    (
         "test_a_seed_of_the_wrong_type_is_an_error_naming_the_seed",
         {"batch-seed"},
         (TypeError,),
@@ -1029,15 +1023,6 @@ def test_a_batch_whose_outputs_cannot_be_allocated_is_a_limit_error_not_an_abort
     assert r.returncode == 0, (r.returncode, r.stderr[-500:])
 
 
-# -- reproducers of bugs the targets above found (strict xfail until fixed) -------------------
-
-
-BINDING_REASON = (
-    "an option of the wrong type gets Python's own message: 'options.action_repeat: 'NoneType' object cannot "
-    "be interpreted as an integer': rust/py/src/errors.rs (depythonize_error), binding owner"
-)
-
-
 @pytest.mark.parametrize(
     "call",
     [
@@ -1048,17 +1033,16 @@ BINDING_REASON = (
         pytest.param(lambda: fg.parallel_env(k_obstacles=-1), id="k_obstacles=-1"),
         pytest.param(lambda: fg.parallel_env(max_cycles=2**64), id="max_cycles=2**64"),
         pytest.param(lambda: fg.parallel_env(u_max="1"), id="u_max='1'"),
-        pytest.param(
-            lambda: fg.parallel_env(action_repeat=None),
-            id="action_repeat=None",
-            marks=pytest.mark.xfail(strict=True, reason=BINDING_REASON),
-        ),
+        pytest.param(lambda: fg.parallel_env(action_repeat=None), id="action_repeat=None"),
     ],
 )
 def test_binding_messages_have_no_python_internals(call):
     with pytest.raises((ScenarioError, OptionsError)) as e:
         call()
     check_error(e.value)
+
+
+# -- reproducers of bugs the targets above found (strict xfail until fixed) -------------------
 
 
 @pytest.mark.xfail(
