@@ -162,14 +162,9 @@ def cmd_train(args: argparse.Namespace) -> int:
         v = getattr(args, name)
         if v is not None:
             setattr(cfg, name, v)
-    if args.backend == "rllib":
-        from formation_gym.train import rllib
+    from formation_gym.train.trainer import train
 
-        run = rllib.train(cfg, args.out, ray_address=args.ray_address, progress=not args.quiet)
-    else:
-        from formation_gym.train.trainer import train
-
-        run = train(cfg, args.out, progress=not args.quiet)
+    run = train(cfg, args.out, progress=not args.quiet)
     print(
         f"{run['env_steps']} env steps in {run['wall_s']} s ({run['env_steps_per_s']:.0f} env steps/s); "
         f"best eval success {run['best']['eval_success']:.2f} at {run['best']['env_steps']} env steps; "
@@ -278,14 +273,12 @@ def parser() -> argparse.ArgumentParser:
     t.add_argument("--num-envs", type=_int_at_least(1), default=32, help="envs B (B x robots SB3 sub-envs)")
     t.add_argument("--residual-scale", type=float, help="m/s of a unit residual (default 2)")
     t.add_argument("--action-repeat", type=_int_at_least(1), help="env steps per decision (default 10)")
-    t.add_argument("--log-std-init", type=float, help="initial log std of the Gaussian policy (default -1.5)")
+    t.add_argument("--log-std-init", type=float, help="initial log std of the Gaussian policy (default -0.5)")
     t.add_argument(
         "--residual-gate", type=float, help="beta: residual speed <= beta x the paper's command (default 0.9; 0 = off)"
     )
     t.add_argument("--learning-rate", type=float, help="Adam step size (default 3e-4)")
     t.add_argument("--n-steps", type=_int_at_least(1), help="decisions per env per rollout (default 64)")
-    t.add_argument("--backend", choices=["sb3", "rllib"], default="sb3")
-    t.add_argument("--ray-address", default=None, help="ray.init(address=...) for --backend rllib")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     sub.add_parser("list", help="list the built-in scenarios and scenario families")
     return ap

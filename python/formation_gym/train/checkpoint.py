@@ -20,7 +20,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-__all__ = ["CheckpointPolicy", "gate", "load", "save_arrays", "POLICY_FILE", "CONFIG_FILE"]
+__all__ = ["CheckpointPolicy", "gate", "zero_residual", "load", "save_arrays", "POLICY_FILE", "CONFIG_FILE"]
 
 POLICY_FILE = "policy.npz"
 CONFIG_FILE = "config.json"
@@ -98,6 +98,12 @@ def gate(actions: np.ndarray, reference_action: np.ndarray, u_max: float, residu
     u = np.asarray(reference_action, np.float64) * u_max
     f = np.minimum(1.0, beta * np.hypot(u[..., 0], u[..., 1]) / residual_scale) / np.maximum(1.0, norm)
     return a * f[..., None]
+
+
+def zero_residual(obs: np.ndarray) -> np.ndarray:
+    """The zero action for every robot: in mode residual, the paper's law alone. For the
+    bench's reference row ``py:formation_gym.train.checkpoint:zero_residual:cbf:residual``."""
+    return np.zeros((np.asarray(obs).shape[0], 2))
 
 
 def save_arrays(path: str, arrays: dict[str, np.ndarray], config: dict[str, Any]) -> None:

@@ -62,7 +62,7 @@ class TrainConfig:
     """What a run does. Defaults: the settings of the committed runs (README, Training).
 
     The levers from ``shared/research/training.md``: a 0.1 s decision period
-    (``action_repeat`` 10, so gamma 0.99 looks 10 s ahead instead of 1 s), a residual of at most
+    (``action_repeat`` 10, so gamma 0.995 looks 20 s ahead instead of 2 s), a residual of at most
     ``residual_scale`` m/s (the paper's own command is about 0.8 m/s, u_max is 10 m/s),
     exploration noise ``exp(log_std_init)`` action units, running observation normalisation.
     """
@@ -79,13 +79,13 @@ class TrainConfig:
     batch_size: int = 2048
     n_epochs: int = 5
     learning_rate: float = 3e-4
-    gamma: float = 0.99
+    gamma: float = 0.995
     gae_lambda: float = 0.95
     clip_range: float = 0.2
     ent_coef: float = 0.0
     vf_coef: float = 0.5
     max_grad_norm: float = 0.5
-    log_std_init: float = -1.5
+    log_std_init: float = -0.5
     residual_gate: float = 0.9
     success_tol: float = 1e-3
     net_arch: tuple[int, ...] = (64, 64)

@@ -1,0 +1,88 @@
+"""The held-out table and the combined learning curve of a set of training runs.
+
+``python -m formation_gym.train.report RESULTS`` benches ``paper``, ``nominal_cbf``, the zero
+residual + cbf and every ``RESULTS/*/checkpoint`` on the 200 held-out layouts (seeds
+1,000,000-1,000,199, never trained on: each run's ``run.json`` says so), writes the bench's
+files to ``RESULTS/heldout/``, the table to ``RESULTS/results.md`` and the curves of all runs
+to ``RESULTS/learning_curve.png``. NumPy only (plus matplotlib for the plot): no torch.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+
+from formation_gym import bench
+from formation_gym.bench.episodes import checkpoint_controller
+from formation_gym.train.trainer import HELDOUT_EPISODES, HELDOUT_SEED, plot_curves
+
+ZERO_RESIDUAL = "py:formation_gym.train.checkpoint:zero_residual:cbf:residual"
+
+
+def runs_in(results: str) -> list[str]:
+    """The run folders of ``results`` (those with a checkpoint), sorted."""
+    return sorted(
+        os.path.join(results, d)
+        for d in os.listdir(results)
+        if os.path.isfile(os.path.join(results, d, "checkpoint", "policy.npz"))
+    )
+
+
+def table(summary: list[dict], runs: dict[str, dict]) -> str:
+    """Markdown: success, collisions, effort, time to converge per controller, with each run's
+    training budget."""
+    lines = [
+        "| controller | success (bench, 1e-3 held) | collisions | effort | time to converge (s) "
+        "| training: env steps, wall, collisions |",
+        "|---|---|---|---|---|---|",
+    ]
+    for s in summary:
+        rate, lo, hi = s["success_rate"]
+        eff = s["control_effort"]
+        ttc = s["time_to_converge"]
+        r = runs.get(s["controller"])
+        budget = f"{r['env_steps'] / 1e6:.1f}M, {r['wall_s'] / 60:.1f} min, {r['stats']['collisions']}" if r else "-"
+        ttc_text = f"{ttc[0]:.1f} ± {ttc[1]:.1f}" if math.isfinite(ttc[0]) and math.isfinite(ttc[1]) else "-"
+        lines.append(
+            f"| {s['controller']} | {rate:.3f} [{lo:.2f}, {hi:.2f}] | {s['collision_rate'][0]:.2f} "
+            f"| {eff[0]:.0f} ± {eff[1]:.0f} | {ttc_text} | {budget} |"
+        )
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m formation_gym.train.report", description=__doc__)
+    ap.add_argument("results", help="folder of run folders (e.g. benchmarks/results/train)")
+    ap.add_argument("--episodes", type=int, default=HELDOUT_EPISODES)
+    ap.add_argument("--quiet", action="store_true")
+    args = ap.parse_args(argv)
+    dirs = runs_in(args.results)
+    ctrls = ["paper", "nominal_cbf", bench.parse_controller(ZERO_RESIDUAL)]
+    runs: dict[str, dict] = {}
+    for d in dirs:
+        c = checkpoint_controller(os.path.join(d, "checkpoint"))
+        with open(os.path.join(d, "run.json"), encoding="utf-8") as f:
+            run = json.load(f)
+        seen = run["eval_layouts_seen_in_training"]
+        lo, hi = run["heldout_seeds"]
+        if seen or lo > HELDOUT_SEED or hi < HELDOUT_SEED + args.episodes - 1:
+            raise SystemExit(f"{d}: its held-out seeds {lo}..{hi} do not cover the evaluation, or were trained on")
+        runs[c.name] = run
+        ctrls.append(c)
+    out = os.path.join(args.results, "heldout")
+    res = bench.run(["random_n4_v0"], ctrls, episodes=args.episodes, seed=HELDOUT_SEED, progress=not args.quiet)
+    res.write(out, plots=False, trajectories=0)
+    text = table(res.summary(), runs)
+    with open(os.path.join(args.results, "results.md"), "w", encoding="utf-8") as f:
+        f.write(text + "\n")
+    residual = [d for d in dirs if "residual" in os.path.basename(d)]
+    if residual:
+        plot_curves(residual, os.path.join(args.results, "learning_curve.png"), title="residual + cbf, random_n4_v0")
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())
