@@ -79,6 +79,8 @@ class BatchEnv:
         autoreset: str = "next_step",
         **options: Any,
     ):
+        if not isinstance(autoreset, str):
+            raise OptionsError(f"autoreset: must be 'next_step' or 'disabled', got {autoreset!r}")
         self.scenario = load_source(scenario)  # a Scenario, or a Family (a layout per env and reset)
         self._core = _core.BatchEnv(self.scenario, num_envs, plain(options), num_threads, autoreset)
         #: The core's spec of one env (agents, observation blocks, array specs, outputs).
@@ -101,11 +103,13 @@ class BatchEnv:
     def step(self, actions: np.ndarray):
         """``actions`` (B, k, 2) in [-1, 1] (clipped); returns obs, rewards, terminated,
         truncated, infos."""
-        a = np.ascontiguousarray(actions, dtype=np.float64)
         shape = (self.num_envs, len(self.agents), 2)
+        a = np.asarray(actions)
+        if a.dtype.kind not in "biuf":
+            raise ActionError(f"actions: must be real numbers, got {a.dtype}")
         if a.shape != shape:
             raise ActionError(f"actions: expected shape {shape}, got {a.shape}")
-        self._core.step(a)
+        self._core.step(np.ascontiguousarray(a, dtype=np.float64))
         o = self._out
         return o["obs"], o["reward"], o["terminated"], o["truncated"], self._infos
 
@@ -170,6 +174,8 @@ class FormationVectorEnv(gym.vector.VectorEnv):
         return infos["state"].copy(), self._info(infos)
 
     def step(self, actions):
-        a = np.asarray(actions, dtype=np.float64).reshape(self.num_envs, self._n, 2)
-        _, rew, term, trunc, infos = self._b.step(a)
+        a = np.asarray(actions)
+        if a.shape != self.action_space.shape:
+            raise ActionError(f"actions: expected shape {self.action_space.shape}, got {a.shape}")
+        _, rew, term, trunc, infos = self._b.step(a.reshape(self.num_envs, self._n, 2))
         return infos["state"].copy(), rew.sum(axis=1), term.copy(), trunc.copy(), self._info(infos)

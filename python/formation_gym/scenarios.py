@@ -51,11 +51,23 @@ def load_family(path_or_name: str | os.PathLike[str] | Family) -> Family:
     if isinstance(path_or_name, Mapping):
         import json
 
-        return Family.from_json(json.dumps(plain(path_or_name)))
-    path = os.fspath(path_or_name)
+        try:
+            text = json.dumps(plain(path_or_name), allow_nan=False)
+        except (TypeError, ValueError) as e:
+            raise ScenarioError(
+                f"family: {e} (a family dict holds JSON values: numbers, strings, lists, dicts)"
+            ) from None
+        return Family.from_json(text)
+    path = _fspath(path_or_name, "family")
     if os.path.isfile(path):
         return _from_file(path, Family.from_json)
     return Family.builtin(path)
+
+
+def _fspath(obj: Any, what: str) -> str:
+    if not isinstance(obj, (str, os.PathLike)):
+        raise TypeError(f"{what}: expected a name, a path, a dict or a {what.capitalize()}, got {type(obj).__name__}")
+    return os.fspath(obj)
 
 
 def plain(obj: Any) -> Any:
@@ -116,6 +128,12 @@ def sample_scenario(family: str | os.PathLike[str] | Family, seed: int) -> Scena
         >>> sc.to_json() == formation_gym.sample_scenario("random_sparse_v0", seed=3).to_json()
         True
     """
+    import numpy as np
+
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
+        from formation_gym.errors import OptionsError
+
+        raise OptionsError(f"seed: must be an integer in [0, 2**64), got {seed!r:.60}")
     scenario, _draws = load_family(family).sample(int(seed))
     return scenario
 
@@ -143,7 +161,7 @@ def load_scenario(path_or_name: ScenarioLike) -> Scenario:
         return path_or_name
     if isinstance(path_or_name, Mapping):
         return Scenario.from_dict(plain(path_or_name))
-    path = os.fspath(path_or_name)
+    path = _fspath(path_or_name, "scenario")
     if os.path.isfile(path):
 
         def parse(text: str) -> Scenario:

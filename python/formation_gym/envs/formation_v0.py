@@ -174,10 +174,7 @@ class raw_env(ParallelEnv):
             raise ActionError(f"{extra[0]!r}: not an agent of this env (agents: {', '.join(self.agents)})")
         arr = np.empty((len(self.agents), 2), np.float64)
         for k, a in enumerate(self.agents):
-            v = np.asarray(actions[a], dtype=np.float64)
-            if v.shape != (2,):
-                raise ActionError(f"{a}: action must have shape (2,), got {v.shape}")
-            arr[k] = v
+            arr[k] = _action(a, actions[a], (2,))
         self._core.step(arr)
         self._stepped = True
         out = self._out
@@ -269,6 +266,16 @@ class raw_env(ParallelEnv):
     def __setstate__(self, st):
         cls = _core.Family if st.get("kind") == "family" else _core.Scenario
         self.__init__(cls.from_json(st["scenario"]), st["render_mode"], **st["options"])
+
+
+def _action(name: str, value: Any, shape: tuple[int, ...]) -> np.ndarray:
+    """``value`` as a float64 array of ``shape``, or an ActionError naming ``name``."""
+    v = np.asarray(value)
+    if v.dtype.kind not in "biuf":
+        raise ActionError(f"{name}: action must be real numbers, got {v.dtype} ({value!r:.60})")
+    if v.shape != shape:
+        raise ActionError(f"{name}: action must have shape {shape}, got {v.shape}")
+    return v.astype(np.float64, copy=False)
 
 
 def parallel_env(scenario: ScenarioLike = "paper_fig1_v0", render_mode: str | None = None, **options: Any) -> raw_env:

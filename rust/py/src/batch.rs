@@ -22,21 +22,33 @@ pub struct PyBatchEnv {
 #[pymethods]
 impl PyBatchEnv {
     #[new]
-    #[pyo3(signature = (scenario, num_envs, options=None, num_threads=None, autoreset="next_step"))]
+    #[pyo3(signature = (scenario, num_envs, options=None, num_threads=None, autoreset=None))]
     fn new(
         py: Python<'_>,
         scenario: &Bound<'_, PyAny>,
         num_envs: &Bound<'_, PyAny>,
         options: Option<&Bound<'_, PyAny>>,
         num_threads: Option<&Bound<'_, PyAny>>,
-        autoreset: &str,
+        autoreset: Option<&Bound<'_, PyAny>>,
     ) -> PyResult<Self> {
+        let autoreset: String = match autoreset {
+            None => "next_step".to_string(),
+            Some(a) => a.extract().map_err(|_| {
+                to_py(Error::setting(
+                    "autoreset",
+                    format!(
+                        "must be 'next_step' or 'disabled', got {}",
+                        a.repr().map_or("?".into(), |r| r.to_string())
+                    ),
+                ))
+            })?,
+        };
         let b = count_arg("num_envs", num_envs)?;
         let threads = match num_threads {
             Some(t) if !t.is_none() => count_arg("num_threads", t)?,
             _ => 0,
         };
-        let mode = match autoreset {
+        let mode = match autoreset.as_str() {
             "next_step" => Autoreset::NextStep,
             "disabled" => Autoreset::Disabled,
             other => {

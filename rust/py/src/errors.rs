@@ -59,11 +59,57 @@ pub(crate) fn to_py(e: Error) -> PyErr {
 }
 
 /// A deserialization error from a Python object, as the core reports a JSON one: the path
-/// under `root`, the message in plain words.
+/// under `root` (`""`: the path alone), the message in plain words.
 pub(crate) fn depythonize_error(e: serde_path_to_error::Error<pythonize::PythonizeError>, root: &str) -> String {
     let path = plain_path(&e.path().to_string(), "");
-    let path = if path.is_empty() { root.to_string() } else { format!("{root}.{path}") };
-    format!("{path}: {}", plain_message(&e.into_inner().to_string()))
+    let path = match (path.is_empty(), root.is_empty()) {
+        (true, _) => {
+            if root.is_empty() {
+                "scenario".to_string()
+            } else {
+                root.to_string()
+            }
+        }
+        (false, true) => path,
+        (false, false) => format!("{root}.{path}"),
+    };
+    format!("{path}: {}", plain_python(&plain_message(&e.into_inner().to_string())))
+}
+
+/// pythonize's and Python's wording of a conversion error in a user's words.
+fn plain_python(m: &str) -> String {
+    let m = m.trim_start_matches("unexpected type: ");
+    // "'int' object is not an instance of 'str'" / "'None' is not an instance of 'Mapping'"
+    if let Some(i) = m.find(" is not an instance of '") {
+        let got = m[..i].trim_end_matches(" object").trim_matches('\'').replace("NoneType", "None");
+        let want = m[i + " is not an instance of '".len()..].trim_end_matches('\'');
+        let want = match want {
+            "str" => "a string",
+            "Mapping" | "dict" => "an object",
+            "Sequence" | "list" => "a list",
+            "float" | "int" => "a number",
+            "bool" => "true or false",
+            other => other,
+        };
+        return format!("expected {want}, got {got}");
+    }
+    if let Some(i) = m.find(" object cannot be interpreted as an integer") {
+        let got = m[..i].trim_start_matches("TypeError: ").trim_matches('\'').replace("NoneType", "None");
+        return format!("expected an integer, got {got}");
+    }
+    match m {
+        "OverflowError: can't convert negative int to unsigned" => {
+            "expected a non-negative integer, got a negative one".into()
+        }
+        "OverflowError: int too big to convert" => "integer too large".into(),
+        _ if m.starts_with("TypeError: must be real number, not ") => {
+            format!(
+                "expected a number, got {}",
+                m["TypeError: must be real number, not ".len()..].replace("NoneType", "None")
+            )
+        }
+        _ => m.trim_start_matches("TypeError: ").trim_start_matches("OverflowError: ").to_string(),
+    }
 }
 
 pub(crate) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {

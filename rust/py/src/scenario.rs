@@ -24,8 +24,8 @@ impl PyScenario {
     #[staticmethod]
     fn from_dict(obj: &Bound<'_, PyAny>) -> PyResult<Self> {
         let mut de = pythonize::Depythonizer::from_object(obj);
-        let spec: ScenarioSpec = serde_path_to_error::deserialize(&mut de)
-            .map_err(|e| ScenarioError::new_err(depythonize_error(e, "scenario")))?;
+        let spec: ScenarioSpec =
+            serde_path_to_error::deserialize(&mut de).map_err(|e| ScenarioError::new_err(depythonize_error(e, "")))?;
         Ok(PyScenario { inner: Scenario::new(spec).map_err(to_py)? })
     }
 

@@ -85,6 +85,16 @@ impl BatchEnv {
     fn from_proto(mut proto: Env, num_envs: usize, threads: usize, autoreset: Autoreset) -> Result<Self> {
         // The envs borrow their thread's integrator work vectors and write their outputs
         // straight into the batch's buffers: each env step touches far less memory.
+        let bytes = proto.spec().dims().bytes().saturating_mul(num_envs);
+        if bytes > crate::env::outputs::MAX_BATCH_OUTPUT_BYTES {
+            return Err(Error::limit(
+                "num_envs",
+                format!(
+                    "{num_envs} envs need {bytes} bytes of outputs, over the limit of {} (8 GiB)",
+                    crate::env::outputs::MAX_BATCH_OUTPUT_BYTES
+                ),
+            ));
+        }
         proto.share_scratch();
         proto.drop_own_outputs();
         let spec = proto.spec_arc();

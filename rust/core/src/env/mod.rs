@@ -136,6 +136,18 @@ impl Env {
         let (n, m) = (sc.num_agents(), sc.num_obstacles());
         let blocks = spec::obs_blocks(max_degree, r.k_obstacles, opts.observation, n, m);
         let spec = Arc::new(EnvSpec::new(&r.controlled, n, m, sc.sim().dt, r.max_cycles, blocks));
+        let bytes = spec.dims().bytes();
+        if bytes > outputs::MAX_ENV_OUTPUT_BYTES {
+            return Err(Error::limit(
+                "scenario",
+                format!(
+                    "one env's outputs need {bytes} bytes (observation {} x {} floats), over the limit of {}",
+                    r.controlled.len(),
+                    spec.obs_dim(),
+                    outputs::MAX_ENV_OUTPUT_BYTES
+                ),
+            ));
+        }
         let k = r.controlled.len();
         let state = WorldState::initial(&sc);
         let mut env = Env {

@@ -115,6 +115,11 @@ impl Default for EnvOptions {
     }
 }
 
+/// Largest length, speed or tolerance option (m, m/s), as the scenario's coordinates.
+pub const MAX_OPTION: Real = crate::scenario::MAX_COORDINATE;
+/// Smallest speed option (`u_max`, `residual_scale`), m/s: actions are divided by it.
+pub const MIN_SPEED: Real = 1e-6;
+
 /// Largest `action_repeat`: 1e4 steps (100 s at dt = 10 ms) per decision.
 pub const MAX_ACTION_REPEAT: usize = 10_000;
 
@@ -154,16 +159,24 @@ impl EnvOptions {
                 c
             }
         };
-        let pos = |name: &str, x: Real| {
-            if x.is_finite() && x > 0.0 {
+        // Bounds far outside any use, so that every output stays finite.
+        let speed = |name: &str, x: Real| {
+            if x.is_finite() && (MIN_SPEED..=MAX_OPTION).contains(&x) {
                 Ok(())
             } else {
-                Err(Error::options(name, format!("must be finite and > 0, got {x}")))
+                Err(Error::options(name, format!("must be in [{MIN_SPEED:e}, {MAX_OPTION:e}], got {x:e}")))
             }
         };
-        pos("u_max", self.u_max)?;
+        let pos = |name: &str, x: Real| {
+            if x.is_finite() && x > 0.0 && x <= MAX_OPTION {
+                Ok(())
+            } else {
+                Err(Error::options(name, format!("must be > 0 and <= {MAX_OPTION:e}, got {x:e}")))
+            }
+        };
+        speed("u_max", self.u_max)?;
         if let Some(r) = self.residual_scale {
-            pos("residual_scale", r)?;
+            speed("residual_scale", r)?;
             if self.mode != Mode::Residual {
                 return Err(Error::options(
                     "residual_scale",
@@ -183,8 +196,8 @@ impl EnvOptions {
         for (name, x) in
             [("cost_margin", self.cost_margin), ("cbf_margin", self.cbf_margin), ("reset_noise", self.reset_noise)]
         {
-            if !(x.is_finite() && x >= 0.0) {
-                return Err(Error::options(name, format!("must be finite and >= 0, got {x}")));
+            if !(x.is_finite() && (0.0..=MAX_OPTION).contains(&x)) {
+                return Err(Error::options(name, format!("must be in [0, {MAX_OPTION:e}], got {x:e}")));
             }
         }
         let dt = sc.sim().dt;

@@ -41,6 +41,11 @@ macro_rules! for_each_output {
     };
 }
 
+/// Most output bytes one env may need (its observations dominate: k x obs_dim floats).
+pub const MAX_ENV_OUTPUT_BYTES: usize = 1 << 28;
+/// Most output bytes a batch may need: 8 GiB, a third of this machine's memory.
+pub const MAX_BATCH_OUTPUT_BYTES: usize = 1 << 33;
+
 /// Clearance reported when the scenario has no obstacle (a finite sentinel, not infinity).
 pub const CLEARANCE_NONE: f64 = 1e9;
 
@@ -91,6 +96,13 @@ impl Dims {
     pub fn len(&self, dims: &[Dim]) -> usize {
         dims.iter().map(|&d| self.of(d)).product()
     }
+    /// Bytes of every output of one env (saturating: for size checks before allocating).
+    pub fn bytes(&self) -> usize {
+        FIELDS.iter().fold(0usize, |acc, f| {
+            let n = f.dims.iter().fold(1usize, |a, &d| a.saturating_mul(self.of(d)));
+            acc.saturating_add(n.saturating_mul(f.dtype.size()))
+        })
+    }
 }
 
 /// Element type of an output.
@@ -103,6 +115,14 @@ pub enum DType {
 }
 
 impl DType {
+    /// Bytes of one element.
+    pub fn size(self) -> usize {
+        match self {
+            DType::F32 | DType::U32 => 4,
+            DType::F64 => 8,
+            DType::Bool => 1,
+        }
+    }
     /// NumPy's name of the type.
     pub fn name(self) -> &'static str {
         match self {

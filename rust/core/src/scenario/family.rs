@@ -13,6 +13,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
+use crate::scenario::MAX_EDGES;
 use crate::scenario::{
     AgentSpec, FormationSpec, Gains, GraphSpec, MetricsSpec, ObstacleSpec, RewardSpec, Scenario, ScenarioSpec, SimSpec,
 };
@@ -259,6 +260,9 @@ fn default_max_draws() -> u32 {
 
 /// Largest number of robots or obstacles a family may ask for.
 pub const MAX_COUNT: u32 = 10_000;
+/// Largest `max_draws`: a rejected draw costs up to milliseconds, so this bounds an impossible
+/// spec's search to seconds.
+pub const MAX_DRAWS: u32 = 100_000;
 /// Placement attempts per obstacle within one draw.
 const PLACE_TRIES: u32 = 50;
 
@@ -370,8 +374,18 @@ impl Family {
         gs.c_alpha.check("gains.c_alpha", 0.0, false)?;
         gs.c_zeta.check("gains.c_zeta", 0.0, false)?;
         spec.r_safe.check("r_safe", 0.0, false)?;
-        if spec.max_draws == 0 {
-            return Err(Error::invalid("max_draws", "must be >= 1, got 0"));
+        if spec.max_draws == 0 || spec.max_draws > MAX_DRAWS {
+            return Err(Error::invalid("max_draws", format!("must be in 1..={MAX_DRAWS}, got {}", spec.max_draws)));
+        }
+        let n_max = spec.agents.bounds().1 as u64;
+        if spec.graph.kinds.contains(&GraphKind::Complete) && n_max * n_max.saturating_sub(1) / 2 > MAX_EDGES as u64 {
+            return Err(Error::invalid(
+                "graph.kinds",
+                format!(
+                    "a complete graph on up to {n_max} agents has {} edges, over the limit of {MAX_EDGES}",
+                    n_max * (n_max - 1) / 2
+                ),
+            ));
         }
         Ok(Family { spec })
     }

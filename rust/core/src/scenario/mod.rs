@@ -268,6 +268,13 @@ fn finite2(path: &str, a: [Real; 2]) -> Result<Vec2> {
     Ok(v(a))
 }
 
+/// Most edges a formation graph may have (a complete graph on about 1400 agents).
+pub const MAX_EDGES: usize = 1_000_000;
+/// Largest gain of the law: far above any tuning, and small enough that every term stays finite.
+pub const MAX_GAIN: Real = 1e9;
+/// Largest magnitude of a reward weight.
+pub const MAX_REWARD_WEIGHT: Real = 1e6;
+
 /// A positive length no larger than [`MAX_COORDINATE`].
 fn length(path: &str, x: Real) -> Result<Real> {
     positive(path, x)?;
@@ -336,6 +343,12 @@ impl Scenario {
             Some(w) => w.clone(),
             None => vec![1.0; spec.graph.edges.len()],
         };
+        if spec.graph.edges.len() > MAX_EDGES {
+            return Err(Error::invalid(
+                "graph.edges",
+                format!("{} edges is over the limit of {MAX_EDGES}", spec.graph.edges.len()),
+            ));
+        }
         if n > 1 && spec.graph.edges.is_empty() {
             return Err(Error::invalid("graph.edges", format!("is empty, but {n} agents need a connected graph")));
         }
@@ -351,6 +364,12 @@ impl Scenario {
         }
         positive("gains.c_alpha", g.c_alpha)?;
         positive("gains.c_zeta", g.c_zeta)?;
+        for (name, x) in [("c_f", g.c_f), ("c_p", g.c_p), ("c_i", g.c_i), ("c_alpha", g.c_alpha), ("c_zeta", g.c_zeta)]
+        {
+            if x > MAX_GAIN {
+                return Err(Error::invalid(format!("gains.{name}"), format!("must be <= {MAX_GAIN:e}, got {x:e}")));
+            }
+        }
         let r_safe = length("r_safe", spec.r_safe)?;
         let goal = finite2("goal", spec.goal)?;
         finite2("gamma", spec.gamma)?;
@@ -413,6 +432,12 @@ impl Scenario {
             ("success", r.success),
         ] {
             finite(&format!("reward.{name}"), w)?;
+            if w.abs() > MAX_REWARD_WEIGHT {
+                return Err(Error::invalid(
+                    format!("reward.{name}"),
+                    format!("must be within +-{MAX_REWARD_WEIGHT:e}, got {w:e}"),
+                ));
+            }
         }
 
         Ok(Scenario { graph, offsets, obstacles, gains: g, r_safe, goal, steps, spec })
