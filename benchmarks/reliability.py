@@ -464,7 +464,10 @@ def main(argv: list[str] | None = None) -> int:
     }
     for p in parts:
         print(f"== {p}", flush=True)
+        load = os.getloadavg()[0]
         res[p] = run_guarded(runs[p])
+        # The machine may be shared: the load around a part says how to read its timings.
+        res[p]["load_average_1min"] = [round(load, 2), round(os.getloadavg()[0], 2)]
         print(f"   {'ok' if res[p]['ok'] else 'FAILED'} in {res[p]['seconds']} s", flush=True)
     out = args.out or os.path.join(HERE, "results", "reliability_quick.json" if q else "reliability.json")
     if args.merge and os.path.exists(out):
