@@ -174,3 +174,28 @@ def test_open_step_close_cycles_leave_no_threads_or_worlds():
     assert threading.active_count() <= base_threads + 1
     w, c = counts()
     assert w == base[0] and c <= base[1], (w, c, base)
+
+
+def test_supersuit_concat_vec_envs_with_2_subprocess_workers_against_one_server():
+    import multiprocessing as mp
+
+    import supersuit as ss
+
+    # gRPC does not survive fork() with live channels: workers must be spawned (each unpickles
+    # the env into a new world of its own).
+    method = mp.get_start_method()
+    mp.set_start_method("spawn", force=True)
+    base = remote.parallel_env(SERVER.address, "paper_fig1_v0", max_cycles=30)
+    try:
+        v = ss.concat_vec_envs_v1(ss.pettingzoo_env_to_vec_env_v1(base), 2, num_cpus=2, base_class="gymnasium")
+    finally:
+        mp.set_start_method(method, force=True)
+    try:
+        obs, _ = v.reset(seed=0)
+        assert obs.shape == (6, base.observation_space("agent_0").shape[0])
+        for _ in range(40):  # past an episode end
+            obs, rew, term, trunc, _ = v.step(np.zeros((6, 2), np.float32))
+        assert rew.shape == (6,)
+    finally:
+        v.close()
+        base.close()

@@ -6,6 +6,10 @@ with :class:`LocalServer`. Any dm_env_rpc client can then create, join and step 
 :func:`connect` is dm_env_rpc's own client without its thread leak, and
 :func:`parallel_env` and :class:`BatchEnv` are the in-process faces over a server world.
 
+gRPC does not survive ``fork()`` with live channels: give subprocess vector envs (SuperSuit's
+``concat_vec_envs_v1``, Gymnasium's ``AsyncVectorEnv``) the ``spawn`` or ``forkserver`` start
+method; each worker unpickles the env into a new world of its own.
+
 Needs the ``remote`` extra: ``pip install 'formation-gym[remote]'``.
 """
 
