@@ -360,3 +360,25 @@ def test_sigterm_with_4_streams_mid_step_delivers_replies_then_unavailable():
     assert len(errors) == 4 and all(s > 0 for s in steps)
     assert all(isinstance(e, formation_gym.remote.RemoteError) and e.code == "UNAVAILABLE" for e in errors), errors
     server.stop()
+
+
+def test_connection_and_world_limits_are_resource_exhausted():
+    server = start("--max-connections", "2", "--max-worlds", "1")
+    conns = []
+    try:
+        a, b = connect(server.address), connect(server.address)
+        conns += [a, b]
+        a.send(pb.CreateWorldRequest(settings={"scenario": tu.pack_tensor("paper_fig1_v0")}))
+        with pytest.raises(Exception) as e:
+            b.send(pb.CreateWorldRequest(settings={"scenario": tu.pack_tensor("paper_fig1_v0")}))
+        assert getattr(e.value, "code", None) == grpc.StatusCode.RESOURCE_EXHAUSTED.value[0], e.value
+        c = connect(server.address)
+        conns.append(c)
+        with pytest.raises(grpc.RpcError) as e2:
+            c.send(pb.LeaveWorldRequest())
+        assert e2.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+        assert "at most 2 connections" in e2.value.details()
+    finally:
+        for c in conns:
+            c.close()
+        server.stop()
