@@ -87,7 +87,7 @@ PATH = re.compile(r"""^(env \d+, )?['"]?[A-Za-z_0-9][\w.\[\]'"-]*: """)
 INTERNALS = re.compile(
     r"\b(f64|f32|usize|u64|u32|i64|i32|u8)\b|untagged|\bstruct\b|\benum\b|serde|newtype|unit value"
     r"|borrowed string|tuple of size|invalid type:|invalid value:|\?:|\?\.|\.\?|panicked"
-    r"|\b[A-Za-z]+Error\b|not an instance of|NoneType|\bPy[A-Z]\w*"
+    r"|\b[A-Za-z]+Error\b|not an instance of|NoneType|\bPy[A-Z]\w*|\w::\w"
 )
 CAMEL = re.compile(r"\b(?!NaN\b)\w*[a-z][A-Z]\w*\b")
 
@@ -855,6 +855,77 @@ def test_two_threads_sharing_one_env_wait_for_each_other():
         assert not errors, [f"{type(x).__name__}: {x}" for x in errors[:3]]
 
 
+CLI_FLAGS = {
+    "bench": [
+        ("--episodes", ["1", "2", "0", "-1", "x", "1.5", ""]),
+        ("--seed", ["0", "7", "-5", "18446744073709551615", "18446744073709551616", "1e3"]),
+        ("--workers", ["0", "1", "2", "-1", "257", "100000", "x"]),
+        ("--controllers", ["paper", "zero,paper", "bogus", "", "py:nomod:f", "paper,paper", "policy:/nonexistent"]),
+        ("--trajectories", ["0", "2", "-1", "x"]),
+        ("--backend", ["local", "x"]),
+        ("--resume", None),
+        ("--bogus", None),
+    ],
+    "run": [("--integrator", ["rk4", "dopri5", "x", ""]), ("--bogus", None)],
+    "list": [("--bogus", None)],
+}
+CLI_TARGETS = {
+    "bench": [
+        "random_sparse_v0",
+        "random_n4_v0",
+        "paper_fig1_v0",
+        "nonexistent_v0",
+        "",
+        "/etc/passwd",
+        "/nonexistent.json",
+    ],
+    "run": ["paper_fig1_v0", "random_sparse_v0", "nonexistent_v0", "", "/etc/passwd"],
+    "list": [],
+}
+
+
+@st.composite
+def cli_argv(draw, out: str):
+    cmd = draw(st.sampled_from(sorted(CLI_FLAGS)))
+    argv = [cmd]
+    if CLI_TARGETS[cmd]:
+        argv += draw(st.lists(st.sampled_from(CLI_TARGETS[cmd]), min_size=0 if cmd == "run" else 1, max_size=2))
+    for flag, values in draw(st.lists(st.sampled_from(CLI_FLAGS[cmd]), max_size=3, unique_by=lambda f: f[0])):
+        argv += [flag] if values is None else [flag, draw(st.sampled_from(values))]
+    if cmd == "bench" and "--episodes" not in argv:
+        argv += ["--episodes", "1"]
+    if cmd != "list":
+        argv += ["--out", out, "--no-plot", "--quiet"]
+    return argv
+
+
+@fuzz(40)
+@given(st.data())
+def test_cli_runs_or_fails_with_one_line_and_an_exit_code(data):
+    """Issue 12: every CLI failure is one line on stderr and a non-zero exit, never a traceback."""
+    import contextlib
+    import io
+    import tempfile
+
+    from formation_gym import cli
+
+    EXAMPLES["test_cli_runs_or_fails_with_one_line_and_an_exit_code"] += 1
+    with tempfile.TemporaryDirectory() as tmp:
+        argv = data.draw(cli_argv(os.path.join(tmp, "out")))
+        err, out = io.StringIO(), io.StringIO()
+        with contextlib.redirect_stderr(err), contextlib.redirect_stdout(out):
+            code = cli.main(argv)
+    lines = err.getvalue().strip().splitlines()
+    event(f"{argv[0]}: exit {code}")
+    assert code in (0, 1, 2), (argv, code, lines)
+    if code:
+        assert len(lines) == 1 and lines[0].startswith("formation-gym"), (argv, lines)
+        assert "internal error" not in lines[0] and "Traceback" not in lines[0], (argv, lines)
+        # A policy module's or checkpoint's own exception is named (it is the user's code or file).
+        leak = INTERNALS.search(re.sub(r"\b[A-Za-z]+Error\b", "", lines[0]))
+        assert leak is None, (argv, lines)
+
+
 # -- regression tests of bugs the targets above found (fixed) ---------------------------------
 
 FIG1 = SCENARIOS["paper_fig1_v0"]
@@ -1123,6 +1194,34 @@ def test_single_env_actions_of_the_wrong_type_or_size_are_action_errors(action):
 def test_an_unknown_render_mode_is_an_options_error():
     with pytest.raises(OptionsError, match=r"^render_mode: "):
         fg.parallel_env(render_mode="x")
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="loading a family as a scenario says '... draw one with a seed (Family::sample)', a Rust path: "
+    "rust/core/src/scenario/builtin.rs (load), core owner",
+)
+def test_a_family_loaded_as_a_scenario_names_the_python_call_not_a_rust_path():
+    with pytest.raises(ScenarioError) as e:
+        fg.load_scenario("random_sparse_v0")
+    check_error(e.value)
+    assert "::" not in str(e.value), e.value
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="formation-gym bench --episodes 10**12 is accepted and builds its job list for ever (1.4 GB RSS "
+    "after 20 s): python/formation_gym/bench (and rust/core/src/run/bench.rs), bench/CLI owner",
+)
+def test_a_bench_of_10_to_the_12_episodes_is_refused_before_it_allocates(tmp_path):
+    code = f"""
+        import sys
+        from formation_gym import cli
+        sys.exit(cli.main(["bench", "random_sparse_v0", "--episodes", str(10**12), "--out", {str(tmp_path / "o")!r},
+                           "--no-plot", "--quiet"]))
+        """
+    r = run_python(code, timeout=10, memory_gb=2)
+    assert r.returncode == 2 and "episodes" in r.stderr, (r.returncode, r.stderr[-300:])
 
 
 @pytest.mark.slow

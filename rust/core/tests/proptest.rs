@@ -54,6 +54,7 @@ const INTERNALS: &[&str] = &[
     ".?",
     "Option<",
     "Vec<",
+    "::",
 ];
 
 /// A Rust type name such as `GainsSpec` or `FieldKind`: a lower-case letter followed by an
