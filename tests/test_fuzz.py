@@ -424,12 +424,6 @@ KNOWN_ERRORS = [
         r"^('float' object is not iterable|iteration over a 0-d array)$",
     ),
     (
-        "test_a_family_dict_with_a_value_json_cannot_hold_is_a_scenario_error",
-        None,
-        (TypeError,),
-        r"^Object of type \w+ is not JSON serializable$",
-    ),
-    (
         "test_an_env_index_of_the_wrong_type_or_range_is_an_options_error_naming_b",
         {"batch-index"},
         (OverflowError, TypeError, IndexError),
@@ -1118,7 +1112,8 @@ def test_binding_messages_have_no_python_internals(call):
 
 @pytest.mark.xfail(
     strict=True,
-    reason="load_family(dict) runs json.dumps: bytes give a bare TypeError, NaN becomes the token NaN: "
+    reason="load_family(dict) goes through json.dumps: a NaN anywhere is 'family: Out of range float values are "
+    "not JSON compliant', naming no field (a scenario dict says 'r_safe: must be a finite number, got NaN'): "
     "python/formation_gym/scenarios.py (load_family), Python faces owner",
 )
 def test_a_family_dict_with_a_value_json_cannot_hold_is_a_scenario_error():
@@ -1222,6 +1217,18 @@ def test_a_bench_of_10_to_the_12_episodes_is_refused_before_it_allocates(tmp_pat
         """
     r = run_python(code, timeout=10, memory_gb=2)
     assert r.returncode == 2 and "episodes" in r.stderr, (r.returncode, r.stderr[-300:])
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="a valid scenario with sim.dt = 0.1 cannot build an env with default options: 'options.cbf_kappa: "
+    "kappa * dt must be <= 1, got 20 * 0.1', though no CBF shield was asked for: rust/core/src/env/options.rs "
+    "(check cbf_kappa only with shield 'cbf', or default it to min(20, 1/dt)), env owner",
+)
+def test_default_options_build_an_env_on_any_valid_scenario():
+    doc = with_value(with_value(FIG1, ("sim", "dt"), 0.1), ("sim", "t_final"), 30.0)
+    fg.load_scenario(doc)  # valid
+    step_finitely(fg.parallel_env(doc), 2)
 
 
 @pytest.mark.slow
