@@ -199,6 +199,8 @@ def workloads_table(rows, cores):
                     f"{fmt(on['agent_steps_s'])} / {fmt(off['agent_steps_s'])}",
                     f"{on['agent_steps_s'] / off['agent_steps_s']:.2f}x",
                 ]
+            if all(c == "-" for c in cells):
+                continue
             if name.startswith("free_space"):
                 label = name + " (free space, obstacles out of reach)"
             else:

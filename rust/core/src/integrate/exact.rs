@@ -65,11 +65,10 @@ impl Kind {
     }
 }
 
-/// The linear system of one (graph, gains, step, input kinds) for one env: A's dynamic rows and
-/// the certificate's constants. Cheap to build (no exponential); the exponential itself
-/// ([`Exponential`]) is fetched only once the env has had enough certified steps to pay for it.
-#[derive(Debug, Clone)]
-pub(crate) struct ExactStep {
+/// The linear system of one (graph, gains, step, input kinds): A's dynamic rows and the
+/// certificate's constants. Cheap to build (no exponential) and shared by the envs that have it.
+#[derive(Debug)]
+pub(crate) struct System {
     n: usize,
     h: Real,
     kinds: Vec<Kind>,
@@ -83,6 +82,13 @@ pub(crate) struct ExactStep {
     tube: Real,
     /// Certified steps before the exponential is fetched (see [`threshold`]).
     threshold: u32,
+}
+
+/// One env's exact step: its system, the certified steps it has seen with it, and the
+/// exponential ([`Exponential`]), fetched only once those steps pay for it.
+#[derive(Debug, Clone)]
+pub(crate) struct ExactStep {
+    sys: Arc<System>,
     /// Certified steps seen so far with this system.
     certified: u32,
     exp: Option<Arc<Exponential>>,
@@ -108,6 +114,9 @@ fn threshold(n: usize) -> u32 {
     let dim = (4 * n + 2) as Real;
     (10.0 * (dim / 14.0).powi(3)).ceil().max(1.0) as u32
 }
+
+/// Largest |A_d| h (max norm) for which the exact step is considered (see `System::build`).
+const MAX_NORM_H: Real = 50.0;
 
 /// Dimensions of the augmented per-axis state.
 #[derive(Clone, Copy)]
@@ -146,6 +155,7 @@ const CACHE_SIZE: usize = 256;
 type Key = Vec<u64>;
 
 static CACHE: Mutex<Vec<(Key, Arc<Exponential>)>> = Mutex::new(Vec::new());
+static SYSTEMS: Mutex<Vec<Arc<System>>> = Mutex::new(Vec::new());
 
 fn key(sc: &Scenario, kinds: &[Kind], h: Real) -> Key {
     let g = &sc.gains;
@@ -250,9 +260,8 @@ impl Exponential {
     }
 }
 
-impl ExactStep {
-    /// The system of `sc`'s graph and gains, step h and these input kinds.
-    pub(crate) fn new(sc: &Scenario, kinds: &[Kind], h: Real) -> ExactStep {
+impl System {
+    fn build(sc: &Scenario, kinds: &[Kind], h: Real, key: Key) -> System {
         let n = sc.num_agents();
         let d = Dims { n };
         let (dim, dy) = (d.dim(), d.dynamic());
@@ -264,24 +273,47 @@ impl ExactStep {
         }
         // |A_d| in the max norm: the largest absolute row sum of the dynamic block.
         let norm = (0..dy).map(|r| (0..dy).map(|c| a[(r, c)].abs()).sum::<Real>()).fold(0.0, Real::max);
-        ExactStep {
+        // Past |A_d| h = MAX_NORM_H the tube factor e^{|A_d| h} > 1e21 refuses every step, and
+        // nalgebra's exponential of a matrix with huge or non-finite entries (gains near the
+        // largest float) would not be meaningful: such a system never takes the exact step.
+        let usable = (norm * h).is_finite() && norm * h <= MAX_NORM_H;
+        System {
             n,
             h,
             kinds: kinds.to_vec(),
-            key: key(sc, kinds, h),
+            key,
             a_start,
             a_entries,
-            tube: h * h / 2.0 * (norm * h).exp(),
-            threshold: threshold(n),
-            certified: 0,
-            exp: None,
+            tube: if usable { h * h / 2.0 * (norm * h).exp() } else { Real::INFINITY },
+            threshold: if usable { threshold(n) } else { u32::MAX },
         }
+    }
+}
+
+impl ExactStep {
+    /// The system of `sc`'s graph and gains, step h and these input kinds (shared, from the
+    /// process-wide list, or built).
+    pub(crate) fn new(sc: &Scenario, kinds: &[Kind], h: Real) -> ExactStep {
+        let k = key(sc, kinds, h);
+        // A poisoned lock only means another thread panicked while holding it; the list itself
+        // is always valid.
+        let found = SYSTEMS.lock().unwrap_or_else(|p| p.into_inner()).iter().find(|s| s.key == k).cloned();
+        let sys = found.unwrap_or_else(|| {
+            let sys = Arc::new(System::build(sc, kinds, h, k));
+            let mut c = SYSTEMS.lock().unwrap_or_else(|p| p.into_inner());
+            if c.len() >= CACHE_SIZE {
+                c.remove(0);
+            }
+            c.push(sys.clone());
+            sys
+        });
+        ExactStep { sys, certified: 0, exp: None }
     }
 
     /// Whether this system is the one of `sc` with these input kinds (`check_key`: compare the
     /// graph and gains too, after a reset, where a family env may have drawn a new layout).
     pub(crate) fn fits(&self, sc: &Scenario, kinds: &[Kind], check_key: bool) -> bool {
-        self.kinds == kinds && (!check_key || self.key == key(sc, kinds, self.h))
+        self.sys.kinds == kinds && (!check_key || self.sys.key == key(sc, kinds, self.sys.h))
     }
 
     /// The exact step from y, written into `out` (p, zeta, gamma, effort), if no robot can
@@ -289,7 +321,8 @@ impl ExactStep {
     /// unspecified) otherwise. `z` is scratch of 2 (4N + 2) + 2 (2N + 1) values; both axes are
     /// processed together (x, y interleaved).
     pub(crate) fn step(&mut self, sc: &Scenario, y: &[Real], vs: &[Vec2], z: &mut [Real], out: &mut [Real]) -> bool {
-        let n = self.n;
+        let sys: &System = &self.sys;
+        let n = sys.n;
         let d = Dims { n };
         let (dim, dy) = (d.dim(), d.dynamic());
         let l = Layout { n };
@@ -304,15 +337,16 @@ impl ExactStep {
         }
         z[2 * d.goal()] = sc.goal.x;
         z[2 * d.goal() + 1] = sc.goal.y;
-        if !sc.obstacles.is_empty() && !self.certify(sc, y, z, zd) {
+        if !sc.obstacles.is_empty() && !sys.certify(sc, y, z, zd) {
             return false;
         }
         self.certified = self.certified.saturating_add(1);
         if self.exp.is_none() {
-            if self.certified < self.threshold {
+            // (u32::MAX: never, see `System::build`.)
+            if self.certified < sys.threshold || sys.threshold == u32::MAX {
                 return false;
             }
-            self.exp = Some(Exponential::get(sc, &self.kinds, self.h, &self.key));
+            self.exp = Some(Exponential::get(sc, &sys.kinds, sys.h, &sys.key));
         }
         // Set just above (the threshold is reached and the exponential fetched).
         let Some(e) = self.exp.as_deref() else { return false };
@@ -342,7 +376,9 @@ impl ExactStep {
         out[l.effort()] = y[l.effort()] + effort;
         true
     }
+}
 
+impl System {
     /// The certificate: with z_d'(0) = rows of A z and z_d''(0) = A_d z_d'(0), every robot
     /// stays within tube |z_d''(0)| of the segment p_i(0) + t p_i'(0), t in [0, h], and that
     /// tube keeps clear of every safe annulus.
@@ -511,6 +547,25 @@ mod tests {
             }
         }
         assert!(checked > 200, "{checked} crossings compared");
+    }
+
+    #[test]
+    fn gains_near_the_largest_float_never_take_the_exact_step_and_do_not_panic() {
+        for c_f in [1e9, 1e200, 1e308] {
+            let mut spec = free_space(true).spec().clone();
+            spec.gains.c_f = c_f;
+            let Ok(sc) = Scenario::new(spec) else { continue };
+            let mut integ = Integrator::new(&sc);
+            let mut st = WorldState::initial(&sc);
+            for _ in 0..20 {
+                if integ.advance(&sc, &mut st, &[], &mut NoObserver).is_err() {
+                    break;
+                }
+            }
+            if c_f > 1e100 {
+                assert_eq!(integ.stats.exact_steps, 0, "c_f = {c_f}");
+            }
+        }
     }
 
     #[derive(Default)]
