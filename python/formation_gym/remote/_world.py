@@ -165,6 +165,7 @@ class RemoteWorld:
             self.outputs[name] = buf
             self._plan.append((self._uid[name], name, _PAYLOAD[o["dtype"]], buf))
         self._requested = [uid for uid, *_ in self._plan]
+        self._plan_flat = [(uid, payload, buf.reshape(-1), buf.size <= 32) for uid, _, payload, buf in self._plan]
         self.state = pb.RUNNING
 
     def _send(self, field: str, request: Any) -> Any:
@@ -182,9 +183,11 @@ class RemoteWorld:
 
     def _read(self, reply: Any) -> None:
         obs = reply.observations
-        for uid, _, payload, buf in self._plan:
-            t = obs[uid]
-            buf.reshape(-1)[:] = getattr(t, payload).array
+        for uid, payload, flat, small in self._plan_flat:
+            values = getattr(obs[uid], payload).array
+            # NumPy takes a protobuf repeated field as a sequence (about 4 us a call): a list
+            # is faster for a few values, the field itself for many.
+            flat[:] = list(values) if small else values
         self.state = reply.state
 
     def reset(self, seed: Any = None, mask: Any = None) -> None:
