@@ -333,3 +333,27 @@ class TestDmEnvAdaptor(EnvironmentTestMixin, unittest.TestCase):
         assert all(s.mid() for s in steps[:-1])
         assert env.step({"action": np.zeros((3, 2), np.float32)}).first()
         assert "discount" not in env.observation_spec()
+
+
+def test_reset_world_from_another_connection_interrupts_the_joined_one(joined):
+    conn, specs = joined
+    obs_uid = next(uid for uid, s in specs.observations.items() if s.name == "obs")
+    conn.send(pb.LeaveWorldRequest())  # the fixture's world; this test makes its own
+    other = SERVER.connect()
+    try:
+        name = conn.send(pb.CreateWorldRequest(settings=settings())).world_name
+        conn.send(pb.JoinWorldRequest(world_name=name))
+        step(conn)  # first step of the sequence
+        step(conn, ok_action())
+        other.send(pb.ResetWorldRequest(world_name=name, settings={"seed": tu.pack_tensor(5)}))
+        assert step(conn, ok_action()).state == pb.INTERRUPTED
+        first = step(conn, ok_action(), [obs_uid])
+        assert first.state == pb.RUNNING
+        local = formation_gym.parallel_env("paper_fig1_v0")
+        obs, _ = local.reset(seed=5)
+        got = np.array(first.observations[obs_uid].floats.array, np.float32).reshape(3, -1)
+        np.testing.assert_array_equal(got, np.stack([obs[a] for a in local.possible_agents]))
+        conn.send(pb.LeaveWorldRequest())
+        conn.send(pb.DestroyWorldRequest(world_name=name))
+    finally:
+        other.close()
