@@ -33,6 +33,7 @@ import json
 import math
 import os
 import platform
+import shlex
 import shutil
 import signal
 import subprocess
@@ -97,7 +98,7 @@ def fuzz_python(scale: float) -> dict:
     for name in failed:
         targets.setdefault(name, {"cases": 0, "failures": 1})
     return {
-        "command": f"FG_FUZZ_SCALE={scale} " + " ".join(cmd[1:-1]),
+        "command": f"FG_FUZZ_SCALE={scale} " + shlex.join(["python", *cmd[1:-1]]),
         "seconds": round(seconds, 1),
         "targets": targets,
         "cases": sum(t["cases"] for t in targets.values()),
