@@ -104,6 +104,26 @@ fn dtype(numpy: &str) -> DType {
     }
 }
 
+/// A step reply with every observation of `b` envs must fit in `max_response_bytes`.
+fn check_reply_size(spec: &EnvSpec, b: usize, limits: &Limits) -> Reply<()> {
+    let per_env = spec
+        .outputs
+        .iter()
+        .map(|a| a.shape.iter().product::<usize>().saturating_mul(dtype(a.dtype).size()))
+        .fold(0usize, usize::saturating_add);
+    let bytes = per_env.saturating_mul(b);
+    if bytes > limits.max_response_bytes {
+        return Err(failure(&Error::limit(
+            "num_envs",
+            format!(
+                "a step reply of {b} envs would hold {bytes} bytes, over this server's limit of {} bytes",
+                limits.max_response_bytes
+            ),
+        )));
+    }
+    Ok(())
+}
+
 enum Inner {
     Single(Box<Env>),
     Batch { env: BatchEnv, out: Box<OutputBuffers> },
@@ -244,6 +264,14 @@ impl World {
                         ),
                     )));
                 }
+                // The reply size from one env's spec, before B envs are allocated.
+                let probe = match &src {
+                    Source::Scenario(sc) => Env::new(sc.clone(), opts.clone()),
+                    Source::Family(f) => Env::from_family(Arc::new(f.clone()), opts.clone()),
+                }
+                .map_err(|e| failure(&e))?;
+                check_reply_size(probe.spec(), b, limits)?;
+                drop(probe);
                 let threads = usize::try_from(num_threads).unwrap_or(usize::MAX);
                 let env = match src {
                     Source::Scenario(sc) => BatchEnv::new(sc, opts, b, threads, autoreset),
@@ -269,17 +297,7 @@ impl World {
             }
             outputs.push((field, s));
         }
-        let bytes =
-            outputs.iter().map(|(_, s)| s.count().saturating_mul(s.dtype.size())).fold(0usize, usize::saturating_add);
-        if bytes > limits.max_response_bytes {
-            return Err(failure(&Error::limit(
-                "num_envs",
-                format!(
-                    "a step response of this world would hold {bytes} bytes, over this server's limit of {} bytes",
-                    limits.max_response_bytes
-                ),
-            )));
-        }
+        check_reply_size(&spec, num_envs.unwrap_or(1), limits)?;
         let k = spec.agents.len();
         let (lo, hi) = (spec.action.low.unwrap_or(-1.0), spec.action.high.unwrap_or(1.0));
         let action = Spec::new("action", DType::Float, &lead(&[k, 2])).bounded(lo, hi);
@@ -477,6 +495,19 @@ mod tests {
         v[0] = f32::NAN;
         let e = w.set_action(&tensor::floats(&[k, 2], v)).unwrap_err();
         assert_eq!(e.message, "agent_0: action must be finite, got [NaN, 0]");
+    }
+
+    #[test]
+    fn oversize_replies_are_refused_before_the_envs_are_allocated() {
+        // 1.3M envs fit the robot limit (4M) but not a 64 MiB reply: refused at once.
+        let t0 = std::time::Instant::now();
+        let e =
+            World::create(&settings(&[("scenario", "paper_fig1_v0".into()), ("num_envs", 1_300_000.into())]), &LIMITS)
+                .err()
+                .unwrap();
+        assert_eq!(e.code, Code::ResourceExhausted);
+        assert!(e.message.contains("step reply"), "{}", e.message);
+        assert!(t0.elapsed() < std::time::Duration::from_secs(1));
     }
 
     #[test]
