@@ -65,11 +65,11 @@ if os.environ.get("FG_FUZZ_REPORT"):
             json.dump(dict(EXAMPLES), f, indent=1, sort_keys=True)
 
 
-def fuzz(n: int):
-    """Settings of a target of ``n`` examples (times ``FG_FUZZ_SCALE``)."""
+def fuzz(n: int, deadline_ms: int = 2000):
+    """Settings of a target of ``n`` examples (times ``FG_FUZZ_SCALE``), each within ``deadline_ms``."""
     return settings(
         max_examples=max(1, int(n * SCALE)),
-        deadline=2000,
+        deadline=deadline_ms,
         derandomize=True,
         database=None,
         print_blob=False,
@@ -87,9 +87,10 @@ PATH = re.compile(r"""^(env \d+, )?['"]?[A-Za-z_0-9][\w.\[\]'"-]*: """)
 INTERNALS = re.compile(
     r"\b(f64|f32|usize|u64|u32|i64|i32|u8)\b|untagged|\bstruct\b|\benum\b|serde|newtype|unit value"
     r"|borrowed string|tuple of size|invalid type:|invalid value:|\?:|\?\.|\.\?|panicked"
-    r"|\b[A-Za-z]+Error\b|not an instance of|NoneType|\bPy[A-Z]\w*|\w::\w"
+    r"|\b[A-Za-z]+Error\b|not an instance of|\bPy[A-Z]\w*|\w::\w"
 )
-CAMEL = re.compile(r"\b(?!NaN\b)\w*[a-z][A-Z]\w*\b")
+#: A Rust type name (``GainsSpec``); NaN and Python's ``NoneType`` (``got NoneType``) are fine.
+CAMEL = re.compile(r"\b(?!NaN\b|NoneType\b)\w*[a-z][A-Z]\w*\b")
 
 
 def check_error(e: BaseException, *, type_ok: bool = False, names: tuple[str, ...] = ()) -> None:
@@ -435,20 +436,6 @@ KNOWN_ERRORS = [
         {"controller"},
         (TypeError,),
         r"^'\w+'( object)? is not an instance of 'str'$",
-    ),
-    (
-        "test_actions_that_are_not_a_dict_are_an_action_error",
-        {"pe-step"},
-        (ValueError, TypeError),
-        r"^(The truth value of an (empty )?array( with more than one element)? is ambiguous"
-        r"|argument of type '\w+' is not iterable)",
-    ),
-    (
-        "test_single_env_actions_of_the_wrong_type_or_size_are_action_errors",
-        {"single"},
-        (ValueError, np.exceptions.ComplexWarning),
-        r"^(cannot reshape array of size \d+ into shape|could not convert string to float: "
-        r"|Casting complex values to real discards the imaginary part$)",
     ),
 ]
 
@@ -893,7 +880,9 @@ def cli_argv(draw, out: str):
     return argv
 
 
-@fuzz(40)
+# A whole bench of 1-2 layouts x the reference controllers per example: 2 s is too tight on a
+# loaded 2-core machine.
+@fuzz(40, deadline_ms=15000)
 @given(st.data())
 def test_cli_runs_or_fails_with_one_line_and_an_exit_code(data):
     """Issue 12: every CLI failure is one line on stderr and a non-zero exit, never a traceback."""
@@ -915,15 +904,12 @@ def test_cli_runs_or_fails_with_one_line_and_an_exit_code(data):
     if code:
         assert len(lines) == 1 and lines[0].startswith("formation-gym"), (argv, lines)
         assert "internal error" not in lines[0] and "Traceback" not in lines[0], (argv, lines)
-        if lines[0].endswith("draw one with a seed (Family::sample)"):
-            event("known bug: test_a_family_loaded_as_a_scenario_names_the_python_call_not_a_rust_path")
-            return
         # A policy module's or checkpoint's own exception is named (it is the user's code or file).
         leak = INTERNALS.search(re.sub(r"\b[A-Za-z]+Error\b", "", lines[0]))
         assert leak is None, (argv, lines)
 
 
-# -- regression tests of bugs the targets above found (fixed) ---------------------------------
+# -- bugs the targets above found: regression tests once fixed, strict xfail while open -------
 
 FIG1 = SCENARIOS["paper_fig1_v0"]
 
@@ -1110,9 +1096,6 @@ def test_binding_messages_have_no_python_internals(call):
     check_error(e.value)
 
 
-# -- reproducers of bugs the targets above found (strict xfail until fixed) -------------------
-
-
 @pytest.mark.xfail(
     strict=True,
     reason="load_family(dict) goes through json.dumps: a NaN anywhere is 'family: Out of range float values are "
@@ -1154,12 +1137,6 @@ def test_a_controller_of_the_wrong_type_names_the_setting(controller):
         fg.simulate("paper_fig1_v0", controller=controller, sim={"t_final": 0.05})
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="parallel_env.step(list) raises a bare ValueError ('The truth value of an array ...'), step(None) "
-    "or step(5) a TypeError naming nothing, step('x') 'agent_0: no action given': "
-    "python/formation_gym/envs/formation_v0.py (raw_env.step), Python faces owner",
-)
 @pytest.mark.parametrize("actions", [[np.zeros(2)] * 3, None, 5, "x"], ids=["list", "None", "int", "str"])
 def test_actions_that_are_not_a_dict_are_an_action_error(actions):
     env = fg.parallel_env("paper_fig1_v0")
@@ -1168,12 +1145,6 @@ def test_actions_that_are_not_a_dict_are_an_action_error(actions):
         env.step(actions)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="FormationSingleEnv.step(None / 'x' / 7 values) raises a bare ValueError ('cannot reshape array', "
-    "'could not convert string to float'), complex values a ComplexWarning: python/formation_gym/single.py, "
-    "Python faces owner",
-)
 @pytest.mark.parametrize(
     "action", [None, "x", np.zeros(7), np.zeros(6, complex)], ids=["None", "str", "size-7", "complex"]
 )
@@ -1184,21 +1155,11 @@ def test_single_env_actions_of_the_wrong_type_or_size_are_action_errors(action):
         env.step(action)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="parallel_env(render_mode='x') raises a plain ValueError, not the documented OptionsError: "
-    "python/formation_gym/envs/formation_v0.py (raw_env.__init__), Python faces owner",
-)
 def test_an_unknown_render_mode_is_an_options_error():
     with pytest.raises(OptionsError, match=r"^render_mode: "):
         fg.parallel_env(render_mode="x")
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="loading a family as a scenario says '... draw one with a seed (Family::sample)', a Rust path: "
-    "rust/core/src/scenario/builtin.rs (load), core owner",
-)
 def test_a_family_loaded_as_a_scenario_names_the_python_call_not_a_rust_path():
     with pytest.raises(ScenarioError) as e:
         fg.load_scenario("random_sparse_v0")
@@ -1206,11 +1167,6 @@ def test_a_family_loaded_as_a_scenario_names_the_python_call_not_a_rust_path():
     assert "::" not in str(e.value), e.value
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="formation-gym bench --episodes 10**12 is accepted and builds its job list for ever (1.4 GB RSS "
-    "after 20 s): python/formation_gym/bench (and rust/core/src/run/bench.rs), bench/CLI owner",
-)
 def test_a_bench_of_10_to_the_12_episodes_is_refused_before_it_allocates(tmp_path):
     code = f"""
         import sys
@@ -1222,12 +1178,6 @@ def test_a_bench_of_10_to_the_12_episodes_is_refused_before_it_allocates(tmp_pat
     assert r.returncode == 2 and "episodes" in r.stderr, (r.returncode, r.stderr[-300:])
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="a valid scenario with sim.dt = 0.1 cannot build an env with default options: 'options.cbf_kappa: "
-    "kappa * dt must be <= 1, got 20 * 0.1', though no CBF shield was asked for: rust/core/src/env/options.rs "
-    "(check cbf_kappa only with shield 'cbf', or default it to min(20, 1/dt)), env owner",
-)
 def test_default_options_build_an_env_on_any_valid_scenario():
     doc = with_value(with_value(FIG1, ("sim", "dt"), 0.1), ("sim", "t_final"), 30.0)
     fg.load_scenario(doc)  # valid
