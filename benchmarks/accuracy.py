@@ -50,8 +50,11 @@ def free_space(n_random: int) -> None:
         d = reference.random_scenario(seed)
         for o in d["obstacles"]:
             o["center"] = [o["center"][0] + 1000.0, o["center"][1] + 1000.0]
-        ex = fg.simulate(d, sim={"integrator": "rk4"})
-        ref = fg.simulate(d, sim={"integrator": "dopri5", "rtol": 1e-12, "atol": 1e-14, "exact_free_space": False})
+        # dopri5 at rtol 1e-12 in both: the steps an env integrates before its exponential pays
+        # (threshold(N), 10 to 143 here) are then as accurate as the reference's.
+        tight = {"integrator": "dopri5", "rtol": 1e-12, "atol": 1e-14}
+        ex = fg.simulate(d, sim=tight)
+        ref = fg.simulate(d, sim={**tight, "exact_free_space": False})
         errs = [float(np.abs(getattr(ex, k) - getattr(ref, k)).max()) for k in ("p", "zeta", "gamma")]
         e_ref = ref.metrics["control_effort"]
         de = abs(ex.metrics["control_effort"] - e_ref) / e_ref
