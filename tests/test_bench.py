@@ -218,7 +218,8 @@ def test_paper_no_diffusion_needs_the_error_controlled_integrator():
     assert sc.to_dict()["sim"]["integrator"] == "dopri5"
     exact = fg.simulate(sc, controller="paper_no_diffusion")
     assert exact.metrics["collisions"] == [] and exact.metrics["min_clearance_overall"] > 0.4
-    rk4 = fg.simulate(sc, controller="paper_no_diffusion", sim={"integrator": "rk4"})
+    # RK4 everywhere: the exact free-space steps (issue 13) would take over away from the annuli.
+    rk4 = fg.simulate(sc, controller="paper_no_diffusion", sim={"integrator": "rk4", "exact_free_space": False})
     assert len(rk4.metrics["collisions"]) > 0
 
 

@@ -21,6 +21,7 @@ import numpy as np
 
 from formation_gym import spec as _spec
 from formation_gym.envs.formation_v0 import raw_env
+from formation_gym.errors import ActionError
 from formation_gym.scenarios import ScenarioLike
 
 
@@ -56,7 +57,12 @@ class FormationSingleEnv(gym.Env):
         return self._par.state(), self._info(infos)
 
     def step(self, action):
-        a = np.asarray(action, dtype=np.float64).reshape(self._n, 2)
+        a = np.asarray(action)
+        if a.dtype.kind not in "biuf":
+            raise ActionError(f"action: must be real numbers, got {a.dtype}")
+        if a.shape != self.action_space.shape:
+            raise ActionError(f"action: expected shape {self.action_space.shape}, got {a.shape}")
+        a = a.astype(np.float64).reshape(self._n, 2)
         _, rewards, term, trunc, infos = self._par.step({ag: a[k] for k, ag in enumerate(self._par.agents)})
         ag = self._par.possible_agents[0]
         return self._par.state(), float(sum(rewards.values())), bool(term[ag]), bool(trunc[ag]), self._info(infos)

@@ -20,13 +20,15 @@ from formation_gym.bench.episodes import (
 )
 from formation_gym.bench.journal import JOURNAL, Journal
 from formation_gym.bench.reports import BenchResult
-from formation_gym.errors import OptionsError, ScenarioError
+from formation_gym.errors import LimitError, OptionsError, ScenarioError
 from formation_gym.scenarios import Family, load_family
 
 __all__ = ["run", "BenchInterrupted", "MAX_SEED"]
 
 #: Largest layout seed (seeds are unsigned 64-bit integers).
 MAX_SEED = 2**64 - 1
+#: Most episodes per family a run may ask for (its job list is built up front).
+MAX_EPISODES = 1_000_000
 
 
 class BenchInterrupted(KeyboardInterrupt):
@@ -107,6 +109,8 @@ def run(
     if not ctrls:
         raise OptionsError("controllers: name at least one controller")
     _check_int("episodes", episodes, 1)
+    if episodes > MAX_EPISODES:
+        raise LimitError(f"episodes: must be <= {MAX_EPISODES:,} per family, got {episodes:,}")
     _check_int("seed", seed, 0, MAX_SEED)
     if seed + episodes - 1 > MAX_SEED:
         raise OptionsError(f"seed: seed + episodes - 1 must be <= {MAX_SEED}, got {seed + episodes - 1}")

@@ -80,6 +80,7 @@ graphs can need, and ``env.scenario`` is the current layout.
 from __future__ import annotations
 
 import functools
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -89,7 +90,7 @@ from pettingzoo.utils.conversions import parallel_to_aec
 
 from formation_gym import _core
 from formation_gym import spec as _spec
-from formation_gym.errors import ActionError, PreconditionError
+from formation_gym.errors import ActionError, OptionsError, PreconditionError
 from formation_gym.scenarios import ScenarioLike, load_source, plain
 
 REWARD_TERMS = tuple(_core.Env.reward_term_names())
@@ -109,7 +110,7 @@ class raw_env(ParallelEnv):
 
     def __init__(self, scenario: ScenarioLike = "paper_fig1_v0", render_mode: str | None = None, **options: Any):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(
+            raise OptionsError(
                 f"render_mode: must be one of {self.metadata['render_modes']} or None, got {render_mode!r}"
             )
         self._scenario = load_source(scenario)  # a Scenario, or a Family (new layout per reset)
@@ -166,6 +167,8 @@ class raw_env(ParallelEnv):
     def step(self, actions: dict[str, Any]):
         if not self.agents:
             raise PreconditionError("the episode has ended: call reset()")
+        if not isinstance(actions, Mapping):
+            raise ActionError(f"actions: must be a dict of agent name -> action, got {type(actions).__name__}")
         missing = [a for a in self.agents if a not in actions]
         if missing:
             raise ActionError(f"{missing[0]}: no action given (every live agent needs one)")

@@ -201,7 +201,7 @@ impl EnvOptions {
             }
         }
         let dt = sc.sim().dt;
-        if self.cbf_kappa * dt > 1.0 {
+        if self.shield == Shield::Cbf && self.cbf_kappa * dt > 1.0 {
             return Err(Error::options("cbf_kappa", format!("kappa * dt must be <= 1, got {} * {dt}", self.cbf_kappa)));
         }
         if self.shield == Shield::Paper && self.mode == Mode::Residual {

@@ -46,7 +46,7 @@ pub fn load(name: &str) -> Result<Scenario> {
     if is_family_text(t) {
         return Err(Error::invalid(
             "scenario",
-            format!("{name:?} is a scenario family, not a scenario: draw one with a seed (Family::sample)"),
+            format!("{name:?} is a scenario family, not a scenario: draw one with sample_scenario({name:?}, seed)"),
         ));
     }
     Scenario::from_json(t)
