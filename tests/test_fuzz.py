@@ -945,11 +945,12 @@ def test_an_action_of_the_wrong_type_is_an_action_error_naming_the_agent(value):
     assert str(e.value).startswith("agent_0: "), e.value
 
 
-SEEDS_REASON = (
-    "BatchEnv.reset(seed=1.5 / np.array(3)) raises a bare TypeError ('float' object is not iterable, "
-    "iteration over a 0-d array) and seed='3' is read as a list of seeds: python/formation_gym/batch.py "
-    "(_seeds), Python faces owner"
-)
+def test_a_zero_dimensional_integer_array_is_a_seed():
+    env = fg.BatchEnv("paper_fig1_v0", num_envs=2, reset_noise=0.1)
+    a, _ = env.reset(seed=np.array(3))
+    a = a.copy()
+    b, _ = env.reset(seed=3)
+    np.testing.assert_array_equal(a, b)
 
 
 @pytest.mark.parametrize(
@@ -959,21 +960,8 @@ SEEDS_REASON = (
         pytest.param(lambda: fg.sample_scenario("random_sparse_v0", math.nan), id="sample-nan"),
         pytest.param(lambda: fg.sample_scenario("random_sparse_v0", 1.5), id="sample-1.5"),
         pytest.param(lambda: fg.sample_scenario("random_sparse_v0", [0, 1]), id="sample-list"),
-        pytest.param(
-            lambda: fg.BatchEnv("paper_fig1_v0", num_envs=2).reset(seed=1.5),
-            id="batch-1.5",
-            marks=pytest.mark.xfail(strict=True, reason=SEEDS_REASON),
-        ),
-        pytest.param(
-            lambda: fg.BatchEnv("paper_fig1_v0", num_envs=2).reset(seed=np.array(3)),
-            id="batch-0d",
-            marks=pytest.mark.xfail(strict=True, reason=SEEDS_REASON),
-        ),
-        pytest.param(
-            lambda: fg.BatchEnv("paper_fig1_v0", num_envs=2).reset(seed="3"),
-            id="batch-str",
-            marks=pytest.mark.xfail(strict=True, reason=SEEDS_REASON),
-        ),
+        pytest.param(lambda: fg.BatchEnv("paper_fig1_v0", num_envs=2).reset(seed=1.5), id="batch-1.5"),
+        pytest.param(lambda: fg.BatchEnv("paper_fig1_v0", num_envs=2).reset(seed="3"), id="batch-str"),
     ],
 )
 def test_a_seed_of_the_wrong_type_is_an_error_naming_the_seed(call):
@@ -1096,12 +1084,6 @@ def test_binding_messages_have_no_python_internals(call):
     check_error(e.value)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="load_family(dict) goes through json.dumps: a NaN anywhere is 'family: Out of range float values are "
-    "not JSON compliant', naming no field (a scenario dict says 'r_safe: must be a finite number, got NaN'): "
-    "python/formation_gym/scenarios.py (load_family), Python faces owner",
-)
 def test_a_family_dict_with_a_value_json_cannot_hold_is_a_scenario_error():
     fam = FAMILIES["random_sparse_v0"]
     with pytest.raises(ScenarioError, match=r"^family: "):
@@ -1110,12 +1092,6 @@ def test_a_family_dict_with_a_value_json_cannot_hold_is_a_scenario_error():
         fg.load_family(with_value(fam, ("r_safe",), math.nan))
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BatchEnv.scenario_of(-1 or 2**64) raises a bare OverflowError, scenario_of(1.5) and positions('0') "
-    "a TypeError naming no argument, positions(1.5) an IndexError: python/formation_gym/batch.py "
-    "(positions, scenario_of) and rust/py/src/batch.rs, binding owner",
-)
 @pytest.mark.parametrize(
     "method, b",
     [("scenario_of", -1), ("scenario_of", 2**64), ("scenario_of", 1.5), ("positions", 1.5), ("positions", "0")],
@@ -1126,11 +1102,6 @@ def test_an_env_index_of_the_wrong_type_or_range_is_an_options_error_naming_b(me
         getattr(env, method)(b)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="simulate(controller=None or 1) raises TypeError \"'None' is not an instance of 'str'\", naming no "
-    "setting: python/formation_gym/sim.py or rust/py/src/sim.rs, binding owner",
-)
 @pytest.mark.parametrize("controller", [None, 1])
 def test_a_controller_of_the_wrong_type_names_the_setting(controller):
     with pytest.raises((OptionsError, TypeError), match=r"^controller: "):

@@ -27,17 +27,26 @@ __all__ = ["BatchEnv", "FormationVectorEnv"]
 _SEED_END = 2**64
 
 
+def _is_int(x: Any) -> bool:
+    """An integer (Python or NumPy, 0-d arrays included), not a bool."""
+    if isinstance(x, np.ndarray):
+        return x.ndim == 0 and x.dtype.kind in "iu"
+    return isinstance(x, (int, np.integer)) and not isinstance(x, bool)
+
+
 def _seeds(seed, b: int):
     if seed is None:
         return None
-    if isinstance(seed, (int, np.integer)):
+    if _is_int(seed):
         s = int(seed)
         if not s >= 0 or s + b > _SEED_END:
-            raise OptionsError(f"seed: env b gets seed + b, so seed must be in [0, 2**64 - {b}], got {s}")
+            raise OptionsError(f"seed: env b gets seed + b, so seed must be an integer in [0, 2**64 - {b}], got {s}")
         return [s + i for i in range(b)]
+    if isinstance(seed, (str, bytes)) or not hasattr(seed, "__len__") or not all(_is_int(x) for x in seed):
+        raise OptionsError(f"seed: must be an integer, {b} integers or None, got {seed!r:.60}")
     seeds = [int(x) for x in seed]
     if len(seeds) != b:
-        raise OptionsError(f"seed: expected an int or {b} seeds, got {len(seeds)}")
+        raise OptionsError(f"seed: expected an integer or {b} seeds, got {len(seeds)}")
     return seeds
 
 
@@ -127,15 +136,20 @@ class BatchEnv:
     def bytes_per_env(self) -> int:
         return self._core.bytes_per_env
 
+    def _env_index(self, b: Any) -> int:
+        if not _is_int(b):
+            raise OptionsError(f"b: must be an integer env index, got {b!r:.60}")
+        if not 0 <= int(b) < self.num_envs:
+            raise OptionsError(f"b: env {int(b)} does not exist ({self.num_envs} envs)")
+        return int(b)
+
     def positions(self, b: int) -> np.ndarray:
         """Positions of env b's robots, (N, 2) float64, a copy."""
-        if not 0 <= b < self.num_envs:
-            raise OptionsError(f"b: env {b} does not exist ({self.num_envs} envs)")
-        return self._out["positions"][b].copy()
+        return self._out["positions"][self._env_index(b)].copy()
 
     def scenario_of(self, b: int) -> _core.Scenario:
         """Env b's scenario (for a family, the layout drawn at its last reset)."""
-        return self._core.scenario_of(b)
+        return self._core.scenario_of(self._env_index(b))
 
 
 class FormationVectorEnv(gym.vector.VectorEnv):

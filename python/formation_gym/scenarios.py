@@ -51,17 +51,40 @@ def load_family(path_or_name: str | os.PathLike[str] | Family) -> Family:
     if isinstance(path_or_name, Mapping):
         import json
 
-        try:
-            text = json.dumps(plain(path_or_name), allow_nan=False)
-        except (TypeError, ValueError) as e:
-            raise ScenarioError(
-                f"family: {e} (a family dict holds JSON values: numbers, strings, lists, dicts)"
-            ) from None
-        return Family.from_json(text)
+        doc = plain(path_or_name)
+        bad = _first_non_json(doc, "")
+        if bad is not None:
+            raise ScenarioError(f"{bad[0] or 'family'}: {bad[1]}")
+        return Family.from_json(json.dumps(doc))
     path = _fspath(path_or_name, "family")
     if os.path.isfile(path):
         return _from_file(path, Family.from_json)
     return Family.builtin(path)
+
+
+def _first_non_json(obj: Any, path: str) -> tuple[str, str] | None:
+    """The path and the reason of the first value JSON cannot hold (NaN, inf, bytes, ...)."""
+    import math
+
+    if isinstance(obj, Mapping):
+        for k, v in obj.items():
+            if not isinstance(k, str):
+                return path, f"keys must be strings, got {k!r:.40}"
+            r = _first_non_json(v, f"{path}.{k}" if path else k)
+            if r is not None:
+                return r
+        return None
+    if isinstance(obj, list):
+        for i, v in enumerate(obj):
+            r = _first_non_json(v, f"{path}[{i}]")
+            if r is not None:
+                return r
+        return None
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return path, f"must be a finite number, got {obj}"
+    if obj is None or isinstance(obj, (str, int, float)):
+        return None
+    return path, f"expected a number, a string, a list or an object, got {type(obj).__name__}"
 
 
 def _fspath(obj: Any, what: str) -> str:

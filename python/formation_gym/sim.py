@@ -92,6 +92,10 @@ def simulate(
         []
     """
     sc = resolve(scenario, **overrides)
+    if not isinstance(controller, str):
+        from formation_gym.errors import OptionsError
+
+        raise OptionsError(f"controller: must be the name of a reference controller, got {controller!r:.60}")
     sim = _core.Simulator(sc, controller)
     total = sim.total_steps
     # Always in chunks: the core runs a chunk without the GIL, and Python raises a pending
