@@ -181,7 +181,8 @@ fn rows_do_not_depend_on_the_thread_count() {
 #[test]
 fn a_cancelled_run_stops_with_an_error() {
     let fams = vec![builtin::family("random_sparse_v0").unwrap()];
-    let jobs: Vec<Job> = (0..50).map(|e| Job { family: 0, episode: e, seed: e, controller: Controller::Paper }).collect();
+    let jobs: Vec<Job> =
+        (0..50).map(|e| Job { family: 0, episode: e, seed: e, controller: Controller::Paper }).collect();
     let cancel = AtomicBool::new(true);
     let finished = Finished::default();
     let e = run_jobs(&fams, &jobs, 2, &finished, &cancel).unwrap_err();

@@ -36,8 +36,13 @@ pub const CBF_MARGIN: Real = 0.1;
 pub const CBF_KAPPA: Real = 20.0;
 
 impl Controller {
-    pub const ALL: [Controller; 5] =
-        [Controller::Paper, Controller::PaperNoDiffusion, Controller::PaperNoIntegral, Controller::NominalCbf, Controller::Zero];
+    pub const ALL: [Controller; 5] = [
+        Controller::Paper,
+        Controller::PaperNoDiffusion,
+        Controller::PaperNoIntegral,
+        Controller::NominalCbf,
+        Controller::Zero,
+    ];
 
     pub fn name(self) -> &'static str {
         NAMES[Controller::ALL.iter().position(|b| *b == self).expect("listed")]
