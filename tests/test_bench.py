@@ -257,6 +257,9 @@ def test_paper_no_diffusion_with_dopri5_is_the_converged_sliding_solution():
     bench families use; at the default h = 1.25 ms it is 70% too high."""
 
     def fpeak(**sim):
+        # Without the exact free-space steps: with them the metrics are sampled once per env step
+        # in free space (not at every substep), which lowers a sampled peak (see the issue 13 note).
+        sim = {"exact_free_space": False, **sim}
         return fg.simulate("paper_fig1_v0", controller="paper_no_diffusion", sim=sim).metrics["formation_error_peak"]
 
     fine = [fpeak(integrator="rk4", substeps=s) for s in (8, 32, 128)]
