@@ -27,6 +27,7 @@ from formation_gym.scenarios import (
     load_scenario,
     sample_scenario,
 )
+from formation_gym.server import serve
 from formation_gym.sim import Trajectory, simulate
 from formation_gym.single import FormationSingleEnv, make_single
 
@@ -59,5 +60,6 @@ __all__ = [
     "make_single",
     "parallel_env",
     "load_scenario",
+    "serve",
     "simulate",
 ]

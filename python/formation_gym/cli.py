@@ -186,6 +186,22 @@ def _number(text: str) -> int:
     return int(v)
 
 
+def cmd_serve(args: argparse.Namespace) -> int:
+    import time
+
+    from formation_gym.server import serve
+
+    server = serve(args.host, args.port, threads=args.threads, token_file=args.token_file, insecure=args.insecure)
+    print(f"formation-gym: serving dm_env_rpc on {server.address} (Ctrl-C or SIGTERM to stop)", flush=True)
+    try:
+        while True:
+            time.sleep(0.2)
+    except KeyboardInterrupt:
+        server.stop(args.grace)
+        print("formation-gym: stopped", file=sys.stderr)
+    return 0
+
+
 def cmd_list(args: argparse.Namespace) -> int:
     print("\n".join(builtin_names()))
     print("\n".join(f"{n} (family)" for n in family_names()))
@@ -280,11 +296,25 @@ def parser() -> argparse.ArgumentParser:
     t.add_argument("--learning-rate", type=float, help="Adam step size (default 3e-4)")
     t.add_argument("--n-steps", type=_int_at_least(1), help="decisions per env per rollout (default 64)")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
+    sv = sub.add_parser(
+        "serve",
+        help="serve the envs over dm_env_rpc (gRPC) to trainers in other processes and on other machines",
+        description="Serve the envs over dm_env_rpc v1 (gRPC). Clients: any dm_env_rpc client, or"
+        " formation_gym.remote.parallel_env / formation_gym.remote.BatchEnv. Binds 127.0.0.1 by default;"
+        " another address needs a token (--token-file, or the FORMATION_GYM_TOKEN environment variable) or"
+        " --insecure. Ctrl-C or SIGTERM stop it gracefully.",
+    )
+    sv.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
+    sv.add_argument("--port", type=_int_at_least(0), default=50051, help="port (default 50051; 0 = a free port)")
+    sv.add_argument("--threads", type=_int_at_least(1), default=2, help="server threads (default 2)")
+    sv.add_argument("--token-file", help="clients must send 'authorization: Bearer <first line of this file>'")
+    sv.add_argument("--insecure", action="store_true", help="allow a non-loopback --host without a token (warns)")
+    sv.add_argument("--grace", type=float, default=2.0, help="seconds in-flight steps get at shutdown (default 2)")
     sub.add_parser("list", help="list the built-in scenarios and scenario families")
     return ap
 
 
-COMMANDS = {"run": cmd_run, "bench": cmd_bench, "train": cmd_train, "list": cmd_list}
+COMMANDS = {"run": cmd_run, "bench": cmd_bench, "train": cmd_train, "serve": cmd_serve, "list": cmd_list}
 
 
 def _one_line(e: BaseException) -> str:

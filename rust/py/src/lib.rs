@@ -7,6 +7,7 @@ mod env;
 mod errors;
 mod outputs;
 mod scenario;
+mod server;
 mod shared;
 mod sim;
 
@@ -25,6 +26,8 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(scenario::is_family, m)?)?;
     m.add_function(wrap_pyfunction!(scenario::builtin_names, m)?)?;
     m.add_function(wrap_pyfunction!(scenario::builtin_text, m)?)?;
+    m.add_class::<server::PyServer>()?;
+    m.add_function(wrap_pyfunction!(server::serve, m)?)?;
     errors::register(m)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())

@@ -1,0 +1,98 @@
+//! The environment server (`formation_server`) started from Python: `serve(...)` returns a
+//! `Server` with `.port` and `.stop(grace)`; the server runs on its own threads, without the GIL.
+
+use std::sync::Mutex;
+use std::time::Duration;
+
+use formation_server::{Config, ServerHandle};
+use pyo3::exceptions::{PyOSError, PyRuntimeError};
+use pyo3::prelude::*;
+
+use crate::errors::to_py;
+use crate::outputs::count_arg;
+
+/// A running dm_env_rpc server (see `formation_gym.serve`).
+#[pyclass(module = "formation_gym._core", name = "Server", frozen)]
+pub struct PyServer {
+    handle: Mutex<Option<ServerHandle>>,
+    port: u16,
+    host: String,
+}
+
+/// Binds and starts serving; returns once the port is bound. `port=0` picks a free port;
+/// defaults: port 50051, 2 threads.
+#[pyfunction]
+#[pyo3(signature = (host="127.0.0.1", port=None, threads=None, token=None, insecure=false))]
+pub(crate) fn serve(
+    py: Python<'_>,
+    host: &str,
+    port: Option<&Bound<'_, PyAny>>,
+    threads: Option<&Bound<'_, PyAny>>,
+    token: Option<String>,
+    insecure: bool,
+) -> PyResult<PyServer> {
+    let port = port.map_or(Ok(50051), |p| count_arg("port", p))?;
+    let port = u16::try_from(port)
+        .map_err(|_| to_py(formation_core::Error::setting("port", format!("must be in 0..=65535, got {port}"))))?;
+    let threads = threads.map_or(Ok(2), |t| count_arg("threads", t))?;
+    formation_core::env::batch::check_threads("threads", threads).map_err(to_py)?;
+    let config = Config { host: host.to_string(), port, token, insecure, threads, ..Config::default() };
+    let handle = py.detach(|| formation_server::serve(config)).map_err(PyOSError::new_err)?;
+    Ok(PyServer { port: handle.port(), host: host.to_string(), handle: Mutex::new(Some(handle)) })
+}
+
+#[pymethods]
+impl PyServer {
+    /// The bound port.
+    #[getter]
+    fn port(&self) -> u16 {
+        self.port
+    }
+    /// `host:port` to connect to.
+    #[getter]
+    fn address(&self) -> String {
+        format!("{}:{}", self.host, self.port)
+    }
+    /// Worlds held (0 after stop).
+    #[getter]
+    fn worlds(&self) -> usize {
+        self.handle.lock().map_or(0, |h| h.as_ref().map_or(0, |h| h.worlds()))
+    }
+    /// Open connections (0 after stop).
+    #[getter]
+    fn connections(&self) -> usize {
+        self.handle.lock().map_or(0, |h| h.as_ref().map_or(0, |h| h.connections()))
+    }
+    /// Whether it is serving.
+    #[getter]
+    fn running(&self) -> bool {
+        self.handle.lock().is_ok_and(|h| h.is_some())
+    }
+    /// Stops: in-flight replies are delivered, streams end with UNAVAILABLE, and after `grace`
+    /// seconds the rest is cut; returns once the port is free. A second call does nothing.
+    #[pyo3(signature = (grace=2.0))]
+    fn stop(&self, py: Python<'_>, grace: f64) -> PyResult<()> {
+        if !(grace.is_finite() && grace >= 0.0) {
+            return Err(to_py(formation_core::Error::setting("grace", format!("must be >= 0 seconds, got {grace}"))));
+        }
+        let handle = self.handle.lock().map_err(|_| PyRuntimeError::new_err("the server's lock is poisoned"))?.take();
+        if let Some(h) = handle {
+            py.detach(|| h.stop(Duration::from_secs_f64(grace.min(3600.0))));
+        }
+        Ok(())
+    }
+    fn __repr__(&self) -> String {
+        format!("Server(address={:?}, running={})", self.address(), self.running())
+    }
+}
+
+impl Drop for PyServer {
+    fn drop(&mut self) {
+        // A server whose handle is garbage-collected stops, instead of leaking its port.
+        if let Ok(mut h) = self.handle.lock() {
+            if let Some(h) = h.take() {
+                h.stop(Duration::from_secs(1));
+            }
+        }
+    }
+}
