@@ -132,10 +132,10 @@ class BatchVecEnv(VecEnv):
     def reset(self) -> np.ndarray:
         if any(s is None for s in self._seeds):  # unseeded: fresh entropy, never another process's layouts
             self.seed(None)
-        self.batch.reset(seed=[int(self._seeds[b * self.k]) for b in range(self.B)])  # type: ignore[arg-type]
+        self.batch.reset(seed=[int(self._seeds[b * self.k]) for b in range(self.B)])
         self._reset_seeds()
         self._note_layouts(np.ones(self.B, dtype=bool))
-        self.reset_infos = [{} for _ in range(self.num_envs)]
+        self.reset_infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
         return self._obs()
 
     def step_async(self, actions: np.ndarray) -> None:
