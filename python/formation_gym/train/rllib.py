@@ -1,0 +1,90 @@
+"""RLlib (new API stack): PPO with one shared module for all robots, env runners as Ray actors.
+
+The env of each runner is RLlib's ``ParallelPettingZooEnv`` over ``parallel_env``; its layout
+stream is seeded from the run's seed and the runner's ``worker_index`` / ``vector_index``
+(``copy_seed``), so the runners of a run never collect the same layouts (RLlib resets its envs
+unseeded). Every agent maps to the module ``"shared"`` (parameter sharing, the local
+observation). ``ray.init(address=...)`` joins a cluster: ``ray start --head --port=6379`` on one
+machine, ``ray start --address=HEAD:6379`` on each other, then ``ray_address="HEAD:6379"``.
+
+Example (needs ``pip install "ray[rllib]" torch``):
+    >>> from formation_gym.train import rllib  # doctest: +SKIP
+    >>> algo = rllib.config("random_n4_v0", seed=0, num_env_runners=2).build_algo()  # doctest: +SKIP
+    >>> algo.train()["env_runners"]["num_env_steps_sampled"]  # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+__all__ = ["ENV_NAME", "config", "make_env", "runner_layouts"]
+
+ENV_NAME = "formation_gym_parallel"
+
+
+def make_env(env_config: Any):
+    """The creator RLlib calls in every runner: ``ParallelPettingZooEnv(parallel_env(...))``
+    with its layout stream seeded apart (``env_config``: ``scenario``, ``seed``, ``options``)."""
+    from ray.rllib.env.wrappers.pettingzoo_env import ParallelPettingZooEnv
+
+    import formation_gym as fg
+    from formation_gym.train.torchrl_env import copy_seed
+
+    env = fg.parallel_env(env_config["scenario"], **env_config.get("options", {}))
+    worker = int(getattr(env_config, "worker_index", 0))
+    vector = int(getattr(env_config, "vector_index", 0))
+    env.reset(seed=copy_seed(int(env_config.get("seed", 0)), 1000 * worker + vector))
+    return ParallelPettingZooEnv(env)
+
+
+def config(
+    scenario: str = "random_n4_v0",
+    *,
+    seed: int = 0,
+    num_env_runners: int = 2,
+    train_batch: int = 2000,
+    minibatch: int = 500,
+    epochs: int = 2,
+    options: dict | None = None,
+):
+    """A ``PPOConfig`` (new API stack) for ``scenario`` with one shared module.
+
+    ``train_batch`` counts env steps (each holds k agent steps); ``options`` are env options
+    (default: residual mode, the cbf shield, a 0.1 s decision period, a 2 m/s residual).
+    """
+    from ray.rllib.algorithms.ppo import PPOConfig
+    from ray.rllib.core.rl_module.multi_rl_module import MultiRLModuleSpec
+    from ray.rllib.core.rl_module.rl_module import RLModuleSpec
+    from ray.tune.registry import register_env
+
+    register_env(ENV_NAME, make_env)
+    opts = {"mode": "residual", "shield": "cbf", "action_repeat": 10, "residual_scale": 2.0}
+    opts.update(options or {})
+    return (
+        PPOConfig()
+        .environment(ENV_NAME, env_config={"scenario": scenario, "seed": seed, "options": opts})
+        .env_runners(num_env_runners=num_env_runners, num_envs_per_env_runner=1, num_cpus_per_env_runner=1)
+        .learners(num_learners=0)
+        .multi_agent(policies={"shared"}, policy_mapping_fn=lambda agent_id, *args, **kwargs: "shared")
+        .rl_module(rl_module_spec=MultiRLModuleSpec(rl_module_specs={"shared": RLModuleSpec()}))
+        .training(train_batch_size_per_learner=train_batch, minibatch_size=minibatch, num_epochs=epochs)
+        .debugging(seed=seed)
+    )
+
+
+def _layouts_of(runner) -> list[str]:
+    # MultiAgentEnvRunner.env: SyncVectorMultiAgentEnv -> envs[i] (OrderEnforcing) -> ParallelPettingZooEnv
+    return [e.unwrapped.par_env.scenario.name for e in runner.env.envs]
+
+
+def _node_of(runner) -> str:
+    import ray
+
+    return ray.get_runtime_context().get_node_id()
+
+
+def runner_layouts(algo) -> list[tuple[str, list[str]]]:
+    """(node id, current layout names) of each remote env runner of ``algo``."""
+    nodes = algo.env_runner_group.foreach_env_runner(_node_of, local_env_runner=False)
+    names = algo.env_runner_group.foreach_env_runner(_layouts_of, local_env_runner=False)
+    return list(zip(nodes, names))
