@@ -48,3 +48,20 @@ def test_three_iterations_on_two_nodes_with_distinct_layouts_and_a_checkpoint(tw
     restored = Algorithm.from_checkpoint(path)
     assert restored.train()["env_runners"]["num_env_steps_sampled_lifetime"] > 0
     restored.stop()
+
+
+def test_cli_backend_rllib_trains_and_saves(two_node_cluster, tmp_path, capsys):
+    import json
+
+    from ray.rllib.algorithms.algorithm import Algorithm
+
+    from formation_gym import cli
+
+    out = tmp_path / "run"
+    argv = ["train", "random_n4_v0", "--backend", "rllib", "--steps", "20000", "--quiet", "--out", str(out)]
+    assert cli.main(argv) == 0
+    run = json.loads((out / "run.json").read_text())
+    assert run["backend"] == "rllib" and run["env_steps"] >= 20000 and run["env_runners"] == 2
+    assert (out / "curve.csv").read_text().startswith("env_steps,wall_s,episode_return_mean")
+    Algorithm.from_checkpoint(run["checkpoint"]).stop()
+    assert "env runners" in capsys.readouterr().out

@@ -162,6 +162,15 @@ def cmd_train(args: argparse.Namespace) -> int:
         v = getattr(args, name)
         if v is not None:
             setattr(cfg, name, v)
+    if args.backend == "rllib":
+        from formation_gym.train import rllib
+
+        run = rllib.train(cfg, args.out, ray_address=args.ray_address, progress=not args.quiet)
+        print(
+            f"{run['env_steps']} env steps in {run['wall_s']} s ({run['env_steps_per_s']:.0f} env steps/s) on "
+            f"{run['env_runners']} env runners; wrote rllib_checkpoint/, curve.csv, run.json to {args.out}/"
+        )
+        return 0
     from formation_gym.train.trainer import train
 
     run = train(cfg, args.out, progress=not args.quiet)
@@ -295,6 +304,13 @@ def parser() -> argparse.ArgumentParser:
     )
     t.add_argument("--learning-rate", type=float, help="Adam step size (default 3e-4)")
     t.add_argument("--n-steps", type=_int_at_least(1), help="decisions per env per rollout (default 64)")
+    t.add_argument(
+        "--backend",
+        choices=["sb3", "rllib"],
+        default="sb3",
+        help="sb3 (default: the bench checkpoint) or rllib (PPO with env runners as Ray actors; the rllib extra)",
+    )
+    t.add_argument("--ray-address", default=None, help="ray.init(address=...) for --backend rllib (default: local)")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     sv = sub.add_parser(
         "serve",

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 from typing import Any
 
-__all__ = ["ENV_NAME", "config", "make_env", "runner_layouts"]
+__all__ = ["ENV_NAME", "config", "make_env", "runner_layouts", "train"]
 
 ENV_NAME = "formation_gym_parallel"
 
@@ -88,3 +88,62 @@ def runner_layouts(algo) -> list[tuple[str, list[str]]]:
     nodes = algo.env_runner_group.foreach_env_runner(_node_of, local_env_runner=False)
     names = algo.env_runner_group.foreach_env_runner(_layouts_of, local_env_runner=False)
     return list(zip(nodes, names))
+
+
+def train(cfg, out: str, *, ray_address: str | None = None, progress: bool = True) -> dict[str, Any]:
+    """``formation-gym train --backend rllib``: PPO iterations until ``cfg.steps`` env steps (of dt)
+    or ``cfg.max_minutes``; writes ``OUT/rllib_checkpoint/`` (``Algorithm.from_checkpoint``),
+    ``curve.csv`` (per iteration: env steps, wall time, mean episode return) and ``run.json``.
+    ``cfg`` is a ``trainer.TrainConfig`` (family, seed, env options); RLlib's own PPO settings
+    are ``config``'s defaults. The checkpoint is RLlib's, not the bench's NumPy format."""
+    import csv
+    import json
+    import math
+    import os
+    import time
+
+    import ray
+    from tqdm import tqdm
+
+    os.makedirs(out, exist_ok=True)
+    if not ray.is_initialized():
+        ray.init(address=ray_address, include_dashboard=False, log_to_driver=False)
+    cpus = max(1, int(ray.cluster_resources().get("CPU", 1)))
+    opts = {k: v for k, v in cfg.env_options().items()}
+    algo = config(cfg.family, seed=cfg.seed, num_env_runners=cpus, options=opts).build_algo()
+    t0 = time.time()
+    deadline = t0 + 60 * cfg.max_minutes if cfg.max_minutes > 0 else math.inf
+    rows = []
+    bar = tqdm(total=cfg.steps, unit="step", unit_scale=True, disable=not progress, desc=f"rllib seed {cfg.seed}")
+    env_steps = 0
+    while env_steps < cfg.steps and time.time() < deadline:
+        r = algo.train()
+        decisions = int(r["env_runners"]["num_env_steps_sampled_lifetime"])
+        env_steps = decisions * cfg.action_repeat
+        ret = r["env_runners"].get("episode_return_mean", float("nan"))
+        rows.append({"env_steps": env_steps, "wall_s": round(time.time() - t0, 2), "episode_return_mean": ret})
+        bar.n = min(env_steps, cfg.steps)
+        bar.refresh()
+    bar.close()
+    with open(os.path.join(out, "curve.csv"), "w", newline="", encoding="utf-8") as f:
+        w = csv.DictWriter(f, fieldnames=["env_steps", "wall_s", "episode_return_mean"])
+        w.writeheader()
+        w.writerows(rows)
+    path = algo.save_to_path(os.path.abspath(os.path.join(out, "rllib_checkpoint")))
+    wall = time.time() - t0
+    algo.stop()
+    run = {
+        "backend": "rllib",
+        "env_options": opts,
+        "env_steps": env_steps,
+        "wall_s": round(wall, 1),
+        "env_steps_per_s": round(env_steps / wall, 1),
+        "iterations": len(rows),
+        "env_runners": cpus,
+        "checkpoint": str(path),
+        "best": {"env_steps": env_steps, "eval_success": float("nan")},
+    }
+    with open(os.path.join(out, "run.json"), "w", encoding="utf-8") as f:
+        json.dump(run, f, indent=1)
+        f.write("\n")
+    return run
