@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 
-__all__ = ["box", "agent_info_keys", "OUTPUT_OF_STEP"]
+__all__ = ["box", "agent_info_keys", "info_plan", "OUTPUT_OF_STEP"]
 
 #: Outputs that a step returns on its own (not in infos).
 OUTPUT_OF_STEP = ("obs", "reward", "terminated", "truncated")
@@ -32,16 +32,23 @@ def box(array_spec: dict[str, Any], shape: tuple[int, ...] | None = None) -> spa
     return spaces.Box(lo, hi, tuple(array_spec["shape"]) if shape is None else shape, dtype)
 
 
-def agent_info_keys(spec: dict[str, Any]) -> list[str]:
-    """The keys of a PettingZoo agent's info dict, in schema order: every per-agent output
-    but the observation and the reward (``reward_terms`` as ``reward/<term>``), then every
-    per-env scalar output (flags and episode statistics) but terminated/truncated."""
-    keys: list[str] = []
+def info_plan(spec: dict[str, Any]) -> list[tuple[str, str, bool, int | None]]:
+    """What a PettingZoo agent's info dict holds, in schema order: (info key, output name, per
+    agent, column or None). Every per-agent output but the observation and the reward
+    (``reward_terms`` as ``reward/<term>``, one column each), then every per-env scalar output
+    (flags and episode statistics) but terminated/truncated."""
+    plan: list[tuple[str, str, bool, int | None]] = []
     for o in spec["outputs"]:
-        if o["name"] in OUTPUT_OF_STEP:
+        name = o["name"]
+        if name in OUTPUT_OF_STEP:
             continue
-        if o["name"] == "reward_terms":
-            keys += [f"reward/{t}" for t in spec["reward_terms"]]
+        if name == "reward_terms":
+            plan += [(f"reward/{t}", name, True, j) for j, t in enumerate(spec["reward_terms"])]
         elif o["per_agent"] or o["shape"] == []:
-            keys.append(o["name"])
-    return keys
+            plan.append((name, name, o["per_agent"], None))
+    return plan
+
+
+def agent_info_keys(spec: dict[str, Any]) -> list[str]:
+    """The keys of a PettingZoo agent's info dict, in schema order (see ``info_plan``)."""
+    return [key for key, *_ in info_plan(spec)]

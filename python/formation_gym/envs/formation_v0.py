@@ -127,16 +127,7 @@ class raw_env(ParallelEnv):
         self._act_space = _spec.box(self.spec["action"])
         self.state_space = _spec.box(self.spec["state"])
         # (info key, output name, per agent, column or None): what every agent's info holds.
-        self._info_plan: list[tuple[str, str, bool, int | None]] = []
-        for o in self.spec["outputs"]:
-            name = o["name"]
-            if name in _spec.OUTPUT_OF_STEP:
-                continue
-            if name == "reward_terms":
-                self._info_plan += [(f"reward/{t}", name, True, j) for j, t in enumerate(self.spec["reward_terms"])]
-            elif o["per_agent"] or o["shape"] == []:
-                self._info_plan.append((name, name, o["per_agent"], None))
-        assert [key for key, *_ in self._info_plan] == _spec.agent_info_keys(self.spec)
+        self._info_plan = _spec.info_plan(self.spec)
         self._stepped = False
         self._renderer = None
         self._fig = None

@@ -92,15 +92,7 @@ class RemoteParallelEnv(raw_env):
         self._obs_space = _spec.box(self.spec["observation"])
         self._act_space = _spec.box(self.spec["action"])
         self.state_space = _spec.box(self.spec["state"])
-        self._info_plan = []
-        for o in self.spec["outputs"]:
-            name = o["name"]
-            if name in _spec.OUTPUT_OF_STEP:
-                continue
-            if name == "reward_terms":
-                self._info_plan += [(f"reward/{t}", name, True, j) for j, t in enumerate(self.spec["reward_terms"])]
-            elif o["per_agent"] or o["shape"] == []:
-                self._info_plan.append((name, name, o["per_agent"], None))
+        self._info_plan = _spec.info_plan(self.spec)
         self._stepped = False
         self._renderer = None
         self._fig = None
