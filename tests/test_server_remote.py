@@ -162,18 +162,22 @@ def test_open_step_close_cycles_leave_no_threads_or_worlds():
         env.reset(seed=i)
         env.step({a: np.zeros(2, np.float32) for a in env.agents})
         env.close()
-    deadline = time.monotonic() + 3
+
+    def wait_for(condition, seconds=15.0):
+        deadline = time.monotonic() + seconds
+        while not condition() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        return condition()
+
+    # Threads first: counts() opens a connection whose own closing threads live briefly.
+    assert wait_for(lambda: threading.active_count() <= base_threads + 1), threading.enumerate()
 
     # Connections of earlier tests may still be closing when `base` is read: at most base.
     def settled():
         w, c = counts()
-        return w == base[0] and c <= base[1] and threading.active_count() <= base_threads + 1
+        return w == base[0] and c <= base[1]
 
-    while time.monotonic() < deadline and not settled():
-        time.sleep(0.05)
-    assert threading.active_count() <= base_threads + 1
-    w, c = counts()
-    assert w == base[0] and c <= base[1], (w, c, base)
+    assert wait_for(settled), (counts(), base)
 
 
 def test_supersuit_concat_vec_envs_with_2_subprocess_workers_against_one_server():
