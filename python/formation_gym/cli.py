@@ -244,7 +244,7 @@ def parser() -> argparse.ArgumentParser:
         default=",".join(CONTROLLERS),
         help="comma-separated: "
         + ", ".join(CONTROLLERS)
-        + ", py:module:function[:shield[:mode]] for a Python policy (shield none/paper/cbf, mode replace/residual;"
+        + ", py:module:function[:shield[:mode]] for a Python policy (shield none/paper/cbf, mode replace/residual/steer;"
         " the module may be in the current directory), or policy:DIR for a checkpoint of formation-gym train"
         " (default: all reference controllers)",
     )
@@ -287,7 +287,7 @@ def parser() -> argparse.ArgumentParser:
         " bench runs as policy:DIR, curve.csv and learning_curve.png",
     )
     t.add_argument("family", help="built-in family name or family JSON path with a fixed shape (e.g. random_n4_v0)")
-    t.add_argument("--mode", choices=["residual", "replace"], default="residual")
+    t.add_argument("--mode", choices=["residual", "replace", "steer"], default="residual")
     t.add_argument("--shield", choices=["none", "paper", "cbf"], default="cbf")
     t.add_argument("--steps", type=_number, default=50_000_000, help="env steps of dt (default 5e7)")
     t.add_argument("--seed", type=_int_at_least(0), default=0)

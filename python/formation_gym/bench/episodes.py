@@ -54,7 +54,8 @@ class PolicyController:
         policy: ``policy(obs) -> actions``, obs (N, obs_dim) float32 as in ``parallel_env``
             (agent order), actions (N, 2) in [-1, 1] (scaled by ``u_max``).
         shield: ``"none"``, ``"paper"`` or ``"cbf"`` (see ``parallel_env``).
-        mode: ``"replace"`` or ``"residual"`` (the action is added to the paper's law).
+        mode: ``"replace"``, ``"residual"`` (the action is added to the paper's law) or
+            ``"steer"`` (the action turns and scales the law's avoidance term).
         options: further env options (``u_max``, ``observation``, ...).
 
     Example:
@@ -126,7 +127,7 @@ POLICY_SPEC = "policy:DIR"
 def parse_controller(spec: str) -> ControllerLike:
     """A controller from its command-line name: a reference controller, or
     ``py:module:function[:shield[:mode]]`` for a Python policy (shield ``none``, ``paper`` or
-    ``cbf``, default ``none``; mode ``replace`` or ``residual``, default ``replace``), or
+    ``cbf``, default ``none``; mode ``replace``, ``residual`` or ``steer``, default ``replace``), or
     ``policy:DIR`` for a checkpoint of ``formation-gym train`` (``checkpoint_controller``). The module
     is looked up on ``sys.path`` and in the current directory. Its name in the tables is the
     function's, with ``+shield`` and ``+mode`` when they are not the defaults.

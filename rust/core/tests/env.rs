@@ -137,3 +137,53 @@ fn residual_scale_sets_the_speed_of_a_unit_residual() {
     let e = Env::new(sc, EnvOptions { residual_scale: Some(1.0), ..EnvOptions::default() }).unwrap_err();
     assert!(e.to_string().starts_with("options.residual_scale: applies to mode 'residual' only"), "{e}");
 }
+
+#[test]
+fn steer_mode_with_zero_actions_is_the_law_and_with_cbf_the_zero_residual() {
+    let sc = builtin::load("paper_fig1_v0").unwrap();
+    for shield in [Shield::None, Shield::Cbf] {
+        let mut steer = Env::new(sc.clone(), EnvOptions { mode: Mode::Steer, ..opts(shield) }).unwrap();
+        let mut residual = Env::new(sc.clone(), EnvOptions { mode: Mode::Residual, ..opts(shield) }).unwrap();
+        for _ in 0..300 {
+            steer.step(&[0.0; 6]).unwrap();
+            residual.step(&[0.0; 6]).unwrap();
+        }
+        assert_eq!(steer.state().y, residual.state().y, "{shield:?}");
+        assert!(steer.state().y[6..12].iter().any(|z| z.abs() > 1e-3), "zeta was never excited: no test");
+    }
+}
+
+#[test]
+fn steer_mode_adds_the_turned_and_scaled_zeta_minus_zeta() {
+    // Same state, then one step: steer (a0, a1) == residual with v = (1 + a1) R(a0 pi/2) zeta - zeta.
+    let sc = builtin::load("paper_fig1_v0").unwrap();
+    let residual_opts = EnvOptions { mode: Mode::Residual, residual_scale: Some(1e3), ..opts(Shield::None) };
+    let mut steer = Env::new(sc.clone(), EnvOptions { mode: Mode::Steer, ..opts(Shield::None) }).unwrap();
+    let mut residual = Env::new(sc, residual_opts).unwrap();
+    for _ in 0..300 {
+        steer.step(&[0.0; 6]).unwrap();
+        residual.step(&[0.0; 6]).unwrap();
+    }
+    let y = steer.state().y.clone();
+    let (a0, a1) = (0.5, -1.0);
+    let mut v = vec![0.0; 6];
+    for i in 0..3 {
+        let (zx, zy) = (y[6 + 2 * i], y[6 + 2 * i + 1]);
+        let (s, c) = (a0 * std::f64::consts::FRAC_PI_2).sin_cos();
+        let k = 1.0 + a1;
+        v[2 * i] = (k * (c * zx - s * zy) - zx) / 1e3;
+        v[2 * i + 1] = (k * (s * zx + c * zy) - zy) / 1e3;
+    }
+    steer.step(&[a0, a1, a0, a1, a0, a1]).unwrap();
+    residual.step(&v).unwrap();
+    let moved = (0..6).map(|j| (steer.state().y[j] - y[j]).abs()).fold(0.0, f64::max);
+    let diff = (0..6).map(|j| (steer.state().y[j] - residual.state().y[j]).abs()).fold(0.0, f64::max);
+    assert!(moved > 1e-4 && diff < 1e-12 * (1.0 + moved), "moved {moved}, differs by {diff}");
+}
+
+#[test]
+fn steer_mode_rejects_the_paper_shield_by_name() {
+    let sc = builtin::load("paper_fig1_v0").unwrap();
+    let e = Env::new(sc, EnvOptions { mode: Mode::Steer, shield: Shield::Paper, ..EnvOptions::default() }).unwrap_err();
+    assert!(e.to_string().starts_with("options.shield: 'paper' adds zeta_i") && e.to_string().contains("'steer'"), "{e}");
+}

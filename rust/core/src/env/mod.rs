@@ -135,7 +135,7 @@ impl Env {
         let r = opts.resolve(&sc)?;
         let (n, m) = (sc.num_agents(), sc.num_obstacles());
         let blocks = spec::obs_blocks(max_degree, r.k_obstacles, opts.observation, n, m);
-        let spec = Arc::new(EnvSpec::new(&r.controlled, n, m, sc.sim().dt, r.max_cycles, blocks));
+        let spec = Arc::new(EnvSpec::new(&r.controlled, n, m, sc.sim().dt, r.max_cycles, blocks, opts.mode));
         let bytes = spec.dims().bytes();
         if bytes > outputs::MAX_ENV_OUTPUT_BYTES {
             return Err(Error::limit(
@@ -460,22 +460,28 @@ impl Env {
         let g = &self.sc.gains;
         // Eq. (6) once for all agents; eq. (2) per agent only where the mode needs it.
         let ug = u_group(centroid(p), l.gamma_of(&self.state.y), self.sc.goal, g.c_p, g.c_i);
-        let residual = self.opts.mode == Mode::Residual;
+        let with_law = self.opts.mode != Mode::Replace;
         for (c, &i) in self.spec.controlled.iter().enumerate() {
-            let a = scale * Vec2::new(actions[2 * c].clamp(-1.0, 1.0), actions[2 * c + 1].clamp(-1.0, 1.0));
-            let law = if residual {
+            let (a0, a1) = (actions[2 * c].clamp(-1.0, 1.0), actions[2 * c + 1].clamp(-1.0, 1.0));
+            let law = if with_law {
                 crate::model::formation::u_formation(i, p, &self.sc.offsets, &self.sc.graph, g.c_f) + ug + zeta[i]
             } else {
                 Vec2::zeros()
             };
+            // What the policy adds to u_i: its velocity, or (steer) zeta_i turned and scaled,
+            // minus zeta_i. Held over the env step like every policy input.
+            let a = match self.opts.mode {
+                Mode::Steer => steer_zeta(zeta[i], a0, a1) - zeta[i],
+                _ => scale * Vec2::new(a0, a1),
+            };
             // (input, u applied, u requested by the policy)
             let (input, u0, req) = match (self.opts.mode, self.opts.shield) {
                 (Mode::Replace, Shield::None) => (AgentInput::Replace(a), a, a),
-                (Mode::Residual, Shield::None) => (AgentInput::Residual(a), law + a, law + a),
+                (Mode::Residual | Mode::Steer, Shield::None) => (AgentInput::Residual(a), law + a, law + a),
                 (Mode::Replace, Shield::Paper) => (AgentInput::ReplacePlusZeta(a), a + zeta[i], a),
-                (Mode::Residual, Shield::Paper) => unreachable!("rejected by EnvOptions::resolve"),
+                (Mode::Residual | Mode::Steer, Shield::Paper) => unreachable!("rejected by EnvOptions::resolve"),
                 (mode, Shield::Cbf) => {
-                    let u_nom = if mode == Mode::Residual { law + a } else { a };
+                    let u_nom = if mode == Mode::Replace { a } else { law + a };
                     let f = cbf_filter(p[i], u_nom, &self.sc.obstacles, self.opts.cbf_margin, self.opts.cbf_kappa);
                     self.cbf_feasible[c] = f.feasible;
                     (AgentInput::Replace(f.u), f.u, u_nom)
@@ -648,4 +654,16 @@ fn gauss(rng: &mut ChaCha8Rng) -> Real {
     let u1: Real = 1.0 - rng.random::<Real>();
     let u2: Real = rng.random::<Real>();
     (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()
+}
+
+/// Mode `steer`: the avoidance term of eq. (11), u_o = zeta_i, turned by `a0` quarter turns
+/// (counter-clockwise) and scaled by 1 + `a1` (0 drops it, 2 doubles it). (0, 0) returns zeta_i
+/// bit for bit.
+pub(crate) fn steer_zeta(zeta: Vec2, a0: Real, a1: Real) -> Vec2 {
+    if a0 == 0.0 && a1 == 0.0 {
+        return zeta;
+    }
+    let (s, c) = (a0 * std::f64::consts::FRAC_PI_2).sin_cos();
+    let k = 1.0 + a1;
+    k * Vec2::new(c * zeta.x - s * zeta.y, s * zeta.x + c * zeta.y)
 }

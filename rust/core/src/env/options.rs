@@ -15,6 +15,12 @@ pub enum Mode {
     Replace,
     /// u_i = the paper's u_i (eq. (2)) + u_max * action.
     Residual,
+    /// The paper's u_i (eq. (2)) with its avoidance term zeta_i (eq. (11)) turned by
+    /// action[0] * 90 degrees and scaled by 1 + action[1]:
+    /// u_i = uf_i + ug + (1 + a1) R(a0 pi/2) zeta_i. A zero action is the law; a turn lets a robot
+    /// slide round an obstacle where the law's terms cancel (its deadlocks); a1 = -1 drops the
+    /// term (then only a shield avoids).
+    Steer,
 }
 
 /// Safety layer on top of the mode.
@@ -204,10 +210,11 @@ impl EnvOptions {
         if self.shield == Shield::Cbf && self.cbf_kappa * dt > 1.0 {
             return Err(Error::options("cbf_kappa", format!("kappa * dt must be <= 1, got {} * {dt}", self.cbf_kappa)));
         }
-        if self.shield == Shield::Paper && self.mode == Mode::Residual {
+        if self.shield == Shield::Paper && self.mode != Mode::Replace {
+            let mode = if self.mode == Mode::Residual { "residual" } else { "steer" };
             return Err(Error::options(
                 "shield",
-                "'paper' adds zeta_i to the policy's u_i, but mode 'residual' already contains it; use mode 'replace'",
+                format!("'paper' adds zeta_i to the policy's u_i, but mode '{mode}' already contains it; use mode 'replace'"),
             ));
         }
         let max_cycles = match self.max_cycles {

@@ -5,7 +5,7 @@
 
 use serde::Serialize;
 
-use crate::env::options::ObsPreset;
+use crate::env::options::{Mode, ObsPreset};
 use crate::env::outputs::{DType, Dims, FIELDS};
 
 /// Observations are clipped to [-OBS_BOUND, OBS_BOUND] (the Box bounds).
@@ -200,6 +200,7 @@ impl EnvSpec {
         dt: f64,
         max_cycles: usize,
         obs_blocks: Vec<ObsBlock>,
+        mode: Mode,
     ) -> Self {
         let obs_dim = obs_blocks.last().map_or(0, |b| b.offset + b.len());
         let state_dim = state_dim(n, m);
@@ -248,7 +249,13 @@ impl EnvSpec {
                 low: Some(-1.0),
                 high: Some(1.0),
                 per_agent: false,
-                doc: "one agent's velocity in units of u_max (clipped to the box; non-finite is an error)".into(),
+                doc: match mode {
+                    Mode::Replace => "one agent's velocity in units of u_max",
+                    Mode::Residual => "one agent's velocity added to the paper's u_i, in units of residual_scale",
+                    Mode::Steer => "[turn, scale] of the agent's avoidance term zeta_i: a0 quarter turns, times 1 + a1",
+                }
+                .to_owned()
+                    + " (clipped to the box; non-finite is an error)",
             },
             state: ArraySpec {
                 name: "state".into(),
@@ -313,7 +320,7 @@ mod tests {
         }
         // zeta 2 + u_g 2 + 2 neighbours x 7 + 2 obstacles x 3 + 3 positions x 2 + 2 x 3.
         assert_eq!(end, 2 + 2 + 14 + 6 + 6 + 6);
-        let spec = EnvSpec::new(&[0, 2], 3, 2, 0.01, 100, blocks);
+        let spec = EnvSpec::new(&[0, 2], 3, 2, 0.01, 100, blocks, Mode::Replace);
         assert_eq!(spec.obs_dim(), 36);
         assert_eq!(spec.agents, ["agent_0", "agent_2"]);
         let obs = spec.outputs.iter().find(|o| o.name == "obs").unwrap();
