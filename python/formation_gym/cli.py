@@ -244,9 +244,9 @@ def parser() -> argparse.ArgumentParser:
         default=",".join(CONTROLLERS),
         help="comma-separated: "
         + ", ".join(CONTROLLERS)
-        + ", py:module:function[:shield[:mode]] for a Python policy (shield none/paper/cbf, mode replace/residual/steer;"
-        " the module may be in the current directory), or policy:DIR for a checkpoint of formation-gym train"
-        " (default: all reference controllers)",
+        + ", py:module:function[:shield[:mode]] for a Python policy (shield none/paper/cbf,"
+        " mode replace/residual/steer; the module may be in the current directory), or policy:DIR for a"
+        " checkpoint of formation-gym train (default: all reference controllers)",
     )
     b.add_argument(
         "--episodes",

@@ -16,7 +16,7 @@ infinite values raise ``ActionError``, naming the agent. ``mode`` says how an ac
 |---|---|
 | ``replace`` (default) | ``u_max * action`` |
 | ``residual`` | the paper's u_i + ``u_max * action`` (a zero action reproduces the paper) |
-| ``steer`` | the paper's u_i with its avoidance term zeta_i turned by ``action[0]`` quarter turns and scaled by ``1 + action[1]`` (a zero action reproduces the paper) |
+| ``steer`` | the paper's u_i, its zeta_i turned ``action[0]`` quarter turns, times ``1 + action[1]`` |
 
 ``shield`` adds a safety layer on top: ``"paper"`` adds the paper's avoidance term zeta_i to
 the policy's u_i (``replace`` only). ``"cbf"`` passes u_i through a CBF-QP filter that keeps
