@@ -84,6 +84,8 @@ def one_line_failure(capsys, argv: list[str], code: int) -> str:
         ),
         (["bench", "corridor_v0", "--readme", "no_such_readme.md"], 1, "no_such_readme.md"),
         (["frobnicate"], 2, "invalid choice: 'frobnicate'"),
+        (["train", "random_n4_v0", "--reward", "effort"], 2, "expected TERM=WEIGHT[,TERM=WEIGHT...], got 'effort'"),
+        (["train", "random_n4_v0", "--reward", "effort=lots"], 2, "got 'effort=lots'"),
     ],
 )
 def test_a_bad_command_line_is_one_line_and_a_non_zero_exit(capsys, tmp_path, args, code, says):
@@ -191,3 +193,14 @@ def test_ctrl_c_keeps_the_finished_rows_and_resume_gives_the_same_csv(tmp_path, 
     fresh = bench.run(["random_sparse_v0"], ["paper", "zero"], episodes=40, progress=False)
     assert (out / "rows.csv").read_text() == fresh.csv()
     assert not journal.exists()
+
+
+def test_train_reward_weights_reach_the_training_family_and_are_checked():
+    from formation_gym.errors import ScenarioError
+    from formation_gym.train.trainer import TrainConfig
+
+    fam = TrainConfig(reward={"effort": 1e-3}).training_source()
+    assert json.loads(fam.to_json())["reward"]["effort"] == 1e-3
+    assert TrainConfig().training_source() == "random_n4_v0"
+    with pytest.raises(ScenarioError, match="reward.efort: unknown field"):
+        TrainConfig(reward={"efort": 1.0}).training_source()

@@ -21,6 +21,7 @@ MODES = [
     dict(mode="replace", shield="paper"),
     dict(mode="replace", shield="cbf"),
     dict(mode="residual", shield="cbf"),
+    dict(mode="steer", shield="cbf"),
 ]
 PRESETS = ["local", "global"]
 
@@ -166,6 +167,35 @@ def test_residual_zero_action_is_the_paper_bit_for_bit():
         ps.append(env.positions())
     tr = fg.simulate("paper_fig2_v0", sim={"t_final": steps * 0.01})
     assert np.array(ps).tobytes() == tr.p.tobytes()
+
+
+def test_steer_zero_action_is_the_paper_and_its_action_doc_says_what_it_turns():
+    steps = 500
+    env = formation_v0.parallel_env("paper_fig1_v0", mode="steer", max_cycles=steps, success_tol=1e-12)
+    assert "avoidance term zeta_i" in env.spec["action"]["doc"]
+    env.reset()
+    for _ in range(steps):
+        env.step({a: np.zeros(2) for a in env.agents})
+    tr = fg.simulate("paper_fig1_v0", sim={"t_final": steps * 0.01})
+    assert env.positions().tobytes() == tr.p[-1].tobytes()
+    with pytest.raises(OptionsError, match="options.shield: 'paper' adds zeta_i .* mode 'steer'"):
+        formation_v0.parallel_env("paper_fig1_v0", mode="steer", shield="paper")
+
+
+def test_steer_quarter_turn_breaks_a_deadlock_of_the_law():
+    # random_n4_v0's layout of seed 0 stalls the law in front of an obstacle; a constant
+    # quarter turn of zeta_i, filtered by the cbf shield, reaches the goal without a collision.
+    res = {}
+    for a0 in (0.0, 1.0):
+        env = formation_v0.parallel_env("random_n4_v0", mode="steer", shield="cbf", terminate_on_collision=False)
+        env.reset(seed=0)
+        success = collision = False
+        while env.agents:
+            _, _, _, _, infos = env.step({a: np.array([a0, 0.0]) for a in env.agents})
+            success |= bool(infos["agent_0"]["success"])
+            collision |= bool(infos["agent_0"]["collision"])
+        res[a0] = (success, collision)
+    assert res == {0.0: (False, False), 1.0: (True, False)}, res
 
 
 def test_bad_actions_name_the_agent():

@@ -144,6 +144,20 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _weights(text: str) -> dict[str, float]:
+    """``TERM=W[,TERM=W...]`` -> ``{TERM: W}`` (the core checks the names and values)."""
+    out: dict[str, float] = {}
+    for part in text.split(","):
+        name, sep, value = part.partition("=")
+        try:
+            out[name.strip()] = float(value)
+        except ValueError:
+            sep = ""
+        if not sep or not name.strip():
+            raise argparse.ArgumentTypeError(f"expected TERM=WEIGHT[,TERM=WEIGHT...], got {part!r}")
+    return out
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     from formation_gym.train.trainer import TrainConfig
 
@@ -162,6 +176,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         v = getattr(args, name)
         if v is not None:
             setattr(cfg, name, v)
+    if args.reward:
+        cfg.reward = args.reward
     if args.backend == "rllib":
         from formation_gym.train import rllib
 
@@ -304,6 +320,11 @@ def parser() -> argparse.ArgumentParser:
     )
     t.add_argument("--learning-rate", type=float, help="Adam step size (default 3e-4)")
     t.add_argument("--n-steps", type=_int_at_least(1), help="decisions per env per rollout (default 64)")
+    t.add_argument(
+        "--reward",
+        type=_weights,
+        help="reward weights to train with, e.g. effort=1e-3,success=50 (default: the family's)",
+    )
     t.add_argument(
         "--backend",
         choices=["sb3", "rllib"],

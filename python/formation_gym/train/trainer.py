@@ -94,6 +94,22 @@ class TrainConfig:
     eval_episodes: int = 50
     max_minutes: float = 0.0
     threads: int = 1
+    #: Overrides of the family's reward weights while training (``{"effort": 1e-3}``); the
+    #: evaluations use the bench's metrics, not rewards.
+    reward: dict[str, float] = dataclasses.field(default_factory=dict)
+
+    def training_source(self) -> Any:
+        """The family trained on: ``family``, with ``reward`` applied to its weights."""
+        if not self.reward:
+            return self.family
+        from formation_gym.scenarios import Family, load_source
+
+        fam = load_source(self.family)
+        if not isinstance(fam, Family):
+            raise ValueError(f"family: {self.family!r} is a scenario, not a family")
+        spec = json.loads(fam.to_json())
+        spec["reward"] = {**spec.get("reward", {}), **self.reward}
+        return Family.from_json(json.dumps(spec))
 
     def env_options(self) -> dict[str, Any]:
         """The env options of training, of the checkpoint and of its evaluation."""
@@ -186,7 +202,9 @@ def train(cfg: TrainConfig, out: str, *, progress: bool = True) -> dict[str, Any
     levels = reference_levels(cfg, cfg.eval_episodes, EVAL_SEED)
 
     gate = cfg.residual_gate if cfg.mode == "residual" else 0.0
-    raw = BatchVecEnv(cfg.family, cfg.num_envs, num_threads=1, copy=False, residual_gate=gate, **cfg.env_options())
+    raw = BatchVecEnv(
+        cfg.training_source(), cfg.num_envs, num_threads=1, copy=False, residual_gate=gate, **cfg.env_options()
+    )
     k = raw.k
     venv = VecNormalize(raw, norm_obs=True, norm_reward=True, clip_obs=cfg.clip_obs, gamma=cfg.gamma)
     model = PPO(
