@@ -185,5 +185,8 @@ fn steer_mode_adds_the_turned_and_scaled_zeta_minus_zeta() {
 fn steer_mode_rejects_the_paper_shield_by_name() {
     let sc = builtin::load("paper_fig1_v0").unwrap();
     let e = Env::new(sc, EnvOptions { mode: Mode::Steer, shield: Shield::Paper, ..EnvOptions::default() }).unwrap_err();
-    assert!(e.to_string().starts_with("options.shield: 'paper' adds zeta_i") && e.to_string().contains("'steer'"), "{e}");
+    assert!(
+        e.to_string().starts_with("options.shield: 'paper' adds zeta_i") && e.to_string().contains("'steer'"),
+        "{e}"
+    );
 }
