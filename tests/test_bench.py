@@ -257,8 +257,12 @@ def test_paper_no_diffusion_with_dopri5_is_the_converged_sliding_solution():
     bench families use; at the default h = 1.25 ms it is 70% too high."""
 
     def fpeak(**sim):
-        # Without the exact free-space steps: with them the metrics are sampled once per env step
-        # in free space (not at every substep), which lowers a sampled peak (see the issue 13 note).
+        # Without the exact free-space steps. Not a sampling matter (the formation error is taken
+        # once per env step either way, and exact steps now report RK4's substep points): the
+        # 1e-14 by which an exact step's state differs from RK4's before the robot reaches the rim
+        # at t = 0.174 s is amplified by the chattering RK4 fallback on the rim, so the RK4
+        # sequence converges to a different value (0.899, 0.669, 0.622 with exact steps). Without
+        # a sliding-mode treatment neither sequence is a converged solution (issue 13, item 3).
         sim = {"exact_free_space": False, **sim}
         return fg.simulate("paper_fig1_v0", controller="paper_no_diffusion", sim=sim).metrics["formation_error_peak"]
 

@@ -54,12 +54,14 @@ def test_dopri5_matches_reference_to_1e_6(d, references):
 
 
 @pytest.mark.parametrize("d", PAPER + CASES, ids=lambda d: d["name"])
-def test_default_rk4_matches_reference_to_1e_4(d, references):
+def test_default_settings_match_reference_to_1e_5(d, references):
+    # RK4 at 8 substeps with the exact free-space steps and substeps, and the near-rim split
+    # (measured worst 6.8e-6 on random_18; 3.2e-5 before them, issue 13).
     _, p_ref, _ = references[d["name"]]
     tr = fg.simulate(d)
     err = np.abs(tr.p - p_ref).max()
     print(f"\n{d['name']}: max |p - p_ref| = {err:.2e} (rk4, {tr.scenario.to_dict()['sim']['substeps']} substeps)")
-    assert err <= 1e-4
+    assert err <= 1e-5
 
 
 def test_rk4_converges_at_high_order_with_located_crossings(references):

@@ -80,6 +80,8 @@ pub(crate) struct System {
     /// h^2 / 2 e^{|A_d| h}: the radius, per unit of |z_d''(0)|, of the tube around the segment
     /// from p_i(0) along h p_i'(0) that holds p_i over the step (Taylor's remainder).
     tube: Real,
+    /// |A_d| in the max norm (the tube of a substep is h_s^2 / 2 e^{|A_d| h_s}).
+    norm: Real,
     /// Certified steps before the exponential is fetched (see [`threshold`]).
     threshold: u32,
 }
@@ -92,6 +94,18 @@ pub(crate) struct ExactStep {
     /// Certified steps seen so far with this system.
     certified: u32,
     exp: Option<Arc<Exponential>>,
+    /// The substep map of the last k asked for: (k, its tube factor, e^{A h / k} and its effort
+    /// form), held here so that a substep takes no lock.
+    sub: Option<(u32, Real, Arc<Map>)>,
+}
+
+/// One step map: the dynamic rows of e^{A tau} (row-major, (2N + 1) x (4N + 2)) and the effort
+/// form W over [0, tau] (symmetrised; its upper triangle row by row, off-diagonal doubled:
+/// z' W z = sum_{r <= c} w_upper * z_r z_c).
+#[derive(Debug)]
+pub(crate) struct Map {
+    phi: Vec<Real>,
+    w_upper: Vec<Real>,
 }
 
 /// e^{Ah} and the effort form of one key, shared by every env that has it.
@@ -102,6 +116,24 @@ pub(crate) struct Exponential {
     /// The effort form W (symmetrised), its upper triangle row by row with the off-diagonal
     /// entries doubled: z' W z = sum_{r <= c} w_upper * z_r z_c.
     w_upper: Vec<Real>,
+    /// The inner points' maps ([`Powers`]), built at the first request of an observer that
+    /// wants them (`Observer::wants_substep_points`: `simulate`'s metrics), never by the env.
+    powers: Mutex<Option<Arc<Powers>>>,
+    /// The substep map e^{A h / k} of the last k asked for (RK4's exact substeps).
+    sub: Mutex<Option<(u32, Arc<Map>)>>,
+}
+
+/// The maps from a step's start to its inner points t0 + j h / k, j = 1..k - 1: the powers
+/// e^{A j h / k} (dynamic rows) and the effort forms W_j over [0, j h / k], from the j-th power
+/// of the Van Loan block exponential at h / k (exp(M h / k)^j = exp(M j h / k)). Only for
+/// reporting: the step's end point is always e^{Ah} itself.
+#[derive(Debug)]
+pub(crate) struct Powers {
+    k: u32,
+    dim: usize,
+    dy: usize,
+    /// (phi_j, w_upper_j) for j = 1..k - 1, laid out as `Exponential::{phi, w_upper}`.
+    maps: Vec<(Vec<Real>, Vec<Real>)>,
 }
 
 /// Certified steps an env waits for before it computes (or fetches) the exponential: about the
@@ -235,28 +267,131 @@ impl Exponential {
     }
 
     fn build(sc: &Scenario, kinds: &[Kind], h: Real) -> Exponential {
-        let n = sc.num_agents();
-        let d = Dims { n };
-        let (dim, dy) = (d.dim(), d.dynamic());
-        let a = matrix(sc, kinds);
-        // Van Loan: exp([[-A', C'C], [0, A]] h) with C the rows of u (the p rows of A).
-        let c = a.rows(0, n).into_owned();
-        let q = c.transpose() * &c;
-        let mut big = DMatrix::<Real>::zeros(2 * dim, 2 * dim);
-        big.view_mut((0, 0), (dim, dim)).copy_from(&(-a.transpose() * h));
-        big.view_mut((0, dim), (dim, dim)).copy_from(&(&q * h));
-        big.view_mut((dim, dim), (dim, dim)).copy_from(&(&a * h));
-        let f = big.exp();
-        let phi = f.view((dim, dim), (dim, dim)).into_owned();
-        let f12 = f.view((0, dim), (dim, dim)).into_owned();
-        let w = phi.transpose() * f12;
-        let w = (&w + w.transpose()) * 0.5;
-        let mut w_upper = Vec::with_capacity(dim * (dim + 1) / 2);
-        for r in 0..dim {
-            w_upper.push(w[(r, r)]);
-            w_upper.extend((r + 1..dim).map(|c| 2.0 * w[(r, c)]));
+        let dim = Dims { n: sc.num_agents() }.dim();
+        let (phi, w_upper) = maps_of(&van_loan(sc, kinds, h).exp(), dim, Dims { n: sc.num_agents() }.dynamic());
+        Exponential { phi, w_upper, powers: Mutex::new(None), sub: Mutex::new(None) }
+    }
+
+    /// The substep map e^{A h / k} (built once per k, then shared).
+    fn substep(&self, sc: &Scenario, kinds: &[Kind], h: Real, k: u32) -> Arc<Map> {
+        // A poisoned lock only means another thread panicked while holding it; the value is
+        // always valid (set in one assignment).
+        let mut slot = self.sub.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some((_, m)) = slot.as_ref().filter(|(kk, _)| *kk == k) {
+            return m.clone();
         }
-        Exponential { phi: (0..dy).flat_map(|r| (0..dim).map(move |c| (r, c))).map(|rc| phi[rc]).collect(), w_upper }
+        let d = Dims { n: sc.num_agents() };
+        let (phi, w_upper) = maps_of(&van_loan(sc, kinds, h / k as Real).exp(), d.dim(), d.dynamic());
+        let m = Arc::new(Map { phi, w_upper });
+        *slot = Some((k, m.clone()));
+        m
+    }
+
+    /// The inner points' maps for k points per step (built once per k, then shared).
+    fn powers(&self, sc: &Scenario, kinds: &[Kind], h: Real, k: u32) -> Arc<Powers> {
+        // A poisoned lock only means another thread panicked while holding it; the value is
+        // always valid (set in one assignment).
+        let mut slot = self.powers.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some(p) = slot.as_ref().filter(|p| p.k == k) {
+            return p.clone();
+        }
+        let d = Dims { n: sc.num_agents() };
+        let (dim, dy) = (d.dim(), d.dynamic());
+        let f = van_loan(sc, kinds, h / k as Real).exp();
+        let mut fj = f.clone();
+        let mut maps = Vec::with_capacity(k as usize - 1);
+        for j in 1..k {
+            if j > 1 {
+                fj = &fj * &f;
+            }
+            maps.push(maps_of(&fj, dim, dy));
+        }
+        let p = Arc::new(Powers { k, dim, dy, maps });
+        *slot = Some(p.clone());
+        p
+    }
+}
+
+/// Van Loan's block matrix [[-A', C'C], [0, A]] h, with C the rows of u (the p rows of A).
+fn van_loan(sc: &Scenario, kinds: &[Kind], h: Real) -> DMatrix<Real> {
+    let n = sc.num_agents();
+    let dim = Dims { n }.dim();
+    let a = matrix(sc, kinds);
+    let c = a.rows(0, n).into_owned();
+    let q = c.transpose() * &c;
+    let mut big = DMatrix::<Real>::zeros(2 * dim, 2 * dim);
+    big.view_mut((0, 0), (dim, dim)).copy_from(&(-a.transpose() * h));
+    big.view_mut((0, dim), (dim, dim)).copy_from(&(&q * h));
+    big.view_mut((dim, dim), (dim, dim)).copy_from(&(&a * h));
+    big
+}
+
+/// From exp of Van Loan's matrix over a time tau: the dynamic rows of e^{A tau} (row-major) and
+/// the effort form W = e^{A tau}' F12 (symmetrised; upper triangle, off-diagonal doubled).
+fn maps_of(f: &DMatrix<Real>, dim: usize, dy: usize) -> (Vec<Real>, Vec<Real>) {
+    let phi = f.view((dim, dim), (dim, dim)).into_owned();
+    let f12 = f.view((0, dim), (dim, dim)).into_owned();
+    let w = phi.transpose() * f12;
+    let w = (&w + w.transpose()) * 0.5;
+    let mut w_upper = Vec::with_capacity(dim * (dim + 1) / 2);
+    for r in 0..dim {
+        w_upper.push(w[(r, r)]);
+        w_upper.extend((r + 1..dim).map(|c| 2.0 * w[(r, c)]));
+    }
+    ((0..dy).flat_map(|r| (0..dim).map(move |c| (r, c))).map(|rc| phi[rc]).collect(), w_upper)
+}
+
+/// The augmented state from y, both axes interleaved, z[2 c + axis]: p, zeta, gamma as in y;
+/// then p*, g, v.
+fn fill(sc: &Scenario, d: Dims, y: &[Real], vs: &[Vec2], z: &mut [Real]) {
+    let (n, dy) = (d.n, d.dynamic());
+    z[..2 * dy].copy_from_slice(&y[..2 * dy]);
+    for i in 0..n {
+        z[2 * (d.offsets() + i)] = sc.offsets[i].x;
+        z[2 * (d.offsets() + i) + 1] = sc.offsets[i].y;
+        z[2 * (d.input() + i)] = vs[i].x;
+        z[2 * (d.input() + i) + 1] = vs[i].y;
+    }
+    z[2 * d.goal()] = sc.goal.x;
+    z[2 * d.goal() + 1] = sc.goal.y;
+}
+
+/// Applies one step map (dynamic rows `phi`, effort form `w_upper`) to the augmented state z
+/// (both axes interleaved): the dynamic part of y into `out`, and y's effort plus the step's.
+fn apply(phi: &[Real], w_upper: &[Real], dim: usize, dy: usize, z: &[Real], y: &[Real], out: &mut [Real]) {
+    // z_d(h) = rows of e^{Ah} z (the dynamic part of y has the layout of z's first rows).
+    for r in 0..dy {
+        let pr = &phi[r * dim..(r + 1) * dim];
+        let (mut sx, mut sy) = (0.0, 0.0);
+        for c in 0..dim {
+            sx += pr[c] * z[2 * c];
+            sy += pr[c] * z[2 * c + 1];
+        }
+        out[2 * r] = sx;
+        out[2 * r + 1] = sy;
+    }
+    // Effort: z' W z on each axis.
+    let mut effort = 0.0;
+    let mut k = 0;
+    for r in 0..dim {
+        let (mut sx, mut sy) = (0.0, 0.0);
+        for c in r..dim {
+            sx += w_upper[k] * z[2 * c];
+            sy += w_upper[k] * z[2 * c + 1];
+            k += 1;
+        }
+        effort += z[2 * r] * sx + z[2 * r + 1] * sy;
+    }
+    let e = 2 * dy; // the effort's index in y (Layout::effort: 4N + 2 = 2 (2N + 1))
+    out[e] = y[e] + effort;
+}
+
+impl Powers {
+    /// The state at the j-th inner point (1 <= j < k) of a step from y, whose augmented state
+    /// `z` the step has filled (`ExactStep::step`), into `out`.
+    pub(crate) fn point(&self, j: usize, y: &[Real], z: &[Real], out: &mut [Real]) {
+        let (phi, w) = &self.maps[j - 1];
+        apply(phi, w, self.dim, self.dy, z, y, out);
     }
 }
 
@@ -285,6 +420,7 @@ impl System {
             a_start,
             a_entries,
             tube: if usable { h * h / 2.0 * (norm * h).exp() } else { Real::INFINITY },
+            norm,
             threshold: if usable { threshold(n) } else { u32::MAX },
         }
     }
@@ -307,7 +443,7 @@ impl ExactStep {
             c.push(sys.clone());
             sys
         });
-        ExactStep { sys, certified: 0, exp: None }
+        ExactStep { sys, certified: 0, exp: None, sub: None }
     }
 
     /// Whether this system is the one of `sc` with these input kinds (`check_key`: compare the
@@ -321,60 +457,86 @@ impl ExactStep {
     /// unspecified) otherwise. `z` is scratch of 2 (4N + 2) + 2 (2N + 1) values; both axes are
     /// processed together (x, y interleaved).
     pub(crate) fn step(&mut self, sc: &Scenario, y: &[Real], vs: &[Vec2], z: &mut [Real], out: &mut [Real]) -> bool {
-        let sys: &System = &self.sys;
-        let n = sys.n;
-        let d = Dims { n };
+        let d = Dims { n: self.sys.n };
         let (dim, dy) = (d.dim(), d.dynamic());
-        let l = Layout { n };
         let (z, zd) = z.split_at_mut(2 * dim);
-        // The augmented state, z[2 c + axis]: p, zeta, gamma as in y; then p*, g, v.
-        z[..2 * dy].copy_from_slice(&y[..2 * dy]);
-        for i in 0..n {
-            z[2 * (d.offsets() + i)] = sc.offsets[i].x;
-            z[2 * (d.offsets() + i) + 1] = sc.offsets[i].y;
-            z[2 * (d.input() + i)] = vs[i].x;
-            z[2 * (d.input() + i) + 1] = vs[i].y;
-        }
-        z[2 * d.goal()] = sc.goal.x;
-        z[2 * d.goal() + 1] = sc.goal.y;
-        if !sc.obstacles.is_empty() && !sys.certify(sc, y, z, zd) {
+        fill(sc, d, y, vs, z);
+        if !sc.obstacles.is_empty() && !self.sys.certify(sc, y, z, zd, self.sys.h, self.sys.tube) {
             return false;
         }
+        if !self.after_certified(sc) {
+            return false;
+        }
+        // Set by `after_certified` returning true.
+        let Some(e) = self.exp.as_deref() else { return false };
+        apply(&e.phi, &e.w_upper, dim, dy, z, y, out);
+        true
+    }
+
+    /// One exact RK4 substep of size h / k from y (into `out`), under the same conditions as
+    /// [`ExactStep::step`] for that shorter step: its own tube, h_s^2 / 2 e^{|A_d| h_s}, and the
+    /// map e^{A h / k}. A certified substep counts toward the threshold as a step does.
+    pub(crate) fn substep(
+        &mut self,
+        sc: &Scenario,
+        k: u32,
+        y: &[Real],
+        vs: &[Vec2],
+        z: &mut [Real],
+        out: &mut [Real],
+    ) -> bool {
+        if self.sys.threshold == u32::MAX {
+            return false;
+        }
+        let d = Dims { n: self.sys.n };
+        let (dim, dy) = (d.dim(), d.dynamic());
+        let hs = self.sys.h / k as Real;
+        let tube = match self.sub {
+            Some((kk, tube, _)) if kk == k => tube,
+            _ => hs * hs / 2.0 * (self.sys.norm * hs).exp(),
+        };
+        let (z, zd) = z.split_at_mut(2 * dim);
+        fill(sc, d, y, vs, z);
+        if !sc.obstacles.is_empty() && !self.sys.certify(sc, y, z, zd, hs, tube) {
+            return false;
+        }
+        if !self.after_certified(sc) {
+            return false;
+        }
+        if !matches!(self.sub, Some((kk, _, _)) if kk == k) {
+            // Set by `after_certified` returning true.
+            let Some(e) = self.exp.as_deref() else { return false };
+            let m = e.substep(sc, &self.sys.kinds, self.sys.h, k);
+            self.sub = Some((k, tube, m));
+        }
+        // Set just above.
+        let Some((_, _, map)) = self.sub.as_ref() else { return false };
+        apply(&map.phi, &map.w_upper, dim, dy, z, y, out);
+        true
+    }
+
+    /// Counts a certified step; true once the threshold is reached (the exponential is then
+    /// fetched, the first time), false before.
+    fn after_certified(&mut self, sc: &Scenario) -> bool {
         self.certified = self.certified.saturating_add(1);
         if self.exp.is_none() {
+            let sys = &self.sys;
             // (u32::MAX: never, see `System::build`.)
             if self.certified < sys.threshold || sys.threshold == u32::MAX {
                 return false;
             }
             self.exp = Some(Exponential::get(sc, &sys.kinds, sys.h, &sys.key));
         }
-        // Set just above (the threshold is reached and the exponential fetched).
-        let Some(e) = self.exp.as_deref() else { return false };
-        // z_d(h) = rows of e^{Ah} z (the dynamic part of y has the layout of z's first rows).
-        for r in 0..dy {
-            let pr = &e.phi[r * dim..(r + 1) * dim];
-            let (mut sx, mut sy) = (0.0, 0.0);
-            for c in 0..dim {
-                sx += pr[c] * z[2 * c];
-                sy += pr[c] * z[2 * c + 1];
-            }
-            out[2 * r] = sx;
-            out[2 * r + 1] = sy;
-        }
-        // Effort: z' W z on each axis.
-        let mut effort = 0.0;
-        let mut k = 0;
-        for r in 0..dim {
-            let (mut sx, mut sy) = (0.0, 0.0);
-            for c in r..dim {
-                sx += e.w_upper[k] * z[2 * c];
-                sy += e.w_upper[k] * z[2 * c + 1];
-                k += 1;
-            }
-            effort += z[2 * r] * sx + z[2 * r + 1] * sy;
-        }
-        out[l.effort()] = y[l.effort()] + effort;
         true
+    }
+
+    /// The inner points' maps for k points per step; call only after `step` returned true (the
+    /// exponential is then at hand).
+    pub(crate) fn powers(&self, sc: &Scenario, k: u32) -> Arc<Powers> {
+        let sys = &self.sys;
+        // `step` returned true, which it does only with the exponential fetched.
+        let e = self.exp.as_ref().expect("powers() after a successful step");
+        e.powers(sc, &sys.kinds, sys.h, k)
     }
 }
 
@@ -382,7 +544,7 @@ impl System {
     /// The certificate: with z_d'(0) = rows of A z and z_d''(0) = A_d z_d'(0), every robot
     /// stays within tube |z_d''(0)| of the segment p_i(0) + t p_i'(0), t in [0, h], and that
     /// tube keeps clear of every safe annulus.
-    fn certify(&self, sc: &Scenario, y: &[Real], z: &[Real], zd: &mut [Real]) -> bool {
+    fn certify(&self, sc: &Scenario, y: &[Real], z: &[Real], zd: &mut [Real], h: Real, tube: Real) -> bool {
         let n = self.n;
         let dy = Dims { n }.dynamic();
         for r in 0..dy {
@@ -406,14 +568,14 @@ impl System {
             mx = Real::max(mx, sx.abs());
             my = Real::max(my, sy.abs());
         }
-        let rho = self.tube * (mx * mx + my * my).sqrt();
+        let rho = tube * (mx * mx + my * my).sqrt();
         if !rho.is_finite() {
             return false;
         }
         let p0s = Layout { n }.p(y);
         for i in 0..n {
             let p0 = p0s[i];
-            let seg = self.h * Vec2::new(zd[2 * i], zd[2 * i + 1]);
+            let seg = h * Vec2::new(zd[2 * i], zd[2 * i + 1]);
             let len2 = seg.norm_squared();
             for o in &sc.obstacles {
                 // Distance from the centre to the segment.
@@ -566,6 +728,66 @@ mod tests {
                 assert_eq!(integ.stats.exact_steps, 0, "c_f = {c_f}");
             }
         }
+    }
+
+    /// Every accepted point: (t, p, effort); `inner` is what it answers to
+    /// `wants_substep_points`.
+    struct Points {
+        inner: bool,
+        pts: Vec<(Real, Vec<Real>, Real)>,
+    }
+    impl crate::integrate::Observer for Points {
+        fn point(&mut self, t: Real, y: &[Real], _: &[bool]) {
+            self.pts.push((t, y[..6].to_vec(), y[Layout { n: 3 }.effort()]));
+        }
+        fn crossing(&mut self, _: crate::integrate::Crossing) {}
+        fn wants_substep_points(&self) -> bool {
+            self.inner
+        }
+    }
+
+    #[test]
+    fn an_observer_that_wants_them_sees_the_rk4_substep_points_inside_exact_steps() {
+        // paper_fig1_v0 under the law, RK4 at 8 substeps: most steps are exact, those near the
+        // annuli are not. With the inner points the observer sees, inside every exact step, the
+        // points of the run without exact steps (same times; states within RK4's error there,
+        // 3e-7 on this run, and a point one substep off would be 1e-3 away), with the effort
+        // integrated to the inner point; without them, one point per exact step.
+        let base = builtin::load("paper_fig1_v0").unwrap();
+        let run = |exact: bool, inner: bool| {
+            let mut spec = base.spec().clone();
+            spec.sim.exact_free_space = exact;
+            let sc = Scenario::new(spec).unwrap();
+            let mut integ = Integrator::new(&sc);
+            let mut st = WorldState::initial(&sc);
+            let mut obs = Points { inner, pts: vec![] };
+            for _ in 0..1500 {
+                integ.advance(&sc, &mut st, &[], &mut obs).unwrap();
+            }
+            (obs.pts, integ.stats.exact_steps, st.y)
+        };
+        let (reference, none, y_ref) = run(false, true);
+        let (with_inner, exact_steps, y_inner) = run(true, true);
+        let (without, _, y_without) = run(true, false);
+        assert_eq!(none, 0);
+        assert!(exact_steps > 1000, "{exact_steps} exact steps");
+        // The trajectory does not depend on the observer.
+        assert_eq!(y_inner, y_without);
+        assert!((y_inner[0] - y_ref[0]).abs() < 1e-6);
+        assert_eq!(with_inner.len(), without.len() + 7 * exact_steps as usize);
+        // Every point at a substep time (the same bits in both runs) agrees with the run without.
+        let at: std::collections::HashMap<u64, (&Vec<Real>, Real)> =
+            reference.iter().map(|(t, p, e)| (t.to_bits(), (p, *e))).collect();
+        let mut compared = 0;
+        for (ta, pa, ea) in &with_inner {
+            let Some((pb, eb)) = at.get(&ta.to_bits()) else { continue };
+            compared += 1;
+            for (a, b) in pa.iter().zip(pb.iter()) {
+                assert!((a - b).abs() < 1e-6, "t = {ta}: p {a} vs {b} without exact steps");
+            }
+            assert!((ea - eb).abs() < 1e-6 * (1.0 + eb), "t = {ta}: effort {ea} vs {eb}");
+        }
+        assert!(compared >= 8 * exact_steps as usize, "{compared} points compared");
     }
 
     #[derive(Default)]

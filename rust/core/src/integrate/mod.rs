@@ -37,6 +37,13 @@ use crate::model::dynamics::{active_from_positions, rhs, AgentInput, Layout};
 use crate::scenario::{Method, Scenario};
 use crate::Real;
 
+/// Pieces of an RK4 substep taken near a rim with every annulus off (with exact free-space
+/// steps on): the linear stretches between a graze's crossings carry most of RK4's error
+/// (halving h there alone cuts the worst error against the reference from 3.2e-5 to 6.8e-6,
+/// halving it inside the annuli only to 2.9e-5), and a graze amplifies it: a crossing-time
+/// error dt moves zeta by c_alpha / R_safe dt.
+const NEAR_RIM_SPLIT: u32 = 2;
+
 /// One crossing of a safe-annulus boundary.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
 pub struct Crossing {
@@ -53,6 +60,13 @@ pub trait Observer {
     fn point(&mut self, t: Real, y: &[Real], active: &[bool]);
     /// A located (or, in the fallback, detected) crossing.
     fn crossing(&mut self, c: Crossing);
+    /// Whether it wants the points inside an exact free-space step too: true makes the exact
+    /// step report the state at t0 + j dt / substeps, j = 1..substeps - 1 (the points an RK4
+    /// run reports), so that metrics sampled at the accepted points (path length, clearance)
+    /// keep the same resolution with and without exact steps. Default false (the env).
+    fn wants_substep_points(&self) -> bool {
+        false
+    }
 }
 
 /// An observer that ignores everything.
@@ -95,6 +109,8 @@ pub struct Stats {
     pub max_step_rhs_evals: u64,
     /// Env steps taken in closed form (no robot could reach a safe annulus; `exact.rs`).
     pub exact_steps: u64,
+    /// RK4 substeps taken in closed form within env steps that were not (near a rim).
+    pub exact_substeps: u64,
 }
 
 /// The integrator's settings, from the scenario's `sim` section.
@@ -257,15 +273,18 @@ impl Integrator {
         let evals_at_start = self.stats.rhs_evals;
         let mut st =
             Stepper { set, sc, inputs, s: &mut self.s, mem: &mut self.mem, stats: &mut self.stats, evals_at_start };
-        if set.exact_free_space
-            && !state.active.iter().any(|&a| a)
-            && st.exact(&mut self.exact, &mut self.exact_recheck, state, t1, obs)?
-        {
-            state.step += 1;
-            return Ok(());
-        }
-        if !st.mem.f0_valid {
-            st.eval_f0(state);
+        let free = !state.active.iter().any(|&a| a);
+        // The exact step's system, when it may serve: the whole step, or RK4's substeps.
+        let mut exact = if set.exact_free_space && (free || set.method == Method::Rk4) {
+            Some(st.fit_exact(&mut self.exact, &mut self.exact_recheck))
+        } else {
+            None
+        };
+        if let Some(e) = exact.as_deref_mut() {
+            if free && st.exact(e, state, t1, obs)? {
+                state.step += 1;
+                return Ok(());
+            }
         }
         match set.method {
             Method::Rk4 => {
@@ -273,7 +292,27 @@ impl Integrator {
                 for j in 0..set.substeps {
                     let ta = t0 + j as Real * h;
                     let tb = if j + 1 == set.substeps { t1 } else { t0 + (j + 1) as Real * h };
-                    st.rk4_segment(state, ta, tb, t1, obs)?;
+                    // A substep away from every annulus (none active, none reachable within
+                    // it) is exact too: near a rim, where the whole step is refused, the linear
+                    // stretches between crossings are then free of RK4's error, which a graze's
+                    // sensitivity (a crossing-time error dt moves zeta by c_alpha / R_safe dt)
+                    // would amplify.
+                    let mut halves = 1;
+                    if let Some(e) = exact.as_deref_mut() {
+                        if !state.active.iter().any(|&a| a) {
+                            if st.exact_substep(e, state, tb, obs)? {
+                                continue;
+                            }
+                            // Refused: a robot may reach a rim within the substep. RK4 takes it
+                            // in NEAR_RIM_SPLIT pieces (module docs).
+                            halves = NEAR_RIM_SPLIT;
+                        }
+                    }
+                    for r in 0..halves {
+                        let (a, b) =
+                            (ta + r as Real * (h / halves as Real), ta + (r + 1) as Real * (h / halves as Real));
+                        st.rk4_segment(state, a, if r + 1 == halves { tb } else { b }, t1, obs)?;
+                    }
                 }
             }
             Method::Dopri5 => st.dopri_segment(state, t0, t1, obs)?,
@@ -305,27 +344,61 @@ impl Stepper<'_> {
         })
     }
 
-    /// The whole env step in closed form, if no robot can reach a safe annulus within it
-    /// (`exact.rs`); false leaves everything as it was.
-    fn exact<O: Observer>(
+    /// The exact step's system for this env step's input kinds (built or fetched if the kinds,
+    /// or after a reset the graph and gains, changed); the kinds and held inputs are left in
+    /// `Scratch::{kinds, vs}`.
+    fn fit_exact<'e>(&mut self, system: &'e mut Option<Box<ExactStep>>, recheck: &mut bool) -> &'e mut ExactStep {
+        let s = &mut *self.s;
+        exact::kinds_of(self.inputs, self.set.layout.n, &mut s.kinds, &mut s.vs);
+        let fits = system.as_ref().is_some_and(|e| e.fits(self.sc, &s.kinds, std::mem::take(recheck)));
+        if !fits {
+            *recheck = false;
+            *system = Some(Box::new(ExactStep::new(self.sc, &s.kinds, self.set.dt)));
+        }
+        // Some: set just above if it was not.
+        system.as_deref_mut().expect("the exact step's system was just set")
+    }
+
+    /// One RK4 substep ending at tb in closed form, if no robot can reach a safe annulus within
+    /// it (`exact.rs`); false leaves everything as it was.
+    fn exact_substep<O: Observer>(
         &mut self,
-        system: &mut Option<Box<ExactStep>>,
-        recheck: &mut bool,
+        e: &mut ExactStep,
         state: &mut WorldState,
-        t1: Real,
+        tb: Real,
         obs: &mut O,
     ) -> Result<bool> {
         let s = &mut *self.s;
-        exact::kinds_of(self.inputs, self.set.layout.n, &mut s.kinds, &mut s.vs);
-        let e = match system {
-            Some(e) if e.fits(self.sc, &s.kinds, std::mem::take(recheck)) => e,
-            _ => {
-                *recheck = false;
-                system.insert(Box::new(ExactStep::new(self.sc, &s.kinds, self.set.dt)))
-            }
-        };
+        if !e.substep(self.sc, self.set.substeps, &state.y, &s.vs, &mut s.ez, &mut s.y1) {
+            return Ok(false);
+        }
+        std::mem::swap(&mut state.y, &mut s.y1);
+        self.stats.exact_substeps += 1;
+        self.mem.f0_valid = false;
+        self.mem.just_toggled = None;
+        Self::check_finite(&state.y, tb)?;
+        obs.point(tb, &state.y, &state.active);
+        Ok(true)
+    }
+
+    /// The whole env step in closed form, if no robot can reach a safe annulus within it
+    /// (`exact.rs`); false leaves everything as it was.
+    fn exact<O: Observer>(&mut self, e: &mut ExactStep, state: &mut WorldState, t1: Real, obs: &mut O) -> Result<bool> {
+        let s = &mut *self.s;
         if !e.step(self.sc, &state.y, &s.vs, &mut s.ez, &mut s.y1) {
             return Ok(false);
+        }
+        if obs.wants_substep_points() && self.set.substeps > 1 {
+            // The inner points from the start state; the step's end point stays the one of
+            // e^{Ah} above, so the trajectory's bits do not depend on the observer.
+            let t0 = state.step as Real * self.set.dt;
+            let k = self.set.substeps;
+            let powers = e.powers(self.sc, k);
+            for j in 1..k {
+                powers.point(j as usize, &state.y, &s.ez, &mut s.yp);
+                Self::check_finite(&s.yp, t1)?;
+                obs.point(t0 + j as Real * (self.set.dt / k as Real), &s.yp, &state.active);
+            }
         }
         std::mem::swap(&mut state.y, &mut s.y1);
         self.stats.exact_steps += 1;

@@ -230,6 +230,11 @@ impl Observer for Observing<'_> {
     fn crossing(&mut self, c: Crossing) {
         self.rec.crossing(c);
     }
+    /// The metrics taken at accepted points (path length, clearances, collisions) see an exact
+    /// free-space step at `sim.substeps` points, as an RK4 run at those substeps.
+    fn wants_substep_points(&self) -> bool {
+        true
+    }
 }
 
 impl Recorder {
