@@ -328,6 +328,71 @@ def test_a_server_killed_under_a_client_is_a_clear_error():
     server.stop()
 
 
+def test_a_stopped_server_is_a_deadline_error_within_the_client_timeout():
+    server = start()
+    try:
+        env = formation_gym.remote.BatchEnv(server.address, "paper_fig1_v0", 4, timeout=1.0)
+        env.reset(seed=0)
+        a = np.zeros((4, 3, 2), np.float32)
+        env.step(a)
+        os.kill(server.proc.pid, signal.SIGSTOP)
+        try:
+            t0 = time.monotonic()
+            with pytest.raises(formation_gym.remote.RemoteError, match="no reply to step within timeout = 1.0 s") as e:
+                env.step(a)
+            assert e.value.code == "DEADLINE_EXCEEDED"
+            assert 1.0 <= time.monotonic() - t0 < 2.5
+            with pytest.raises(formation_gym.remote.RemoteError, match="DEADLINE_EXCEEDED"):
+                env.step(a)  # the stream was cancelled: fails at once, never hangs
+        finally:
+            os.kill(server.proc.pid, signal.SIGCONT)
+        env.close()
+        # The server is fine once it runs again.
+        c = connect(server.address, timeout=5)
+        try:
+            assert int(properties.PropertiesExtension(c)["server.connections"]) >= 1
+        finally:
+            c.close()
+    finally:
+        server.stop()
+
+
+def test_a_plain_connection_times_out_too():
+    server = start()
+    try:
+        c = connect(server.address, timeout=0.5)
+        world, _ = open_world(c)
+        os.kill(server.proc.pid, signal.SIGSTOP)
+        try:
+            t0 = time.monotonic()
+            with pytest.raises(formation_gym.remote.RemoteError, match="DEADLINE_EXCEEDED"):
+                c.send(pb.StepRequest())
+            assert time.monotonic() - t0 < 1.5
+        finally:
+            os.kill(server.proc.pid, signal.SIGCONT)
+        c.close()
+    finally:
+        server.stop()
+
+
+def test_an_unclosed_remote_env_does_not_hold_the_interpreter_at_exit():
+    # Garbage collection at exit used to wait for a Leave reply that gRPC's threads, already
+    # gone, could never deliver: the process hung for ever.
+    code = textwrap.dedent(
+        f"""
+        import numpy as np
+        from formation_gym import remote
+        env = remote.BatchEnv({SERVER.address!r}, "paper_fig1_v0", 4)
+        env.reset(seed=0)
+        env.step(np.zeros((4, 3, 2)))
+        print("stepped", flush=True)
+        """
+    )
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=30, cwd=REPO)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.strip() == "stepped"
+
+
 def test_sigterm_with_4_streams_mid_step_delivers_replies_then_unavailable():
     server = start()
     errors: list[Exception] = []

@@ -20,6 +20,7 @@ from dm_env_rpc.v1.extensions import properties  # noqa: E402
 from google.protobuf import any_pb2  # noqa: E402
 
 import formation_gym  # noqa: E402
+import formation_gym.remote  # noqa: E402
 from formation_gym.errors import ScenarioError  # noqa: E402
 from test_server_support import SERVER  # noqa: E402
 
@@ -357,3 +358,58 @@ def test_reset_world_from_another_connection_interrupts_the_joined_one(joined):
         conn.send(pb.DestroyWorldRequest(world_name=name))
     finally:
         other.close()
+
+
+def _stiff_scenario() -> str:
+    """paper_fig1_v0 out of formation with c_f = 1e9 under dopri5 and a small work budget: the
+    first residual step fails inside the core (sim.max_rhs_evals), a real SimulationError."""
+    sc = json.loads(formation_gym.load_scenario("paper_fig1_v0").to_json())
+    sc["gains"]["c_f"] = 1e9
+    sc["sim"].update(integrator="dopri5", exact_free_space=False, max_rhs_evals=1000)
+    sc["agents"][1]["position"] = [6.0, 13.0]
+    return json.dumps(sc)
+
+
+def test_a_step_that_fails_inside_the_core_is_internal_and_breaks_the_world(conn):
+    INTERNAL = grpc.StatusCode.INTERNAL.value[0]
+    stiff = _stiff_scenario()
+    local = formation_gym.parallel_env(json.loads(stiff), mode="residual")
+    local.reset(seed=0)
+    with pytest.raises(formation_gym.SimulationError) as want:
+        local.step({a: np.zeros(2, np.float32) for a in local.agents})
+    world = conn.send(pb.CreateWorldRequest(settings=settings(scenario=stiff, mode="residual", seed=0))).world_name
+    conn.send(pb.JoinWorldRequest(world_name=world))
+    step(conn)
+    message = fails(INTERNAL, step, conn, ok_action())
+    assert message == str(want.value)  # the core's own words, "... sim.max_rhs_evals ..."
+    assert "sim.max_rhs_evals" in message
+    fails(PRECONDITION, step, conn, ok_action(), match="the world is broken by an earlier failure")
+    fails(PRECONDITION, step, conn, match="reset it")
+    # The server is up: another connection steps a healthy world meanwhile.
+    other = SERVER.connect()
+    try:
+        w2 = other.send(pb.CreateWorldRequest(settings=settings())).world_name
+        other.send(pb.JoinWorldRequest(world_name=w2))
+        step(other)
+        step(other, ok_action())
+        other.send(pb.LeaveWorldRequest())
+        other.send(pb.DestroyWorldRequest(world_name=w2))
+    finally:
+        other.close()
+    # A reset mends the world (its first step returns the reset's observations).
+    conn.send(pb.ResetRequest(settings={"seed": tu.pack_tensor(1)}))
+    assert step(conn).state == pb.RUNNING
+    conn.send(pb.LeaveWorldRequest())
+    conn.send(pb.DestroyWorldRequest(world_name=world))
+
+
+def test_a_remote_env_whose_step_fails_inside_the_core_raises_the_local_error():
+    env = formation_gym.remote.parallel_env(SERVER.address, _stiff_scenario(), mode="residual")
+    try:
+        env.reset(seed=0)
+        with pytest.raises(formation_gym.SimulationError, match="sim.max_rhs_evals"):
+            env.step({a: np.zeros(2, np.float32) for a in env.agents})
+        with pytest.raises(formation_gym.PreconditionError, match="broken by an earlier failure"):
+            env.step({a: np.zeros(2, np.float32) for a in env.agents})
+    finally:
+        env.close()

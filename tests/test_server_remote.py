@@ -106,6 +106,54 @@ def test_remote_batch_env_equals_local_with_autoresets_and_masked_resets():
         env.close()
 
 
+def test_remote_batch_env_with_an_infos_subset_fetches_only_those_and_equals_local():
+    b = 8
+    local = formation_gym.BatchEnv("paper_fig1_v0", b, num_threads=1, max_cycles=23)
+    env = remote.BatchEnv(SERVER.address, "paper_fig1_v0", b, num_threads=1, max_cycles=23, infos=["success"])
+    try:
+        assert sorted(env.outputs) == ["obs", "reward", "success", "terminated", "truncated"]
+        obs, infos = env.reset(seed=5)
+        lobs, linfos = local.reset(seed=5)
+        _equal(obs, lobs, "reset obs")
+        _equal(infos, {"success": linfos["success"]}, "reset infos")
+        rng = np.random.default_rng(1)
+        for t in range(100):
+            a = rng.uniform(-1, 1, (b, 3, 2)).astype(np.float32)
+            *got, ginfo = env.step(a)
+            *want, winfo = local.step(a)
+            _equal(got, want, f"step {t}")
+            _equal(ginfo, {"success": winfo["success"]}, f"step {t} infos")
+        with pytest.raises(formation_gym.PreconditionError, match="positions: not fetched"):
+            env.positions(0)
+    finally:
+        env.close()
+    with pytest.raises(OptionsError, match="outputs: unknown output 'sucess'"):
+        remote.BatchEnv(SERVER.address, "paper_fig1_v0", 2, infos=["sucess"])
+
+
+def test_remote_batch_env_refuses_bad_actions_as_the_local_one_does():
+    local = formation_gym.BatchEnv("paper_fig1_v0", 3, controlled=[0, 2])
+    env = remote.BatchEnv(SERVER.address, "paper_fig1_v0", 3, controlled=[0, 2])
+    try:
+        local.reset(seed=0)
+        env.reset(seed=0)
+        bad = np.zeros((3, 2, 2))
+        bad[2, 1, 0] = np.inf
+        for a in (bad, np.zeros((3, 3, 2)), np.full((3, 2, 2), "x")):
+            with pytest.raises(ActionError) as want:
+                local.step(a)
+            with pytest.raises(ActionError) as got:
+                env.step(a)
+            assert str(got.value) == str(want.value)
+        with pytest.raises(OptionsError) as want_o:
+            local.reset(mask=[True])
+        with pytest.raises(OptionsError) as got_o:
+            env.reset(mask=[True])
+        assert str(got_o.value) == str(want_o.value)
+    finally:
+        env.close()
+
+
 def test_remote_errors_are_the_local_types_with_the_local_messages():
     with pytest.raises(ScenarioError) as local:
         formation_gym.parallel_env("no_such_v0")

@@ -163,4 +163,6 @@ def serve(
     threads: Optional[int] = None,
     token: Optional[str] = None,
     insecure: bool = False,
+    tls_cert: Optional[bytes] = None,
+    tls_key: Optional[bytes] = None,
 ) -> Server: ...

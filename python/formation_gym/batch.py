@@ -50,6 +50,49 @@ def _seeds(seed, b: int):
     return seeds
 
 
+def _rust_float(x: float) -> str:
+    """A non-finite float as the core writes it (``NaN``, ``inf``, ``-inf``)."""
+    return "NaN" if x != x else ("inf" if x > 0 else "-inf")
+
+
+def check_actions(actions: Any, num_envs: int, agents: Sequence[str], *, finite: bool = False) -> np.ndarray:
+    """``actions`` as an array of shape (num_envs, k, 2), or ``ActionError`` naming what is
+    wrong: not real numbers, the shape, and (``finite``: for a client that must check before
+    sending what the core checks in process) a non-finite value, in the core's words.
+
+    Shared by the in-process and the remote ``BatchEnv``, so both refuse the same input alike.
+    """
+    shape = (num_envs, len(agents), 2)
+    a = np.asarray(actions)
+    if a.dtype.kind not in "biuf":
+        raise ActionError(f"actions: must be real numbers, got {a.dtype}")
+    if a.shape != shape:
+        raise ActionError(f"actions: expected shape {shape}, got {a.shape}")
+    if finite and a.dtype.kind == "f" and not np.isfinite(a).all():
+        e, k, j = np.argwhere(~np.isfinite(a))[0]
+        raise ActionError(f"env {e}, {agents[k]}: action must be finite, got {_rust_float(float(a[e, k, j]))}")
+    return a
+
+
+def mask_flags(mask: Any, num_envs: int) -> list[bool] | None:
+    """A reset ``mask`` as ``num_envs`` flags (None: every env), or ``OptionsError``."""
+    if mask is None:
+        return None
+    m = [bool(x) for x in np.asarray(mask).reshape(-1)]
+    if len(m) != num_envs:
+        raise OptionsError(f"mask: expected {num_envs} flags, got {len(m)}")
+    return m
+
+
+def env_index(b: Any, num_envs: int) -> int:
+    """``b`` as an env index of a batch of ``num_envs``, or ``OptionsError`` naming it."""
+    if not _is_int(b):
+        raise OptionsError(f"b: must be an integer env index, got {b!r:.60}")
+    if not 0 <= int(b) < num_envs:
+        raise OptionsError(f"b: env {int(b)} does not exist ({num_envs} envs)")
+    return int(b)
+
+
 class BatchEnv:
     """B copies of the formation_v0 env, stepped in one call.
 
@@ -105,19 +148,13 @@ class BatchEnv:
     def reset(self, seed: int | Sequence[int] | None = None, mask: Sequence[bool] | np.ndarray | None = None):
         """Resets all envs, or those where ``mask`` is true. ``seed``: an int (env b gets
         seed + b), one seed per env, or None (each env's stream continues)."""
-        m = None if mask is None else [bool(x) for x in np.asarray(mask).reshape(-1)]
-        self._core.reset(_seeds(seed, self.num_envs), m)
+        self._core.reset(_seeds(seed, self.num_envs), mask_flags(mask, self.num_envs))
         return self._out["obs"], self._infos
 
     def step(self, actions: np.ndarray):
         """``actions`` (B, k, 2) in [-1, 1] (clipped); returns obs, rewards, terminated,
         truncated, infos."""
-        shape = (self.num_envs, len(self.agents), 2)
-        a = np.asarray(actions)
-        if a.dtype.kind not in "biuf":
-            raise ActionError(f"actions: must be real numbers, got {a.dtype}")
-        if a.shape != shape:
-            raise ActionError(f"actions: expected shape {shape}, got {a.shape}")
+        a = check_actions(actions, self.num_envs, self.agents)
         self._core.step(np.ascontiguousarray(a, dtype=np.float64))
         o = self._out
         return o["obs"], o["reward"], o["terminated"], o["truncated"], self._infos
@@ -137,11 +174,7 @@ class BatchEnv:
         return self._core.bytes_per_env
 
     def _env_index(self, b: Any) -> int:
-        if not _is_int(b):
-            raise OptionsError(f"b: must be an integer env index, got {b!r:.60}")
-        if not 0 <= int(b) < self.num_envs:
-            raise OptionsError(f"b: env {int(b)} does not exist ({self.num_envs} envs)")
-        return int(b)
+        return env_index(b, self.num_envs)
 
     def positions(self, b: int) -> np.ndarray:
         """Positions of env b's robots, (N, 2) float64, a copy."""

@@ -216,7 +216,15 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
     from formation_gym.server import serve
 
-    server = serve(args.host, args.port, threads=args.threads, token_file=args.token_file, insecure=args.insecure)
+    server = serve(
+        args.host,
+        args.port,
+        threads=args.threads,
+        token_file=args.token_file,
+        insecure=args.insecure,
+        tls_cert=args.tls_cert,
+        tls_key=args.tls_key,
+    )
     print(f"formation-gym: serving dm_env_rpc on {server.address} (Ctrl-C or SIGTERM to stop)", flush=True)
     try:
         while True:
@@ -338,14 +346,18 @@ def parser() -> argparse.ArgumentParser:
         help="serve the envs over dm_env_rpc (gRPC) to trainers in other processes and on other machines",
         description="Serve the envs over dm_env_rpc v1 (gRPC). Clients: any dm_env_rpc client, or"
         " formation_gym.remote.parallel_env / formation_gym.remote.BatchEnv. Binds 127.0.0.1 by default;"
-        " another address needs a token (--token-file, or the FORMATION_GYM_TOKEN environment variable) or"
-        " --insecure. Ctrl-C or SIGTERM stop it gracefully.",
+        " another address needs a token (--token-file, or the FORMATION_GYM_TOKEN environment variable), TLS"
+        " (--tls-cert and --tls-key) or --insecure. Ctrl-C or SIGTERM stop it gracefully.",
     )
     sv.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
     sv.add_argument("--port", type=_int_at_least(0), default=50051, help="port (default 50051; 0 = a free port)")
     sv.add_argument("--threads", type=_int_at_least(1), default=2, help="server threads (default 2)")
     sv.add_argument("--token-file", help="clients must send 'authorization: Bearer <first line of this file>'")
-    sv.add_argument("--insecure", action="store_true", help="allow a non-loopback --host without a token (warns)")
+    sv.add_argument("--tls-cert", help="serve TLS (rustls) with this PEM certificate chain (needs --tls-key)")
+    sv.add_argument("--tls-key", help="the PEM private key of --tls-cert")
+    sv.add_argument(
+        "--insecure", action="store_true", help="allow a non-loopback --host without a token or TLS (warns)"
+    )
     sv.add_argument("--grace", type=float, default=2.0, help="seconds in-flight steps get at shutdown (default 2)")
     sub.add_parser("list", help="list the built-in scenarios and scenario families")
     return ap

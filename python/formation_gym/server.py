@@ -36,18 +36,24 @@ def serve(
     threads: int = 2,
     token_file: str | os.PathLike[str] | None = None,
     insecure: bool = False,
+    tls_cert: str | os.PathLike[str] | None = None,
+    tls_key: str | os.PathLike[str] | None = None,
 ) -> _core.Server:
     """Binds ``host:port`` and serves until ``.stop(grace)``; returns once the port is bound.
 
     Args:
-        host: the address to bind (127.0.0.1 by default). Any other address needs a token, or
-            ``insecure=True`` (which warns): anyone who reaches the port can run worlds.
+        host: the address to bind (127.0.0.1 by default). Any other address needs a token, TLS,
+            or ``insecure=True`` (which warns): anyone who reaches the port can run worlds.
         port: the port; 0 picks a free one (``server.port`` tells which).
         threads: threads of the server's runtime (steps run on its blocking pool).
         token_file: a file whose first line is the token clients must send as
             ``authorization: Bearer <token>``; without it, the ``FORMATION_GYM_TOKEN``
             environment variable. The token is never logged.
-        insecure: allow a non-loopback ``host`` without a token.
+        insecure: allow a non-loopback ``host`` without a token or TLS.
+        tls_cert, tls_key: PEM files of the certificate chain and its private key: the server
+            then speaks TLS (rustls) only, and clients connect with
+            ``grpc.ssl_channel_credentials`` (``formation_gym.remote``'s ``tls_ca=``). Read
+            once here; the key is never logged.
 
     Raises:
         OptionsError: a bad setting (port, threads, token file), naming it.
@@ -64,4 +70,15 @@ def serve(
             raise OptionsError(f"token_file: {os.fspath(token_file)!r} holds no token on its first line")
     elif os.environ.get(TOKEN_ENV):
         token = os.environ[TOKEN_ENV].strip()
-    return _core.serve(host, port, threads, token, insecure)
+    if (tls_cert is None) != (tls_key is None):
+        given, missing = ("tls_cert", "tls_key") if tls_key is None else ("tls_key", "tls_cert")
+        raise OptionsError(f"{given}: needs {missing} too (a certificate and its private key)")
+    pem = {}
+    for name, path in (("tls_cert", tls_cert), ("tls_key", tls_key)):
+        if path is not None:
+            try:
+                with open(path, "rb") as f:
+                    pem[name] = f.read()
+            except OSError as e:
+                raise OptionsError(f"{name}: cannot read {os.fspath(path)!r}: {e.strerror}") from None
+    return _core.serve(host, port, threads, token, insecure, pem.get("tls_cert"), pem.get("tls_key"))

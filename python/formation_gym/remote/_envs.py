@@ -10,9 +10,10 @@ import numpy as np
 
 from formation_gym import _core
 from formation_gym import spec as _spec
-from formation_gym.batch import _seeds
+from formation_gym.batch import _seeds, check_actions, env_index, mask_flags
 from formation_gym.envs.formation_v0 import raw_env
-from formation_gym.errors import ActionError, OptionsError, PreconditionError
+from formation_gym.errors import ActionError, PreconditionError
+from formation_gym.remote._connection import DEFAULT_TIMEOUT
 from formation_gym.remote._world import RemoteWorld
 
 
@@ -39,7 +40,7 @@ class _RemoteCore:
         if not np.all(np.isfinite(actions)):
             k, j = np.argwhere(~np.isfinite(actions))[0]
             raise ActionError(f"{self.world.spec['agents'][k]}: action must be finite, got {list(actions[k])}")
-        self.world.step(np.clip(actions, -1.0, 1.0).astype(np.float32))
+        self.world.step(actions)
         self.cycles += 1
 
     @property
@@ -69,16 +70,17 @@ class RemoteParallelEnv(raw_env):
         scenario: Any = "paper_fig1_v0",
         render_mode: str | None = None,
         *,
-        timeout: float = 10.0,
+        timeout: float = DEFAULT_TIMEOUT,
         token: str | None = None,
+        tls_ca: Any = None,
         **options: Any,
     ):
         modes: Any = self.metadata["render_modes"]
         if render_mode is not None and render_mode not in modes:
             raise ValueError(f"render_mode: must be one of {modes} or None, got {render_mode!r}")
-        self._address, self._timeout, self._token = address, timeout, token
+        self._address, self._timeout, self._token, self._tls_ca = address, timeout, token, tls_ca
         self._remote_args = (scenario, dict(options))
-        world = RemoteWorld(address, scenario, dict(options), {}, timeout=timeout, token=token)
+        world = RemoteWorld(address, scenario, dict(options), {}, timeout=timeout, token=token, tls_ca=tls_ca)
         self._world = world
         self._core = _RemoteCore(world)  # type: ignore[assignment]
         self._scenario = None  # type: ignore[assignment]
@@ -111,6 +113,7 @@ class RemoteParallelEnv(raw_env):
             "render_mode": self.render_mode,
             "timeout": self._timeout,
             "token": self._token,
+            "tls_ca": self._tls_ca,
         }
 
     def __setstate__(self, st):
@@ -122,6 +125,7 @@ class RemoteParallelEnv(raw_env):
             st["render_mode"],
             timeout=st["timeout"],
             token=st["token"],
+            tls_ca=st.get("tls_ca"),
             **st["options"],
         )
 
@@ -131,14 +135,19 @@ def parallel_env(
     scenario: Any = "paper_fig1_v0",
     render_mode: str | None = None,
     *,
-    timeout: float = 10.0,
+    timeout: float = DEFAULT_TIMEOUT,
     token: str | None = None,
+    tls_ca: Any = None,
     **options: Any,
 ) -> RemoteParallelEnv:
     """formation_v0 on the server at ``address`` (``"127.0.0.1:50051"``), with the options of the
     in-process ``formation_gym.parallel_env``. ``scenario`` is a name, JSON text, a dict, a
-    ``Scenario``/``Family`` or a file (read here, on the client)."""
-    return RemoteParallelEnv(address, scenario, render_mode, timeout=timeout, token=token, **options)
+    ``Scenario``/``Family`` or a file (read here, on the client).
+
+    ``timeout``: seconds to wait for the server when connecting and for each reply (default
+    30; past it, ``RemoteError("DEADLINE_EXCEEDED")``). ``token``: the server's token.
+    ``tls_ca``: for a TLS server, the PEM certificate(s) to trust (a file or its bytes)."""
+    return RemoteParallelEnv(address, scenario, render_mode, timeout=timeout, token=token, tls_ca=tls_ca, **options)
 
 
 class BatchEnv:
@@ -146,6 +155,31 @@ class BatchEnv:
     and ``reset(seed, mask)`` (actions are sent as float32).
 
     ``reset`` and ``step`` return views of buffers that the next call overwrites, as in process.
+
+    Args:
+        address: the server, ``"host:port"``.
+        scenario, num_envs, num_threads, autoreset, **options: as for the in-process ``BatchEnv``
+            (``num_threads`` are the server's).
+        infos: the outputs to fetch into ``infos`` (names of ``spec["outputs"]``), or None (the
+            default) for all of them, as in process. ``obs``, ``reward``, ``terminated`` and
+            ``truncated`` always come. A trainer that reads only ``success`` passes
+            ``infos=["success"]``: each reply then carries 5 outputs instead of 19 (at N = 3,
+            about 310 bytes per env instead of 770).
+        timeout: seconds to wait for the server to answer, when connecting and for each reply
+            (default 30); past it the call raises ``RemoteError("DEADLINE_EXCEEDED")``.
+        token: the server's token, if it has one.
+        tls_ca: for a TLS server, the PEM certificate(s) to trust (a file or its bytes).
+
+    Example:
+        >>> import numpy as np, formation_gym as fg
+        >>> from formation_gym import remote
+        >>> server = fg.serve(port=0)
+        >>> env = remote.BatchEnv(f"127.0.0.1:{server.port}", "paper_fig1_v0", 64, infos=["success"])
+        >>> obs, infos = env.reset(seed=0)
+        >>> obs, rew, term, trunc, infos = env.step(np.zeros((64, 3, 2)))
+        >>> obs.shape, sorted(infos)
+        ((64, 3, 24), ['success'])
+        >>> env.close(); server.stop(1.0)
     """
 
     def __init__(
@@ -156,12 +190,17 @@ class BatchEnv:
         *,
         num_threads: int = 0,
         autoreset: str = "next_step",
-        timeout: float = 10.0,
+        infos: Sequence[str] | None = None,
+        timeout: float = DEFAULT_TIMEOUT,
         token: str | None = None,
+        tls_ca: Any = None,
         **options: Any,
     ):
         world = {"num_envs": int(num_envs), "num_threads": int(num_threads), "autoreset": autoreset}
-        self._world = RemoteWorld(address, scenario, dict(options), world, timeout=timeout, token=token)
+        outputs = None if infos is None else [*_spec.OUTPUT_OF_STEP, *infos]
+        self._world = RemoteWorld(
+            address, scenario, dict(options), world, timeout=timeout, token=token, tls_ca=tls_ca, outputs=outputs
+        )
         self.spec = self._world.spec
         self.num_envs = int(num_envs)
         self.agents = list(self.spec["agents"])
@@ -172,21 +211,12 @@ class BatchEnv:
 
     def reset(self, seed: int | Sequence[int] | None = None, mask: Sequence[bool] | np.ndarray | None = None):
         """As the in-process ``BatchEnv.reset``: an int seed gives env b seed + b."""
-        m = None if mask is None else [bool(x) for x in np.asarray(mask).reshape(-1)]
-        if m is not None and len(m) != self.num_envs:
-            raise OptionsError(f"mask: expected {self.num_envs} flags, got {len(m)}")
-        self._world.reset(_seeds(seed, self.num_envs), m)
+        self._world.reset(_seeds(seed, self.num_envs), mask_flags(mask, self.num_envs))
         return self._out["obs"], self._infos
 
     def step(self, actions: np.ndarray):
-        shape = (self.num_envs, len(self.agents), 2)
-        a = np.asarray(actions)
-        if a.shape != shape:
-            raise ActionError(f"actions: expected shape {shape}, got {a.shape}")
-        if not np.all(np.isfinite(a)):
-            e, k, _ = np.argwhere(~np.isfinite(a))[0]
-            raise ActionError(f"env {e}, {self.agents[k]}: action must be finite, got {list(a[e, k])}")
-        self._world.step(np.clip(a, -1.0, 1.0).astype(np.float32))
+        """As the in-process ``BatchEnv.step``: ``actions`` (B, k, 2), clipped to [-1, 1]."""
+        self._world.step(check_actions(actions, self.num_envs, self.agents, finite=True))
         o = self._out
         return o["obs"], o["reward"], o["terminated"], o["truncated"], self._infos
 
@@ -199,8 +229,10 @@ class BatchEnv:
         return self._out
 
     def positions(self, b: int) -> np.ndarray:
-        if not 0 <= b < self.num_envs:
-            raise OptionsError(f"b: env {b} does not exist ({self.num_envs} envs)")
+        """Positions of env b's robots, (N, 2) float64, a copy (needs ``positions`` in ``infos``)."""
+        b = env_index(b, self.num_envs)
+        if "positions" not in self._out:
+            raise PreconditionError("positions: not fetched (pass infos=None, or a list with 'positions')")
         return self._out["positions"][b].copy()
 
     def close(self) -> None:
@@ -209,4 +241,4 @@ class BatchEnv:
     def __del__(self) -> None:
         world = getattr(self, "_world", None)
         if world is not None:
-            world.close()
+            world.close(leave=False)

@@ -7,6 +7,7 @@ from __future__ import annotations
 import importlib
 import json
 import os
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -20,7 +21,7 @@ from formation_gym.errors import (
     ScenarioError,
     SimulationError,
 )
-from formation_gym.remote._connection import connect
+from formation_gym.remote._connection import RemoteError, connect
 from formation_gym.scenarios import plain
 
 _KIND_URL = "type.googleapis.com/google.protobuf.StringValue"
@@ -34,16 +35,6 @@ _KINDS: dict[str, type[Exception]] = {
 }
 # gRPC codes (google.rpc.Code) when the server names no kind.
 _BY_CODE: dict[int, type[Exception]] = {3: OptionsError, 8: LimitError, 9: PreconditionError, 13: SimulationError}
-
-
-class RemoteError(RuntimeError):
-    """The server could not be reached, went away, or answered with an error of no local kind.
-
-    ``code`` is the gRPC status name (``"UNAVAILABLE"``, ``"NOT_FOUND"``, ...)."""
-
-    def __init__(self, code: str, message: str):
-        super().__init__(f"{code}: {message}")
-        self.code = code
 
 
 def _pb() -> Any:
@@ -121,13 +112,24 @@ def _float_tensor_bytes(a: np.ndarray, shape: list[int]) -> bytes:
     return b"\x0a" + _varint(len(floats)) + floats + b"\x7a" + _varint(len(dims)) + dims
 
 
-_NUMPY = {"float32": np.float32, "float64": np.float64, "bool": np.bool_, "uint32": np.uint32}
 _PAYLOAD = {"float32": "floats", "float64": "doubles", "bool": "bools", "uint32": "uint32s"}
+
+
+def payload_of(dtype: str) -> str:
+    """The Tensor payload field of an output's dtype (the schema's four)."""
+    try:
+        return _PAYLOAD[dtype]
+    except KeyError:
+        raise SimulationError(f"the server's spec has an output of dtype {dtype!r}: this client reads none") from None
 
 
 class RemoteWorld:
     """A joined world: ``spec`` (the core's EnvSpec, as the in-process ``spec()``), ``outputs``
-    (name -> array of shape (B, ...), B = 1 for a single env, overwritten by each reset/step)."""
+    (name -> array of shape (B, ...), B = 1 for a single env, overwritten by each reset/step).
+
+    ``outputs`` names the outputs each step fetches (None: all of them); the server sends only
+    those (dm_env_rpc's ``requested_observations``), so a trainer that needs five outputs does
+    not pay for nineteen."""
 
     def __init__(
         self,
@@ -138,12 +140,14 @@ class RemoteWorld:
         *,
         timeout: float,
         token: str | None,
+        tls_ca: Any = None,
+        outputs: Sequence[str] | None = None,
     ):
         self.address = address
         pb = _pb()
         self._pb = pb
-        self._conn = connect(address, timeout=timeout, token=token)
-        self._stream = self._conn._stream
+        self._conn: Any = None
+        self._conn = connect(address, timeout=timeout, token=token, tls_ca=tls_ca)
         settings = {"scenario": _pack("scenario", scenario_text(scenario))}
         for k, v in {**options, **world}.items():
             if v is not None:
@@ -157,22 +161,33 @@ class RemoteWorld:
         self.num_envs = int(props["num_envs"]) or 1
         self._uid = {s.name: uid for uid, s in specs.observations.items()}
         self._action_shape = list(specs.actions[1].shape)
+        action = self.spec["action"]
+        self._action_bounds = (action["low"], action["high"])
+        known = [o["name"] for o in self.spec["outputs"]]
+        wanted = known if outputs is None else list(outputs)
+        for name in wanted:
+            if name not in known:
+                self.close()
+                raise OptionsError(f"outputs: unknown output {name!r} (outputs: {', '.join(known)})")
         self.outputs: dict[str, np.ndarray] = {}
         self._plan = []
         for o in self.spec["outputs"]:
             name = o["name"]
-            buf = np.zeros((self.num_envs, *o["shape"]), _NUMPY[o["dtype"]])
+            if name not in wanted:
+                continue
+            buf = np.zeros((self.num_envs, *o["shape"]), np.dtype(o["dtype"]))
             self.outputs[name] = buf
-            self._plan.append((self._uid[name], name, _PAYLOAD[o["dtype"]], buf))
+            self._plan.append((self._uid[name], payload_of(o["dtype"]), buf.reshape(-1), buf.size <= 32))
         self._requested = [uid for uid, *_ in self._plan]
-        self._plan_flat = [(uid, payload, buf.reshape(-1), buf.size <= 32) for uid, _, payload, buf in self._plan]
         self.state = pb.RUNNING
 
     def _send(self, field: str, request: Any) -> Any:
         grpc = importlib.import_module("grpc")
+        conn = self._conn
+        if conn is None:
+            raise PreconditionError("this remote env is closed")
         try:
-            self._stream.write(self._pb.EnvironmentRequest(**{field: request}))
-            reply = self._stream.read()
+            reply = conn.exchange(self._pb.EnvironmentRequest(**{field: request}), field)
         except grpc.RpcError as e:
             raise RemoteError(e.code().name, f"formation-server at {self.address}: {e.details()}") from None
         except StopIteration:
@@ -183,7 +198,7 @@ class RemoteWorld:
 
     def _read(self, reply: Any) -> None:
         obs = reply.observations
-        for uid, payload, flat, small in self._plan_flat:
+        for uid, payload, flat, small in self._plan:
             values = getattr(obs[uid], payload).array
             # NumPy takes a protobuf repeated field as a sequence (about 4 us a call): a list
             # is faster for a few values, the field itself for many.
@@ -205,22 +220,31 @@ class RemoteWorld:
         self._read(self._send("step", pb.StepRequest(requested_observations=self._requested)))
 
     def step(self, actions: np.ndarray) -> None:
-        """``actions`` float32 of the action shape, already within bounds."""
+        """``actions`` of the action shape, finite (checked by the caller); clipped to the action
+        box, as the in-process env clips, and sent as the action spec's FLOAT."""
         pb = self._pb
-        tensor = pb.Tensor.FromString(_float_tensor_bytes(actions, self._action_shape))
+        lo, hi = self._action_bounds
+        tensor = pb.Tensor.FromString(_float_tensor_bytes(np.clip(actions, lo, hi), self._action_shape))
         self._read(self._send("step", pb.StepRequest(actions={1: tensor}, requested_observations=self._requested)))
 
-    def close(self) -> None:
-        """Leaves and destroys the world, and closes the connection (errors ignored: the server
-        frees a gone client's worlds anyway)."""
-        conn, self._conn = self._conn, None
+    def close(self, leave: bool = True) -> None:
+        """Leaves and destroys the world (``leave``), and closes the connection. Errors are
+        ignored: the server frees a gone client's worlds anyway, so a garbage-collected env
+        (``leave=False``) only closes, never waiting on the server (at interpreter exit, the
+        gRPC threads that would deliver a reply may be gone)."""
+        conn = self._conn
         if conn is None:
             return
         try:
-            pb = self._pb
-            self._send("leave_world", pb.LeaveWorldRequest())
-            self._send("destroy_world", pb.DestroyWorldRequest(world_name=self.world_name))
+            if leave:
+                pb = self._pb
+                conn.exchange(pb.EnvironmentRequest(leave_world=pb.LeaveWorldRequest()), "leave_world")
+                conn.exchange(
+                    pb.EnvironmentRequest(destroy_world=pb.DestroyWorldRequest(world_name=self.world_name)),
+                    "destroy_world",
+                )
         except Exception:
             pass
         finally:
+            self._conn = None
             conn.close()

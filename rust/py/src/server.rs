@@ -22,7 +22,8 @@ pub struct PyServer {
 /// Binds and starts serving; returns once the port is bound. `port=0` picks a free port;
 /// defaults: port 50051, 2 threads.
 #[pyfunction]
-#[pyo3(signature = (host="127.0.0.1", port=None, threads=None, token=None, insecure=false))]
+#[pyo3(signature = (host="127.0.0.1", port=None, threads=None, token=None, insecure=false, tls_cert=None, tls_key=None))]
+#[allow(clippy::too_many_arguments)]
 pub(crate) fn serve(
     py: Python<'_>,
     host: &str,
@@ -30,13 +31,20 @@ pub(crate) fn serve(
     threads: Option<&Bound<'_, PyAny>>,
     token: Option<String>,
     insecure: bool,
+    tls_cert: Option<Vec<u8>>,
+    tls_key: Option<Vec<u8>>,
 ) -> PyResult<PyServer> {
     let port = port.map_or(Ok(50051), |p| count_arg("port", p))?;
     let port = u16::try_from(port)
         .map_err(|_| to_py(formation_core::Error::setting("port", format!("must be in 0..=65535, got {port}"))))?;
     let threads = threads.map_or(Ok(2), |t| count_arg("threads", t))?;
     formation_core::env::batch::check_threads("threads", threads).map_err(to_py)?;
-    let config = Config { host: host.to_string(), port, token, insecure, threads, ..Config::default() };
+    let tls = match (tls_cert, tls_key) {
+        (Some(cert_pem), Some(key_pem)) => Some(formation_server::Tls { cert_pem, key_pem }),
+        (None, None) => None,
+        _ => return Err(to_py(formation_core::Error::setting("tls_cert", "needs tls_key, and tls_key tls_cert"))),
+    };
+    let config = Config { host: host.to_string(), port, token, insecure, tls, threads, ..Config::default() };
     let handle = py.detach(|| formation_server::serve(config)).map_err(PyOSError::new_err)?;
     Ok(PyServer { port: handle.port(), host: host.to_string(), handle: Mutex::new(Some(handle)) })
 }

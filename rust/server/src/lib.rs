@@ -42,8 +42,10 @@ pub struct Config {
     pub port: u16,
     /// Clients must send `authorization: Bearer <token>`. Never logged.
     pub token: Option<String>,
-    /// Allow a non-loopback address without a token (warns).
+    /// Allow a non-loopback address without a token or TLS (warns).
     pub insecure: bool,
+    /// Serve TLS (rustls) with this certificate chain and private key, PEM.
+    pub tls: Option<Tls>,
     /// Connections, worlds, env size.
     pub limits: ServerLimits,
     /// Largest request or response, bytes (tonic's decode default is 4 MiB).
@@ -62,12 +64,27 @@ impl Default for Config {
             port: 50051,
             token: None,
             insecure: false,
+            tls: None,
             limits: ServerLimits::default(),
             max_message_bytes: 64 << 20,
             keepalive: Duration::from_secs(10),
             keepalive_timeout: Duration::from_secs(10),
             threads: 2,
         }
+    }
+}
+
+/// A TLS identity: the certificate chain and its private key, PEM (the bytes of the files).
+#[derive(Clone)]
+pub struct Tls {
+    pub cert_pem: Vec<u8>,
+    pub key_pem: Vec<u8>,
+}
+
+impl std::fmt::Debug for Tls {
+    // The key is a secret: never printed.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Tls").field("cert_pem", &format_args!("{} bytes", self.cert_pem.len())).finish_non_exhaustive()
     }
 }
 
@@ -80,6 +97,18 @@ pub struct ServerHandle {
     registry: Arc<Registry>,
 }
 
+/// An error and its sources, one line (tonic's errors say little at the top).
+fn error_chain(e: &dyn std::error::Error) -> String {
+    let mut out = e.to_string();
+    let mut src = e.source();
+    while let Some(s) = src {
+        out.push_str(": ");
+        out.push_str(&s.to_string());
+        src = s.source();
+    }
+    out
+}
+
 fn is_loopback(host: &str) -> bool {
     host == "localhost" || host.parse::<IpAddr>().is_ok_and(|ip| ip.is_loopback())
 }
@@ -87,10 +116,11 @@ fn is_loopback(host: &str) -> bool {
 /// Binds and starts serving in the background; returns once the port is bound.
 pub fn serve(config: Config) -> Result<ServerHandle, String> {
     let loopback = is_loopback(&config.host);
-    if !loopback && config.token.is_none() {
+    if !loopback && config.token.is_none() && config.tls.is_none() {
         if !config.insecure {
             return Err(format!(
-                "refusing to serve on {} without a token: give one (--token-file F or FORMATION_GYM_TOKEN) or pass --insecure",
+                "refusing to serve on {} without a token or TLS: give a token (--token-file F or FORMATION_GYM_TOKEN), \
+                 TLS (--tls-cert C --tls-key K), or pass --insecure",
                 config.host
             ));
         }
@@ -102,6 +132,13 @@ pub fn serve(config: Config) -> Result<ServerHandle, String> {
     if config.token.as_deref() == Some("") {
         return Err("the token is empty".into());
     }
+    let tls = match &config.tls {
+        None => None,
+        Some(t) => {
+            let identity = tonic::transport::Identity::from_pem(&t.cert_pem, &t.key_pem);
+            Some(tonic::transport::ServerTlsConfig::new().identity(identity))
+        }
+    };
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(config.threads.max(1))
         .thread_name("formation-server")
@@ -126,7 +163,12 @@ pub fn serve(config: Config) -> Result<ServerHandle, String> {
         let _enter = runtime.enter();
         TcpIncoming::from(listener).with_nodelay(Some(true)).with_keepalive(Some(Duration::from_secs(60)))
     };
-    let router = tonic::transport::Server::builder()
+    let mut builder = tonic::transport::Server::builder();
+    if let Some(tls) = tls {
+        // rustls parses the PEM here: a bad certificate or key fails before anything is served.
+        builder = builder.tls_config(tls).map_err(|e| format!("TLS certificate or key: {}", error_chain(&e)))?;
+    }
+    let router = builder
         .initial_stream_window_size(Some(4 << 20))
         .initial_connection_window_size(Some(16 << 20))
         .http2_keepalive_interval(Some(config.keepalive))

@@ -1,21 +1,23 @@
 //! The standalone server, for machines without Python:
-//! `formation-server [--host 127.0.0.1] [--port 50051] [--token-file F] [--insecure] ...`.
+//! `formation-server [--host 127.0.0.1] [--port 50051] [--token-file F] [--tls-cert C --tls-key K] ...`.
 
 use std::time::Duration;
 
-use formation_server::{serve, Config};
+use formation_server::{serve, Config, Tls};
 
 const HELP: &str = "\
 formation-server: formation-gym's environments over dm_env_rpc v1 (gRPC).
 
 Usage: formation-server [options]
 
-  --host H              address to bind (default 127.0.0.1; another needs a token or --insecure)
+  --host H              address to bind (default 127.0.0.1; another needs a token, TLS or --insecure)
   --port P              port (default 50051; 0 picks a free one, printed on stdout)
   --threads N           async runtime threads (default 2; steps run on the blocking pool)
   --token-file F        clients must send `authorization: Bearer <token>` (the file's first line);
                         the FORMATION_GYM_TOKEN environment variable works the same
-  --insecure            allow a non-loopback --host without a token (warns)
+  --tls-cert C          serve TLS (rustls) with this PEM certificate chain; needs --tls-key
+  --tls-key K           the PEM private key of --tls-cert (read once at start, never logged)
+  --insecure            allow a non-loopback --host without a token or TLS (warns)
   --max-connections N   default 256
   --max-worlds N        default 64
   --max-env-agents N    largest num_envs x robots of one world (default 4194304)
@@ -34,6 +36,7 @@ fn parse<T: std::str::FromStr>(flag: &str, v: Option<String>) -> Result<T, Strin
 fn config(args: Vec<String>) -> Result<Option<Config>, String> {
     let mut c = Config::default();
     let mut token_file: Option<String> = None;
+    let (mut tls_cert, mut tls_key): (Option<String>, Option<String>) = (None, None);
     let mut it = args.into_iter();
     while let Some(a) = it.next() {
         match a.as_str() {
@@ -42,6 +45,8 @@ fn config(args: Vec<String>) -> Result<Option<Config>, String> {
             "--port" => c.port = parse("--port", it.next())?,
             "--threads" => c.threads = parse("--threads", it.next())?,
             "--token-file" => token_file = Some(parse("--token-file", it.next())?),
+            "--tls-cert" => tls_cert = Some(parse("--tls-cert", it.next())?),
+            "--tls-key" => tls_key = Some(parse("--tls-key", it.next())?),
             "--insecure" => c.insecure = true,
             "--max-connections" => c.limits.max_connections = parse("--max-connections", it.next())?,
             "--max-worlds" => c.limits.max_worlds = parse("--max-worlds", it.next())?,
@@ -62,6 +67,15 @@ fn config(args: Vec<String>) -> Result<Option<Config>, String> {
             other => return Err(format!("unknown argument {other:?} (see --help)")),
         }
     }
+    let read = |flag: &str, f: &str| std::fs::read(f).map_err(|e| format!("{flag}: cannot read {f:?}: {e}"));
+    c.tls = match (tls_cert, tls_key) {
+        (None, None) => None,
+        (Some(cert), Some(key)) => {
+            Some(Tls { cert_pem: read("--tls-cert", &cert)?, key_pem: read("--tls-key", &key)? })
+        }
+        (Some(_), None) => return Err("--tls-cert: needs --tls-key (the certificate's private key)".into()),
+        (None, Some(_)) => return Err("--tls-key: needs --tls-cert (the certificate it belongs to)".into()),
+    };
     c.token = match token_file {
         Some(f) => {
             let text = std::fs::read_to_string(&f).map_err(|e| format!("--token-file: cannot read {f:?}: {e}"))?;
