@@ -2,20 +2,27 @@
 fairness between clients, and the memory of idle worlds, each with a same-run baseline.
 
 Usage:
-    cargo build -p formation-server --release
     pip install ".[remote]"
     python benchmarks/server.py            # about 2 minutes on 2 cores
     python benchmarks/server.py --quick    # shorter runs
+    python benchmarks/server.py --binary target/release/formation-server   # the standalone binary
 Writes benchmarks/results/server.json (``--out``) and prints the Markdown table.
 
+The server runs in a separate process: by default ``formation_gym.serve`` of this extension
+module, so that the remote and the in-process figures come from one build of the core (the
+standalone binary may have been built from other sources); ``--binary`` runs that instead.
+
 Measured (server in a separate process, 127.0.0.1, paper_fig1_v0, N = 3, default integrator;
-best of 3 runs for the latencies; the machine's other load is not controlled):
+best of 3 runs for the latencies; the machine's other load is not controlled, its load average
+is recorded at the start and the end):
 - raw step round trip: dm_env_rpc's ``Connection.send(StepRequest)``, every observation
   requested, p50 / p99; baseline: a do-nothing grpcio Python server in another process that
   answers every request with the same (canned) StepResponse;
 - ``formation_gym.remote.parallel_env`` step (dicts and infos included) vs the in-process one;
 - ``formation_gym.remote.BatchEnv`` agent-steps/s vs the in-process ``BatchEnv`` at B = 64,
-  1024, 4096 (all cores on both sides);
+  1024, 4096 (all cores on both sides), fetching every output (the drop-in default, bit for bit
+  the local infos) and a training subset (``infos=["success"]``: obs, reward, terminated,
+  truncated, success); the three are run in alternating slices so that load changes hit all;
 - fairness: a single-env client's step p99 while another client steps B = 4096 back to back;
 - RSS of the server with 100 idle joined single-env worlds (one connection each).
 """
@@ -36,6 +43,8 @@ import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 SCENARIO = "paper_fig1_v0"
+#: What a trainer reads besides obs, reward, terminated and truncated.
+TRAINING_INFOS = ["success"]
 
 CANNED_SERVER = textwrap.dedent(
     """
@@ -140,16 +149,48 @@ def parallel_env_steps(env, n: int) -> tuple[float, float]:
     return percentiles(ts)
 
 
-def batch_rate(env, b: int, seconds: float) -> float:
-    """Agent-steps/s of back-to-back steps (random actions made before the clock)."""
-    env.reset(seed=0)
+def batch_rates(envs: dict, b: int, seconds: float, slices: int = 6) -> dict[str, float]:
+    """Agent-steps/s of back-to-back steps of each env, run in alternating slices (random
+    actions made before the clock)."""
     acts = np.random.default_rng(0).uniform(-1, 1, (4, b, 3, 2)).astype(np.float32)
-    env.step(acts[0])
-    steps, t0 = 0, time.perf_counter()
-    while time.perf_counter() - t0 < seconds:
-        env.step(acts[steps % 4])
-        steps += 1
-    return steps * b * 3 / (time.perf_counter() - t0)
+    steps = dict.fromkeys(envs, 0)
+    spent = dict.fromkeys(envs, 0.0)
+    for env in envs.values():
+        env.reset(seed=0)
+        env.step(acts[0])
+    for _ in range(slices):
+        for name, env in envs.items():
+            n, t0 = 0, time.perf_counter()
+            while time.perf_counter() - t0 < seconds / slices:
+                env.step(acts[n % 4])
+                n += 1
+            spent[name] += time.perf_counter() - t0
+            steps[name] += n
+    return {name: steps[name] * b * 3 / spent[name] for name in envs}
+
+
+class PythonServer:
+    """``formation_gym.serve`` of this extension module in a subprocess."""
+
+    CODE = (
+        "import sys, formation_gym as fg; s = fg.serve(port=0, threads=2); print(s.port, flush=True); "
+        "sys.stdin.read(); s.stop(2.0)"
+    )
+
+    def __init__(self) -> None:
+        self.proc = subprocess.Popen(
+            [sys.executable, "-c", self.CODE], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
+        )
+        assert self.proc.stdout is not None
+        self.address = f"127.0.0.1:{int(self.proc.stdout.readline())}"
+
+    def __enter__(self) -> PythonServer:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        assert self.proc.stdin is not None
+        self.proc.stdin.close()  # the server stops when its stdin ends
+        self.proc.wait(timeout=10)
 
 
 def rss_kb(pid: int) -> int:
@@ -172,8 +213,15 @@ def main() -> None:
 
     n = 2000 if args.quick else 5000
     secs = 1.0 if args.quick else 3.0
-    res: dict = {"machine": {"cpus": os.cpu_count(), "python": platform.python_version()}, "scenario": SCENARIO}
-    with remote.LocalServer("--max-worlds", "200", binary=args.binary) as server:
+    res: dict = {
+        "machine": {"cpus": os.cpu_count(), "python": platform.python_version()},
+        "scenario": SCENARIO,
+        "server": args.binary or "formation_gym.serve (this extension module)",
+        "load_average_start": list(os.getloadavg()),
+    }
+    # The Python server's world limit is the default 64: the idle-world check uses 100 worlds.
+    server_cm = remote.LocalServer("--max-worlds", "200", binary=args.binary) if args.binary else None
+    with server_cm or PythonServer() as server:
         addr = server.address
         conn = remote.connect(addr)
         reply = step_reply(conn, pb, tu)
@@ -191,13 +239,20 @@ def main() -> None:
 
         res["batch_agent_steps_per_s"] = {}
         for b in (64, 1024, 4096):
-            renv = remote.BatchEnv(addr, SCENARIO, b)
-            r = batch_rate(renv, b, secs)
-            renv.close()
-            lenv = fg.BatchEnv(SCENARIO, b)
-            loc = batch_rate(lenv, b, secs)
-            del lenv
-            res["batch_agent_steps_per_s"][str(b)] = {"remote": r, "local": loc, "ratio": r / loc}
+            envs = {
+                "local": fg.BatchEnv(SCENARIO, b),
+                "remote": remote.BatchEnv(addr, SCENARIO, b),
+                "remote_subset": remote.BatchEnv(addr, SCENARIO, b, infos=TRAINING_INFOS),
+            }
+            rates = batch_rates(envs, b, 3 * secs)
+            envs["remote"].close()
+            envs["remote_subset"].close()
+            loc = rates["local"]
+            res["batch_agent_steps_per_s"][str(b)] = {
+                **rates,
+                "ratio": rates["remote"] / loc,
+                "ratio_subset": rates["remote_subset"] / loc,
+            }
 
         # Fairness: a B = 4096 client steps back to back while a single-env client is timed.
         stop = threading.Event()
@@ -220,17 +275,21 @@ def main() -> None:
         th.join()
         res["fairness_single_env_under_b4096_us"] = {"p50": fair[0], "p99": fair[1]}
 
-        # 100 idle joined worlds, one connection each.
+        # 100 idle joined worlds, one connection each (the Python server allows 64 worlds).
         time.sleep(0.5)
         before = rss_kb(server.proc.pid)
-        idle = [remote.parallel_env(addr, SCENARIO) for _ in range(100)]
+        n_idle = 100 if args.binary else 60
+        idle = [remote.parallel_env(addr, SCENARIO) for _ in range(n_idle)]
         for e in idle:
             e.reset(seed=0)
         after = rss_kb(server.proc.pid)
         for e in idle:
             e.close()
-        res["idle_100_worlds_rss_mb"] = (after - before) / 1024
+        # Scaled to 100 worlds when fewer fit.
+        res["idle_100_worlds_rss_mb"] = (after - before) / 1024 * 100 / n_idle
+        res["idle_worlds_measured"] = n_idle
 
+    res["load_average_end"] = list(os.getloadavg())
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
     with open(args.out, "w") as f:
         json.dump(res, f, indent=2)
@@ -252,12 +311,15 @@ def table(r: dict) -> str:
     for key, target in (("64", 0.2), ("1024", 0.6), ("4096", 0.7)):
         x = b[key]
         rows.append(
-            f"| BatchEnv B={key} agent-steps/s | {x['remote']:.3g} | in process {x['local']:.3g} "
-            f"({x['ratio']:.2f}x) | >= {target}x |"
+            f"| BatchEnv B={key} agent-steps/s, every output / training subset | {x['remote']:.3g} "
+            f"({x['ratio']:.2f}x) / {x['remote_subset']:.3g} ({x['ratio_subset']:.2f}x) | in process "
+            f"{x['local']:.3g} | >= {target}x |"
         )
     f = r["fairness_single_env_under_b4096_us"]
     rows.append(f"| single-env step p99 while B=4096 steps | {f['p99']:.0f} us | - | <= 10 ms |")
     rows.append(f"| 100 idle joined worlds | +{r['idle_100_worlds_rss_mb']:.1f} MB RSS | - | <= 100 MB |")
+    la0, la1 = r["load_average_start"][0], r["load_average_end"][0]
+    rows.append(f"\nLoad average (1 min) {la0:.1f} at the start, {la1:.1f} at the end; server: {r['server']}.")
     return "\n".join(rows)
 
 
