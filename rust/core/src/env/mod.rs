@@ -112,6 +112,10 @@ impl Observer for StepWatch<'_> {
             Observing { sc: self.sc, rec: r }.crossing(c);
         }
     }
+    /// A recording env's metrics see the points `simulate`'s do (inside exact steps too).
+    fn wants_substep_points(&self) -> bool {
+        self.rec.is_some()
+    }
 }
 
 thread_local! {
