@@ -131,6 +131,38 @@ def test_remote_batch_env_with_an_infos_subset_fetches_only_those_and_equals_loc
         remote.BatchEnv(SERVER.address, "paper_fig1_v0", 2, infos=["sucess"])
 
 
+def test_remote_parallel_env_with_an_infos_subset_equals_local_on_those_keys():
+    local = formation_gym.parallel_env("paper_fig1_v0", max_cycles=40)
+    env = remote.parallel_env(SERVER.address, "paper_fig1_v0", max_cycles=40, infos=["success", "reward_terms"])
+    try:
+        keys = {"success"} | {f"reward/{t}" for t in env.spec["reward_terms"]}
+
+        def cut(infos):
+            return {a: {k: v for k, v in i.items() if k in keys} for a, i in infos.items()}
+
+        obs, infos = env.reset(seed=2)
+        lobs, linfos = local.reset(seed=2)
+        _equal(obs, lobs, "reset")
+        _equal(infos, cut(linfos), "reset infos")
+        assert all(i.keys() == keys for i in infos.values())
+        rng = np.random.default_rng(0)
+        for t in range(60):
+            if not local.agents:
+                (obs, infos), (lobs, linfos) = env.reset(), local.reset()
+                _equal(obs, lobs, f"reset after step {t}")
+                _equal(infos, cut(linfos), f"reset infos after step {t}")
+                continue
+            act = {a: rng.uniform(-1, 1, 2).astype(np.float32) for a in local.agents}
+            *got, ginfo = env.step(act)
+            *want, winfo = local.step(act)
+            _equal(got, want, f"step {t}")
+            _equal(ginfo, cut(winfo), f"step {t} infos")
+        with pytest.raises(formation_gym.PreconditionError, match="state: not fetched"):
+            env.state()
+    finally:
+        env.close()
+
+
 def test_remote_batch_env_refuses_bad_actions_as_the_local_one_does():
     local = formation_gym.BatchEnv("paper_fig1_v0", 3, controlled=[0, 2])
     env = remote.BatchEnv(SERVER.address, "paper_fig1_v0", 3, controlled=[0, 2])

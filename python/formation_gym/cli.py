@@ -225,8 +225,9 @@ def cmd_serve(args: argparse.Namespace) -> int:
         tls_cert=args.tls_cert,
         tls_key=args.tls_key,
     )
-    print(f"formation-gym: serving dm_env_rpc on {server.address} (Ctrl-C or SIGTERM to stop)", flush=True)
     try:
+        # Inside the try: a client may send SIGTERM as soon as it reads this line.
+        print(f"formation-gym: serving dm_env_rpc on {server.address} (Ctrl-C or SIGTERM to stop)", flush=True)
         while True:
             time.sleep(0.2)
     except KeyboardInterrupt:

@@ -73,6 +73,7 @@ class RemoteParallelEnv(raw_env):
         timeout: float = DEFAULT_TIMEOUT,
         token: str | None = None,
         tls_ca: Any = None,
+        infos: Sequence[str] | None = None,
         **options: Any,
     ):
         modes: Any = self.metadata["render_modes"]
@@ -80,7 +81,11 @@ class RemoteParallelEnv(raw_env):
             raise ValueError(f"render_mode: must be one of {modes} or None, got {render_mode!r}")
         self._address, self._timeout, self._token, self._tls_ca = address, timeout, token, tls_ca
         self._remote_args = (scenario, dict(options))
-        world = RemoteWorld(address, scenario, dict(options), {}, timeout=timeout, token=token, tls_ca=tls_ca)
+        self._infos_wanted = None if infos is None else list(infos)
+        outputs = None if infos is None else [*_spec.OUTPUT_OF_STEP, *infos]
+        world = RemoteWorld(
+            address, scenario, dict(options), {}, timeout=timeout, token=token, tls_ca=tls_ca, outputs=outputs
+        )
         self._world = world
         self._core = _RemoteCore(world)  # type: ignore[assignment]
         self._scenario = None  # type: ignore[assignment]
@@ -94,11 +99,24 @@ class RemoteParallelEnv(raw_env):
         self._obs_space = _spec.box(self.spec["observation"])
         self._act_space = _spec.box(self.spec["action"])
         self.state_space = _spec.box(self.spec["state"])
-        self._info_plan = _spec.info_plan(self.spec)
+        # Only the fetched outputs' keys (all of them by default, as in process).
+        self._info_plan = [p for p in _spec.info_plan(self.spec) if p[1] in world.outputs]
         self._stepped = False
         self._renderer = None
         self._fig = None
         self.max_cycles = self._core.max_cycles
+
+    def _fetched(self, name: str) -> np.ndarray:
+        if name not in self._out:
+            raise PreconditionError(f"{name}: not fetched (pass infos=None, or a list with {name!r})")
+        return self._out[name]
+
+    def state(self) -> np.ndarray:
+        return self._fetched("state")[0].copy()
+
+    def positions(self) -> np.ndarray:
+        """Positions of all robots, (N, 2) float64 (needs ``positions`` in ``infos``)."""
+        return self._fetched("positions")[0].copy()
 
     def close(self) -> None:
         super().close()
@@ -114,6 +132,7 @@ class RemoteParallelEnv(raw_env):
             "timeout": self._timeout,
             "token": self._token,
             "tls_ca": self._tls_ca,
+            "infos": self._infos_wanted,
         }
 
     def __setstate__(self, st):
@@ -126,6 +145,7 @@ class RemoteParallelEnv(raw_env):
             timeout=st["timeout"],
             token=st["token"],
             tls_ca=st.get("tls_ca"),
+            infos=st.get("infos"),
             **st["options"],
         )
 
@@ -138,6 +158,7 @@ def parallel_env(
     timeout: float = DEFAULT_TIMEOUT,
     token: str | None = None,
     tls_ca: Any = None,
+    infos: Sequence[str] | None = None,
     **options: Any,
 ) -> RemoteParallelEnv:
     """formation_v0 on the server at ``address`` (``"127.0.0.1:50051"``), with the options of the
@@ -146,8 +167,13 @@ def parallel_env(
 
     ``timeout``: seconds to wait for the server when connecting and for each reply (default
     30; past it, ``RemoteError("DEADLINE_EXCEEDED")``). ``token``: the server's token.
-    ``tls_ca``: for a TLS server, the PEM certificate(s) to trust (a file or its bytes)."""
-    return RemoteParallelEnv(address, scenario, render_mode, timeout=timeout, token=token, tls_ca=tls_ca, **options)
+    ``tls_ca``: for a TLS server, the PEM certificate(s) to trust (a file or its bytes).
+    ``infos``: the outputs whose keys the info dicts hold (names of ``spec["outputs"]``, e.g.
+    ``["success", "reward_terms"]``), or None (the default) for all of them, as in process;
+    the others are not sent. ``state()`` needs ``state``, ``render()`` needs ``positions``."""
+    return RemoteParallelEnv(
+        address, scenario, render_mode, timeout=timeout, token=token, tls_ca=tls_ca, infos=infos, **options
+    )
 
 
 class BatchEnv:
