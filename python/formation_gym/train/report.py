@@ -3,8 +3,9 @@
 ``python -m formation_gym.train.report RESULTS`` benches ``paper``, ``nominal_cbf``, the zero
 residual + cbf and every ``RESULTS/*/checkpoint`` on the 200 held-out layouts (seeds
 1,000,000-1,000,199, never trained on: each run's ``run.json`` says so), writes the bench's
-files to ``RESULTS/heldout/``, the table to ``RESULTS/results.md`` and the curves of all runs
-to ``RESULTS/learning_curve.png``. NumPy only (plus matplotlib for the plot): no torch.
+files to ``RESULTS/heldout/``, the table to ``RESULTS/results.md`` and the curves of the runs
+to ``RESULTS/learning_curve.png`` (``steer*`` runs), ``learning_curve_residual.png`` and
+``learning_curve_replace.png``. NumPy only (plus matplotlib for the plot): no torch.
 """
 
 from __future__ import annotations
@@ -77,9 +78,12 @@ def main(argv: list[str] | None = None) -> int:
     text = table(res.summary(), runs)
     with open(os.path.join(args.results, "results.md"), "w", encoding="utf-8") as f:
         f.write(text + "\n")
-    residual = [d for d in dirs if "residual" in os.path.basename(d)]
-    if residual:
-        plot_curves(residual, os.path.join(args.results, "learning_curve.png"), title="residual + cbf, random_n4_v0")
+    # One figure per mode: learning_curve.png for steer (the headline), _residual, _replace.
+    for mode, title in (("steer", "steer + cbf"), ("residual", "residual + cbf"), ("replace", "replace + cbf")):
+        group = [d for d in dirs if os.path.basename(d).startswith(mode)]
+        if group:
+            name = "learning_curve.png" if mode == "steer" else f"learning_curve_{mode}.png"
+            plot_curves(group, os.path.join(args.results, name), title=f"{title}, random_n4_v0")
     print(text)
     return 0
 

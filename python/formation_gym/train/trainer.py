@@ -360,9 +360,9 @@ def read_curve(path: str) -> list[dict[str, float]]:
 
 
 def plot_curves(runs: list[str], path: str, title: str | None = None) -> None:
-    """``learning_curve.png``: eval success and team return vs env steps and wall time for the
-    run folders ``runs`` (each line one seed), with the ``paper`` and ``nominal_cbf`` levels of
-    the same layouts."""
+    """``learning_curve.png``: eval success and control effort vs env steps and wall time for
+    the run folders ``runs`` (each line one seed), with the ``paper`` and ``nominal_cbf`` levels
+    of the same layouts."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -379,14 +379,16 @@ def plot_curves(runs: list[str], path: str, title: str | None = None) -> None:
         for col, x in enumerate(("env_steps", "wall_s")):
             xs = [r[x] / (1e6 if x == "env_steps" else 60) for r in curve]
             axes[0, col].plot(xs, [r["eval_success"] for r in curve], marker="o", ms=3, label=label)
-            axes[1, col].plot(xs, [r["team_return"] for r in curve], marker="o", ms=3, label=label)
+            axes[1, col].plot(xs, [r["eval_effort"] for r in curve], marker="o", ms=3, label=label)
     for col in range(2):
         for name, style in (("paper", "--"), ("nominal_cbf", ":")):
             if name in levels:
                 axes[0, col].axhline(levels[name]["success"], color="k", ls=style, lw=1, label=name)
+                axes[1, col].axhline(levels[name]["control_effort"], color="k", ls=style, lw=1, label=name)
         axes[0, col].set_ylim(-0.02, 1.02)
         axes[0, col].set_ylabel("bench success (held-out layouts)")
-        axes[1, col].set_ylabel("team return (training episodes)")
+        axes[1, col].set_ylabel("control effort (held-out layouts)")
+        axes[1, col].set_yscale("log")
         for row in range(2):
             axes[row, col].set_xlabel("env steps (millions)" if col == 0 else "wall time (min)")
             axes[row, col].grid(alpha=0.3)
