@@ -62,3 +62,17 @@ def test_a_family_whose_shape_varies_is_refused_with_the_field():
         fg.BatchEnv(
             fg.Family.from_json(fg.load_family(FAM).to_json().replace('"count": 3', '"count": [2, 3]')), num_envs=2
         )
+
+
+def test_a_family_given_as_a_dict_is_a_family_in_every_face():
+    import json
+
+    doc = json.loads(fg.load_family("random_n4_v0").to_json())
+    named, given = fg.parallel_env("random_n4_v0"), fg.parallel_env(doc)
+    for seed in (3, 4):
+        a, b = named.reset(seed=seed)[0], given.reset(seed=seed)[0]
+        assert all(np.array_equal(a[k], b[k]) for k in a)
+    assert (
+        fg.BatchEnv(doc, num_envs=2).reset(seed=5)[0].tobytes()
+        == fg.BatchEnv("random_n4_v0", num_envs=2).reset(seed=5)[0].tobytes()
+    )

@@ -39,9 +39,9 @@ def family_names() -> list[str]:
     return list(_core.family_names())
 
 
-def load_family(path_or_name: str | os.PathLike[str] | Family) -> Family:
-    """Load and validate a scenario family (a built-in name such as ``"random_sparse_v0"`` or a
-    path to a family JSON file).
+def load_family(path_or_name: str | os.PathLike[str] | Mapping[str, Any] | Family) -> Family:
+    """Load and validate a scenario family (a built-in name such as ``"random_sparse_v0"``, a
+    path to a family JSON file, or the family spec as a dict).
 
     Raises:
         ScenarioError: the family spec is invalid; the message names the field and the value.
@@ -133,6 +133,8 @@ def load_source(obj: ScenarioLike | Family) -> Scenario | Family:
             return _from_file(path, lambda t: Family.from_json(t) if _is_family_text(t) else Scenario.from_json(t))
         if _core.is_family(path):
             return Family.builtin(path)
+    if isinstance(obj, Mapping) and "family" in obj:
+        return load_family(obj)  # a family spec as a dict (e.g. json.loads(family.to_json()))
     return load_scenario(obj)
 
 

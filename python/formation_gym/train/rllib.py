@@ -38,7 +38,7 @@ def make_env(env_config: Any):
 
 
 def config(
-    scenario: str = "random_n4_v0",
+    scenario: Any = "random_n4_v0",
     *,
     seed: int = 0,
     num_env_runners: int = 2,
@@ -50,7 +50,8 @@ def config(
     """A ``PPOConfig`` (new API stack) for ``scenario`` with one shared module.
 
     ``train_batch`` counts env steps (each holds k agent steps); ``options`` are env options
-    (default: residual mode, the cbf shield, a 0.1 s decision period, a 2 m/s residual).
+    (default: residual mode, the cbf shield, a 0.1 s decision period, a 2 m/s residual); given,
+    they replace the default, not amend it.
     """
     from ray.rllib.algorithms.ppo import PPOConfig
     from ray.rllib.core.rl_module.multi_rl_module import MultiRLModuleSpec
@@ -58,8 +59,9 @@ def config(
     from ray.tune.registry import register_env
 
     register_env(ENV_NAME, make_env)
-    opts = {"mode": "residual", "shield": "cbf", "action_repeat": 10, "residual_scale": 2.0}
-    opts.update(options or {})
+    if options is None:
+        options = {"mode": "residual", "shield": "cbf", "action_repeat": 10, "residual_scale": 2.0}
+    opts = dict(options)
     return (
         PPOConfig()
         .environment(ENV_NAME, env_config={"scenario": scenario, "seed": seed, "options": opts})
@@ -110,7 +112,7 @@ def train(cfg, out: str, *, ray_address: str | None = None, progress: bool = Tru
         ray.init(address=ray_address, include_dashboard=False, log_to_driver=False)
     cpus = max(1, int(ray.cluster_resources().get("CPU", 1)))
     opts = {k: v for k, v in cfg.env_options().items()}
-    algo = config(cfg.family, seed=cfg.seed, num_env_runners=cpus, options=opts).build_algo()
+    algo = config(cfg.training_source(), seed=cfg.seed, num_env_runners=cpus, options=opts).build_algo()
     t0 = time.time()
     deadline = t0 + 60 * cfg.max_minutes if cfg.max_minutes > 0 else math.inf
     rows = []
