@@ -1,6 +1,6 @@
 """Accuracy of the core against an independent scipy solution, and error against step size.
 
-Usage: python benchmarks/accuracy.py [--random 20] [--json out.json] [--free-space-only]
+Usage: python benchmarks/accuracy.py [--random 20] [--json out.json] [--free-space-only] [--sliding-only]
 
 For the two paper scenarios and seeded random scenarios (tests/reference.py) in the regular
 regime (the core reports no sliding-mode fallback and fewer than 1,000 crossings; the
@@ -11,6 +11,9 @@ dopri5 and of RK4 at several steps h = dt / substeps, each with the exact free-s
 Then the exact free-space step alone: the same random scenarios with every obstacle moved
 1,000 m away (no annulus is ever reachable, so every step is exact), against dopri5 at
 rtol 1e-12 with the exact step off: positions, zeta, gamma and the control effort.
+
+Then the rims' sliding modes (`sliding()`): three chattering layouts against a converged
+solution that follows every crossing, and a graze without sliding against scipy.
 """
 
 from __future__ import annotations
@@ -67,14 +70,55 @@ def free_space(n_random: int) -> None:
     print(f"\nworst position difference, exact vs dopri5 at rtol 1e-12: {worst:.1e}")
 
 
+def sliding() -> None:
+    """Where the rims chatter (seeds 2, 3, 8 of tests/reference.py's random scenarios): default
+    settings and dopri5, with the sliding treatment, against the core's dopri5 at rtol 1e-12
+    following every crossing (`sim.exact_free_space = false`: no exact steps, no sliding
+    treatment, max_events 100,000); and a graze without sliding (seed 78) against scipy."""
+    print("\n| seed | run | max dp | final dp | formation err. | centroid err. | crossings | sliding | time |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    tight = {"integrator": "dopri5", "rtol": 1e-12, "atol": 1e-14, "max_events": 100_000, "max_rhs_evals": 10**8}
+    for seed in (2, 3, 8):
+        d = reference.random_scenario(seed)
+        t0 = time.time()
+        ref = fg.simulate(d, sim={**tight, "exact_free_space": False})
+        t_ref = time.time() - t0
+        st = ref.metrics["integrator"]
+        print(f"| {seed} | converged | - | - | - | - | {st['crossings']} | - | {t_ref:.2f} s |")
+        for name, sim in (("default", {}), ("dopri5", {"integrator": "dopri5"})):
+            t0 = time.time()
+            tr = fg.simulate(d, sim=sim)
+            dt = time.time() - t0
+            m, mr, st = tr.metrics, ref.metrics, tr.metrics["integrator"]
+            print(
+                f"| {seed} | {name} | {np.abs(tr.p - ref.p).max():.1e} | {np.abs(tr.p[-1] - ref.p[-1]).max():.1e} "
+                f"| {abs(m['formation_error_final'] - mr['formation_error_final']):.1e} "
+                f"| {abs(m['centroid_distance_final'] - mr['centroid_distance_final']):.1e} | {st['crossings']} "
+                f"| {st['sliding_entries']} x {st['sliding_time']:.2f} s | {dt:.2f} s |"
+            )
+    d = reference.random_scenario(78)
+    _, pref, nev = reference.solve_reference(d)
+    for name, sim in (("default", {}), ("dopri5", {"integrator": "dopri5"})):
+        tr = fg.simulate(d, sim=sim)
+        st = tr.metrics["integrator"]
+        print(
+            f"graze, seed 78 ({nev} crossings in scipy), {name}: max dp {np.abs(tr.p - pref).max():.1e}, "
+            f"{st['crossings']} crossings, {st['fallback_steps']} fallback steps, {st['sliding_entries']} sliding"
+        )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--random", type=int, default=20)
     ap.add_argument("--json", default=None)
     ap.add_argument("--free-space-only", action="store_true")
+    ap.add_argument("--sliding-only", action="store_true")
     args = ap.parse_args()
     if args.free_space_only:
         free_space(args.random)
+        return
+    if args.sliding_only:
+        sliding()
         return
     cases, seeds = regular_cases(args.random)
     substeps = [1, 2, 4, 8]
@@ -106,6 +150,7 @@ def main() -> None:
         with open(args.json, "w") as f:
             json.dump(rows, f, indent=1)
     free_space(args.random)
+    sliding()
 
 
 if __name__ == "__main__":

@@ -2,7 +2,7 @@
 
 use super::{Observer, Stepper, WorldState};
 use crate::error::{Error, Result};
-use crate::model::dynamics::rhs;
+use crate::model::dynamics::rhs_sliding;
 use crate::Real;
 
 // Dormand-Prince 5(4) tableau (nodes c_i are implicit: the system is autonomous).
@@ -82,8 +82,8 @@ impl Stepper<'_> {
     /// One Dormand-Prince trial step of size h from the state with the switch held: writes
     /// `y1` and `f1`, returns the scaled error norm.
     fn dopri_trial(&mut self, state: &WorldState, h: Real) -> Real {
-        let (sc, inputs, active) = (self.sc, self.inputs, &state.active);
-        let mut f = |y: &[Real], dy: &mut [Real]| rhs(sc, y, active, inputs, dy);
+        let (sc, inputs, active, sliding) = (self.sc, self.inputs, &state.active, self.mem.sliding);
+        let mut f = |y: &[Real], dy: &mut [Real]| rhs_sliding(sc, y, active, inputs, sliding, dy);
         let s = &mut *self.s;
         dopri_stages(&mut s.k, &mut s.ytmp, &state.y, &s.f0, h, &mut s.y1, &mut f);
         self.stats.rhs_evals += 5;
@@ -108,7 +108,16 @@ impl Stepper<'_> {
                 self.eval_f0(state);
             }
             let rest = tb - t;
-            if events >= self.set.max_events {
+            // The same crossing density as RK4's budget: `max_events` per dt / substeps of
+            // time, so max_events x substeps per env step (128 by default). Per env step alone
+            // (16), dopri5 fell back to first order in grazes that RK4 followed (issue 13); so
+            // still with `sim.exact_free_space = false` (the integrators as before issue 13).
+            let cap = if self.set.exact_free_space {
+                self.set.max_events.saturating_mul(self.set.substeps)
+            } else {
+                self.set.max_events
+            };
+            if events >= cap {
                 // Bounded work: the rest of the env step with the switch at every stage.
                 let nsub = (rest / 1e-4).ceil().max(1.0) as usize;
                 self.fallback(state, t, tb, nsub, obs)?;
@@ -142,6 +151,9 @@ impl Stepper<'_> {
                         self.mem.h_adapt = h * grow;
                     }
                     Self::check_finite(&state.y, t)?;
+                    if self.check_sliding(state, h, t, obs) {
+                        self.mem.f0_valid = false;
+                    }
                     obs.point(t, &state.y, &state.active);
                 }
                 Some((pair, a, b)) => {

@@ -5,7 +5,7 @@
 use super::{Crossing, Observer, Stepper, WorldState};
 use crate::error::{Error, Result};
 use crate::model::avoidance::annulus_switch;
-use crate::model::dynamics::active_from_positions;
+use crate::model::dynamics::{active_from_positions, rhs_pair_off, sliding_lambda};
 use crate::{Real, Vec2};
 
 /// Which side of its boundary an agent-obstacle pair must stay on under the current switch:
@@ -39,6 +39,23 @@ const HERMITE_SAMPLES: usize = 8;
 /// time by e / |ds/dt|, and the graze's impulse on zeta is c_alpha / R_safe times its length.
 pub(crate) const HYSTERESIS: Real = 2e-14;
 
+/// When an entry starts a sliding mode (second-order: the switch acts on d2s/dt2 through
+/// zeta): the pair's equivalent control lies strictly inside [0, 1], and either it left the
+/// annulus less than SLIDE_GAP ago (a spiral of narrowing gaps toward the accumulation point),
+/// or it entered less than BOUNCE_PERIOD ago with an inward speed below BOUNCE_SPEED (the
+/// rim's steady chatter: an entry every 0.1 to 0.6 ms, each inside for about 1e-7 s). A robot
+/// that crosses an annulus or grazes it once re-enters tens of milliseconds later, if at all.
+/// Entering earlier along a spiral costs accuracy (measured: 1e-3 transient position error
+/// entering at 1 mm/s), later costs located crossings.
+pub(crate) const SLIDE_GAP: Real = 2e-4;
+/// See [`SLIDE_GAP`], seconds.
+pub(crate) const BOUNCE_PERIOD: Real = 1e-3;
+/// See [`SLIDE_GAP`], m/s.
+pub(crate) const BOUNCE_SPEED: Real = 1e-4;
+/// Distance off the rim, metres, at which a sliding robot whose equivalent control left
+/// [0, 1] is counted as gone (`Stepper::check_sliding`).
+pub(crate) const LEAVE_DISTANCE: Real = 1e-7;
+
 /// Width of the bracket at which a crossing time is accepted, seconds.
 pub(crate) const EVENT_TIME_TOL: Real = 1e-12;
 
@@ -62,6 +79,9 @@ impl Stepper<'_> {
             let reach = (p1 - p0).norm() + 4.0 / 27.0 * h * (v0.norm() + v1.norm());
             for (k, o) in sc.obstacles.iter().enumerate() {
                 let pair = i * m + k;
+                if self.mem.sliding == Some(pair) {
+                    continue;
+                }
                 let act = active[pair];
                 let mg = self.margin(pair);
                 let g0 = g_of(act, annulus_switch(p0, o, sc.r_safe)) + mg;
@@ -212,6 +232,14 @@ impl Stepper<'_> {
         Self::check_finite(&state.y, t)?;
         if crossed {
             self.toggle(state, pair, t, obs);
+            if state.active[pair] {
+                self.maybe_slide(state, pair, t);
+            }
+            let lc = if state.active[pair] { &mut self.mem.last_entry } else { &mut self.mem.last_exit };
+            if lc[0].is_some_and(|(p, _)| p != pair) {
+                lc[1] = lc[0];
+            }
+            lc[0] = Some((pair, t));
         }
         self.mem.f0_valid = false;
         obs.point(t, &state.y, &state.active);
@@ -224,6 +252,85 @@ impl Stepper<'_> {
         self.mem.just_toggled = Some(pair);
         self.stats.crossings += 1;
         obs.crossing(Crossing { time: t, agent: pair / m, obstacle: pair % m, entering: state.active[pair] });
+    }
+
+    /// The equivalent control lambda_eq of `pair` at the current state (one right-hand-side
+    /// evaluation with the pair off, into `k[6]`), None where its mode does not slide.
+    fn lambda_at(&mut self, state: &WorldState, pair: usize) -> Option<Real> {
+        let s = &mut *self.s;
+        rhs_pair_off(self.sc, &state.y, &state.active, self.inputs, Some(pair), &mut s.k[6]);
+        self.stats.rhs_evals += 1;
+        sliding_lambda(self.sc, &state.y, self.inputs, pair, &s.k[6]).map(|(_, eq)| eq)
+    }
+
+    /// After a located entry of `pair`: slide on its rim if the crossings accumulate there (its
+    /// previous entry, among the last two pairs', was less than [`SLIDE_GAP`] ago), the robot has no other
+    /// annulus on, and the equivalent control lies strictly inside [0, 1].
+    fn maybe_slide(&mut self, state: &WorldState, pair: usize, t: Real) {
+        // `sim.exact_free_space = false`: the located-crossing integrators alone, as before.
+        if !self.set.exact_free_space || !state.active[pair] || self.mem.sliding.is_some() {
+            return;
+        }
+        let since = |list: &[Option<(usize, Real)>; 2]| {
+            list.iter().flatten().find(|(p, _)| *p == pair).map_or(Real::INFINITY, |(_, tl)| t - tl)
+        };
+        let (since_exit, since_entry) = (since(&self.mem.last_exit), since(&self.mem.last_entry));
+        if since_exit >= SLIDE_GAP && since_entry >= BOUNCE_PERIOD {
+            return;
+        }
+        let m = self.set.m;
+        let i = pair / m;
+        if (0..m).any(|k| k != pair % m && state.active[i * m + k]) {
+            return;
+        }
+        if let Some(l) = self.lambda_at(state, pair) {
+            // ds/dt at the entry, from the field just evaluated (u_i does not depend on the switch).
+            let (k, l_) = (pair % m, self.set.layout);
+            let rel = l_.p(&state.y)[i] - self.sc.obstacles[k].center;
+            let sd = (rel / rel.norm()).dot(&l_.p(&self.s.k[6])[i]);
+            let chattering = since_exit < SLIDE_GAP || sd.abs() < BOUNCE_SPEED;
+            if l > 0.0 && l < 1.0 && chattering {
+                self.mem.sliding = Some(pair);
+                self.mem.just_toggled = None;
+                self.stats.sliding_entries += 1;
+            }
+        }
+    }
+
+    /// After an accepted step of size h ending at t while a pair slides: counts the time, and
+    /// ends the sliding when the equivalent control leaves [0, 1] (below 0 the field carries the
+    /// robot off the rim: the switch goes off, an exit at t; above 1 it stays on). True if the
+    /// sliding ended (the cached derivative is then stale).
+    pub(crate) fn check_sliding<O: Observer>(&mut self, state: &mut WorldState, h: Real, t: Real, obs: &mut O) -> bool {
+        let Some(pair) = self.mem.sliding else { return false };
+        self.stats.sliding_time += h;
+        let l = self.lambda_at(state, pair);
+        let m = self.set.m;
+        let p = self.set.layout.p(&state.y)[pair / m];
+        let s = annulus_switch(p, &self.sc.obstacles[pair % m], self.sc.r_safe);
+        // Clamped at 0 (1), the sliding field is the switch-off (on) field itself, so leaving
+        // late is harmless; leaving early would restart the chatter. A robot leaves once the
+        // equivalent control is out of [0, 1] and it has moved LEAVE_DISTANCE off the rim.
+        match l {
+            Some(l) if l > 1.0 && s < -LEAVE_DISTANCE => {
+                self.mem.sliding = None;
+                true
+            }
+            Some(l) if l < 0.0 && s > LEAVE_DISTANCE => {
+                self.mem.sliding = None;
+                self.toggle(state, pair, t, obs);
+                true
+            }
+            Some(_) => false,
+            None => {
+                // The mode changed (a policy's input kind): the switch as the position says.
+                self.mem.sliding = None;
+                if s > 0.0 {
+                    self.toggle(state, pair, t, obs);
+                }
+                true
+            }
+        }
     }
 
     /// After a fallback step: set the switch from the positions, reporting each change at t.
@@ -262,6 +369,9 @@ impl Stepper<'_> {
             let reach = (p1s[i] - p0s[i]).norm() + 4.0 / 27.0 * h * 3.0 * vmax;
             for (k, o) in sc.obstacles.iter().enumerate() {
                 let pair = i * m + k;
+                if self.mem.sliding == Some(pair) {
+                    continue;
+                }
                 let mg = self.margin(pair);
                 let g0 = g_of(active[pair], annulus_switch(p0s[i], o, sc.r_safe)) + mg;
                 let g1 = g_of(active[pair], annulus_switch(p1s[i], o, sc.r_safe)) + mg;

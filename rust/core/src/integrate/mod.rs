@@ -7,8 +7,9 @@
 //! side of a boundary, the crossing time is found by Illinois iteration on real partial steps,
 //! the step is cut there and the switch toggled, which restores the method's order.
 //! In a sliding / Zeno regime the crossings accumulate; after `max_events` located crossings in
-//! one substep (rk4) or env step (dopri5), the rest of it is integrated with the switch
-//! evaluated at each stage (first order there, bounded work, counted in `Stats::fallback_steps`).
+//! one substep (rk4), or `max_events` x `substeps` in one env step (dopri5: the same density),
+//! the rest of it is integrated with the switch evaluated at each stage (first order there,
+//! bounded work, counted in `Stats::fallback_steps`).
 //!
 //! | file | what |
 //! |---|---|
@@ -33,7 +34,7 @@ pub(crate) use scratch::Scratch;
 use exact::ExactStep;
 
 use crate::error::{Error, Result};
-use crate::model::dynamics::{active_from_positions, rhs, AgentInput, Layout};
+use crate::model::dynamics::{active_from_positions, rhs_sliding, AgentInput, Layout};
 use crate::scenario::{Method, Scenario};
 use crate::Real;
 
@@ -111,6 +112,11 @@ pub struct Stats {
     pub exact_steps: u64,
     /// RK4 substeps taken in closed form within env steps that were not (near a rim).
     pub exact_substeps: u64,
+    /// Times a robot started sliding on a rim (the equivalent control replaced the chattering
+    /// switch; `dynamics::rhs_sliding`).
+    pub sliding_entries: u64,
+    /// Time spent sliding on a rim, seconds (summed over the accepted steps taken sliding).
+    pub sliding_time: Real,
 }
 
 /// The integrator's settings, from the scenario's `sim` section.
@@ -142,11 +148,26 @@ pub(crate) struct Memory {
     /// [`events::HYSTERESIS`] so that rounding right after a near-tangential crossing does not
     /// log a zero-length exit and re-entry.
     pub(crate) just_toggled: Option<usize>,
+    /// The pair sliding on its rim, if any (`events.rs`, `dynamics::rhs_sliding`); its switch
+    /// stays on (`active`) and its crossings are not sought.
+    pub(crate) sliding: Option<usize>,
+    /// The last located entries into an annulus, of two different pairs, latest first:
+    /// (pair, time).
+    pub(crate) last_entry: [Option<(usize, Real)>; 2],
+    /// The same for exits.
+    pub(crate) last_exit: [Option<(usize, Real)>; 2],
 }
 
 impl Memory {
     fn new(dt: Real) -> Self {
-        Memory { f0_valid: false, h_adapt: dt / 4.0, just_toggled: None }
+        Memory {
+            f0_valid: false,
+            h_adapt: dt / 4.0,
+            just_toggled: None,
+            sliding: None,
+            last_entry: [None; 2],
+            last_exit: [None; 2],
+        }
     }
 }
 
@@ -273,6 +294,14 @@ impl Integrator {
         let evals_at_start = self.stats.rhs_evals;
         let mut st =
             Stepper { set, sc, inputs, s: &mut self.s, mem: &mut self.mem, stats: &mut self.stats, evals_at_start };
+        st.mem.sliding = st.mem.sliding.filter(|&p| {
+            // A state set from outside (a reset, a restored state) leaves no pair sliding.
+            let (i, k) = (p / set.m.max(1), p % set.m.max(1));
+            p < state.active.len()
+                && state.active[p]
+                && crate::model::avoidance::annulus_switch(set.layout.p(&state.y)[i], &sc.obstacles[k], sc.r_safe).abs()
+                    < 1e-3
+        });
         let free = !state.active.iter().any(|&a| a);
         // The exact step's system, when it may serve: the whole step, or RK4's substeps.
         let mut exact = if set.exact_free_space && (free || set.method == Method::Rk4) {
@@ -412,20 +441,20 @@ impl Stepper<'_> {
     /// f at the current state into `Scratch::f0`.
     fn eval_f0(&mut self, state: &WorldState) {
         self.stats.rhs_evals += 1;
-        rhs(self.sc, &state.y, &state.active, self.inputs, &mut self.s.f0);
+        rhs_sliding(self.sc, &state.y, &state.active, self.inputs, self.mem.sliding, &mut self.s.f0);
         self.mem.f0_valid = true;
     }
 
     /// f(y1) into `Scratch::f1`, with the switch held at `active`.
     fn eval_f1(&mut self, active: &[bool]) {
-        rhs(self.sc, &self.s.y1, active, self.inputs, &mut self.s.f1);
+        rhs_sliding(self.sc, &self.s.y1, active, self.inputs, self.mem.sliding, &mut self.s.f1);
         self.stats.rhs_evals += 1;
     }
 
     /// Partial step of size theta from y0 (derivative f0) with the current method, into `yp`.
     fn partial(&mut self, y0: &[Real], theta: Real, active: &[bool]) {
-        let (sc, inputs) = (self.sc, self.inputs);
-        let mut f = |y: &[Real], dy: &mut [Real]| rhs(sc, y, active, inputs, dy);
+        let (sc, inputs, sliding) = (self.sc, self.inputs, self.mem.sliding);
+        let mut f = |y: &[Real], dy: &mut [Real]| rhs_sliding(sc, y, active, inputs, sliding, dy);
         let s = &mut *self.s;
         match self.set.method {
             Method::Rk4 => {

@@ -3,7 +3,7 @@
 
 use super::{Observer, Stepper, WorldState};
 use crate::error::Result;
-use crate::model::dynamics::{active_from_positions, rhs};
+use crate::model::dynamics::{active_from_positions, rhs, rhs_sliding};
 use crate::Real;
 
 /// One classic RK4 step of size h from y0 (derivative f0) under `f`: writes `out`. Uses k[0..3]
@@ -50,6 +50,7 @@ impl Stepper<'_> {
         let mut t = ta;
         let mut events = 0;
         loop {
+            let sliding = self.mem.sliding;
             let h = tb - t;
             if h <= 0.0 {
                 break;
@@ -60,7 +61,7 @@ impl Stepper<'_> {
             }
             {
                 let active = &state.active;
-                let mut f = |y: &[Real], dy: &mut [Real]| rhs(sc, y, active, inputs, dy);
+                let mut f = |y: &[Real], dy: &mut [Real]| rhs_sliding(sc, y, active, inputs, sliding, dy);
                 let s = &mut *self.s;
                 rk4_step(&mut s.k, &mut s.ytmp, &state.y, &s.f0, h, &mut s.y1, &mut f);
                 self.stats.rhs_evals += 3;
@@ -85,6 +86,9 @@ impl Stepper<'_> {
                     self.mem.just_toggled = None;
                     t = tb;
                     Self::check_finite(&state.y, t)?;
+                    if self.check_sliding(state, h, t, obs) {
+                        self.mem.f0_valid = false;
+                    }
                     obs.point(t, &state.y, &state.active);
                     break;
                 }
@@ -112,6 +116,8 @@ impl Stepper<'_> {
         obs: &mut O,
     ) -> Result<()> {
         let hs = (tb - t) / nsub as Real;
+        // The fallback evaluates the switch itself.
+        self.mem.sliding = None;
         for j in 0..nsub {
             self.check_budget(t + j as Real * hs)?;
             self.rk4_switching(&mut state.y, hs);
