@@ -201,6 +201,7 @@ def test_train_reward_weights_reach_the_training_family_and_are_checked():
 
     fam = TrainConfig(reward={"effort": 1e-3}).training_source()
     assert json.loads(fam.to_json())["reward"]["effort"] == 1e-3
-    assert TrainConfig().training_source() == "random_n4_v0"
+    assert json.loads(TrainConfig().training_source().to_json())["reward"]["effort"] == 2e-3  # the default
+    assert TrainConfig(reward={}).training_source() == "random_n4_v0"
     with pytest.raises(ScenarioError, match="reward.efort: unknown field"):
         TrainConfig(reward={"efort": 1.0}).training_source()

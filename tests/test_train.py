@@ -49,6 +49,7 @@ def test_smoke_run_writes_a_curve_with_finite_losses(smoke_run):
     assert run["eval_seeds"][0] == EVAL_SEED and run["heldout_seeds"][0] == HELDOUT_SEED
     assert set(run["levels"]) == {"paper", "nominal_cbf"}
     assert run["env_steps_per_s"] > 0
+    assert run["config"]["reward"] == {"effort": 2e-3}  # TrainConfig's default reaches the run
 
 
 def test_checkpoint_is_small_and_loads_without_torch(smoke_run):

@@ -163,7 +163,6 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     cfg = TrainConfig(
         family=args.family,
-        mode=args.mode,
         shield=args.shield,
         steps=args.steps,
         seed=args.seed,
@@ -172,12 +171,20 @@ def cmd_train(args: argparse.Namespace) -> int:
         eval_episodes=args.eval_episodes,
         num_envs=args.num_envs,
     )
-    for name in ("residual_scale", "action_repeat", "log_std_init", "residual_gate", "learning_rate", "n_steps"):
+    for name in (
+        "mode",
+        "residual_scale",
+        "action_repeat",
+        "log_std_init",
+        "residual_gate",
+        "learning_rate",
+        "n_steps",
+    ):
         v = getattr(args, name)
         if v is not None:
             setattr(cfg, name, v)
     if args.reward:
-        cfg.reward = args.reward
+        cfg.reward = {**cfg.reward, **args.reward}
     if args.backend == "rllib":
         from formation_gym.train import rllib
 
@@ -312,7 +319,11 @@ def parser() -> argparse.ArgumentParser:
         " bench runs as policy:DIR, curve.csv and learning_curve.png",
     )
     t.add_argument("family", help="built-in family name or family JSON path with a fixed shape (e.g. random_n4_v0)")
-    t.add_argument("--mode", choices=["residual", "replace", "steer"], default="residual")
+    t.add_argument(
+        "--mode",
+        choices=["steer", "residual", "replace"],
+        help="what the action does: turn and scale zeta_i (default), a velocity residual, or u_i itself",
+    )
     t.add_argument("--shield", choices=["none", "paper", "cbf"], default="cbf")
     t.add_argument("--steps", type=_number, default=50_000_000, help="env steps of dt (default 5e7)")
     t.add_argument("--seed", type=_int_at_least(0), default=0)
@@ -332,7 +343,7 @@ def parser() -> argparse.ArgumentParser:
     t.add_argument(
         "--reward",
         type=_weights,
-        help="reward weights to train with, e.g. effort=1e-3,success=50 (default: the family's)",
+        help="reward weights to train with, over the family's, e.g. success=100 (default: effort=2e-3)",
     )
     t.add_argument(
         "--backend",

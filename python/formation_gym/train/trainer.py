@@ -61,14 +61,17 @@ CURVE_COLUMNS = [
 class TrainConfig:
     """What a run does. Defaults: the settings of the committed runs (README, Training).
 
-    The levers from ``shared/research/training.md``: a 0.1 s decision period
-    (``action_repeat`` 10, so gamma 0.995 looks 20 s ahead instead of 2 s), a residual of at most
-    ``residual_scale`` m/s (the paper's own command is about 0.8 m/s, u_max is 10 m/s),
-    exploration noise ``exp(log_std_init)`` action units, running observation normalisation.
+    Mode ``steer`` (the policy turns and scales the law's avoidance term zeta_i, where the
+    law's deadlocks are), an effort weight of 2e-3 (the family's 1e-4 let turning a wound-up
+    zeta cost little), and the levers from ``shared/research/training.md``: a 0.1 s decision
+    period (``action_repeat`` 10, so gamma 0.995 looks 20 s ahead instead of 2 s), in mode
+    ``residual`` a residual of at most ``residual_scale`` m/s (the paper's own command is about
+    0.8 m/s, u_max is 10 m/s), exploration noise ``exp(log_std_init)`` action units, running
+    observation normalisation.
     """
 
     family: str = "random_n4_v0"
-    mode: str = "residual"
+    mode: str = "steer"
     shield: str = "cbf"
     steps: int = 50_000_000
     seed: int = 0
@@ -96,7 +99,7 @@ class TrainConfig:
     threads: int = 1
     #: Overrides of the family's reward weights while training (``{"effort": 1e-3}``); the
     #: evaluations use the bench's metrics, not rewards.
-    reward: dict[str, float] = dataclasses.field(default_factory=dict)
+    reward: dict[str, float] = dataclasses.field(default_factory=lambda: {"effort": 2e-3})
 
     def training_source(self) -> Any:
         """The family trained on: ``family``, with ``reward`` applied to its weights."""
