@@ -28,8 +28,7 @@ use tokio::sync::watch;
 use tonic::service::interceptor::InterceptedService;
 use tonic::transport::server::TcpIncoming;
 
-use crate::gen::dm_env_rpc::v1::environment_server::EnvironmentServer;
-use crate::service::{EnvService, TokenCheck};
+use crate::service::{EnvService, ProcessServer, TokenCheck};
 use crate::session::Registry;
 pub use crate::session::ServerLimits;
 
@@ -154,9 +153,7 @@ pub fn serve(config: Config) -> Result<ServerHandle, String> {
     let registry = Registry::new(config.limits);
     let (stop_tx, stop_rx) = watch::channel(false);
     let svc = EnvService { registry: registry.clone(), shutdown: stop_rx.clone() };
-    let svc = EnvironmentServer::new(svc)
-        .max_decoding_message_size(config.max_message_bytes)
-        .max_encoding_message_size(config.max_message_bytes);
+    let svc = ProcessServer::new(svc, config.max_message_bytes);
     let check = TokenCheck { token: config.token.as_ref().map(|t| Arc::from(t.as_bytes())) };
     let svc = InterceptedService::new(svc, check);
     let incoming = {

@@ -4,16 +4,117 @@
 //! batch step blocks on rayon), fed by a small task that reads the request stream. Both
 //! channels are bounded, so a client that pipelines or stops reading is held back by HTTP/2
 //! flow control instead of growing the server's memory. Replies keep the requests' order.
+//!
+//! The `Process` method is served by [`ProcessServer`] rather than the generated
+//! `EnvironmentServer`: the same route and codec settings, but its replies are bytes that the
+//! session wrote (a step's observations straight from the env's buffers), which the codec
+//! copies once instead of encoding every value of every tensor again.
 
+use std::convert::Infallible;
 use std::sync::Arc;
 
+use prost::bytes::{Buf, BufMut};
 use tokio::sync::{mpsc, watch};
 use tokio_stream::wrappers::ReceiverStream;
+use tonic::codegen::{http, Body, BoxFuture, Context, Poll, Service, StdError};
 use tonic::{Request, Response, Status, Streaming};
 
-use crate::gen::dm_env_rpc::v1::environment_server::Environment;
-use crate::gen::dm_env_rpc::v1::{EnvironmentRequest, EnvironmentResponse};
+use crate::gen::dm_env_rpc::v1::EnvironmentRequest;
 use crate::session::{Registry, Session};
+
+/// An `EnvironmentResponse` already in wire bytes (`bytes[start..]`); "encoding" it copies them.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Encoded {
+    pub bytes: Vec<u8>,
+    pub start: usize,
+}
+
+impl prost::Message for Encoded {
+    fn encode_raw(&self, buf: &mut impl BufMut) {
+        buf.put_slice(&self.bytes[self.start..]);
+    }
+    fn merge_field(
+        &mut self,
+        tag: u32,
+        wire_type: prost::encoding::WireType,
+        buf: &mut impl Buf,
+        ctx: prost::encoding::DecodeContext,
+    ) -> Result<(), prost::DecodeError> {
+        // Never decoded (replies only go out); a decode skips what it gets.
+        prost::encoding::skip_field(wire_type, tag, buf, ctx)
+    }
+    fn encoded_len(&self) -> usize {
+        self.bytes.len() - self.start
+    }
+    fn clear(&mut self) {
+        self.bytes.clear();
+        self.start = 0;
+    }
+}
+
+/// The route of the one method, `Process`.
+const PROCESS_PATH: &str = "/dm_env_rpc.v1.Environment/Process";
+
+/// The dm_env_rpc `Environment` service as a tower service (see the module doc).
+#[derive(Clone)]
+pub struct ProcessServer {
+    inner: Arc<EnvService>,
+    max_message_bytes: usize,
+}
+
+impl ProcessServer {
+    pub fn new(inner: EnvService, max_message_bytes: usize) -> Self {
+        ProcessServer { inner: Arc::new(inner), max_message_bytes }
+    }
+}
+
+impl tonic::server::NamedService for ProcessServer {
+    const NAME: &'static str = "dm_env_rpc.v1.Environment";
+}
+
+struct ProcessSvc(Arc<EnvService>);
+
+impl tonic::server::StreamingService<EnvironmentRequest> for ProcessSvc {
+    type Response = Encoded;
+    type ResponseStream = ReceiverStream<Result<Encoded, Status>>;
+    type Future = BoxFuture<Response<Self::ResponseStream>, Status>;
+    fn call(&mut self, request: Request<Streaming<EnvironmentRequest>>) -> Self::Future {
+        let inner = self.0.clone();
+        Box::pin(async move { inner.process(request).await })
+    }
+}
+
+impl<B> Service<http::Request<B>> for ProcessServer
+where
+    B: Body + Send + 'static,
+    B::Error: Into<StdError> + Send + 'static,
+{
+    type Response = http::Response<tonic::body::Body>;
+    type Error = Infallible;
+    type Future = BoxFuture<Self::Response, Self::Error>;
+
+    fn poll_ready(&mut self, _cx: &mut Context<'_>) -> Poll<Result<(), Self::Error>> {
+        Poll::Ready(Ok(()))
+    }
+
+    fn call(&mut self, req: http::Request<B>) -> Self::Future {
+        if req.uri().path() != PROCESS_PATH {
+            return Box::pin(async move {
+                let mut response = http::Response::new(tonic::body::Body::default());
+                let headers = response.headers_mut();
+                headers.insert(Status::GRPC_STATUS, (tonic::Code::Unimplemented as i32).into());
+                headers.insert(http::header::CONTENT_TYPE, tonic::metadata::GRPC_CONTENT_TYPE);
+                Ok(response)
+            });
+        }
+        let (inner, max) = (self.inner.clone(), self.max_message_bytes);
+        Box::pin(async move {
+            let codec = tonic_prost::ProstCodec::<Encoded, EnvironmentRequest>::default();
+            let mut grpc = tonic::server::Grpc::new(codec).apply_max_message_size_config(Some(max), Some(max));
+            Ok(grpc.streaming(ProcessSvc(inner), req).await)
+        })
+    }
+}
 
 /// Requests read ahead of the session, per stream.
 const REQUESTS_AHEAD: usize = 8;
@@ -41,14 +142,12 @@ fn stream_error(status: Status) -> Status {
     }
 }
 
-#[tonic::async_trait]
-impl Environment for EnvService {
-    type ProcessStream = ReceiverStream<Result<EnvironmentResponse, Status>>;
-
-    async fn process(
+impl EnvService {
+    /// One connection's stream.
+    pub async fn process(
         &self,
         request: Request<Streaming<EnvironmentRequest>>,
-    ) -> Result<Response<Self::ProcessStream>, Status> {
+    ) -> Result<Response<ReceiverStream<Result<Encoded, Status>>>, Status> {
         let guard = self.registry.connect().map_err(|f| f.to_grpc())?;
         let mut inbound = request.into_inner();
         let (req_tx, mut req_rx) = mpsc::channel::<Item>(REQUESTS_AHEAD);
@@ -76,7 +175,8 @@ impl Environment for EnvService {
             while let Some(item) = req_rx.blocking_recv() {
                 match item {
                     Item::Request(r) => {
-                        let reply = session.handle(r);
+                        let (bytes, start) = session.handle_encoded(r);
+                        let reply = Encoded { bytes, start };
                         if resp_tx.blocking_send(Ok(reply)).is_err() {
                             break; // the client is gone
                         }

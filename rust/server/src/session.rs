@@ -296,7 +296,33 @@ impl Session {
             .ok_or_else(|| Failure::precondition("not joined to a world: send JoinWorld first"))
     }
 
+    /// Answers one request as the wire bytes of its `EnvironmentResponse`: a step's
+    /// observations are written straight from the env's buffers (see [`tensor::wire`]).
+    /// Returns the bytes and where the message starts in them.
+    pub fn handle_encoded(&mut self, req: EnvironmentRequest) -> (Vec<u8>, usize) {
+        if let Some(Req::Step(r)) = &req.payload {
+            // One allocation of the reply's size: growing it step by step re-copies megabytes.
+            let bound =
+                self.joined.as_ref().map_or(0, |(_, slot)| lock(slot).world.wire_bound(&r.requested_observations));
+            let mut buf = Vec::with_capacity(tensor::wire::HEADROOM + bound);
+            buf.resize(tensor::wire::HEADROOM, 0);
+            return match self.step_into(r, Some(&mut buf)) {
+                Ok(resp) => {
+                    let start = tensor::wire::finish_step_response(resp.state, &mut buf);
+                    (buf, start)
+                }
+                Err(f) => (EnvironmentResponse { payload: Some(Resp::Error(f.to_status())) }.encode_to_vec(), 0),
+            };
+        }
+        (self.handle(req).encode_to_vec(), 0)
+    }
+
     fn step(&mut self, r: &StepRequest) -> Reply<StepResponse> {
+        self.step_into(r, None)
+    }
+
+    /// A step; its observations go into the reply's map, or as wire bytes into `wire`.
+    fn step_into(&mut self, r: &StepRequest, wire: Option<&mut Vec<u8>>) -> Reply<StepResponse> {
         let slot = self.joined()?.clone();
         let mut s = lock(&slot);
         if let Some(why) = &s.broken {
@@ -354,10 +380,24 @@ impl Session {
             }
         };
         let mut observations = HashMap::with_capacity(r.requested_observations.len());
-        for &uid in &r.requested_observations {
-            if let std::collections::hash_map::Entry::Vacant(e) = observations.entry(uid) {
-                // The uid was checked above.
-                e.insert(s.world.observe(uid).unwrap_or_default());
+        match wire {
+            Some(out) => {
+                let mut seen = Vec::with_capacity(r.requested_observations.len());
+                for &uid in &r.requested_observations {
+                    if !seen.contains(&uid) {
+                        seen.push(uid);
+                        // The uid was checked above.
+                        s.world.observe_wire(uid, out);
+                    }
+                }
+            }
+            None => {
+                for &uid in &r.requested_observations {
+                    if let std::collections::hash_map::Entry::Vacant(e) = observations.entry(uid) {
+                        // The uid was checked above.
+                        e.insert(s.world.observe(uid).unwrap_or_default());
+                    }
+                }
             }
         }
         Ok(StepResponse { state: state as i32, observations })

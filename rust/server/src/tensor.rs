@@ -397,3 +397,145 @@ mod tests {
         assert_eq!(setting_json("shield", &t).unwrap(), serde_json::json!("cbf"));
     }
 }
+
+/// A step reply's observations written straight from the env's buffers into protobuf wire
+/// bytes: one copy per value (a memcpy for floats and bools), where building `Tensor`s and
+/// letting prost encode them copies twice and writes each value by itself.
+pub mod wire {
+    /// Appends `x` as a protobuf varint.
+    pub fn varint(mut x: u64, out: &mut Vec<u8>) {
+        while x >= 0x80 {
+            out.push((x as u8) | 0x80);
+            x >>= 7;
+        }
+        out.push(x as u8);
+    }
+
+    fn varint_len(x: u64) -> usize {
+        (64 - (x | 1).leading_zeros() as usize).div_ceil(7)
+    }
+
+    /// Values that a `Tensor` payload holds packed.
+    pub trait Packed: Sized {
+        /// Field number of the payload in `Tensor` (floats 1, doubles 2, uint32s 7, bools 9).
+        const FIELD: u64;
+        fn packed_len(v: &[Self]) -> usize;
+        fn write(v: &[Self], out: &mut Vec<u8>);
+    }
+    impl Packed for f32 {
+        const FIELD: u64 = 1;
+        fn packed_len(v: &[f32]) -> usize {
+            4 * v.len()
+        }
+        fn write(v: &[f32], out: &mut Vec<u8>) {
+            if cfg!(target_endian = "little") {
+                out.extend_from_slice(bytemuck::cast_slice(v)); // the wire is little-endian: one memcpy
+            } else {
+                for x in v {
+                    out.extend_from_slice(&x.to_le_bytes());
+                }
+            }
+        }
+    }
+    impl Packed for f64 {
+        const FIELD: u64 = 2;
+        fn packed_len(v: &[f64]) -> usize {
+            8 * v.len()
+        }
+        fn write(v: &[f64], out: &mut Vec<u8>) {
+            if cfg!(target_endian = "little") {
+                out.extend_from_slice(bytemuck::cast_slice(v)); // the wire is little-endian: one memcpy
+            } else {
+                for x in v {
+                    out.extend_from_slice(&x.to_le_bytes());
+                }
+            }
+        }
+    }
+    impl Packed for u32 {
+        const FIELD: u64 = 7;
+        fn packed_len(v: &[u32]) -> usize {
+            v.iter().map(|&x| varint_len(x.into())).sum()
+        }
+        fn write(v: &[u32], out: &mut Vec<u8>) {
+            for &x in v {
+                varint(x.into(), out);
+            }
+        }
+    }
+    impl Packed for bool {
+        const FIELD: u64 = 9;
+        fn packed_len(v: &[bool]) -> usize {
+            v.len()
+        }
+        fn write(v: &[bool], out: &mut Vec<u8>) {
+            // A packed bool is the varint 0 or 1: one byte each, a bool's own byte.
+            out.extend_from_slice(bytemuck::cast_slice(v));
+        }
+    }
+
+    /// Appends one `observations` map entry (field 2 of `StepResponse`): `uid` -> a tensor of
+    /// `shape` holding `v`. Field order and lengths as prost writes them.
+    pub fn observation<T: Packed>(uid: u64, shape: &[usize], v: &[T], out: &mut Vec<u8>) {
+        let data = T::packed_len(v);
+        // Array { repeated array = 1 [packed] }: omitted when empty, as prost does.
+        let array = if v.is_empty() { 0 } else { 1 + varint_len(data as u64) + data };
+        let dims: usize = shape.iter().map(|&d| varint_len(d as u64)).sum();
+        let tensor = 1
+            + varint_len(array as u64)
+            + array
+            + if shape.is_empty() { 0 } else { 1 + varint_len(dims as u64) + dims };
+        let entry = 1 + varint_len(uid) + 1 + varint_len(tensor as u64) + tensor;
+        out.reserve(entry + 1 + varint_len(entry as u64));
+        out.push(0x12); // StepResponse.observations = 2, length-delimited
+        varint(entry as u64, out);
+        out.push(0x08); // key = 1, varint
+        varint(uid, out);
+        out.push(0x12); // value = 2, length-delimited
+        varint(tensor as u64, out);
+        varint((T::FIELD << 3) | 2, out);
+        varint(array as u64, out);
+        if !v.is_empty() {
+            out.push(0x0a);
+            varint(data as u64, out);
+            T::write(v, out);
+        }
+        if !shape.is_empty() {
+            out.push(0x7a); // shape = 15, packed int32
+            varint(dims as u64, out);
+            for &d in shape {
+                varint(d as u64, out);
+            }
+        }
+    }
+
+    /// Room left at the front of a step reply's buffer for its header (at most 22 bytes).
+    pub const HEADROOM: usize = 32;
+
+    /// Turns `buf` (`HEADROOM` bytes, then observation entries written by [`observation`])
+    /// into `EnvironmentResponse { step: StepResponse { state, observations } }`: the header
+    /// goes in front of the entries, so they are written once and never moved; returns where
+    /// the message starts in `buf`.
+    pub fn finish_step_response(state: i32, buf: &mut [u8]) -> usize {
+        let inner = buf.len() - HEADROOM + if state == 0 { 0 } else { 1 + varint_len(state as u64) };
+        let mut head = Vec::with_capacity(HEADROOM);
+        head.push(0x1a); // EnvironmentResponse.step = 3, length-delimited
+        varint(inner as u64, &mut head);
+        if state != 0 {
+            head.push(0x08); // StepResponse.state = 1
+            varint(state as u64, &mut head);
+        }
+        let start = HEADROOM - head.len();
+        buf[start..HEADROOM].copy_from_slice(&head);
+        start
+    }
+
+    /// The bytes of `EnvironmentResponse { step: StepResponse { state, observations } }`, where
+    /// `observations` are entries written by [`observation`].
+    pub fn step_response(state: i32, observations: &[u8]) -> Vec<u8> {
+        let mut buf = vec![0; HEADROOM];
+        buf.extend_from_slice(observations);
+        let start = finish_step_response(state, &mut buf);
+        buf.split_off(start)
+    }
+}

@@ -189,6 +189,19 @@ macro_rules! encoder {
 }
 formation_core::for_each_output!(encoder);
 
+/// `encode_wire(buffers, field, uid, shape, out)`: the same fields as wire bytes.
+macro_rules! wire_encoder {
+    ($($name:ident: $ty:ident [$($dim:ident),*] $doc:literal;)*) => {
+        fn encode_wire(buf: &OutputBuffers, field: &str, uid: u64, shape: &[usize], out: &mut Vec<u8>) -> bool {
+            match field {
+                $(stringify!($name) => { tensor::wire::observation::<$ty>(uid, shape, &buf.$name, out); true })*
+                _ => false,
+            }
+        }
+    };
+}
+formation_core::for_each_output!(wire_encoder);
+
 impl World {
     /// Builds a world from CreateWorld's settings (as JSON values, by name).
     pub fn create(settings: &[(String, Json)], limits: &Limits) -> Reply<World> {
@@ -416,6 +429,45 @@ impl World {
         }
     }
 
+    /// At least the wire size of the observations `uids` (duplicates counted once each time).
+    pub fn wire_bound(&self, uids: &[u64]) -> usize {
+        let mut seen = Vec::with_capacity(uids.len());
+        let mut n = 0usize;
+        for &uid in uids {
+            let Some((_, spec)) =
+                usize::try_from(uid).ok().and_then(|u| u.checked_sub(1)).and_then(|i| self.outputs.get(i))
+            else {
+                continue;
+            };
+            if seen.contains(&uid) {
+                continue;
+            }
+            seen.push(uid);
+            // A uint32 varint takes at most 5 bytes; 64 covers the keys, lengths and shape.
+            let per = match spec.dtype {
+                DType::Uint32 => 5,
+                d => d.size(),
+            };
+            n = n.saturating_add(spec.count().saturating_mul(per)).saturating_add(64);
+        }
+        n
+    }
+
+    /// Appends observation `uid` (1-based) as a `StepResponse.observations` entry in wire
+    /// bytes; false for an unknown uid.
+    pub fn observe_wire(&self, uid: u64, out: &mut Vec<u8>) -> bool {
+        let Some((field, spec)) =
+            usize::try_from(uid).ok().and_then(|u| u.checked_sub(1)).and_then(|i| self.outputs.get(i))
+        else {
+            return false;
+        };
+        let buf = match &self.inner {
+            Inner::Single(env) => env.outputs(),
+            Inner::Batch { out, .. } => out,
+        };
+        encode_wire(buf, field, uid, &spec.shape, out)
+    }
+
     /// Observation `uid` (1-based) as a tensor, or None for an unknown uid.
     pub fn observe(&self, uid: u64) -> Option<Tensor> {
         let idx = usize::try_from(uid).ok()?.checked_sub(1)?;
@@ -431,6 +483,7 @@ impl World {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::collections::HashMap;
 
     const LIMITS: Limits = Limits { max_env_agents: 1 << 22, max_response_bytes: 64 << 20 };
 
@@ -448,6 +501,36 @@ mod tests {
             assert_eq!(tensor::payload_dtype(&t.payload), Some(spec.dtype), "{}", spec.name);
         }
         assert!(w.observe(0).is_none() && w.observe(w.num_observations() as u64 + 1).is_none());
+    }
+
+    #[test]
+    fn wire_observations_are_the_bytes_prost_writes() {
+        use prost::Message;
+        for pairs in [
+            vec![("scenario", "paper_fig1_v0".into())],
+            vec![("scenario", "paper_fig2_v0".into()), ("num_envs", 5.into())],
+        ] {
+            let mut w = World::create(&settings(&pairs), &LIMITS).unwrap();
+            let a = tensor::floats(&w.action_spec().shape, vec![0.5; w.action_spec().count()]);
+            for _ in 0..30 {
+                w.set_action(&a).unwrap();
+                w.step().unwrap();
+            }
+            for uid in 1..=w.num_observations() as u64 {
+                let mut raw = vec![];
+                assert!(w.observe_wire(uid, &mut raw));
+                let want = crate::gen::dm_env_rpc::v1::StepResponse {
+                    state: 1,
+                    observations: HashMap::from([(uid, w.observe(uid).unwrap())]),
+                };
+                let want = crate::gen::dm_env_rpc::v1::EnvironmentResponse {
+                    payload: Some(crate::gen::dm_env_rpc::v1::environment_response::Payload::Step(want)),
+                }
+                .encode_to_vec();
+                assert_eq!(tensor::wire::step_response(1, &raw), want, "uid {uid}");
+            }
+            assert!(!w.observe_wire(0, &mut vec![]) && !w.observe_wire(w.num_observations() as u64 + 1, &mut vec![]));
+        }
     }
 
     #[test]
