@@ -6,7 +6,9 @@ from __future__ import annotations
 import datetime
 import ipaddress
 import os
+import signal
 import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -113,3 +115,30 @@ def test_serve_from_python_with_tls(cert):
         server.stop(1.0)
     with pytest.raises(formation_gym.OptionsError, match="tls_cert: needs tls_key"):
         formation_gym.serve(port=0, tls_cert=cert_pem)
+
+
+def test_the_cli_serves_tls_and_names_a_missing_key(cert):
+    cert_pem, key_pem = cert
+    p = subprocess.run(
+        [sys.executable, "-m", "formation_gym.cli", "serve", "--port", "0", "--tls-cert", cert_pem],
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
+    assert p.returncode != 0 and "tls_cert: needs tls_key" in p.stderr, p.stderr
+    serve = [sys.executable, "-m", "formation_gym.cli", "serve", "--port", "0"]
+    proc = subprocess.Popen(
+        [*serve, "--tls-cert", cert_pem, "--tls-key", key_pem],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert proc.stdout is not None
+        address = proc.stdout.readline().split(" on ")[1].split()[0]
+        c = remote.connect(address, tls_ca=cert_pem)
+        c.close()
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=10) == 0
+        if proc.stdout is not None:
+            proc.stdout.close()
