@@ -38,6 +38,7 @@ import sys
 import textwrap
 import threading
 import time
+from typing import Any
 
 import numpy as np
 
@@ -239,7 +240,7 @@ def main() -> None:
 
         res["batch_agent_steps_per_s"] = {}
         for b in (64, 1024, 4096):
-            envs = {
+            envs: dict[str, Any] = {
                 "local": fg.BatchEnv(SCENARIO, b),
                 "remote": remote.BatchEnv(addr, SCENARIO, b),
                 "remote_subset": remote.BatchEnv(addr, SCENARIO, b, infos=TRAINING_INFOS),

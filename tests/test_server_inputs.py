@@ -272,7 +272,7 @@ def test_fuzz_10000_random_requests_get_valid_replies():
             kind = rng.integers(8)
             shape = [int(x) for x in rng.integers(-2, 5, size=rng.integers(0, 4))]
             dt = dtypes[rng.integers(len(dtypes))]
-            values = rng.uniform(-2, 2, size=int(rng.integers(0, 8))).astype(dt)
+            values: np.ndarray = rng.uniform(-2, 2, size=int(rng.integers(0, 8))).astype(dt)
             t = tu.pack_tensor(values)
             t.shape[:] = shape
             if kind == 0:

@@ -11,6 +11,7 @@ import os
 import shutil
 import subprocess
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -46,7 +47,7 @@ class _Shared:
     """One server for the session, started on first use (8 MiB messages, to test the limit)."""
 
     def __init__(self) -> None:
-        self._server = None
+        self._server: Any = None
 
     @property
     def server(self):
