@@ -17,7 +17,9 @@ def _regular_random_cases():
     cases, seed = [], 0
     while len(cases) < N_RANDOM:
         d = random_scenario(seed)
-        st = fg.simulate(d, sim={"integrator": "dopri5"}).metrics["integrator"]
+        # Selected with the integrators as before issue 13 (no exact steps, no sliding treatment,
+        # dopri5's crossing budget per env step), so that the cases stay those of the README.
+        st = fg.simulate(d, sim={"integrator": "dopri5", "exact_free_space": False}).metrics["integrator"]
         if st["fallback_steps"] == 0 and st["crossings"] < 1000:
             cases.append(d)
         seed += 1

@@ -6,10 +6,13 @@
 //! within a step; when a step ends (or, by its cubic Hermite interpolant, passes) on the other
 //! side of a boundary, the crossing time is found by Illinois iteration on real partial steps,
 //! the step is cut there and the switch toggled, which restores the method's order.
-//! In a sliding / Zeno regime the crossings accumulate; after `max_events` located crossings in
-//! one substep (rk4), or `max_events` x `substeps` in one env step (dopri5: the same density),
-//! the rest of it is integrated with the switch evaluated at each stage (first order there,
-//! bounded work, counted in `Stats::fallback_steps`).
+//! In a sliding / Zeno regime the crossings accumulate. Where they accumulate on one rim and
+//! the field points across it from both sides, the Filippov motion is integrated instead
+//! (`events.rs`, `dynamics::rhs_sliding`); otherwise, after `max_events` located crossings in
+//! one substep (rk4), or max_events x substeps in one env step (dopri5: the same density),
+//! the rest of it is integrated with the switch
+//! evaluated at each stage (first order there, bounded work, counted in
+//! `Stats::fallback_steps`).
 //!
 //! | file | what |
 //! |---|---|
