@@ -31,7 +31,8 @@ def test_sliding_runs_match_a_converged_solution_to_1e_4(seed, sim):
     m, mr = tr.metrics, ref.metrics
     st = m["integrator"]
     print(
-        f"\nseed {seed} {sim}: final |dp| {np.abs(tr.p[-1] - ref.p[-1]).max():.1e}, max {np.abs(tr.p - ref.p).max():.1e}; "
+        f"\nseed {seed} {sim}: final |dp| {np.abs(tr.p[-1] - ref.p[-1]).max():.1e}, "
+        f"max {np.abs(tr.p - ref.p).max():.1e}; "
         f"crossings {st['crossings']} vs {mr['integrator']['crossings']}, sliding {st['sliding_entries']} x "
         f"{st['sliding_time']:.3f} s"
     )
@@ -64,3 +65,19 @@ def test_a_graze_without_sliding_keeps_dopri5_at_reference_quality():
     assert st["fallback_steps"] == 0 and st["sliding_entries"] == 0 and st["crossings"] == n_events
     assert np.abs(dp.p - p_ref).max() < 1e-6
     assert np.abs(fg.simulate(d).p - p_ref).max() < 1e-5
+
+
+def test_a_batch_on_a_sliding_rim_gives_the_same_bits_on_1_and_2_threads_and_on_repeat():
+    # Seed 3 under the law (a zero residual): the robot slides on the rim from t = 2.5 s on; the
+    # sliding state lives in each env's integrator, never in the thread's work vectors.
+    d = random_scenario(3)
+    assert fg.simulate(d).metrics["integrator"]["sliding_time"] > 5.0
+    outs = []
+    for threads in (1, 2, 2):
+        env = fg.BatchEnv(d, num_envs=16, num_threads=threads, mode="residual", max_cycles=3000)
+        env.reset(seed=0)
+        for _ in range(1500):
+            obs, *_ = env.step(np.zeros((16, len(d["agents"]), 2)))
+        outs.append(obs.copy())
+    np.testing.assert_array_equal(outs[0], outs[1])
+    np.testing.assert_array_equal(outs[1], outs[2])
