@@ -312,7 +312,8 @@ impl Exponential {
     }
 }
 
-/// Van Loan's block matrix [[-A', C'C], [0, A]] h, with C the rows of u (the p rows of A).
+/// Eqs. (1)-(11) with alpha = 0, control effort: Van Loan's block matrix [[-A', C'C], [0, A]] h,
+/// with C the rows of u (the p rows of A).
 fn van_loan(sc: &Scenario, kinds: &[Kind], h: Real) -> DMatrix<Real> {
     let n = sc.num_agents();
     let dim = Dims { n }.dim();
@@ -356,7 +357,8 @@ fn fill(sc: &Scenario, d: Dims, y: &[Real], vs: &[Vec2], z: &mut [Real]) {
     z[2 * d.goal() + 1] = sc.goal.y;
 }
 
-/// Applies one step map (dynamic rows `phi`, effort form `w_upper`) to the augmented state z
+/// Eqs. (1)-(11) with alpha = 0 over one step: applies one step map (dynamic rows `phi`, effort
+/// form `w_upper`) to the augmented state z
 /// (both axes interleaved): the dynamic part of y into `out`, and y's effort plus the step's.
 fn apply(phi: &[Real], w_upper: &[Real], dim: usize, dy: usize, z: &[Real], y: &[Real], out: &mut [Real]) {
     // z_d(h) = rows of e^{Ah} z (the dynamic part of y has the layout of z's first rows).

@@ -120,7 +120,7 @@ pub fn rhs(sc: &Scenario, y: &[Real], active: &[bool], inputs: &[AgentInput], dy
 /// to a substep (w h = 0.125 at h = 1.25 ms), fast next to the group's motion.
 pub const SLIDING_RATE: Real = 100.0;
 
-/// Whether agent i's input mode lets the switch of eq. (8) act on d2s/dt2 through zeta_i
+/// Eqs. (8), (10), (11): whether agent i's input mode lets the switch act on d2s/dt2 through zeta_i
 /// (eq. (11)): the law, the residual and the law's avoidance term on a policy. (`Replace` does
 /// not feel zeta, and in `LawNoDiffusion` alpha drives p directly, a first-order switch.)
 pub fn slides_through_zeta(input: AgentInput) -> bool {
@@ -186,7 +186,8 @@ pub fn sliding_lambda(
     Some(((-a0 - 2.0 * w * sd - w * w * s) / b, -a0 / b))
 }
 
-/// [`rhs`] with `sliding` = Some(pair) on its rim: that pair's annulus term enters eq. (10)
+/// Eqs. (1), (2), (6), (10) with the Filippov motion on a rim: [`rhs`] with `sliding` =
+/// Some(pair) on its rim: that pair's annulus term enters eq. (10)
 /// weighted by its equivalent control lambda (clamped to [0, 1], [`sliding_lambda`]) instead of
 /// the held switch. The other pairs as `active` says.
 pub fn rhs_sliding(
@@ -208,7 +209,7 @@ pub fn rhs_sliding(
     dy[l.zeta() + 2 * i + 1] += a.y;
 }
 
-/// [`rhs`] with the pair `off` (if any) treated as inactive.
+/// Eqs. (1), (2), (6), (10): [`rhs`] with the pair `off` (if any) treated as inactive.
 pub fn rhs_pair_off(
     sc: &Scenario,
     y: &[Real],
