@@ -261,8 +261,10 @@ def test_paper_no_diffusion_with_dopri5_is_the_converged_sliding_solution():
         # once per env step either way, and exact steps now report RK4's substep points): the
         # 1e-14 by which an exact step's state differs from RK4's before the robot reaches the rim
         # at t = 0.174 s is amplified by the chattering RK4 fallback on the rim, so the RK4
-        # sequence converges to a different value (0.899, 0.669, 0.622 with exact steps). Without
-        # a sliding-mode treatment neither sequence is a converged solution (issue 13, item 3).
+        # sequence converges to a different value (0.737, 0.647, 0.617 with exact steps and the
+        # near-rim half steps). paper_no_diffusion's switch is of first order (alpha drives p) and
+        # the sliding treatment of the rims does not cover it yet, so neither sequence is a
+        # converged solution, nor is dopri5's (5,581 fallback steps) (issue 13, item 3).
         sim = {"exact_free_space": False, **sim}
         return fg.simulate("paper_fig1_v0", controller="paper_no_diffusion", sim=sim).metrics["formation_error_peak"]
 
