@@ -104,8 +104,10 @@ pub struct SimSpec {
     /// fails in well under a second instead of running for hours.
     pub max_rhs_evals: u64,
     /// Take an env step in closed form when no robot can reach a safe annulus within it (the
-    /// closed loop is linear there; default true). Off, every step is integrated by
-    /// `integrator`, as before.
+    /// closed loop is linear there; default true), integrate sliding motion on a rim as its
+    /// Filippov solution, and give dopri5 RK4's crossing budget per substep. Off, every step is
+    /// integrated by `integrator` with crossings located one by one, as before (the reference
+    /// setting for comparisons with earlier results).
     pub exact_free_space: bool,
 }
 
