@@ -62,6 +62,7 @@ def main(argv: list[str] | None = None) -> int:
     dirs = runs_in(args.results)
     ctrls = ["paper", "nominal_cbf", bench.parse_controller(ZERO_RESIDUAL)]
     runs: dict[str, dict] = {}
+    mode_of: dict[str, str] = {}
     for d in dirs:
         c = checkpoint_controller(os.path.join(d, "checkpoint"))
         with open(os.path.join(d, "run.json"), encoding="utf-8") as f:
@@ -71,6 +72,7 @@ def main(argv: list[str] | None = None) -> int:
         if seen or lo > HELDOUT_SEED or hi < HELDOUT_SEED + args.episodes - 1:
             raise SystemExit(f"{d}: its held-out seeds {lo}..{hi} do not cover the evaluation, or were trained on")
         runs[c.name] = run
+        mode_of[d] = run["env_options"]["mode"]
         ctrls.append(c)
     out = os.path.join(args.results, "heldout")
     res = bench.run(["random_n4_v0"], ctrls, episodes=args.episodes, seed=HELDOUT_SEED, progress=not args.quiet)
@@ -78,9 +80,10 @@ def main(argv: list[str] | None = None) -> int:
     text = table(res.summary(), runs)
     with open(os.path.join(args.results, "results.md"), "w", encoding="utf-8") as f:
         f.write(text + "\n")
-    # One figure per mode: learning_curve.png for steer (the headline), _residual, _replace.
+    # One figure per mode (as each run recorded it): learning_curve.png for steer (the
+    # headline), _residual, _replace.
     for mode, title in (("steer", "steer + cbf"), ("residual", "residual + cbf"), ("replace", "replace + cbf")):
-        group = [d for d in dirs if os.path.basename(d).startswith(mode)]
+        group = [d for d in dirs if mode_of[d] == mode]
         if group:
             name = "learning_curve.png" if mode == "steer" else f"learning_curve_{mode}.png"
             plot_curves(group, os.path.join(args.results, name), title=f"{title}, random_n4_v0")
