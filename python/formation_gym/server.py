@@ -45,7 +45,8 @@ def serve(
         host: the address to bind (127.0.0.1 by default). Any other address needs a token, TLS,
             or ``insecure=True`` (which warns): anyone who reaches the port can run worlds.
         port: the port; 0 picks a free one (``server.port`` tells which).
-        threads: threads of the server's runtime (steps run on its blocking pool).
+        threads: threads of the server's runtime; a single-env step is answered on the thread that
+            read it, a batched one moves that thread's other work elsewhere while it runs.
         token_file: a file whose first line is the token clients must send as
             ``authorization: Bearer <token>``; without it, the ``FORMATION_GYM_TOKEN``
             environment variable. The token is never logged.

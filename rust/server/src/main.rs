@@ -12,7 +12,7 @@ Usage: formation-server [options]
 
   --host H              address to bind (default 127.0.0.1; another needs a token, TLS or --insecure)
   --port P              port (default 50051; 0 picks a free one, printed on stdout)
-  --threads N           async runtime threads (default 2; steps run on the blocking pool)
+  --threads N           async runtime threads (default 2; requests are answered on them)
   --token-file F        clients must send `authorization: Bearer <token>` (the file's first line);
                         the FORMATION_GYM_TOKEN environment variable works the same
   --tls-cert C          serve TLS (rustls) with this PEM certificate chain; needs --tls-key

@@ -1,9 +1,7 @@
 //! The gRPC face: one bidirectional `Process` stream per connection.
 //!
-//! Each stream gets a [`Session`] that runs on tokio's blocking pool (a step blocks, and a
-//! batch step blocks on rayon), fed by a small task that reads the request stream. Both
-//! channels are bounded, so a client that pipelines or stops reading is held back by HTTP/2
-//! flow control instead of growing the server's memory. Replies keep the requests' order.
+//! Each stream gets a [`Session`], answered request by request on the task that serves the
+//! stream ([`SessionStream`]); a batch step blocks on rayon inside `block_in_place`.
 //!
 //! The `Process` method is served by [`ProcessServer`] rather than the generated
 //! `EnvironmentServer`: the same route and codec settings, but its replies are bytes that the
@@ -11,11 +9,13 @@
 //! copies once instead of encoding every value of every tensor again.
 
 use std::convert::Infallible;
+use std::pin::Pin;
 use std::sync::Arc;
 
 use prost::bytes::{Buf, BufMut};
-use tokio::sync::{mpsc, watch};
-use tokio_stream::wrappers::ReceiverStream;
+use tokio::sync::watch;
+use tokio_stream::wrappers::WatchStream;
+use tokio_stream::Stream;
 use tonic::codegen::{http, Body, BoxFuture, Context, Poll, Service, StdError};
 use tonic::{Request, Response, Status, Streaming};
 
@@ -76,7 +76,7 @@ struct ProcessSvc(Arc<EnvService>);
 
 impl tonic::server::StreamingService<EnvironmentRequest> for ProcessSvc {
     type Response = Encoded;
-    type ResponseStream = ReceiverStream<Result<Encoded, Status>>;
+    type ResponseStream = SessionStream;
     type Future = BoxFuture<Response<Self::ResponseStream>, Status>;
     fn call(&mut self, request: Request<Streaming<EnvironmentRequest>>) -> Self::Future {
         let inner = self.0.clone();
@@ -116,21 +116,10 @@ where
     }
 }
 
-/// Requests read ahead of the session, per stream.
-const REQUESTS_AHEAD: usize = 8;
-/// Replies buffered before the session waits for the client to read, per stream.
-const REPLIES_AHEAD: usize = 4;
-
 /// The dm_env_rpc `Environment` service.
 pub struct EnvService {
     pub registry: Arc<Registry>,
     pub shutdown: watch::Receiver<bool>,
-}
-
-enum Item {
-    Request(EnvironmentRequest),
-    /// The stream failed (undecodable bytes, a message over the limit) or the server stops.
-    End(Status),
 }
 
 /// A request over the decode limit is a resource limit, whatever code the codec chose.
@@ -142,55 +131,72 @@ fn stream_error(status: Status) -> Status {
     }
 }
 
+/// One connection's replies: each is answered when the transport asks for the next, on the
+/// task that serves the stream, so a request costs no thread hand-off (on this 2-core VM a
+/// wake-up of an idle thread costs 50-100 us, more than a single-env step). A step that takes
+/// milliseconds (a batched world, creating one) runs in `block_in_place`, which moves this
+/// worker's other tasks to another thread first. The transport only asks for a reply when the
+/// client has room for it, so a client that pipelines or stops reading is held back by HTTP/2
+/// flow control instead of growing the server's memory; replies keep the requests' order.
+/// Dropping the stream (the client is gone) drops the session, which frees its worlds.
+pub struct SessionStream {
+    inbound: Streaming<EnvironmentRequest>,
+    session: Session,
+    shutdown: WatchStream<bool>,
+    done: bool,
+}
+
+impl Stream for SessionStream {
+    type Item = Result<Encoded, Status>;
+
+    fn poll_next(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<Option<Self::Item>> {
+        let this = &mut *self;
+        if this.done {
+            return Poll::Ready(None);
+        }
+        // Registers for the stop signal too; its first item is the current value.
+        while let Poll::Ready(stop) = Pin::new(&mut this.shutdown).poll_next(cx) {
+            if stop != Some(false) {
+                this.done = true;
+                return Poll::Ready(Some(Err(Status::unavailable("the server is shutting down"))));
+            }
+        }
+        match Pin::new(&mut this.inbound).poll_next(cx) {
+            Poll::Pending => Poll::Pending,
+            Poll::Ready(None) => {
+                this.done = true;
+                Poll::Ready(None)
+            }
+            Poll::Ready(Some(Err(status))) => {
+                this.done = true;
+                Poll::Ready(Some(Err(stream_error(status))))
+            }
+            Poll::Ready(Some(Ok(req))) => {
+                let session = &mut this.session;
+                let (bytes, start) = if session.is_light(&req) {
+                    session.handle_encoded(req)
+                } else {
+                    tokio::task::block_in_place(|| session.handle_encoded(req))
+                };
+                Poll::Ready(Some(Ok(Encoded { bytes, start })))
+            }
+        }
+    }
+}
+
 impl EnvService {
     /// One connection's stream.
     pub async fn process(
         &self,
         request: Request<Streaming<EnvironmentRequest>>,
-    ) -> Result<Response<ReceiverStream<Result<Encoded, Status>>>, Status> {
+    ) -> Result<Response<SessionStream>, Status> {
         let guard = self.registry.connect().map_err(|f| f.to_grpc())?;
-        let mut inbound = request.into_inner();
-        let (req_tx, mut req_rx) = mpsc::channel::<Item>(REQUESTS_AHEAD);
-        let (resp_tx, resp_rx) = mpsc::channel(REPLIES_AHEAD);
-        let mut shutdown = self.shutdown.clone();
-        tokio::spawn(async move {
-            loop {
-                let item = tokio::select! {
-                    _ = shutdown.wait_for(|&stop| stop) => Item::End(Status::unavailable("the server is shutting down")),
-                    msg = inbound.message() => match msg {
-                        Ok(Some(r)) => Item::Request(r),
-                        Ok(None) => break,
-                        Err(status) => Item::End(stream_error(status)),
-                    },
-                };
-                let end = matches!(item, Item::End(_));
-                if req_tx.send(item).await.is_err() || end {
-                    break;
-                }
-            }
-        });
-        let registry = self.registry.clone();
-        tokio::task::spawn_blocking(move || {
-            let mut session = Session::new(registry, guard);
-            while let Some(item) = req_rx.blocking_recv() {
-                match item {
-                    Item::Request(r) => {
-                        let (bytes, start) = session.handle_encoded(r);
-                        let reply = Encoded { bytes, start };
-                        if resp_tx.blocking_send(Ok(reply)).is_err() {
-                            break; // the client is gone
-                        }
-                    }
-                    Item::End(status) => {
-                        let _ = resp_tx.blocking_send(Err(status));
-                        break;
-                    }
-                }
-            }
-            // Dropping the session leaves and frees this connection's worlds.
-            drop(session);
-        });
-        Ok(Response::new(ReceiverStream::new(resp_rx)))
+        Ok(Response::new(SessionStream {
+            inbound: request.into_inner(),
+            session: Session::new(self.registry.clone(), guard),
+            shutdown: WatchStream::new(self.shutdown.clone()),
+            done: false,
+        }))
     }
 }
 

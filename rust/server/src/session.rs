@@ -296,6 +296,17 @@ impl Session {
             .ok_or_else(|| Failure::precondition("not joined to a world: send JoinWorld first"))
     }
 
+    /// Whether answering `req` takes microseconds (a step or reset of a single-env world,
+    /// join, leave, properties), so that it may run on the async worker that read it.
+    pub fn is_light(&self, req: &EnvironmentRequest) -> bool {
+        let single = || self.joined.as_ref().is_some_and(|(_, slot)| lock(slot).world.num_envs().is_none());
+        match &req.payload {
+            Some(Req::Step(_) | Req::Reset(_)) => single(),
+            Some(Req::JoinWorld(_) | Req::LeaveWorld(_) | Req::Extension(_)) => true,
+            _ => false,
+        }
+    }
+
     /// Answers one request as the wire bytes of its `EnvironmentResponse`: a step's
     /// observations are written straight from the env's buffers (see [`tensor::wire`]).
     /// Returns the bytes and where the message starts in them.
