@@ -58,6 +58,26 @@ def test_serve_refuses_an_open_address_without_a_token_and_names_bad_settings(tm
         busy.stop()
 
 
+def test_serve_takes_the_limits_and_names_a_bad_one():
+    for name in ("max_connections", "max_worlds", "max_env_agents", "max_message_mb"):
+        with pytest.raises(fg.OptionsError, match=f"{name}: must be >= 1, got 0"):
+            fg.serve(port=0, **{name: 0})
+    with pytest.raises(fg.OptionsError, match="max_message_mb: must be <= 4095"):
+        fg.serve(port=0, max_message_mb=5000)
+    server = fg.serve(port=0, max_worlds=1, max_env_agents=30)
+    try:
+        first = remote.parallel_env(server.address, "paper_fig1_v0")
+        with pytest.raises(fg.LimitError, match="at most 1 worlds"):
+            remote.parallel_env(server.address, "paper_fig1_v0")
+        first.close()
+        # 11 envs x 3 robots > 30: refused before anything is allocated; 10 x 3 fits.
+        with pytest.raises(fg.LimitError, match="30"):
+            remote.BatchEnv(server.address, "paper_fig1_v0", 11)
+        remote.BatchEnv(server.address, "paper_fig1_v0", 10).close()
+    finally:
+        server.stop()
+
+
 def test_the_cli_serves_until_sigterm():
     p = subprocess.Popen(
         [sys.executable, "-m", "formation_gym.cli", "serve", "--port", "0"],

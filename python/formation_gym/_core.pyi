@@ -165,4 +165,8 @@ def serve(
     insecure: bool = False,
     tls_cert: Optional[bytes] = None,
     tls_key: Optional[bytes] = None,
+    max_connections: Optional[int] = None,
+    max_worlds: Optional[int] = None,
+    max_env_agents: Optional[int] = None,
+    max_message_mb: Optional[int] = None,
 ) -> Server: ...

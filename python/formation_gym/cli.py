@@ -231,6 +231,10 @@ def cmd_serve(args: argparse.Namespace) -> int:
         insecure=args.insecure,
         tls_cert=args.tls_cert,
         tls_key=args.tls_key,
+        max_connections=args.max_connections,
+        max_worlds=args.max_worlds,
+        max_env_agents=args.max_env_agents,
+        max_message_mb=args.max_message_mb,
     )
     try:
         # Inside the try: a client may send SIGTERM as soon as it reads this line.
@@ -370,6 +374,14 @@ def parser() -> argparse.ArgumentParser:
     sv.add_argument(
         "--insecure", action="store_true", help="allow a non-loopback --host without a token or TLS (warns)"
     )
+    for flag, default, what in (
+        ("--max-connections", "256", "connections at once"),
+        ("--max-worlds", "64", "worlds at once"),
+        ("--max-env-agents", "2^22", "largest num_envs x robots of one world"),
+        ("--max-message-mb", "64", "largest request or reply, MiB"),
+    ):
+        # None: the server's own default (one source for the numbers).
+        sv.add_argument(flag, type=_int_at_least(1), default=None, help=f"{what} (default {default})")
     sv.add_argument("--grace", type=float, default=2.0, help="seconds in-flight steps get at shutdown (default 2)")
     sub.add_parser("list", help="list the built-in scenarios and scenario families")
     return ap

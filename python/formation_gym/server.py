@@ -38,6 +38,10 @@ def serve(
     insecure: bool = False,
     tls_cert: str | os.PathLike[str] | None = None,
     tls_key: str | os.PathLike[str] | None = None,
+    max_connections: int | None = None,
+    max_worlds: int | None = None,
+    max_env_agents: int | None = None,
+    max_message_mb: int | None = None,
 ) -> _core.Server:
     """Binds ``host:port`` and serves until ``.stop(grace)``; returns once the port is bound.
 
@@ -55,6 +59,12 @@ def serve(
             then speaks TLS (rustls) only, and clients connect with
             ``grpc.ssl_channel_credentials`` (``formation_gym.remote``'s ``tls_ca=``). Read
             once here; the key is never logged.
+        max_connections, max_worlds: how many at once (None: the server's 256 and 64); past
+            them the connection or CreateWorld gets RESOURCE_EXHAUSTED, which the remote clients
+            raise as ``LimitError``.
+        max_env_agents: the largest ``num_envs x robots`` of one world (None: 2^22).
+        max_message_mb: the largest request or reply, MiB (None: 64); a world whose full step
+            reply would be larger is refused at CreateWorld.
 
     Raises:
         OptionsError: a bad setting (port, threads, token file), naming it.
@@ -82,4 +92,16 @@ def serve(
                     pem[name] = f.read()
             except OSError as e:
                 raise OptionsError(f"{name}: cannot read {os.fspath(path)!r}: {e.strerror}") from None
-    return _core.serve(host, port, threads, token, insecure, pem.get("tls_cert"), pem.get("tls_key"))
+    return _core.serve(
+        host,
+        port,
+        threads,
+        token,
+        insecure,
+        pem.get("tls_cert"),
+        pem.get("tls_key"),
+        max_connections,
+        max_worlds,
+        max_env_agents,
+        max_message_mb,
+    )

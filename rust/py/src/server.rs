@@ -22,7 +22,7 @@ pub struct PyServer {
 /// Binds and starts serving; returns once the port is bound. `port=0` picks a free port;
 /// defaults: port 50051, 2 threads.
 #[pyfunction]
-#[pyo3(signature = (host="127.0.0.1", port=None, threads=None, token=None, insecure=false, tls_cert=None, tls_key=None))]
+#[pyo3(signature = (host="127.0.0.1", port=None, threads=None, token=None, insecure=false, tls_cert=None, tls_key=None, max_connections=None, max_worlds=None, max_env_agents=None, max_message_mb=None))]
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn serve(
     py: Python<'_>,
@@ -33,6 +33,10 @@ pub(crate) fn serve(
     insecure: bool,
     tls_cert: Option<Vec<u8>>,
     tls_key: Option<Vec<u8>>,
+    max_connections: Option<&Bound<'_, PyAny>>,
+    max_worlds: Option<&Bound<'_, PyAny>>,
+    max_env_agents: Option<&Bound<'_, PyAny>>,
+    max_message_mb: Option<&Bound<'_, PyAny>>,
 ) -> PyResult<PyServer> {
     let port = port.map_or(Ok(50051), |p| count_arg("port", p))?;
     let port = u16::try_from(port)
@@ -44,7 +48,26 @@ pub(crate) fn serve(
         (None, None) => None,
         _ => return Err(to_py(formation_core::Error::setting("tls_cert", "needs tls_key, and tls_key tls_cert"))),
     };
-    let config = Config { host: host.to_string(), port, token, insecure, tls, threads, ..Config::default() };
+    let mut config = Config { host: host.to_string(), port, token, insecure, tls, threads, ..Config::default() };
+    // A limit of 0 would refuse everything: each is a count >= 1, named when it is not.
+    let limit = |name: &str, v: Option<&Bound<'_, PyAny>>, default: usize| -> PyResult<usize> {
+        let Some(v) = v else { return Ok(default) };
+        match count_arg(name, v)? {
+            0 => Err(to_py(formation_core::Error::setting(name, "must be >= 1, got 0"))),
+            n => Ok(n),
+        }
+    };
+    let l = &mut config.limits;
+    l.max_connections = limit("max_connections", max_connections, l.max_connections)?;
+    l.max_worlds = limit("max_worlds", max_worlds, l.max_worlds)?;
+    l.world.max_env_agents = limit("max_env_agents", max_env_agents, l.world.max_env_agents)?;
+    let mb = limit("max_message_mb", max_message_mb, config.max_message_bytes >> 20)?;
+    let bytes = mb
+        .checked_mul(1 << 20)
+        .filter(|&b| b <= u32::MAX as usize)
+        .ok_or_else(|| to_py(formation_core::Error::setting("max_message_mb", format!("must be <= 4095, got {mb}"))))?;
+    config.max_message_bytes = bytes;
+    config.limits.world.max_response_bytes = bytes;
     let handle = py.detach(|| formation_server::serve(config)).map_err(PyOSError::new_err)?;
     Ok(PyServer { port: handle.port(), host: host.to_string(), handle: Mutex::new(Some(handle)) })
 }
