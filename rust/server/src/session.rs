@@ -83,6 +83,11 @@ impl Default for ServerLimits {
     }
 }
 
+/// Worlds of at most this many robots (num_envs x N) step on the async worker itself: a step
+/// takes tens of microseconds (B = 64, N = 3: 60 us), less than handing the worker's other
+/// streams to another thread for `block_in_place` (a thread wake-up, 40-100 us on a VM).
+pub const LIGHT_ROBOTS: usize = 256;
+
 fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
     // A panic while a world was locked is caught inside World (catch_unwind); a poisoned lock
     // can only come from a bug here, and the data it guards stays consistent.
@@ -296,12 +301,18 @@ impl Session {
             .ok_or_else(|| Failure::precondition("not joined to a world: send JoinWorld first"))
     }
 
-    /// Whether answering `req` takes microseconds (a step or reset of a single-env world,
-    /// join, leave, properties), so that it may run on the async worker that read it.
+    /// Whether answering `req` takes microseconds (a step or reset of a world of at most
+    /// [`LIGHT_ROBOTS`] robots, join, leave, properties), so that it may run on the async
+    /// worker that read it.
     pub fn is_light(&self, req: &EnvironmentRequest) -> bool {
-        let single = || self.joined.as_ref().is_some_and(|(_, slot)| lock(slot).world.num_envs().is_none());
+        let small = || {
+            self.joined.as_ref().is_some_and(|(_, slot)| {
+                let s = lock(slot);
+                s.world.num_envs().unwrap_or(1).saturating_mul(s.world.agents().len()) <= LIGHT_ROBOTS
+            })
+        };
         match &req.payload {
-            Some(Req::Step(_) | Req::Reset(_)) => single(),
+            Some(Req::Step(_) | Req::Reset(_)) => small(),
             Some(Req::JoinWorld(_) | Req::LeaveWorld(_) | Req::Extension(_)) => true,
             _ => false,
         }

@@ -284,8 +284,15 @@ impl World {
                 }
                 .map_err(|e| failure(&e))?;
                 check_reply_size(probe.spec(), b, limits)?;
+                let robots = b.saturating_mul(probe.spec().agents.len());
                 drop(probe);
-                let threads = usize::try_from(num_threads).unwrap_or(usize::MAX);
+                let mut threads = usize::try_from(num_threads).unwrap_or(usize::MAX);
+                // A small batch steps on the thread that answers it (see `LIGHT_ROBOTS`): between
+                // a client's steps the pool's threads fall asleep, and waking them costs more
+                // than they save. Results do not depend on the thread count.
+                if get("num_threads").is_none() && robots <= crate::session::LIGHT_ROBOTS {
+                    threads = 1;
+                }
                 let env = match src {
                     Source::Scenario(sc) => BatchEnv::new(sc, opts, b, threads, autoreset),
                     Source::Family(f) => BatchEnv::from_family(f, opts, b, threads, autoreset),
