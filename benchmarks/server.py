@@ -5,6 +5,7 @@ Usage:
     pip install ".[remote]"
     python benchmarks/server.py            # about 2 minutes on 2 cores
     python benchmarks/server.py --quick    # shorter runs
+    python benchmarks/server.py --awake    # every core kept busy by idle-priority loops (class Awake)
     python benchmarks/server.py --binary target/release/formation-server   # the standalone binary
 Writes benchmarks/results/server.json (``--out``) and prints the Markdown table.
 
@@ -25,6 +26,8 @@ is recorded at the start and the end):
   truncated, success); the three are run in alternating slices so that load changes hit all;
 - fairness: a single-env client's step p99 while another client steps B = 4096 back to back;
 - RSS of the server with 100 idle joined single-env worlds (one connection each).
+- the floor of the batched ratio over this loopback: the in-process step plus a raw TCP round
+  trip between two Python processes that carries the reply's bytes.
 """
 
 from __future__ import annotations
@@ -46,6 +49,26 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 SCENARIO = "paper_fig1_v0"
 #: What a trainer reads besides obs, reward, terminated and truncated.
 TRAINING_INFOS = ["success"]
+
+#: A raw TCP peer in another process: answers each 8-byte length with that many bytes (the
+#: floor any transport of a reply of that size pays on this machine's loopback).
+RAW_TCP_PEER = textwrap.dedent(
+    """
+    import socket, struct
+    srv = socket.socket(); srv.bind(("127.0.0.1", 0)); srv.listen(1)
+    print(srv.getsockname()[1], flush=True)
+    c, _ = srv.accept(); c.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    data = b""
+    while True:
+        head = c.recv(8)
+        if len(head) < 8:
+            break
+        (n,) = struct.unpack("<Q", head)
+        if len(data) != n:
+            data = bytes(n)
+        c.sendall(data)
+    """
+)
 
 CANNED_SERVER = textwrap.dedent(
     """
@@ -116,6 +139,62 @@ def canned_round_trips(reply_bytes: bytes, n: int, pb, tu) -> tuple[float, float
             proc.stdout.close()
 
 
+def raw_tcp_transfer_s(sizes: list[int], n: int = 40) -> dict[int, float]:
+    """Median seconds for a raw TCP request of 8 bytes and a reply of each size, two processes."""
+    import socket
+    import struct
+
+    proc = subprocess.Popen([sys.executable, "-c", RAW_TCP_PEER], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None
+        s = socket.create_connection(("127.0.0.1", int(proc.stdout.readline())))
+        s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        out = {}
+        for size in sizes:
+            buf = memoryview(bytearray(size))
+            ts = []
+            for _ in range(n):
+                t0 = time.perf_counter()
+                s.sendall(struct.pack("<Q", size))
+                got = 0
+                while got < size:
+                    got += s.recv_into(buf[got:], size - got)
+                ts.append(time.perf_counter() - t0)
+            out[size] = float(np.median(ts))
+        s.close()
+        return out
+    finally:
+        proc.kill()
+        proc.wait()
+        if proc.stdout is not None:
+            proc.stdout.close()
+
+
+class Awake:
+    """Two idle-priority busy loops, so that no core of this VM halts between messages: an idle
+    vCPU's wake-up costs 40-100 us per hop here (a raw TCP ping-pong between two Python processes
+    is ~80 us p50 when idle, ~7 us when the cores are busy), as it does not on a machine that is
+    training. Against the measured processes they get at most 1.5% of a core (CFS weights of
+    nice 19 and 0: 15 and 1024)."""
+
+    def __init__(self, on: bool) -> None:
+        self.on = on
+        self.procs: list[subprocess.Popen] = []
+
+    def __enter__(self) -> Awake:
+        if self.on:
+            spin = "while True: pass"
+            cmd = ["nice", "-n", "19", sys.executable, "-c", spin]
+            self.procs = [subprocess.Popen(cmd) for _ in range(os.cpu_count() or 1)]
+            time.sleep(0.3)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for p in self.procs:
+            p.kill()
+            p.wait()
+
+
 def step_reply(conn, pb, tu) -> bytes:
     """A real StepResponse (every observation) of the server, for the canned baseline."""
     world = conn.send(pb.CreateWorldRequest(settings={"scenario": tu.pack_tensor(SCENARIO)})).world_name
@@ -174,7 +253,8 @@ class PythonServer:
     """``formation_gym.serve`` of this extension module in a subprocess."""
 
     CODE = (
-        "import sys, formation_gym as fg; s = fg.serve(port=0, threads=2); print(s.port, flush=True); "
+        "import sys, formation_gym as fg; s = fg.serve(port=0, threads=2, max_worlds=200); "
+        "print(s.port, flush=True); "
         "sys.stdin.read(); s.stop(2.0)"
     )
 
@@ -204,6 +284,11 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--out", default=os.path.join(HERE, "results", "server.json"))
     ap.add_argument("--binary", default=None, help="formation-server binary (default: find_binary())")
+    ap.add_argument(
+        "--awake",
+        action="store_true",
+        help="keep every core busy with idle-priority loops (see Awake): the VM's wake-ups left out",
+    )
     args = ap.parse_args()
 
     from dm_env_rpc.v1 import dm_env_rpc_pb2 as pb
@@ -219,11 +304,24 @@ def main() -> None:
         "scenario": SCENARIO,
         "server": args.binary or "formation_gym.serve (this extension module)",
         "load_average_start": list(os.getloadavg()),
+        "cores_kept_awake": args.awake,
     }
     # The Python server's world limit is the default 64: the idle-world check uses 100 worlds.
     server_cm = remote.LocalServer("--max-worlds", "200", binary=args.binary) if args.binary else None
-    with server_cm or PythonServer() as server:
+    with Awake(args.awake), server_cm or PythonServer() as server:
         addr = server.address
+        # 100 idle joined worlds, one connection each, first: a server that has held big worlds
+        # reuses their freed heap, and the figure would say nothing.
+        time.sleep(0.5)
+        before = rss_kb(server.proc.pid)
+        n_idle = 100
+        idle = [remote.parallel_env(addr, SCENARIO) for _ in range(n_idle)]
+        for e in idle:
+            e.reset(seed=0)
+        after = rss_kb(server.proc.pid)
+        for e in idle:
+            e.close()
+        res["idle_100_worlds_rss_mb"] = (after - before) / 1024
         conn = remote.connect(addr)
         reply = step_reply(conn, pb, tu)
         rust = best_of([raw_round_trips(conn, n, pb, tu) for _ in range(3)])
@@ -246,13 +344,24 @@ def main() -> None:
                 "remote_subset": remote.BatchEnv(addr, SCENARIO, b, infos=TRAINING_INFOS),
             }
             rates = batch_rates(envs, b, 3 * secs)
+            sizes = {k: sum(a.nbytes for a in envs[k].outputs.values()) for k in ("remote", "remote_subset")}
             envs["remote"].close()
             envs["remote_subset"].close()
             loc = rates["local"]
+            # The best ratio any transport could reach here: the in-process step plus a raw TCP
+            # round trip that carries the reply's bytes.
+            tcp = raw_tcp_transfer_s(list(sizes.values()))
+            t_local = b * 3 / loc
             res["batch_agent_steps_per_s"][str(b)] = {
                 **rates,
                 "ratio": rates["remote"] / loc,
                 "ratio_subset": rates["remote_subset"] / loc,
+                "reply_bytes": sizes["remote"],
+                "reply_bytes_subset": sizes["remote_subset"],
+                "raw_tcp_s": tcp[sizes["remote"]],
+                "raw_tcp_s_subset": tcp[sizes["remote_subset"]],
+                "tcp_floor_ratio": t_local / (t_local + tcp[sizes["remote"]]),
+                "tcp_floor_ratio_subset": t_local / (t_local + tcp[sizes["remote_subset"]]),
             }
 
         # Fairness: a B = 4096 client steps back to back while a single-env client is timed.
@@ -275,20 +384,6 @@ def main() -> None:
         stop.set()
         th.join()
         res["fairness_single_env_under_b4096_us"] = {"p50": fair[0], "p99": fair[1]}
-
-        # 100 idle joined worlds, one connection each (the Python server allows 64 worlds).
-        time.sleep(0.5)
-        before = rss_kb(server.proc.pid)
-        n_idle = 100 if args.binary else 60
-        idle = [remote.parallel_env(addr, SCENARIO) for _ in range(n_idle)]
-        for e in idle:
-            e.reset(seed=0)
-        after = rss_kb(server.proc.pid)
-        for e in idle:
-            e.close()
-        # Scaled to 100 worlds when fewer fit.
-        res["idle_100_worlds_rss_mb"] = (after - before) / 1024 * 100 / n_idle
-        res["idle_worlds_measured"] = n_idle
 
     res["load_average_end"] = list(os.getloadavg())
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
@@ -314,13 +409,16 @@ def table(r: dict) -> str:
         rows.append(
             f"| BatchEnv B={key} agent-steps/s, every output / training subset | {x['remote']:.3g} "
             f"({x['ratio']:.2f}x) / {x['remote_subset']:.3g} ({x['ratio_subset']:.2f}x) | in process "
-            f"{x['local']:.3g} | >= {target}x |"
+            f"{x['local']:.3g}; raw TCP floor {x['tcp_floor_ratio']:.2f}x / {x['tcp_floor_ratio_subset']:.2f}x "
+            f"({x['reply_bytes'] / 1e6:.2g} / {x['reply_bytes_subset'] / 1e6:.2g} MB in "
+            f"{x['raw_tcp_s'] * 1e3:.2g} / {x['raw_tcp_s_subset'] * 1e3:.2g} ms) | >= {target}x |"
         )
     f = r["fairness_single_env_under_b4096_us"]
     rows.append(f"| single-env step p99 while B=4096 steps | {f['p99']:.0f} us | - | <= 10 ms |")
     rows.append(f"| 100 idle joined worlds | +{r['idle_100_worlds_rss_mb']:.1f} MB RSS | - | <= 100 MB |")
     la0, la1 = r["load_average_start"][0], r["load_average_end"][0]
-    rows.append(f"\nLoad average (1 min) {la0:.1f} at the start, {la1:.1f} at the end; server: {r['server']}.")
+    awake = "every core kept busy by idle-priority loops" if r.get("cores_kept_awake") else "idle cores"
+    rows.append(f"\nLoad average (1 min) {la0:.1f} at the start, {la1:.1f} at the end; {awake}; server: {r['server']}.")
     return "\n".join(rows)
 
 
