@@ -123,6 +123,20 @@ def test_infos_carry_the_same_numeric_keys_from_reset_on():
         assert rewards[a] == pytest.approx(terms, rel=1e-12, abs=1e-15)
 
 
+def test_info_values_keep_their_output_types():
+    # A flag is a bool and a count an int (not 0.0/1.0 floats), so `if info["success"]` and
+    # `info["episode_length"] == 300` read as they should.
+    env = formation_v0.parallel_env("paper_fig1_v0", max_cycles=3)
+    _, infos = env.reset(seed=0)
+    while env.agents:
+        _, _, _, _, infos = env.step({a: np.zeros(2) for a in env.agents})
+    info = infos["agent_0"]
+    assert type(info["success"]) is bool and type(info["collision"]) is bool
+    assert type(info["cbf_feasible"]) is bool
+    assert type(info["cost"]) is float and type(info["clearance"]) is float
+    assert type(info["episode_length"]) is int and info["episode_length"] == 3
+
+
 def test_controlled_subset_and_reference_robots():
     env = formation_v0.parallel_env("paper_fig1_v0", controlled=[1])
     assert env.possible_agents == ["agent_1"]

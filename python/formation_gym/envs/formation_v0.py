@@ -195,7 +195,8 @@ class raw_env(ParallelEnv):
                 x = self._out[name][0]
                 if per_agent:
                     x = x[k] if j is None else x[k, j]
-                info[key] = float(x) if x.ndim == 0 else x.copy()
+                # .item(): a bool output is a bool, a count an int, a value a float.
+                info[key] = x.item() if x.ndim == 0 else x.copy()
             out[a] = info
         return out
 
