@@ -18,7 +18,7 @@ Measured, all with random actions and time per step only (action generation excl
   the 1-substep figure, with 1 thread and all cores; env-steps/s and agent-steps/s;
 - formation-gym parallel_env (one env, Python dicts included): steps/s, us/step;
 - VMAS `navigation` on CPU (torch), same N and B;
-- PettingZoo MPE2 `simple_spread_v3` (one env, parallel API);
+- PettingZoo MPE2 `simple_spread` (v4 in mpe2 1.2, v3 before; one env, parallel API);
 - a hand-written batched NumPy version of the same law and RK4 (switch evaluated at each
   stage, broadcasting, in-place where NumPy allows), same N and B;
 - bytes per env and the peak RSS of a B = 65536 process.
@@ -168,7 +168,7 @@ def bench_workloads(b, threads_list, min_time, names=WORKLOADS):
     return rows
 
 
-def workloads_table(rows, cores):
+def workloads_table(rows, cores, vmas=None):
     def get(**kw):
         for r in rows:
             if all(r.get(k) == v for k, v in kw.items()):
@@ -179,10 +179,11 @@ def workloads_table(rows, cores):
     lines = [
         f"Agent-steps/s of `BatchEnv`, B = {b}, default integrator settings, autoreset on; exact "
         "free-space steps on (the default) / off (the integrators alone, as before), 1 thread and "
-        f"{cores} cores:",
+        f"{cores} cores; the last column against VMAS `navigation` on CPU, N = 3, the same B and"
+        f" cores, same run ({fmt(vmas and vmas['agent_steps_s'])} agent-steps/s):",
         "",
-        "| workload | policy | 1 thread, exact / off | speed-up | all cores, exact / off | speed-up |",
-        "|---|---|---|---|---|---|",
+        "| workload | policy | 1 thread, exact / off | speed-up | all cores, exact / off | speed-up | vs VMAS |",
+        "|---|---|---|---|---|---|---|",
     ]
     for name in dict.fromkeys(r["workload"] for r in rows):
         for policy in ("random", "law"):
@@ -201,6 +202,8 @@ def workloads_table(rows, cores):
                 ]
             if all(c == "-" for c in cells):
                 continue
+            top = get(workload=name, policy=policy, threads=cores, exact=True)
+            cells.append(f"{top['agent_steps_s'] / vmas['agent_steps_s']:.1f}x" if top and vmas else "-")
             if name.startswith("free_space"):
                 label = name + " (free space, obstacles out of reach)"
             else:
@@ -220,15 +223,22 @@ def bench_parallel_env(min_time):
 
 
 def bench_mpe2(min_time):
-    try:
-        from mpe2 import simple_spread_v3
-    except ImportError:
+    import importlib
+
+    # mpe2 1.2 renamed simple_spread_v3 to simple_spread_v4 (same task, N = 3).
+    for name in ("simple_spread_v4", "simple_spread_v3"):
+        try:
+            mod = importlib.import_module(f"mpe2.{name}")
+            break
+        except ImportError:
+            continue
+    else:
         return None
-    env = simple_spread_v3.parallel_env(max_cycles=10**9, continuous_actions=True)
+    env = mod.parallel_env(max_cycles=10**9, continuous_actions=True)
     env.reset(seed=0)
     acts = {a: env.action_space(a).sample() for a in env.agents}
     s = timeit(lambda: env.step(acts), min_time)
-    return {"steps_s": 1 / s, "us_per_step": 1e6 * s}
+    return {"steps_s": 1 / s, "us_per_step": 1e6 * s, "env": name}
 
 
 def bench_vmas(n, b, threads, min_time):
@@ -365,12 +375,13 @@ def main():
         cores = os.cpu_count() or 1
         t0 = time.time()
         rows = bench_workloads(4096, sorted({1, cores}), args.min_time or 0.5, args.workloads)
-        res = {"cpu": cpu_model(), "cores": cores, "versions": versions(), "workloads": rows}
+        vm = bench_vmas(3, 4096, cores, args.min_time or 0.5)
+        res = {"cpu": cpu_model(), "cores": cores, "versions": versions(), "workloads": rows, "vmas_workloads": vm}
         res["seconds"] = time.time() - t0
         os.makedirs(os.path.join(HERE, "results"), exist_ok=True)
         with open(os.path.join(HERE, "results", "throughput_workloads.json"), "w") as f:
             json.dump(res, f, indent=1)
-        print(workloads_table(rows, cores))
+        print(workloads_table(rows, cores, vm))
         return
     if args.from_json:
         with open(args.from_json) as f:
@@ -388,9 +399,11 @@ def main():
     Ms = [2] if quick else [2, 16]
     res = {"cpu": cpu_model(), "cores": cores, "versions": versions(), "batch": [], "peers": {}}
     t_start = time.time()
+    wb = 1024 if quick else 4096
     res["workloads"] = bench_workloads(
-        1024 if quick else 4096, sorted({1, cores}), min_time, WORKLOADS[:1] + WORKLOADS[-1:] if quick else WORKLOADS
+        wb, sorted({1, cores}), min_time, WORKLOADS[:1] + WORKLOADS[-1:] if quick else WORKLOADS
     )
+    res["vmas_workloads"] = bench_vmas(3, wb, cores, max(min_time, 0.5))
     try:
         from tqdm import tqdm
     except ImportError:  # pragma: no cover
@@ -463,7 +476,7 @@ def table(res):
         "",
     ]
     if res.get("workloads"):
-        lines += [workloads_table(res["workloads"], cores), ""]
+        lines += [workloads_table(res["workloads"], cores, res.get("vmas_workloads")), ""]
     lines += [
         "Agent-steps/s of `BatchEnv` (default RK4, 8 substeps; random actions), 1 thread / all cores:",
         "",
@@ -511,7 +524,7 @@ def table(res):
     lines += [
         "",
         f"Single env, Python API included: formation-gym `parallel_env` (N = 3) {fmt(pe['steps_s'])} steps/s "
-        f"({pe['us_per_step']:.1f} us/step); MPE2 `simple_spread_v3` "
+        f"({pe['us_per_step']:.1f} us/step); MPE2 `{(mp or {}).get('env', 'simple_spread_v3')}` "
         + (
             f"{fmt(mp['steps_s'])} steps/s ({mp['us_per_step']:.1f} us/step): "
             f"ratio {pe['steps_s'] / mp['steps_s']:.1f}x."
