@@ -81,3 +81,56 @@ def test_a_batch_on_a_sliding_rim_gives_the_same_bits_on_1_and_2_threads_and_on_
         outs.append(obs.copy())
     np.testing.assert_array_equal(outs[0], outs[1])
     np.testing.assert_array_equal(outs[1], outs[2])
+
+
+def family_layout(family, seed, t_final):
+    d = fg.sample_scenario(family, seed).to_dict()
+    d["sim"]["t_final"] = t_final
+    return d
+
+
+def test_two_robots_slide_at_once_each_on_its_own_rim():
+    # random_dense_v0 seed 3: robots 0 and 1 deadlock on the rims of two different obstacles from
+    # t = 0.2 s on, bouncing every 1-3 ms at 1-3 cm/s. One slot per robot: both slide at once
+    # (their equivalent controls decouple: each switch enters only its own robot's d2s/dt2).
+    d = family_layout("random_dense_v0", 3, 3.0)
+    ref, tr = converged(d), fg.simulate(d)
+    st, mr = tr.metrics["integrator"], ref.metrics
+    print(f"\n{st} vs {mr['integrator']['crossings']} crossings")
+    assert st["sliding_entries"] >= 2 and st["fallback_steps"] == 0
+    # Robot-seconds: more than the run's length, so two robots slid at the same time (3.84).
+    assert st["sliding_time"] > 3.0
+    assert st["crossings"] * 50 < mr["integrator"]["crossings"]
+    assert np.abs(tr.p[-1] - ref.p[-1]).max() < 1e-4
+    assert abs(tr.metrics["formation_error_final"] - mr["formation_error_final"]) < 1e-4
+    assert abs(tr.metrics["centroid_distance_final"] - mr["centroid_distance_final"]) < 1e-4
+
+
+def test_a_robot_slides_on_the_corner_of_two_overlapping_annuli():
+    # random_dense_v0 seed 0: robot 1 deadlocks where the rims of obstacles 0 and 6 meet (the
+    # family's gaps of 0.8 m are below 2 R_safe). Both switches then act at once; the 2 x 2
+    # equivalent control holds it on the corner.
+    d = family_layout("random_dense_v0", 0, 7.0)
+    ref, tr = converged(d), fg.simulate(d)
+    st, mr = tr.metrics["integrator"], ref.metrics
+    print(f"\n{st}; final |dp| {np.abs(tr.p[-1] - ref.p[-1]).max():.1e}, max {np.abs(tr.p - ref.p).max():.1e}")
+    assert st["sliding_entries"] >= 3 and st["crossings"] * 20 < mr["integrator"]["crossings"]
+    assert np.abs(tr.p[-1] - ref.p[-1]).max() < 1e-4
+    assert abs(tr.metrics["formation_error_final"] - mr["formation_error_final"]) < 1e-4
+    assert abs(tr.metrics["centroid_distance_final"] - mr["centroid_distance_final"]) < 1e-4
+
+
+def test_paper_no_diffusion_slides_and_the_switching_solution_converges_to_it():
+    # paper_no_diffusion: alpha drives p (a first-order switch), so no crossing-by-crossing
+    # solution exists on a rim (the chatter's width is the step's). The switch-at-every-stage
+    # RK4 converges to the Filippov solution at first order as h shrinks.
+    d = family_layout("random_dense_v0", 1, 0.5)
+    tr = fg.simulate(d, controller="paper_no_diffusion")
+    st = tr.metrics["integrator"]
+    assert st["sliding_entries"] >= 3 and st["fallback_steps"] == 0 and st["crossings"] < 50
+    errs = []
+    for sub in (100, 400, 1600):
+        sim = {"integrator": "rk4", "substeps": sub, "max_events": 1, "exact_free_space": False, "max_rhs_evals": 10**9}
+        errs.append(np.abs(fg.simulate(d, controller="paper_no_diffusion", sim=sim).p[-1] - tr.p[-1]).max())
+    print(f"\n{st}; switching RK4 at 100, 400, 1600 substeps: {errs}")
+    assert errs[0] > 3 * errs[1] > 9 * errs[2]

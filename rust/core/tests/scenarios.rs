@@ -102,10 +102,14 @@ fn sliding_mode_work_is_bounded_and_counted() {
         .map(|p| formation_core::scenario::AgentSpec { position: p, zeta: [0.0, 0.0] })
         .collect();
     spec.sim.t_final = 10.0;
-    let sc = Scenario::new(spec).unwrap();
+    // The located-crossing integrator alone (no sliding treatment) falls back after max_events.
+    let mut plain = spec.clone();
+    plain.sim.exact_free_space = false;
+    let sc = Scenario::new(plain).unwrap();
     let tr = simulate(&sc).unwrap();
     let s = tr.metrics.integrator;
     assert!(s.fallback_steps > 0, "expected the sliding-mode fallback to engage: {s:?}");
+    assert_eq!(s.sliding_entries, 0, "{s:?}");
     // By construction: at most max_events located crossings per substep, each costing at most
     // 2 + 61 partial RK4 steps of 3 evaluations, plus the step itself (4) and the fallback (4).
     let substeps = sc.steps as f64 * sc.sim().substeps as f64;
@@ -113,4 +117,8 @@ fn sliding_mode_work_is_bounded_and_counted() {
     let bound = (sc.sim().max_events as f64 + 1.0) * (4.0 + 1.0 + 3.0 * 63.0) + 4.0;
     assert!(per_substep < bound, "work per substep {per_substep} above the bound {bound} ({s:?})");
     assert!(s.crossings > 1000, "not a sliding run: {s:?}");
+    // The default slides on the rims instead: no fallback, a tenth of the crossings.
+    let fast = simulate(&Scenario::new(spec).unwrap()).unwrap().metrics.integrator;
+    assert!(fast.sliding_entries >= 1 && fast.fallback_steps == 0, "{fast:?}");
+    assert!(fast.crossings * 10 < s.crossings && fast.rhs_evals < s.rhs_evals, "{fast:?} vs {s:?}");
 }

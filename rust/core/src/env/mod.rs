@@ -112,6 +112,11 @@ impl Observer for StepWatch<'_> {
             Observing { sc: self.sc, rec: r }.crossing(c);
         }
     }
+    fn rim(&mut self, agent: usize, obstacle: usize, time: Real, riding: bool) {
+        if let Some(r) = self.rec.as_deref_mut() {
+            Observing { sc: self.sc, rec: r }.rim(agent, obstacle, time, riding);
+        }
+    }
     /// A recording env's metrics see the points `simulate`'s do (inside exact steps too).
     fn wants_substep_points(&self) -> bool {
         self.rec.is_some()

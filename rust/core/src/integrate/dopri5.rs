@@ -82,7 +82,7 @@ impl Stepper<'_> {
     /// One Dormand-Prince trial step of size h from the state with the switch held: writes
     /// `y1` and `f1`, returns the scaled error norm.
     fn dopri_trial(&mut self, state: &WorldState, h: Real) -> Real {
-        let (sc, inputs, active, sliding) = (self.sc, self.inputs, &state.active, self.mem.sliding);
+        let (sc, inputs, active, sliding) = (self.sc, self.inputs, &state.active, self.mem.sliding_slots());
         let mut f = |y: &[Real], dy: &mut [Real]| rhs_sliding(sc, y, active, inputs, sliding, dy);
         let s = &mut *self.s;
         dopri_stages(&mut s.k, &mut s.ytmp, &state.y, &s.f0, h, &mut s.y1, &mut f);
@@ -115,7 +115,7 @@ impl Stepper<'_> {
             // chatters and dopri5 does not slide (the bench families: README, Accuracy). With
             // `sim.exact_free_space = false`, per env step, as before.
             let cap = if self.set.exact_free_space {
-                self.set.max_events.saturating_mul(self.set.substeps)
+                self.set.max_events.saturating_mul(self.set.substeps).saturating_mul(self.crossing_robots.max(1))
             } else {
                 self.set.max_events
             };

@@ -2,10 +2,12 @@
 //! Hermite interpolant of a step, location by Illinois iteration on real partial steps, and the
 //! handler both methods share once a crossing is found.
 
-use super::{Crossing, Observer, Stepper, WorldState};
+use super::{Bounces, Crossing, Observer, Stepper, WorldState};
 use crate::error::{Error, Result};
-use crate::model::avoidance::annulus_switch;
-use crate::model::dynamics::{active_from_positions, rhs_pair_off, sliding_lambda};
+use crate::model::avoidance::{alpha_active, annulus_switch};
+use crate::model::dynamics::{
+    active_from_positions, rhs_pair_off, rhs_sliding_off, rim_lambdas, rim_terms, Rims, NO_RIMS,
+};
 use crate::{Real, Vec2};
 
 /// Which side of its boundary an agent-obstacle pair must stay on under the current switch:
@@ -39,19 +41,27 @@ const HERMITE_SAMPLES: usize = 8;
 /// time by e / |ds/dt|, and the graze's impulse on zeta is c_alpha / R_safe times its length.
 pub(crate) const HYSTERESIS: Real = 2e-14;
 
-/// When an entry starts a sliding mode (second-order: the switch acts on d2s/dt2 through
-/// zeta): the pair's equivalent control lies strictly inside [0, 1], and either it left the
-/// annulus less than SLIDE_GAP ago (a spiral of narrowing gaps toward the accumulation point),
-/// or it entered less than BOUNCE_PERIOD ago with an inward speed below BOUNCE_SPEED (the
-/// rim's steady chatter: an entry every 0.1 to 0.6 ms, each inside for about 1e-7 s). A robot
-/// that crosses an annulus or grazes it once re-enters tens of milliseconds later, if at all.
-/// Entering earlier along a spiral costs accuracy (measured: 1e-3 transient position error
-/// entering at 1 mm/s), later costs located crossings.
-pub(crate) const SLIDE_GAP: Real = 2e-4;
-/// See [`SLIDE_GAP`], seconds.
-pub(crate) const BOUNCE_PERIOD: Real = 1e-3;
-/// See [`SLIDE_GAP`], m/s.
-pub(crate) const BOUNCE_SPEED: Real = 1e-4;
+/// When an entry starts a sliding mode (second-order: the switch acts on d2s/dt2 = a0 + lambda b
+/// through zeta). Where the equivalent control lambda_eq = -a0 / b lies strictly inside [0, 1],
+/// a robot entering at inward speed v bounces: inside the annulus d2s/dt2 = a0 + b > 0 turns it
+/// back within 2 v / (a0 + b), outside a0 < 0 brings it back within 2 v / |a0|, at most
+/// v^2 / (2 |a0|) off the rim. The switch averages to lambda_eq over that orbit (its time inside
+/// is the fraction |a0| / b of the period), so the Filippov motion is the chatter's mean, within
+/// the orbit's size. The chatter does not die out (the orbit is neutral to first order: measured
+/// on `random_dense_v0`, bounces every 0.5 to 3 ms with 0.5 to 4 cm/s for the whole run), so
+/// the core slides once the orbit predicted at an entry is smaller than SLIDE_AMPLITUDE and
+/// shorter than CHATTER_PERIOD, over which a0 and b barely change.
+pub(crate) const SLIDE_AMPLITUDE: Real = 5e-6;
+/// See [`SLIDE_AMPLITUDE`], seconds.
+pub(crate) const CHATTER_PERIOD: Real = 5e-3;
+/// How long, seconds, lambda_eq extrapolated linearly over the pair's streak of bounces must
+/// stay inside (0, 1) for the core to slide. The Filippov motion leaves the rim at rest, where
+/// the chatter leaves with its bounce speed (zeta_i off by up to that speed), so a graze that
+/// ends within tens of milliseconds is followed crossing by crossing (measured on a 37 ms graze
+/// at 2.5 cm/s: 1.4e-4 position error later in the run when slid, 6e-9 followed).
+pub(crate) const SLIDE_HORIZON: Real = 0.1;
+/// Bounces in a streak before its trend is trusted (lambda_eq varies from bounce to bounce).
+pub(crate) const SLIDE_BOUNCES: u32 = 8;
 /// Distance off the rim, metres, at which a sliding robot whose equivalent control left
 /// [0, 1] is counted as gone (`Stepper::check_sliding`).
 pub(crate) const LEAVE_DISTANCE: Real = 1e-7;
@@ -79,7 +89,7 @@ impl Stepper<'_> {
             let reach = (p1 - p0).norm() + 4.0 / 27.0 * h * (v0.norm() + v1.norm());
             for (k, o) in sc.obstacles.iter().enumerate() {
                 let pair = i * m + k;
-                if self.mem.sliding == Some(pair) {
+                if self.mem.slides(i, pair) {
                     continue;
                 }
                 let act = active[pair];
@@ -228,21 +238,21 @@ impl Stepper<'_> {
         obs: &mut O,
     ) -> Result<Real> {
         let (theta, crossed) = self.cut(state, h, pair, bracket);
-        let t = if theta >= tb - t { tb } else { t + theta };
+        let mut t = if theta >= tb - t { tb } else { t + theta };
         Self::check_finite(&state.y, t)?;
         if crossed {
             self.toggle(state, pair, t, obs);
-            if state.active[pair] {
-                self.maybe_slide(state, pair, t);
+            let i = pair / self.set.m;
+            if !self.mem.crossed_in_step[i] {
+                self.mem.crossed_in_step[i] = true;
+                self.crossing_robots += 1;
             }
-            let lc = if state.active[pair] { &mut self.mem.last_entry } else { &mut self.mem.last_exit };
-            if lc[0].is_some_and(|(p, _)| p != pair) {
-                lc[1] = lc[0];
-            }
-            lc[0] = Some((pair, t));
         }
         self.mem.f0_valid = false;
         obs.point(t, &state.y, &state.active);
+        if crossed && state.active[pair] {
+            t = self.maybe_slide(state, pair, t, tb, obs)?;
+        }
         Ok(t)
     }
 
@@ -254,83 +264,227 @@ impl Stepper<'_> {
         obs.crossing(Crossing { time: t, agent: pair / m, obstacle: pair % m, entering: state.active[pair] });
     }
 
-    /// The equivalent control lambda_eq of `pair` at the current state (one right-hand-side
-    /// evaluation with the pair off, into `k[6]`), None where its mode does not slide.
-    fn lambda_at(&mut self, state: &WorldState, pair: usize) -> Option<Real> {
-        let s = &mut *self.s;
-        rhs_pair_off(self.sc, &state.y, &state.active, self.inputs, Some(pair), &mut s.k[6]);
-        self.stats.rhs_evals += 1;
-        sliding_lambda(self.sc, &state.y, self.inputs, pair, &s.k[6]).map(|(_, eq)| eq)
-    }
-
-    /// After a located entry of `pair`: slide on its rim if the crossings accumulate there (its
-    /// previous entry, among the last two pairs', was less than [`SLIDE_GAP`] ago), the robot has no other
-    /// annulus on, and the equivalent control lies strictly inside [0, 1].
-    fn maybe_slide(&mut self, state: &WorldState, pair: usize, t: Real) {
-        // `sim.exact_free_space = false`: the located-crossing integrators alone, as before.
-        if !self.set.exact_free_space || !state.active[pair] || self.mem.sliding.is_some() {
-            return;
-        }
-        let since = |list: &[Option<(usize, Real)>; 2]| {
-            list.iter().flatten().find(|(p, _)| *p == pair).map_or(Real::INFINITY, |(_, tl)| t - tl)
-        };
-        let (since_exit, since_entry) = (since(&self.mem.last_exit), since(&self.mem.last_entry));
-        if since_exit >= SLIDE_GAP && since_entry >= BOUNCE_PERIOD {
-            return;
-        }
+    /// After a located entry of `pair` at t (segment end tb): if the robot has no other annulus
+    /// on and the bounce it starts is a small, fast chatter orbit ([`SLIDE_AMPLITUDE`]), moves on
+    /// to the orbit's inner turning point (ds/dt = 0, the orbit's mean normal speed, about
+    /// v / (a0 + b) later: a partial step with the switch on) and slides from there, so that the
+    /// Filippov motion starts on the sliding set s = ds/dt = 0 instead of pulling an inward speed
+    /// back to it. Returns the time reached.
+    fn maybe_slide<O: Observer>(
+        &mut self,
+        state: &mut WorldState,
+        pair: usize,
+        t: Real,
+        tb: Real,
+        obs: &mut O,
+    ) -> Result<Real> {
         let m = self.set.m;
         let i = pair / m;
+        // `sim.exact_free_space = false`: the located-crossing integrators alone, as before.
+        if !self.set.exact_free_space || self.mem.sliding[i][1].is_some() {
+            return Ok(t);
+        }
+        if let Some(p1) = self.mem.sliding[i][0] {
+            self.maybe_corner(state, p1, pair, t, obs);
+            return Ok(t);
+        }
         if (0..m).any(|k| k != pair % m && state.active[i * m + k]) {
+            return Ok(t);
+        }
+        rhs_pair_off(self.sc, &state.y, &state.active, self.inputs, Some(pair), &mut self.s.k[6]);
+        self.stats.rhs_evals += 1;
+        let Some(rt) = rim_terms(self.sc, &state.y, self.inputs, pair, &self.s.k[6]) else { return Ok(t) };
+        let eq = rt.lambda_eq();
+        if !(eq > 0.0 && eq < 1.0) {
+            return Ok(t);
+        }
+        if rt.first_order {
+            // `LawNoDiffusion`: the switch acts on ds/dt itself. With the field pointing at the
+            // rim from both sides there is no orbit: the located crossings would chatter with a
+            // width set by the step alone, and the Filippov motion is their limit.
+            self.start_sliding(i, [Some(pair), None], t, obs);
+            return Ok(t);
+        }
+        // The orbit (a0 < 0 < a0 + b here): its size and period from the inward speed v.
+        let (v, out, inn) = ((-rt.sd).max(0.0), -rt.a0, rt.a0 + rt.b);
+        if v * v / (2.0 * out) > SLIDE_AMPLITUDE || 2.0 * v * (1.0 / out + 1.0 / inn) > CHATTER_PERIOD {
+            self.mem.bounces[pair] = None;
+            return Ok(t);
+        }
+        // A lasting rim, not a passing graze: over a streak of SLIDE_BOUNCES bounces or more,
+        // lambda_eq's trend keeps it inside (0, 1) for SLIDE_HORIZON.
+        let b = match self.mem.bounces[pair] {
+            Some(b) if t - b.t < CHATTER_PERIOD => Bounces { t, n: b.n + 1, ..b },
+            _ => Bounces { t, t0: t, eq0: eq, n: 1 },
+        };
+        self.mem.bounces[pair] = Some(b);
+        if b.n < SLIDE_BOUNCES {
+            return Ok(t);
+        }
+        let rate = (eq - b.eq0) / (t - b.t0);
+        let horizon = if rate < 0.0 { eq / -rate } else { (1.0 - eq) / rate };
+        if horizon < SLIDE_HORIZON {
+            return Ok(t);
+        }
+        let tau = v / inn;
+        let mut t = t;
+        if tau > 0.0 {
+            if t + tau >= tb {
+                return Ok(t); // the next bounce, in the next segment
+            }
+            if !self.mem.f0_valid {
+                self.eval_f0(state);
+            }
+            self.partial(&state.y, tau, &state.active);
+            // No other pair may change sides on the way (it would be a crossing missed).
+            let l = self.set.layout;
+            let (p0s, p1s) = (l.p(&state.y), l.p(&self.s.yp));
+            for (q, &act) in state.active.iter().enumerate() {
+                let (j, k) = (q / m, q % m);
+                let o = &self.sc.obstacles[k];
+                if q != pair
+                    && !self.mem.slides(j, q)
+                    && g_of(act, annulus_switch(p0s[j], o, self.sc.r_safe)) >= 0.0
+                    && g_of(act, annulus_switch(p1s[j], o, self.sc.r_safe)) < 0.0
+                {
+                    return Ok(t);
+                }
+            }
+            std::mem::swap(&mut state.y, &mut self.s.yp);
+            t += tau;
+            self.mem.f0_valid = false;
+            Self::check_finite(&state.y, t)?;
+            obs.point(t, &state.y, &state.active);
+        }
+        self.start_sliding(i, [Some(pair), None], t, obs);
+        Ok(t)
+    }
+
+    /// A robot sliding on the rim of `p1` enters the annulus of `pair` (overlapping annuli): it
+    /// slides on both at once (a corner, where it stops) if both equivalent controls of the
+    /// 2 x 2 system lie strictly inside (0, 1) and no third annulus of it is on. The drift of its
+    /// entry speed off the corner decays at the sliding rate.
+    fn maybe_corner<O: Observer>(&mut self, state: &WorldState, p1: usize, pair: usize, t: Real, obs: &mut O) {
+        let m = self.set.m;
+        let i = pair / m;
+        if (0..m).any(|k| i * m + k != p1 && i * m + k != pair && state.active[i * m + k]) {
             return;
         }
-        if let Some(l) = self.lambda_at(state, pair) {
-            // ds/dt at the entry, from the field just evaluated (u_i does not depend on the switch).
-            let (k, l_) = (pair % m, self.set.layout);
-            let rel = l_.p(&state.y)[i] - self.sc.obstacles[k].center;
-            let sd = (rel / rel.norm()).dot(&l_.p(&self.s.k[6])[i]);
-            let chattering = since_exit < SLIDE_GAP || sd.abs() < BOUNCE_SPEED;
-            if l > 0.0 && l < 1.0 && chattering {
-                self.mem.sliding = Some(pair);
-                self.mem.just_toggled = None;
-                self.stats.sliding_entries += 1;
-            }
+        let rims = [Some(p1), Some(pair)];
+        // The field with both pairs of robot i off (the other robots' sliding pairs too: they do
+        // not enter robot i's derivatives).
+        let held = std::mem::replace(&mut self.mem.sliding[i], rims);
+        rhs_sliding_off(self.sc, &state.y, &state.active, self.inputs, &self.mem.sliding, &mut self.s.k[6]);
+        self.mem.sliding[i] = held;
+        self.stats.rhs_evals += 1;
+        let Some((l1, l2, _)) = rim_lambdas(self.sc, &state.y, self.inputs, rims, &self.s.k[6], true) else { return };
+        if l1 > 0.0 && l1 < 1.0 && l2 > 0.0 && l2 < 1.0 {
+            self.start_sliding(i, rims, t, obs);
+            return;
+        }
+        // Else the robot may pass from the rim of p1 onto the new one: sliding on it alone, with
+        // p1 off, is Filippov's motion if its equivalent control lies in (0, 1) and the field
+        // then carries the robot off p1's rim (into free space). p1's switch is left on for the
+        // crossing that follows to turn off.
+        let (Some(r1), Some(r2)) = (
+            rim_terms(self.sc, &state.y, self.inputs, p1, &self.s.k[6]),
+            rim_terms(self.sc, &state.y, self.inputs, pair, &self.s.k[6]),
+        ) else {
+            return;
+        };
+        let l2 = r2.lambda_eq();
+        let p = self.set.layout.p(&state.y)[i];
+        let n1 = (p - self.sc.obstacles[p1 % m].center).normalize();
+        let b12 = self.sc.gains.c_alpha * n1.dot(&alpha_active(p, &self.sc.obstacles[pair % m]));
+        if l2 > 0.0 && l2 < 1.0 && r1.a0 + l2 * b12 > 0.0 {
+            self.start_sliding(i, [Some(pair), None], t, obs);
         }
     }
 
-    /// After an accepted step of size h ending at t while a pair slides: counts the time, and
-    /// ends the sliding when the equivalent control leaves [0, 1] (below 0 the field carries the
-    /// robot off the rim: the switch goes off, an exit at t; above 1 it stays on). True if the
-    /// sliding ended (the cached derivative is then stale).
+    fn start_sliding<O: Observer>(&mut self, i: usize, rims: Rims, t: Real, obs: &mut O) {
+        self.set_rims(i, rims, t, obs);
+        self.mem.just_toggled = None;
+        self.stats.sliding_entries += 1;
+    }
+
+    /// Robot i now slides on `rims`: keeps the count and tells the observer which rims it
+    /// started or stopped riding at t.
+    pub(crate) fn set_rims<O: Observer>(&mut self, i: usize, rims: Rims, t: Real, obs: &mut O) {
+        let (old, m) = (self.mem.sliding[i], self.set.m);
+        for q in old.iter().flatten().filter(|q| !rims.contains(&Some(**q))) {
+            obs.rim(i, q % m, t, false);
+        }
+        for q in rims.iter().flatten().filter(|q| !old.contains(&Some(**q))) {
+            obs.rim(i, q % m, t, true);
+        }
+        self.mem.n_sliding = self.mem.n_sliding + usize::from(rims[0].is_some()) - usize::from(old[0].is_some());
+        self.mem.sliding[i] = rims;
+    }
+
+    /// After an accepted step of size h ending at t while robots slide: counts the time, and
+    /// ends each robot's sliding when its equivalent control leaves [0, 1] (below 0 the field
+    /// carries the robot off the rim: the switch goes off, an exit at t; above 1 it stays on).
+    /// One right-hand-side evaluation with every sliding pair off serves all of them (each
+    /// lambda_i depends on its own switch only). True if a sliding ended (the cached derivative
+    /// is then stale).
     pub(crate) fn check_sliding<O: Observer>(&mut self, state: &mut WorldState, h: Real, t: Real, obs: &mut O) -> bool {
-        let Some(pair) = self.mem.sliding else { return false };
-        self.stats.sliding_time += h;
-        let l = self.lambda_at(state, pair);
+        if self.mem.n_sliding == 0 {
+            return false;
+        }
+        self.stats.sliding_time += h * self.mem.n_sliding as Real;
+        rhs_sliding_off(self.sc, &state.y, &state.active, self.inputs, &self.mem.sliding, &mut self.s.k[6]);
+        self.stats.rhs_evals += 1;
         let m = self.set.m;
-        let p = self.set.layout.p(&state.y)[pair / m];
-        let s = annulus_switch(p, &self.sc.obstacles[pair % m], self.sc.r_safe);
-        // Clamped at 0 (1), the sliding field is the switch-off (on) field itself, so leaving
-        // late is harmless; leaving early would restart the chatter. A robot leaves once the
-        // equivalent control is out of [0, 1] and it has moved LEAVE_DISTANCE off the rim.
-        match l {
-            Some(l) if l > 1.0 && s < -LEAVE_DISTANCE => {
-                self.mem.sliding = None;
-                true
+        let mut ended = false;
+        for i in 0..self.mem.sliding.len() {
+            let rims = self.mem.sliding[i];
+            let Some(p1) = rims[0] else { continue };
+            let l = rim_lambdas(self.sc, &state.y, self.inputs, rims, &self.s.k[6], true);
+            if let (Some(p2), Some((l1, l2, _))) = (rims[1], l) {
+                // A corner: while both weights lie in [0, 1] the robot stays; a rim whose weight
+                // left it is let go with its switch held on (the field then carries the robot off
+                // that annulus, or into it, and the crossing is located), the robot sliding on
+                // the other.
+                let ok = |l: Real| (0.0..=1.0).contains(&l);
+                let keep = match (ok(l1), ok(l2)) {
+                    (true, true) => continue,
+                    (true, false) => [Some(p1), None],
+                    (false, true) => [Some(p2), None],
+                    (false, false) => NO_RIMS,
+                };
+                self.set_rims(i, keep, t, obs);
+                ended = true;
+                continue;
             }
-            Some(l) if l < 0.0 && s > LEAVE_DISTANCE => {
-                self.mem.sliding = None;
-                self.toggle(state, pair, t, obs);
-                true
-            }
-            Some(_) => false,
-            None => {
-                // The mode changed (a policy's input kind): the switch as the position says.
-                self.mem.sliding = None;
-                if s > 0.0 {
+            let pair = p1;
+            let p = self.set.layout.p(&state.y)[i];
+            let s = annulus_switch(p, &self.sc.obstacles[pair % m], self.sc.r_safe);
+            // Clamped at 0 (1), the sliding field is the switch-off (on) field itself, so leaving
+            // late is harmless; leaving early would restart the chatter. A robot leaves once the
+            // equivalent control is out of [0, 1] and it has moved LEAVE_DISTANCE off the rim.
+            let (leave, toggle) = match l.map(|l| l.0) {
+                Some(l) if l > 1.0 && s < -LEAVE_DISTANCE => (true, false),
+                Some(l) if l < 0.0 && s > LEAVE_DISTANCE => (true, true),
+                Some(_) => (false, false),
+                // The mode changed (a policy's input kind), or the corner degenerated: the switches
+                // as the position says.
+                None => (true, s > 0.0),
+            };
+            if leave {
+                self.set_rims(i, NO_RIMS, t, obs);
+                if toggle {
                     self.toggle(state, pair, t, obs);
                 }
-                true
+                if let Some(p2) = rims[1] {
+                    let s2 = annulus_switch(p, &self.sc.obstacles[p2 % m], self.sc.r_safe);
+                    if s2 > 0.0 {
+                        self.toggle(state, p2, t, obs);
+                    }
+                }
+                ended = true;
             }
         }
+        ended
     }
 
     /// After a fallback step: set the switch from the positions, reporting each change at t.
@@ -369,7 +523,7 @@ impl Stepper<'_> {
             let reach = (p1s[i] - p0s[i]).norm() + 4.0 / 27.0 * h * 3.0 * vmax;
             for (k, o) in sc.obstacles.iter().enumerate() {
                 let pair = i * m + k;
-                if self.mem.sliding == Some(pair) {
+                if self.mem.slides(i, pair) {
                     continue;
                 }
                 let mg = self.margin(pair);

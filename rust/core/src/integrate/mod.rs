@@ -6,11 +6,12 @@
 //! within a step; when a step ends (or, by its cubic Hermite interpolant, passes) on the other
 //! side of a boundary, the crossing time is found by Illinois iteration on real partial steps,
 //! the step is cut there and the switch toggled, which restores the method's order.
-//! In a sliding / Zeno regime the crossings accumulate. Where they accumulate on one rim and
-//! the field points across it from both sides, the Filippov motion is integrated instead
-//! (`events.rs`, `dynamics::rhs_sliding`); otherwise, after `max_events` located crossings in
-//! one substep (rk4), or max_events x substeps in one env step (dopri5: the same density),
-//! the rest of it is integrated with the switch
+//! In a sliding / Zeno regime the crossings accumulate. Where a robot chatters on a rim (or on
+//! the corner of two overlapping annuli) and the field points across it from both sides, the
+//! Filippov motion is integrated instead, for several robots at once (`events.rs`,
+//! `dynamics::rhs_sliding`); otherwise, after `max_events` located crossings in one substep
+//! (rk4), or max_events x substeps in one env step (dopri5: the same density), per robot that
+//! crossed in the env step, the rest of it is integrated with the switch
 //! evaluated at each stage (first order there, bounded work, counted in
 //! `Stats::fallback_steps`).
 //!
@@ -37,7 +38,7 @@ pub(crate) use scratch::Scratch;
 use exact::ExactStep;
 
 use crate::error::{Error, Result};
-use crate::model::dynamics::{active_from_positions, rhs_sliding, AgentInput, Layout};
+use crate::model::dynamics::{active_from_positions, rhs_sliding, AgentInput, Layout, Rims, NO_RIMS};
 use crate::scenario::{Method, Scenario};
 use crate::Real;
 
@@ -64,6 +65,11 @@ pub trait Observer {
     fn point(&mut self, t: Real, y: &[Real], active: &[bool]);
     /// A located (or, in the fallback, detected) crossing.
     fn crossing(&mut self, c: Crossing);
+    /// Robot `agent` starts (`riding`) or stops riding the rim of `obstacle` in a sliding mode
+    /// at `time`. Its switch stays on meanwhile, but the chatter it stands for is inside the
+    /// annulus only for the fraction lambda_eq of the time (below 1/2 on the rims measured), so
+    /// the metrics count it as outside then. Default: ignored.
+    fn rim(&mut self, _agent: usize, _obstacle: usize, _time: Real, _riding: bool) {}
     /// Whether it wants the points inside an exact free-space step too: true makes the exact
     /// step report the state at t0 + j dt / substeps, j = 1..substeps - 1 (the points an RK4
     /// run reports), so that metrics sampled at the accepted points (path length, clearance)
@@ -118,7 +124,8 @@ pub struct Stats {
     /// Times a robot started sliding on a rim (the equivalent control replaced the chattering
     /// switch; `dynamics::rhs_sliding`).
     pub sliding_entries: u64,
-    /// Time spent sliding on a rim, seconds (summed over the accepted steps taken sliding).
+    /// Time spent sliding on the rims, robot-seconds (each accepted step taken sliding counts
+    /// once per sliding robot).
     pub sliding_time: Real,
 }
 
@@ -141,7 +148,7 @@ pub(crate) struct Settings {
 }
 
 /// What the integrator remembers from one step to the next (besides the state itself).
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Debug)]
 pub(crate) struct Memory {
     /// Whether `Scratch::f0` holds f at the current state and inputs.
     pub(crate) f0_valid: bool,
@@ -151,26 +158,76 @@ pub(crate) struct Memory {
     /// [`events::HYSTERESIS`] so that rounding right after a near-tangential crossing does not
     /// log a zero-length exit and re-entry.
     pub(crate) just_toggled: Option<usize>,
-    /// The pair sliding on its rim, if any (`events.rs`, `dynamics::rhs_sliding`); its switch
-    /// stays on (`active`) and its crossings are not sought.
-    pub(crate) sliding: Option<usize>,
-    /// The last located entries into an annulus, of two different pairs, latest first:
-    /// (pair, time).
-    pub(crate) last_entry: [Option<(usize, Real)>; 2],
-    /// The same for exits.
-    pub(crate) last_exit: [Option<(usize, Real)>; 2],
+    /// Per agent, the rims it slides on (`events.rs`, `dynamics::rhs_sliding`): their switches
+    /// stay on (`active`) and their crossings are not sought. One entry per agent, sized at
+    /// construction: robots slide independently (each robot's weights act on its own s only).
+    pub(crate) sliding: Vec<Rims>,
+    /// How many agents slide.
+    pub(crate) n_sliding: usize,
+    /// Per agent, whether it had a located crossing in the current env step
+    /// (`Stepper::crossing_robots`).
+    pub(crate) crossed_in_step: Vec<bool>,
+    /// Per pair, its current streak of small chatter bounces (`events::SLIDE_HORIZON`), if any.
+    pub(crate) bounces: Vec<Option<Bounces>>,
+}
+
+/// A streak of located entries of one pair, each a small chatter orbit (`events::maybe_slide`)
+/// less than `events::CHATTER_PERIOD` after the previous: the trend of lambda_eq over it tells a
+/// lasting rim from a passing graze.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Bounces {
+    /// Time of the latest entry.
+    pub(crate) t: Real,
+    /// Time and lambda_eq of the streak's first entry.
+    pub(crate) t0: Real,
+    pub(crate) eq0: Real,
+    /// Entries in the streak.
+    pub(crate) n: u32,
 }
 
 impl Memory {
-    fn new(dt: Real) -> Self {
+    fn new(dt: Real, n: usize, pairs: usize) -> Self {
         Memory {
             f0_valid: false,
             h_adapt: dt / 4.0,
             just_toggled: None,
-            sliding: None,
-            last_entry: [None; 2],
-            last_exit: [None; 2],
+            sliding: vec![NO_RIMS; n],
+            n_sliding: 0,
+            crossed_in_step: vec![false; n],
+            bounces: vec![None; pairs],
         }
+    }
+
+    /// Back to [`Memory::new`] without reallocating.
+    fn reset(&mut self, dt: Real) {
+        self.f0_valid = false;
+        self.h_adapt = dt / 4.0;
+        self.just_toggled = None;
+        self.clear_sliding();
+        self.bounces.iter_mut().for_each(|x| *x = None);
+    }
+
+    /// No robot slides any more (a reset: nothing to tell an observer).
+    fn clear_sliding(&mut self) {
+        self.sliding.iter_mut().for_each(|x| *x = NO_RIMS);
+        self.n_sliding = 0;
+    }
+
+    /// The sliding slots for [`rhs_sliding`]: empty when none slides (the plain field, without
+    /// visiting the slots).
+    #[inline]
+    pub(crate) fn sliding_slots(&self) -> &[Rims] {
+        if self.n_sliding > 0 {
+            &self.sliding
+        } else {
+            &[]
+        }
+    }
+
+    /// Whether `pair` (of agent i) slides.
+    #[inline]
+    pub(crate) fn slides(&self, i: usize, pair: usize) -> bool {
+        self.n_sliding > 0 && (self.sliding[i][0] == Some(pair) || self.sliding[i][1] == Some(pair))
     }
 }
 
@@ -201,6 +258,10 @@ pub(crate) struct Stepper<'a> {
     pub(crate) stats: &'a mut Stats,
     /// `stats.rhs_evals` at the start of the env step.
     pub(crate) evals_at_start: u64,
+    /// Robots with a located crossing in this env step so far: the crossing budget is per
+    /// robot (with exact free-space steps on), so that one robot's chatter, on its way into a
+    /// sliding mode, does not exhaust another's.
+    pub(crate) crossing_robots: u32,
 }
 
 impl Integrator {
@@ -223,7 +284,7 @@ impl Integrator {
         Integrator {
             set,
             s: Box::new(Scratch::sized(layout.len(), layout.n * sc.num_obstacles())),
-            mem: Memory::new(s.dt),
+            mem: Memory::new(s.dt, layout.n, layout.n * sc.num_obstacles()),
             exact: None,
             exact_recheck: false,
             stats: Stats::default(),
@@ -238,7 +299,7 @@ impl Integrator {
     /// reallocating. The exact step's system is checked against the scenario at the next step
     /// (a family env draws a new layout, with a new graph, at each reset).
     pub fn reset(&mut self) {
-        self.mem = Memory::new(self.set.dt);
+        self.mem.reset(self.set.dt);
         self.exact_recheck = true;
         self.stats = Stats::default();
     }
@@ -295,16 +356,37 @@ impl Integrator {
         let t0 = state.step as Real * set.dt;
         let t1 = (state.step + 1) as Real * set.dt;
         let evals_at_start = self.stats.rhs_evals;
-        let mut st =
-            Stepper { set, sc, inputs, s: &mut self.s, mem: &mut self.mem, stats: &mut self.stats, evals_at_start };
-        st.mem.sliding = st.mem.sliding.filter(|&p| {
-            // A state set from outside (a reset, a restored state) leaves no pair sliding.
-            let (i, k) = (p / set.m.max(1), p % set.m.max(1));
-            p < state.active.len()
-                && state.active[p]
-                && crate::model::avoidance::annulus_switch(set.layout.p(&state.y)[i], &sc.obstacles[k], sc.r_safe).abs()
-                    < 1e-3
-        });
+        let mut st = Stepper {
+            set,
+            sc,
+            inputs,
+            s: &mut self.s,
+            mem: &mut self.mem,
+            stats: &mut self.stats,
+            evals_at_start,
+            crossing_robots: 0,
+        };
+        st.mem.crossed_in_step.iter_mut().for_each(|c| *c = false);
+        // A state set from outside (a reset, a restored state) leaves no pair sliding.
+        for i in 0..st.mem.sliding.len() {
+            if st.mem.n_sliding == 0 {
+                break;
+            }
+            let rims = st.mem.sliding[i];
+            let valid = |p: &usize| {
+                let (j, k) = (p / set.m.max(1), p % set.m.max(1));
+                *p < state.active.len()
+                    && state.active[*p]
+                    && crate::model::avoidance::annulus_switch(set.layout.p(&state.y)[j], &sc.obstacles[k], sc.r_safe)
+                        .abs()
+                        < 1e-3
+            };
+            let (a, b) = (rims[0].filter(valid), rims[1].filter(valid));
+            let kept = if a.is_some() { [a, b] } else { [b, None] };
+            if kept != rims {
+                st.set_rims(i, kept, t0, obs);
+            }
+        }
         let free = !state.active.iter().any(|&a| a);
         // The exact step's system, when it may serve: the whole step, or RK4's substeps.
         let mut exact = if set.exact_free_space && (free || set.method == Method::Rk4) {
@@ -358,6 +440,16 @@ impl Integrator {
 }
 
 impl Stepper<'_> {
+    /// The located crossings RK4 may take in one substep before it falls back: `sim.max_events`,
+    /// per robot that crossed in this env step with exact free-space steps on.
+    pub(crate) fn event_cap(&self) -> u32 {
+        if self.set.exact_free_space {
+            self.set.max_events.saturating_mul(self.crossing_robots.max(1))
+        } else {
+            self.set.max_events
+        }
+    }
+
     /// Err once the env step has used up `sim.max_rhs_evals` (checked at the top of each step
     /// attempt: the overshoot is at most one step and its event location).
     pub(crate) fn check_budget(&self, t: Real) -> Result<()> {
@@ -444,19 +536,19 @@ impl Stepper<'_> {
     /// f at the current state into `Scratch::f0`.
     fn eval_f0(&mut self, state: &WorldState) {
         self.stats.rhs_evals += 1;
-        rhs_sliding(self.sc, &state.y, &state.active, self.inputs, self.mem.sliding, &mut self.s.f0);
+        rhs_sliding(self.sc, &state.y, &state.active, self.inputs, self.mem.sliding_slots(), &mut self.s.f0);
         self.mem.f0_valid = true;
     }
 
     /// f(y1) into `Scratch::f1`, with the switch held at `active`.
     fn eval_f1(&mut self, active: &[bool]) {
-        rhs_sliding(self.sc, &self.s.y1, active, self.inputs, self.mem.sliding, &mut self.s.f1);
+        rhs_sliding(self.sc, &self.s.y1, active, self.inputs, self.mem.sliding_slots(), &mut self.s.f1);
         self.stats.rhs_evals += 1;
     }
 
     /// Partial step of size theta from y0 (derivative f0) with the current method, into `yp`.
     fn partial(&mut self, y0: &[Real], theta: Real, active: &[bool]) {
-        let (sc, inputs, sliding) = (self.sc, self.inputs, self.mem.sliding);
+        let (sc, inputs, sliding) = (self.sc, self.inputs, self.mem.sliding_slots());
         let mut f = |y: &[Real], dy: &mut [Real]| rhs_sliding(sc, y, active, inputs, sliding, dy);
         let s = &mut *self.s;
         match self.set.method {

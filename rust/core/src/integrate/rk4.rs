@@ -3,7 +3,7 @@
 
 use super::{Observer, Stepper, WorldState};
 use crate::error::Result;
-use crate::model::dynamics::{active_from_positions, rhs, rhs_sliding};
+use crate::model::dynamics::{active_from_positions, rhs, rhs_sliding, NO_RIMS};
 use crate::Real;
 
 /// One classic RK4 step of size h from y0 (derivative f0) under `f`: writes `out`. Uses k[0..3]
@@ -50,7 +50,6 @@ impl Stepper<'_> {
         let mut t = ta;
         let mut events = 0;
         loop {
-            let sliding = self.mem.sliding;
             let h = tb - t;
             if h <= 0.0 {
                 break;
@@ -60,7 +59,7 @@ impl Stepper<'_> {
                 self.eval_f0(state);
             }
             {
-                let active = &state.active;
+                let (active, sliding) = (&state.active, self.mem.sliding_slots());
                 let mut f = |y: &[Real], dy: &mut [Real]| rhs_sliding(sc, y, active, inputs, sliding, dy);
                 let s = &mut *self.s;
                 rk4_step(&mut s.k, &mut s.ytmp, &state.y, &s.f0, h, &mut s.y1, &mut f);
@@ -92,7 +91,7 @@ impl Stepper<'_> {
                     obs.point(t, &state.y, &state.active);
                     break;
                 }
-                Some(_) if events >= self.set.max_events => {
+                Some(_) if events >= self.event_cap() => {
                     self.fallback(state, t, tb, 1, obs)?;
                     break;
                 }
@@ -117,7 +116,12 @@ impl Stepper<'_> {
     ) -> Result<()> {
         let hs = (tb - t) / nsub as Real;
         // The fallback evaluates the switch itself.
-        self.mem.sliding = None;
+        for i in 0..self.mem.sliding.len() {
+            if self.mem.n_sliding == 0 {
+                break;
+            }
+            self.set_rims(i, NO_RIMS, t, obs);
+        }
         for j in 0..nsub {
             self.check_budget(t + j as Real * hs)?;
             self.rk4_switching(&mut state.y, hs);

@@ -230,6 +230,10 @@ impl Observer for Observing<'_> {
     fn crossing(&mut self, c: Crossing) {
         self.rec.crossing(c);
     }
+    fn rim(&mut self, agent: usize, _obstacle: usize, time: Real, riding: bool) {
+        // Assumption 2.1's count: a robot riding a rim is outside its annulus (`Observer::rim`).
+        self.rec.count(agent, !riding, time);
+    }
     /// The metrics taken at accepted points (path length, clearances, collisions) see an exact
     /// free-space step at `sim.substeps` points, as an RK4 run at those substeps.
     fn wants_substep_points(&self) -> bool {
@@ -245,9 +249,14 @@ impl Recorder {
             time: c.time,
             kind: if c.entering { "enter" } else { "exit" },
         });
-        let cnt = &mut self.active_count[c.agent];
+        self.count(c.agent, c.entering, c.time);
+    }
+
+    /// One annulus of `agent` more (`entering`) or less at `time`, for Assumption 2.1.
+    fn count(&mut self, agent: usize, entering: bool, time: Real) {
+        let cnt = &mut self.active_count[agent];
         let was = *cnt > 0;
-        if c.entering {
+        if entering {
             *cnt += 1;
         } else {
             *cnt = cnt.saturating_sub(1);
@@ -259,10 +268,10 @@ impl Recorder {
             _ => {}
         }
         if self.agents_active >= 2 && self.violation_open.is_none() {
-            self.violation_open = Some(c.time);
+            self.violation_open = Some(time);
         } else if self.agents_active < 2 {
             if let Some(t0) = self.violation_open.take() {
-                self.violations.push([t0, c.time]);
+                self.violations.push([t0, time]);
             }
         }
     }
