@@ -262,9 +262,10 @@ def test_paper_no_diffusion_with_dopri5_is_the_converged_sliding_solution():
         # 1e-14 by which an exact step's state differs from RK4's before the robot reaches the rim
         # at t = 0.174 s is amplified by the chattering RK4 fallback on the rim, so the RK4
         # sequence converges to a different value (0.737, 0.647, 0.617 with exact steps and the
-        # near-rim half steps). paper_no_diffusion's switch is of first order (alpha drives p) and
-        # the sliding treatment of the rims does not cover it yet, so neither sequence is a
-        # converged solution, nor is dopri5's (5,581 fallback steps) (issue 13, item 3).
+        # near-rim half steps). paper_no_diffusion's switch is of first order (alpha drives p);
+        # exact_free_space = false also turns off its sliding treatment, so neither sequence is
+        # a converged solution, nor is dopri5's (5,581 fallback steps). With it on, the rim is
+        # integrated as its Filippov motion (tests/test_integration_sliding.py).
         sim = {"exact_free_space": False, **sim}
         return fg.simulate("paper_fig1_v0", controller="paper_no_diffusion", sim=sim).metrics["formation_error_peak"]
 
