@@ -361,28 +361,33 @@ fn fill(sc: &Scenario, d: Dims, y: &[Real], vs: &[Vec2], z: &mut [Real]) {
 /// form `w_upper`) to the augmented state z
 /// (both axes interleaved): the dynamic part of y into `out`, and y's effort plus the step's.
 fn apply(phi: &[Real], w_upper: &[Real], dim: usize, dy: usize, z: &[Real], y: &[Real], out: &mut [Real]) {
+    // z as (x, y) pairs, and zipped slices: no index checks in the loops, and the two axes'
+    // products pair up for SIMD. Each sum adds its terms in the same order as a plain loop over
+    // c, so the bits are those of the loops this replaced (31% of an env step's instructions
+    // on paper_fig1_v0 before).
+    let zp: &[[Real; 2]] = bytemuck::cast_slice(&z[..2 * dim]);
     // z_d(h) = rows of e^{Ah} z (the dynamic part of y has the layout of z's first rows).
-    for r in 0..dy {
-        let pr = &phi[r * dim..(r + 1) * dim];
+    for (pr, o) in phi.chunks_exact(dim).zip(out[..2 * dy].chunks_exact_mut(2)) {
         let (mut sx, mut sy) = (0.0, 0.0);
-        for c in 0..dim {
-            sx += pr[c] * z[2 * c];
-            sy += pr[c] * z[2 * c + 1];
+        for (a, zc) in pr.iter().zip(zp) {
+            sx += a * zc[0];
+            sy += a * zc[1];
         }
-        out[2 * r] = sx;
-        out[2 * r + 1] = sy;
+        o[0] = sx;
+        o[1] = sy;
     }
-    // Effort: z' W z on each axis.
+    // Effort: z' W z on each axis (W's upper triangle, row by row).
     let mut effort = 0.0;
-    let mut k = 0;
+    let mut rest = w_upper;
     for r in 0..dim {
+        let (row, tail) = rest.split_at(dim - r);
+        rest = tail;
         let (mut sx, mut sy) = (0.0, 0.0);
-        for c in r..dim {
-            sx += w_upper[k] * z[2 * c];
-            sy += w_upper[k] * z[2 * c + 1];
-            k += 1;
+        for (w, zc) in row.iter().zip(&zp[r..]) {
+            sx += w * zc[0];
+            sy += w * zc[1];
         }
-        effort += z[2 * r] * sx + z[2 * r + 1] * sy;
+        effort += zp[r][0] * sx + zp[r][1] * sy;
     }
     let e = 2 * dy; // the effort's index in y (Layout::effort: 4N + 2 = 2 (2N + 1))
     out[e] = y[e] + effort;
