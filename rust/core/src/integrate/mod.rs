@@ -331,7 +331,13 @@ impl Integrator {
 
     /// Bytes of the work vectors held.
     pub fn memory_bytes(&self) -> usize {
-        self.s.memory_bytes()
+        fn v<T>(x: &Vec<T>) -> usize {
+            x.capacity() * std::mem::size_of::<T>()
+        }
+        // The work vectors (when the integrator holds its own) and the per-robot and per-pair
+        // memory of the sliding treatment.
+        let m = &self.mem;
+        self.s.memory_bytes() + v(&m.sliding) + v(&m.crossed_in_step) + v(&m.bounces)
     }
 
     /// Whether the integrator holds its own work vectors.
