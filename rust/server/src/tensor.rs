@@ -422,36 +422,28 @@ pub mod wire {
         fn packed_len(v: &[Self]) -> usize;
         fn write(v: &[Self], out: &mut Vec<u8>);
     }
-    impl Packed for f32 {
-        const FIELD: u64 = 1;
-        fn packed_len(v: &[f32]) -> usize {
-            4 * v.len()
-        }
-        fn write(v: &[f32], out: &mut Vec<u8>) {
-            if cfg!(target_endian = "little") {
-                out.extend_from_slice(bytemuck::cast_slice(v)); // the wire is little-endian: one memcpy
-            } else {
-                for x in v {
-                    out.extend_from_slice(&x.to_le_bytes());
+    /// Fixed-width values: the wire is little-endian, so on a little-endian machine one memcpy.
+    macro_rules! packed_fixed {
+        ($t:ty, $field:expr) => {
+            impl Packed for $t {
+                const FIELD: u64 = $field;
+                fn packed_len(v: &[$t]) -> usize {
+                    std::mem::size_of::<$t>() * v.len()
+                }
+                fn write(v: &[$t], out: &mut Vec<u8>) {
+                    if cfg!(target_endian = "little") {
+                        out.extend_from_slice(bytemuck::cast_slice(v));
+                    } else {
+                        for x in v {
+                            out.extend_from_slice(&x.to_le_bytes());
+                        }
+                    }
                 }
             }
-        }
+        };
     }
-    impl Packed for f64 {
-        const FIELD: u64 = 2;
-        fn packed_len(v: &[f64]) -> usize {
-            8 * v.len()
-        }
-        fn write(v: &[f64], out: &mut Vec<u8>) {
-            if cfg!(target_endian = "little") {
-                out.extend_from_slice(bytemuck::cast_slice(v)); // the wire is little-endian: one memcpy
-            } else {
-                for x in v {
-                    out.extend_from_slice(&x.to_le_bytes());
-                }
-            }
-        }
-    }
+    packed_fixed!(f32, 1);
+    packed_fixed!(f64, 2);
     impl Packed for u32 {
         const FIELD: u64 = 7;
         fn packed_len(v: &[u32]) -> usize {

@@ -287,7 +287,7 @@ pub fn rhs_sliding(
     sliding: &[Rims],
     dy: &mut [Real],
 ) {
-    rhs_held(sc, y, active, inputs, |i| sliding.get(i).copied().unwrap_or(NO_RIMS), dy);
+    rhs_sliding_off(sc, y, active, inputs, sliding, dy);
     let (n, m) = (sc.num_agents(), sc.num_obstacles());
     let l = Layout { n };
     // First-order robots first: their weights change u_i, which a second-order neighbour's
@@ -295,10 +295,13 @@ pub fn rhs_sliding(
     for pass_first in [true, false] {
         for (i, rims) in sliding.iter().enumerate() {
             let Some(p1) = rims[0] else { continue };
-            let Some((l1, l2, first)) = rim_lambdas(sc, y, inputs, *rims, dy, false) else { continue };
+            // The order a robot's weights are taken in is its mode's (`RimTerms::first_order`):
+            // decided before they are computed, so each robot's are computed once.
+            let first = inputs.get(i).copied().unwrap_or_default() == AgentInput::LawNoDiffusion;
             if first != pass_first {
                 continue;
             }
+            let Some((l1, l2, _)) = rim_lambdas(sc, y, inputs, *rims, dy, false) else { continue };
             let p = l.p(y)[i];
             let mut a = l1.clamp(0.0, 1.0) * alpha_active(p, &sc.obstacles[p1 % m]);
             if let Some(p2) = rims[1] {
