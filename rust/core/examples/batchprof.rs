@@ -7,8 +7,9 @@
 //! valgrind --tool=cachegrind --cache-sim=yes --LL=4194304,16,64 \
 //!     target/release/examples/batchprof 4096 12 1 [/tmp/bench_n3_m2.json]
 //! ```
-//! Arguments: B, steps, threads, scenario file. Prints agent-steps/s and a checksum of the
-//! observations (equal checksums: the same outputs).
+//! Arguments: B, steps, threads, scenario file, warm-up steps (default 0). The actions are
+//! `benchmarks/throughput.py`'s random workload: one of 16 fixed uniform draws per step. Prints
+//! agent-steps/s and a checksum of the observations (equal checksums: the same outputs).
 
 use formation_core::env::EnvOptions;
 use formation_core::Scenario;
@@ -27,10 +28,25 @@ fn main() {
     let mut out = batch.buffers();
     let seeds: Vec<u64> = (0..b as u64).collect();
     batch.reset(&seeds, &[], out.outputs()).unwrap();
-    let act: Vec<f64> = (0..b * k * 2).map(|j| ((j * 7919) % 200) as f64 / 100.0 - 1.0).collect();
+    let warm: usize = a.get(5).map(|s| s.parse().unwrap()).unwrap_or(0);
+    // 16 action draws in [-1, 1] from a fixed 64-bit LCG: reproducible, no rand dependency.
+    let mut x: u64 = 0x9E37_79B9_7F4A_7C15;
+    let pool: Vec<Vec<f64>> = (0..16)
+        .map(|_| {
+            (0..b * k * 2)
+                .map(|_| {
+                    x = x.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                    (x >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
+                })
+                .collect()
+        })
+        .collect();
+    for s in 0..warm {
+        batch.step(&pool[s % 16], out.outputs()).unwrap();
+    }
     let t = std::time::Instant::now();
-    for _ in 0..steps {
-        batch.step(&act, out.outputs()).unwrap();
+    for s in 0..steps {
+        batch.step(&pool[(warm + s) % 16], out.outputs()).unwrap();
     }
     let el = t.elapsed().as_secs_f64();
     println!(

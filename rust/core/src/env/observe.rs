@@ -9,7 +9,7 @@ use crate::Real;
 
 use super::spec::{BlockKind, OBS_BOUND};
 
-/// Writes values into a block's range, clipped to the observation bounds.
+/// Writes values one after another into an agent's row, clipped to the observation bounds.
 struct Put<'a> {
     o: &'a mut [f32],
     w: usize,
@@ -21,13 +21,16 @@ impl Put<'_> {
         self.o[self.w] = (v as f32).clamp(-OBS_BOUND, OBS_BOUND);
         self.w += 1;
     }
-    /// Zero padding up to the end of the block.
-    fn pad(&mut self) {
-        while self.w < self.o.len() {
-            self.put(0.0);
-        }
+    /// Zero padding up to `end` (a block's end).
+    #[inline]
+    fn pad(&mut self, end: usize) {
+        self.o[self.w..end].fill(0.0);
+        self.w = end;
     }
 }
+
+/// Most blocks an observation has (one per [`BlockKind`]).
+const MAX_BLOCKS: usize = 6;
 
 /// Writes the (k, obs_dim) observations of `env` into `obs`. `near` is scratch for the
 /// obstacle sensor (no allocation once it has the obstacle count's capacity).
@@ -41,11 +44,18 @@ pub(super) fn write_obs(env: &Env, obs: &mut [f32], near: &mut Vec<(Real, usize)
     let g = &sc.gains;
     let ug = u_group(centroid(p), l.gamma_of(y), sc.goal, g.c_p, g.c_i);
     let dim = spec.obs_dim();
+    // The blocks' (kind, end, slots) once per call, not per agent (the spec builds them in
+    // order and back to back, so one cursor walks a row).
+    debug_assert!(spec.obs_blocks.len() <= MAX_BLOCKS);
+    let mut blocks = [(BlockKind::Zeta, 0, 0); MAX_BLOCKS];
+    for (slot, b) in blocks.iter_mut().zip(&spec.obs_blocks) {
+        *slot = (b.kind, b.offset + b.len(), b.slots);
+    }
+    let blocks = &blocks[..spec.obs_blocks.len()];
     for (c, &i) in spec.controlled.iter().enumerate() {
-        let row = &mut obs[c * dim..(c + 1) * dim];
-        for b in &spec.obs_blocks {
-            let mut o = Put { o: &mut row[b.range()], w: 0 };
-            match b.kind {
+        let mut o = Put { o: &mut obs[c * dim..(c + 1) * dim], w: 0 };
+        for &(kind, end, slots) in blocks {
+            match kind {
                 BlockKind::Zeta => {
                     o.put(zeta[i].x);
                     o.put(zeta[i].y);
@@ -62,7 +72,7 @@ pub(super) fn write_obs(env: &Env, obs: &mut [f32], near: &mut Vec<(Real, usize)
                             o.put(v);
                         }
                     }
-                    o.pad();
+                    o.pad(end);
                 }
                 BlockKind::Obstacles => {
                     near.clear();
@@ -72,14 +82,16 @@ pub(super) fn write_obs(env: &Env, obs: &mut [f32], near: &mut Vec<(Real, usize)
                             near.push((d, k));
                         }
                     }
-                    near.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-                    for &(_, k) in near.iter().take(b.slots) {
+                    if near.len() > 1 {
+                        near.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+                    }
+                    for &(_, k) in near.iter().take(slots) {
                         let v = nearest_boundary_point(p[i], &sc.obstacles[k]) - p[i];
                         o.put(v.x);
                         o.put(v.y);
                         o.put(1.0);
                     }
-                    o.pad();
+                    o.pad(end);
                 }
                 BlockKind::Positions => {
                     for q in p {
@@ -95,7 +107,7 @@ pub(super) fn write_obs(env: &Env, obs: &mut [f32], near: &mut Vec<(Real, usize)
                     }
                 }
             }
-            debug_assert_eq!(o.w, b.len(), "block {}", b.name);
+            debug_assert_eq!(o.w, end, "block {kind:?}");
         }
     }
 }

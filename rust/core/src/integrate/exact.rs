@@ -99,23 +99,26 @@ pub(crate) struct ExactStep {
     sub: Option<(u32, Real, Arc<Map>)>,
 }
 
-/// One step map: the dynamic rows of e^{A tau} (row-major, (2N + 1) x (4N + 2)) and the effort
-/// form W over [0, tau] (symmetrised; its upper triangle row by row, off-diagonal doubled:
-/// z' W z = sum_{r <= c} w_upper * z_r z_c).
+/// One step map: the dynamic rows of e^{A tau} and the effort form W over [0, tau]
+/// (symmetrised; its upper triangle, off-diagonal doubled: z' W z = sum_{r <= c} w_rc z_r z_c),
+/// both sparse: only the entries that can be non-zero (see [`Pattern`]) and are, each row's in
+/// column order. Skipping an exact zero term leaves a sum's bits as they were.
 #[derive(Debug)]
 pub(crate) struct Map {
-    phi: Vec<Real>,
-    w_upper: Vec<Real>,
+    /// Row r of e^{A tau} (r < 2N + 1) is `phi[phi_start[r]..phi_start[r + 1]]`, (column, value).
+    phi_start: Vec<usize>,
+    phi: Vec<(usize, Real)>,
+    /// W's rows with an entry: (row, end in `w`); the row's entries (column >= row, value) are
+    /// `w[previous end..end]`.
+    w_rows: Vec<(usize, usize)>,
+    w: Vec<(usize, Real)>,
 }
 
 /// e^{Ah} and the effort form of one key, shared by every env that has it.
 #[derive(Debug)]
 pub(crate) struct Exponential {
-    /// Rows of e^{Ah} for the dynamic states, (2N + 1) x (4N + 2), row-major.
-    phi: Vec<Real>,
-    /// The effort form W (symmetrised), its upper triangle row by row with the off-diagonal
-    /// entries doubled: z' W z = sum_{r <= c} w_upper * z_r z_c.
-    w_upper: Vec<Real>,
+    /// The step map over h: e^{Ah}'s dynamic rows and the effort form.
+    map: Map,
     /// The inner points' maps ([`Powers`]), built at the first request of an observer that
     /// wants them (`Observer::wants_substep_points`: `simulate`'s metrics), never by the env.
     powers: Mutex<Option<Arc<Powers>>>,
@@ -130,10 +133,8 @@ pub(crate) struct Exponential {
 #[derive(Debug)]
 pub(crate) struct Powers {
     k: u32,
-    dim: usize,
-    dy: usize,
-    /// (phi_j, w_upper_j) for j = 1..k - 1, laid out as `Exponential::{phi, w_upper}`.
-    maps: Vec<(Vec<Real>, Vec<Real>)>,
+    /// The maps over j h / k for j = 1..k - 1.
+    maps: Vec<Map>,
 }
 
 /// Certified steps an env waits for before it computes (or fetches) the exponential: about the
@@ -267,9 +268,8 @@ impl Exponential {
     }
 
     fn build(sc: &Scenario, kinds: &[Kind], h: Real) -> Exponential {
-        let dim = Dims { n: sc.num_agents() }.dim();
-        let (phi, w_upper) = maps_of(&van_loan(sc, kinds, h).exp(), dim, Dims { n: sc.num_agents() }.dynamic());
-        Exponential { phi, w_upper, powers: Mutex::new(None), sub: Mutex::new(None) }
+        let map = Map::of(&van_loan(sc, kinds, h).exp(), &Pattern::of(sc, kinds));
+        Exponential { map, powers: Mutex::new(None), sub: Mutex::new(None) }
     }
 
     /// The substep map e^{A h / k} (built once per k, then shared).
@@ -280,9 +280,7 @@ impl Exponential {
         if let Some((_, m)) = slot.as_ref().filter(|(kk, _)| *kk == k) {
             return m.clone();
         }
-        let d = Dims { n: sc.num_agents() };
-        let (phi, w_upper) = maps_of(&van_loan(sc, kinds, h / k as Real).exp(), d.dim(), d.dynamic());
-        let m = Arc::new(Map { phi, w_upper });
+        let m = Arc::new(Map::of(&van_loan(sc, kinds, h / k as Real).exp(), &Pattern::of(sc, kinds)));
         *slot = Some((k, m.clone()));
         m
     }
@@ -295,8 +293,7 @@ impl Exponential {
         if let Some(p) = slot.as_ref().filter(|p| p.k == k) {
             return p.clone();
         }
-        let d = Dims { n: sc.num_agents() };
-        let (dim, dy) = (d.dim(), d.dynamic());
+        let pattern = Pattern::of(sc, kinds);
         let f = van_loan(sc, kinds, h / k as Real).exp();
         let mut fj = f.clone();
         let mut maps = Vec::with_capacity(k as usize - 1);
@@ -304,9 +301,9 @@ impl Exponential {
             if j > 1 {
                 fj = &fj * &f;
             }
-            maps.push(maps_of(&fj, dim, dy));
+            maps.push(Map::of(&fj, &pattern));
         }
-        let p = Arc::new(Powers { k, dim, dy, maps });
+        let p = Arc::new(Powers { k, maps });
         *slot = Some(p.clone());
         p
     }
@@ -327,19 +324,86 @@ fn van_loan(sc: &Scenario, kinds: &[Kind], h: Real) -> DMatrix<Real> {
     big
 }
 
-/// From exp of Van Loan's matrix over a time tau: the dynamic rows of e^{A tau} (row-major) and
-/// the effort form W = e^{A tau}' F12 (symmetrised; upper triangle, off-diagonal doubled).
-fn maps_of(f: &DMatrix<Real>, dim: usize, dy: usize) -> (Vec<Real>, Vec<Real>) {
-    let phi = f.view((dim, dim), (dim, dim)).into_owned();
-    let f12 = f.view((0, dim), (dim, dim)).into_owned();
-    let w = phi.transpose() * f12;
-    let w = (&w + w.transpose()) * 0.5;
-    let mut w_upper = Vec::with_capacity(dim * (dim + 1) / 2);
-    for r in 0..dim {
-        w_upper.push(w[(r, r)]);
-        w_upper.extend((r + 1..dim).map(|c| 2.0 * w[(r, c)]));
+/// Where the step map can be non-zero. Entry (r, c) of e^{A t} is zero for every t unless
+/// state r depends on state c through a chain of A's non-zero entries (the power series of
+/// e^{A t} has no other terms), and W_rc unless some u_k depends on both r and c. In mode
+/// `replace` most of both are zero (p_i(h) = p_i + h v_i, effort h |v_i|^2); computed, their
+/// entries are rounding noise or exact zeros, so neither is stored.
+struct Pattern {
+    dim: usize,
+    dy: usize,
+    /// reach[r * dim + c]: state r depends on state c (r < dim, reflexive).
+    reach: Vec<bool>,
+    /// w[r * dim + c]: W_rc can be non-zero.
+    w: Vec<bool>,
+}
+
+impl Pattern {
+    fn of(sc: &Scenario, kinds: &[Kind]) -> Pattern {
+        let n = sc.num_agents();
+        let d = Dims { n };
+        let (dim, dy) = (d.dim(), d.dynamic());
+        let a = matrix(sc, kinds);
+        let mut reach: Vec<bool> =
+            (0..dim * dim).map(|rc| rc / dim == rc % dim || a[(rc / dim, rc % dim)] != 0.0).collect();
+        // Transitive closure (Floyd-Warshall on booleans): dim <= a few hundred, built once per key.
+        for k in 0..dim {
+            for r in 0..dim {
+                if reach[r * dim + k] {
+                    for c in 0..dim {
+                        if reach[k * dim + c] {
+                            reach[r * dim + c] = true;
+                        }
+                    }
+                }
+            }
+        }
+        // u_k = row k of A (k < N): it depends on c where some entry A[k][j] != 0 reaches c.
+        let mut u_dep = vec![false; n * dim];
+        for k in 0..n {
+            for j in (0..dim).filter(|&j| a[(k, j)] != 0.0) {
+                for c in 0..dim {
+                    u_dep[k * dim + c] |= reach[j * dim + c];
+                }
+            }
+        }
+        let w =
+            (0..dim * dim).map(|rc| (0..n).any(|k| u_dep[k * dim + rc / dim] && u_dep[k * dim + rc % dim])).collect();
+        Pattern { dim, dy, reach, w }
     }
-    ((0..dy).flat_map(|r| (0..dim).map(move |c| (r, c))).map(|rc| phi[rc]).collect(), w_upper)
+}
+
+impl Map {
+    /// From exp of Van Loan's matrix over a time tau: the dynamic rows of e^{A tau} and the
+    /// effort form W = e^{A tau}' F12 (symmetrised; upper triangle, off-diagonal doubled).
+    fn of(f: &DMatrix<Real>, pat: &Pattern) -> Map {
+        let (dim, dy) = (pat.dim, pat.dy);
+        let phi_m = f.view((dim, dim), (dim, dim)).into_owned();
+        let f12 = f.view((0, dim), (dim, dim)).into_owned();
+        let wm = phi_m.transpose() * f12;
+        let wm = (&wm + wm.transpose()) * 0.5;
+        let (mut phi_start, mut phi) = (vec![0], vec![]);
+        for r in 0..dy {
+            phi.extend(
+                (0..dim).filter(|&c| pat.reach[r * dim + c] && phi_m[(r, c)] != 0.0).map(|c| (c, phi_m[(r, c)])),
+            );
+            phi_start.push(phi.len());
+        }
+        let (mut w_rows, mut w) = (vec![], vec![]);
+        for r in 0..dim {
+            let before = w.len();
+            for c in (r..dim).filter(|&c| pat.w[r * dim + c]) {
+                let v = if c == r { wm[(r, r)] } else { 2.0 * wm[(r, c)] };
+                if v != 0.0 {
+                    w.push((c, v));
+                }
+            }
+            if w.len() > before {
+                w_rows.push((r, w.len()));
+            }
+        }
+        Map { phi_start, phi, w_rows, w }
+    }
 }
 
 /// The augmented state from y, both axes interleaved, z[2 c + axis]: p, zeta, gamma as in y;
@@ -357,19 +421,18 @@ fn fill(sc: &Scenario, d: Dims, y: &[Real], vs: &[Vec2], z: &mut [Real]) {
     z[2 * d.goal() + 1] = sc.goal.y;
 }
 
-/// Eqs. (1)-(11) with alpha = 0 over one step: applies one step map (dynamic rows `phi`, effort
-/// form `w_upper`) to the augmented state z
-/// (both axes interleaved): the dynamic part of y into `out`, and y's effort plus the step's.
-fn apply(phi: &[Real], w_upper: &[Real], dim: usize, dy: usize, z: &[Real], y: &[Real], out: &mut [Real]) {
-    // z as (x, y) pairs, and zipped slices: no index checks in the loops, and the two axes'
-    // products pair up for SIMD. Each sum adds its terms in the same order as a plain loop over
-    // c, so the bits are those of the loops this replaced (31% of an env step's instructions
-    // on paper_fig1_v0 before).
-    let zp: &[[Real; 2]] = bytemuck::cast_slice(&z[..2 * dim]);
+/// Eqs. (1)-(11) with alpha = 0 over one step: applies a step map to the augmented state z
+/// (both axes interleaved): the dynamic part of y (2N + 1 rows per axis) into `out`, and y's
+/// effort plus the step's.
+fn apply(m: &Map, z: &[Real], y: &[Real], out: &mut [Real]) {
+    // z as (x, y) pairs: the two axes' products pair up.
+    let zp: &[[Real; 2]] = bytemuck::cast_slice(z);
     // z_d(h) = rows of e^{Ah} z (the dynamic part of y has the layout of z's first rows).
-    for (pr, o) in phi.chunks_exact(dim).zip(out[..2 * dy].chunks_exact_mut(2)) {
+    let dy = m.phi_start.len() - 1;
+    for (r, o) in out[..2 * dy].chunks_exact_mut(2).enumerate() {
         let (mut sx, mut sy) = (0.0, 0.0);
-        for (a, zc) in pr.iter().zip(zp) {
+        for &(c, a) in &m.phi[m.phi_start[r]..m.phi_start[r + 1]] {
+            let zc = zp[c];
             sx += a * zc[0];
             sy += a * zc[1];
         }
@@ -378,15 +441,15 @@ fn apply(phi: &[Real], w_upper: &[Real], dim: usize, dy: usize, z: &[Real], y: &
     }
     // Effort: z' W z on each axis (W's upper triangle, row by row).
     let mut effort = 0.0;
-    let mut rest = w_upper;
-    for r in 0..dim {
-        let (row, tail) = rest.split_at(dim - r);
-        rest = tail;
+    let mut from = 0;
+    for &(r, to) in &m.w_rows {
         let (mut sx, mut sy) = (0.0, 0.0);
-        for (w, zc) in row.iter().zip(&zp[r..]) {
+        for &(c, w) in &m.w[from..to] {
+            let zc = zp[c];
             sx += w * zc[0];
             sy += w * zc[1];
         }
+        from = to;
         effort += zp[r][0] * sx + zp[r][1] * sy;
     }
     let e = 2 * dy; // the effort's index in y (Layout::effort: 4N + 2 = 2 (2N + 1))
@@ -397,8 +460,7 @@ impl Powers {
     /// The state at the j-th inner point (1 <= j < k) of a step from y, whose augmented state
     /// `z` the step has filled (`ExactStep::step`), into `out`.
     pub(crate) fn point(&self, j: usize, y: &[Real], z: &[Real], out: &mut [Real]) {
-        let (phi, w) = &self.maps[j - 1];
-        apply(phi, w, self.dim, self.dy, z, y, out);
+        apply(&self.maps[j - 1], z, y, out);
     }
 }
 
@@ -465,7 +527,7 @@ impl ExactStep {
     /// processed together (x, y interleaved).
     pub(crate) fn step(&mut self, sc: &Scenario, y: &[Real], vs: &[Vec2], z: &mut [Real], out: &mut [Real]) -> bool {
         let d = Dims { n: self.sys.n };
-        let (dim, dy) = (d.dim(), d.dynamic());
+        let dim = d.dim();
         let (z, zd) = z.split_at_mut(2 * dim);
         fill(sc, d, y, vs, z);
         if !sc.obstacles.is_empty() && !self.sys.certify(sc, y, z, zd, self.sys.h, self.sys.tube) {
@@ -476,7 +538,7 @@ impl ExactStep {
         }
         // Set by `after_certified` returning true.
         let Some(e) = self.exp.as_deref() else { return false };
-        apply(&e.phi, &e.w_upper, dim, dy, z, y, out);
+        apply(&e.map, z, y, out);
         true
     }
 
@@ -496,7 +558,7 @@ impl ExactStep {
             return false;
         }
         let d = Dims { n: self.sys.n };
-        let (dim, dy) = (d.dim(), d.dynamic());
+        let dim = d.dim();
         let hs = self.sys.h / k as Real;
         let tube = match self.sub {
             Some((kk, tube, _)) if kk == k => tube,
@@ -518,7 +580,7 @@ impl ExactStep {
         }
         // Set just above.
         let Some((_, _, map)) = self.sub.as_ref() else { return false };
-        apply(&map.phi, &map.w_upper, dim, dy, z, y, out);
+        apply(map, z, y, out);
         true
     }
 
@@ -554,23 +616,27 @@ impl System {
     fn certify(&self, sc: &Scenario, y: &[Real], z: &[Real], zd: &mut [Real], h: Real, tube: Real) -> bool {
         let n = self.n;
         let dy = Dims { n }.dynamic();
-        for r in 0..dy {
+        // (x, y) pairs, as in `apply`: one index check per term.
+        let zp: &[[Real; 2]] = bytemuck::cast_slice(z);
+        let zdp: &mut [[Real; 2]] = bytemuck::cast_slice_mut(&mut zd[..2 * dy]);
+        for (r, o) in zdp.iter_mut().enumerate() {
             let (mut sx, mut sy) = (0.0, 0.0);
             for &(c, a) in &self.a_entries[self.a_start[r]..self.a_start[r + 1]] {
-                sx += a * z[2 * c];
-                sy += a * z[2 * c + 1];
+                let zc = zp[c];
+                sx += a * zc[0];
+                sy += a * zc[1];
             }
-            zd[2 * r] = sx;
-            zd[2 * r + 1] = sy;
+            *o = [sx, sy];
         }
+        let zdp: &[[Real; 2]] = zdp;
         let (mut mx, mut my) = (0.0, 0.0);
         for r in 0..dy {
             let (mut sx, mut sy) = (0.0, 0.0);
-            for &(c, a) in &self.a_entries[self.a_start[r]..self.a_start[r + 1]] {
-                if c < dy {
-                    sx += a * zd[2 * c];
-                    sy += a * zd[2 * c + 1];
-                }
+            // A_d's columns are the first dy, and each row's entries are in column order.
+            for &(c, a) in self.a_entries[self.a_start[r]..self.a_start[r + 1]].iter().take_while(|e| e.0 < dy) {
+                let zc = zdp[c];
+                sx += a * zc[0];
+                sy += a * zc[1];
             }
             mx = Real::max(mx, sx.abs());
             my = Real::max(my, sy.abs());
@@ -580,18 +646,19 @@ impl System {
             return false;
         }
         let p0s = Layout { n }.p(y);
-        for i in 0..n {
-            let p0 = p0s[i];
+        for (i, &p0) in p0s.iter().enumerate() {
             let seg = h * Vec2::new(zd[2 * i], zd[2 * i + 1]);
             let len2 = seg.norm_squared();
+            let inv_len2 = if len2 > 0.0 { 1.0 / len2 } else { 0.0 };
+            let scale = p0.norm() + seg.norm();
             for o in &sc.obstacles {
-                // Distance from the centre to the segment.
-                let t = if len2 > 0.0 { ((o.center - p0).dot(&seg) / len2).clamp(0.0, 1.0) } else { 0.0 };
-                let dist = (p0 + t * seg - o.center).norm();
-                let clear = dist - o.radius - sc.r_safe;
-                let margin = MARGIN + 1e-12 * (o.center.norm() + p0.norm() + seg.norm());
+                // The segment's point nearest the centre; certified when it is farther than
+                // R + R_safe + rho + margin (compared squared: both sides are >= 0).
+                let t = ((o.center - p0).dot(&seg) * inv_len2).clamp(0.0, 1.0);
+                let q = p0 + t * seg - o.center;
+                let need = o.radius + sc.r_safe + rho + MARGIN + 1e-12 * (o.center.norm() + scale);
                 // Written so that a NaN anywhere refuses the step.
-                let certified = clear > rho + margin;
+                let certified = q.norm_squared() > need * need;
                 if !certified {
                     return false;
                 }
@@ -669,6 +736,57 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn the_sparse_step_map_drops_only_zeros_and_is_sparse_under_replace() {
+        let sc = free_space(true);
+        let d = Dims { n: 3 };
+        let (dim, dy) = (d.dim(), d.dynamic());
+        for kind in [Kind::Law, Kind::Replace, Kind::Residual, Kind::ReplacePlusZeta, Kind::LawNoDiffusion] {
+            let kinds = [kind, Kind::Law, kind];
+            let f = van_loan(&sc, &kinds, 0.01).exp();
+            let m = Map::of(&f, &Pattern::of(&sc, &kinds));
+            let phi = f.view((dim, dim), (dim, dim)).into_owned();
+            let f12 = f.view((0, dim), (dim, dim)).into_owned();
+            let w = phi.transpose() * f12;
+            // Every entry of the dense map that the sparse one leaves out is zero up to rounding
+            // (|e^{Ah}| entries are O(1), W's O(h)).
+            for r in 0..dy {
+                let kept: Vec<usize> = m.phi[m.phi_start[r]..m.phi_start[r + 1]].iter().map(|e| e.0).collect();
+                for c in (0..dim).filter(|c| !kept.contains(c)) {
+                    assert!(phi[(r, c)].abs() < 1e-15, "{kind:?}: phi[{r}][{c}] = {} dropped", phi[(r, c)]);
+                }
+            }
+            let mut from = 0;
+            let mut kept_w = vec![];
+            for &(r, to) in &m.w_rows {
+                kept_w.extend(m.w[from..to].iter().map(|e| (r, e.0)));
+                from = to;
+            }
+            for r in 0..dim {
+                for c in r..dim {
+                    if !kept_w.contains(&(r, c)) {
+                        let v = w[(r, c)] + w[(c, r)];
+                        assert!(v.abs() < 1e-17, "{kind:?}: W[{r}][{c}] = {v} dropped");
+                    }
+                }
+            }
+        }
+        // Every robot replaced: p_i(h) = p_i + h v_i (two entries per p row), and the effort is
+        // h sum |v_i|^2 (W diagonal in v).
+        let kinds = [Kind::Replace; 3];
+        let m = Map::of(&van_loan(&sc, &kinds, 0.01).exp(), &Pattern::of(&sc, &kinds));
+        for r in 0..3 {
+            assert_eq!(
+                m.phi_start[r + 1] - m.phi_start[r],
+                2,
+                "row {r}: {:?}",
+                &m.phi[m.phi_start[r]..m.phi_start[r + 1]]
+            );
+        }
+        assert_eq!(m.w.len(), 3, "{:?} in rows {:?}", m.w, m.w_rows);
+        assert!(m.w_rows.iter().all(|&(r, _)| r >= d.input()));
     }
 
     #[test]
