@@ -78,6 +78,28 @@ def test_serve_takes_the_limits_and_names_a_bad_one():
         server.stop()
 
 
+def test_a_client_process_exits_without_errors_from_its_closed_connections():
+    # grpc, imported first and so torn down late, holds a wrapper whose globals (the script's)
+    # hold the last, closed connection and the client module: the connection's __del__ runs
+    # after that module's globals are cleared. It raised there (sys was None) before the
+    # connection kept what it needs in its closure; this script reproduced it every time.
+    code = (
+        "import sys, numpy as np, grpc\n"
+        "import formation_gym as fg\n"
+        "import formation_gym.remote._connection as c\n"
+        "from dm_env_rpc.v1 import dm_env_rpc_pb2 as pb, tensor_utils as tu\n"
+        "server = fg.serve(port=0)\n"
+        "orig = grpc.secure_channel\n"
+        "for _ in range(2):\n"
+        "    grpc.secure_channel = lambda a, c, options=None: orig(a, c, options=options)\n"
+        "    conn = c.connect(server.address)\n"
+        "    conn.close()\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert r.stderr == ""
+
+
 def test_the_cli_serves_until_sigterm():
     p = subprocess.Popen(
         [sys.executable, "-m", "formation_gym.cli", "serve", "--port", "0"],

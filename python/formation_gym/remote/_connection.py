@@ -129,8 +129,13 @@ def connect(
     metadata = [("authorization", f"Bearer {token}")] if token else None
 
     base: Any = connection.Connection
+    # Held by the closure: at interpreter exit, __del__ may run after the modules' globals are
+    # cleared (sys would be None).
+    is_finalizing, suppress, thread = sys.is_finalizing, contextlib.suppress, threading.Thread
 
     class Connection(base):
+        _closed = False
+
         def __init__(self) -> None:
             super().__init__(channel, metadata)
             self.address = address
@@ -184,6 +189,9 @@ def connect(
             return message_utils.unpack_environment_response(self.exchange(env_request, field), field)
 
         def close(self) -> None:
+            if self._closed:
+                return
+            self._closed = True
             stream = self._stream
             if stream is not None:
                 stream._requests.put(None)  # ends the request iterator: the stream half-closes
@@ -192,9 +200,9 @@ def connect(
             # wait up to 0.2 s for its next poll: close in the background instead.
             # At interpreter exit a new thread never starts (start() would wait for ever), and
             # the process is ending anyway.
-            if not sys.is_finalizing():
-                with contextlib.suppress(RuntimeError):
-                    threading.Thread(target=channel.close, daemon=True).start()
+            if not is_finalizing():
+                with suppress(RuntimeError):
+                    thread(target=channel.close, daemon=True).start()
 
         def __del__(self) -> None:
             self.close()

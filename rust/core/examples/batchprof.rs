@@ -9,7 +9,7 @@
 //! ```
 //! Arguments: B, steps, threads, scenario file, warm-up steps (default 0). The actions are
 //! `benchmarks/throughput.py`'s random workload: one of 16 fixed uniform draws per step. Prints
-//! agent-steps/s and a checksum of the observations (equal checksums: the same outputs).
+//! agent-steps/s and a hash of the outputs' bits (equal hashes: the same outputs).
 
 use formation_core::env::EnvOptions;
 use formation_core::Scenario;
@@ -49,10 +49,21 @@ fn main() {
         batch.step(&pool[(warm + s) % 16], out.outputs()).unwrap();
     }
     let el = t.elapsed().as_secs_f64();
+    // FNV-1a over the bits of every output a trainer reads: equal hashes, the same outputs.
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    let mut eat = |bits: u64| {
+        h ^= bits;
+        h = h.wrapping_mul(0x100_0000_01b3);
+    };
+    out.obs.iter().for_each(|x| eat(x.to_bits() as u64));
+    out.state.iter().for_each(|x| eat(x.to_bits() as u64));
+    for v in [&out.reward, &out.reward_terms, &out.cost, &out.clearance, &out.reference_action, &out.positions] {
+        v.iter().for_each(|x| eat(x.to_bits()));
+    }
+    out.terminated.iter().chain(&out.truncated).chain(&out.success).for_each(|&x| eat(x as u64));
     println!(
-        "B {b} threads {threads}: {:.3e} agent-steps/s ({:.1} ns/env-step) checksum {}",
+        "B {b} threads {threads}: {:.3e} agent-steps/s ({:.1} ns/env-step) outputs hash {h:016x}",
         (b * k * steps) as f64 / el,
         el * 1e9 / (b * steps) as f64,
-        out.obs.iter().map(|x| *x as f64).sum::<f64>()
     );
 }

@@ -54,7 +54,7 @@ pub struct Env {
     rng: ChaCha8Rng,
     scratch_effort: Vec<Real>,
     scratch_min_d: Vec<Real>,
-    scratch_near: Vec<(Real, usize)>,
+    scratch_near: observe::Near,
     inputs: Vec<AgentInput>,
     /// Weighted reward terms per agent, (k, Term::COUNT).
     terms: Vec<Real>,

@@ -2,10 +2,9 @@
 //! ([`crate::env::spec::obs_blocks`]): the spec is the only description of the layout.
 
 use crate::env::Env;
-use crate::model::avoidance::{boundary_distance, nearest_boundary_point};
 use crate::model::dynamics::Layout;
 use crate::model::group::{centroid, u_group};
-use crate::Real;
+use crate::{Real, Vec2};
 
 use super::spec::{BlockKind, OBS_BOUND};
 
@@ -16,10 +15,14 @@ struct Put<'a> {
 }
 
 impl Put<'_> {
+    /// K values (one index check for all of them).
     #[inline]
-    fn put(&mut self, v: Real) {
-        self.o[self.w] = (v as f32).clamp(-OBS_BOUND, OBS_BOUND);
-        self.w += 1;
+    fn put<const K: usize>(&mut self, vs: [Real; K]) {
+        let dst: &mut [f32; K] = (&mut self.o[self.w..self.w + K]).try_into().expect("K values");
+        for (d, v) in dst.iter_mut().zip(vs) {
+            *d = (v as f32).clamp(-OBS_BOUND, OBS_BOUND);
+        }
+        self.w += K;
     }
     /// Zero padding up to `end` (a block's end).
     #[inline]
@@ -32,9 +35,12 @@ impl Put<'_> {
 /// Most blocks an observation has (one per [`BlockKind`]).
 const MAX_BLOCKS: usize = 6;
 
+/// Scratch of the obstacle sensor: (boundary distance, obstacle, distance to its centre).
+pub(super) type Near = Vec<(Real, usize, Real)>;
+
 /// Writes the (k, obs_dim) observations of `env` into `obs`. `near` is scratch for the
 /// obstacle sensor (no allocation once it has the obstacle count's capacity).
-pub(super) fn write_obs(env: &Env, obs: &mut [f32], near: &mut Vec<(Real, usize)>) {
+pub(super) fn write_obs(env: &Env, obs: &mut [f32], near: &mut Near) {
     let sc = &env.sc;
     let spec = &env.spec;
     let l = Layout { n: sc.num_agents() };
@@ -56,54 +62,47 @@ pub(super) fn write_obs(env: &Env, obs: &mut [f32], near: &mut Vec<(Real, usize)
         let mut o = Put { o: &mut obs[c * dim..(c + 1) * dim], w: 0 };
         for &(kind, end, slots) in blocks {
             match kind {
-                BlockKind::Zeta => {
-                    o.put(zeta[i].x);
-                    o.put(zeta[i].y);
-                }
-                BlockKind::UGroup => {
-                    o.put(ug.x);
-                    o.put(ug.y);
-                }
+                BlockKind::Zeta => o.put([zeta[i].x, zeta[i].y]),
+                BlockKind::UGroup => o.put([ug.x, ug.y]),
                 BlockKind::Neighbours => {
                     for (j, _) in sc.graph.neighbours(i) {
                         let r = p[j] - p[i];
                         let d = sc.offsets[j] - sc.offsets[i];
-                        for v in [r.x, r.y, d.x, d.y, zeta[j].x, zeta[j].y, 1.0] {
-                            o.put(v);
-                        }
+                        o.put([r.x, r.y, d.x, d.y, zeta[j].x, zeta[j].y, 1.0]);
                     }
                     o.pad(end);
                 }
                 BlockKind::Obstacles => {
                     near.clear();
                     for (k, ob) in sc.obstacles.iter().enumerate() {
-                        let d = boundary_distance(p[i], ob);
+                        // boundary_distance and nearest_boundary_point's arithmetic, with one
+                        // square root.
+                        let r = p[i] - ob.center;
+                        let dist = r.norm();
+                        let d = dist - ob.radius;
                         if d <= env.opts.sensing_radius {
-                            near.push((d, k));
+                            near.push((d, k, dist));
                         }
                     }
                     if near.len() > 1 {
                         near.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
                     }
-                    for &(_, k) in near.iter().take(slots) {
-                        let v = nearest_boundary_point(p[i], &sc.obstacles[k]) - p[i];
-                        o.put(v.x);
-                        o.put(v.y);
-                        o.put(1.0);
+                    for &(_, k, dist) in near.iter().take(slots) {
+                        let ob = &sc.obstacles[k];
+                        let n = if dist > 0.0 { (p[i] - ob.center) / dist } else { Vec2::new(1.0, 0.0) };
+                        let v = (ob.center + ob.radius * n) - p[i];
+                        o.put([v.x, v.y, 1.0]);
                     }
                     o.pad(end);
                 }
                 BlockKind::Positions => {
                     for q in p {
-                        o.put(q.x);
-                        o.put(q.y);
+                        o.put([q.x, q.y]);
                     }
                 }
                 BlockKind::ObstacleGeometry => {
                     for ob in &sc.obstacles {
-                        o.put(ob.center.x);
-                        o.put(ob.center.y);
-                        o.put(ob.radius);
+                        o.put([ob.center.x, ob.center.y, ob.radius]);
                     }
                 }
             }

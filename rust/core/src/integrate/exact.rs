@@ -73,10 +73,14 @@ pub(crate) struct System {
     h: Real,
     kinds: Vec<Kind>,
     key: Key,
-    /// Rows of A for the dynamic states, sparse: row r's nonzeros are
-    /// `a_entries[a_start[r]..a_start[r + 1]]`, (column, value).
+    /// The rows of A for the positions (the velocities p_i'(0) = row i of A z), sparse: row
+    /// i's nonzeros are `a_entries[a_start[i]..a_start[i + 1]]`, (column, value).
     a_start: Vec<usize>,
     a_entries: Vec<(usize, Real)>,
+    /// The rows of A_d A for the dynamic states (z_d''(0) = A_d A z in one product), sparse
+    /// as above.
+    a2_start: Vec<usize>,
+    a2_entries: Vec<(usize, Real)>,
     /// h^2 / 2 e^{|A_d| h}: the radius, per unit of |z_d''(0)|, of the tube around the segment
     /// from p_i(0) along h p_i'(0) that holds p_i over the step (Taylor's remainder).
     tube: Real,
@@ -411,14 +415,17 @@ impl Map {
 fn fill(sc: &Scenario, d: Dims, y: &[Real], vs: &[Vec2], z: &mut [Real]) {
     let (n, dy) = (d.n, d.dynamic());
     z[..2 * dy].copy_from_slice(&y[..2 * dy]);
-    for i in 0..n {
-        z[2 * (d.offsets() + i)] = sc.offsets[i].x;
-        z[2 * (d.offsets() + i) + 1] = sc.offsets[i].y;
-        z[2 * (d.input() + i)] = vs[i].x;
-        z[2 * (d.input() + i) + 1] = vs[i].y;
+    // The constant states as (x, y) pairs: offsets (N), goal (1), inputs (N), in z's order.
+    let zp: &mut [[Real; 2]] = bytemuck::cast_slice_mut(&mut z[2 * d.offsets()..2 * d.dim()]);
+    let (offsets, rest) = zp.split_at_mut(n);
+    let (goal, inputs) = rest.split_at_mut(1);
+    for (o, q) in offsets.iter_mut().zip(&sc.offsets) {
+        *o = [q.x, q.y];
     }
-    z[2 * d.goal()] = sc.goal.x;
-    z[2 * d.goal() + 1] = sc.goal.y;
+    goal[0] = [sc.goal.x, sc.goal.y];
+    for (o, v) in inputs.iter_mut().zip(vs) {
+        *o = [v.x, v.y];
+    }
 }
 
 /// Eqs. (1)-(11) with alpha = 0 over one step: applies a step map to the augmented state z
@@ -470,11 +477,17 @@ impl System {
         let d = Dims { n };
         let (dim, dy) = (d.dim(), d.dynamic());
         let a = matrix(sc, kinds);
-        let (mut a_start, mut a_entries) = (vec![0], vec![]);
-        for r in 0..dy {
-            a_entries.extend((0..dim).filter(|&c| a[(r, c)] != 0.0).map(|c| (c, a[(r, c)])));
-            a_start.push(a_entries.len());
-        }
+        let sparse = |m: &DMatrix<Real>, rows: usize| {
+            let (mut start, mut entries) = (vec![0], vec![]);
+            for r in 0..rows {
+                entries.extend((0..dim).filter(|&c| m[(r, c)] != 0.0).map(|c| (c, m[(r, c)])));
+                start.push(entries.len());
+            }
+            (start, entries)
+        };
+        let (a_start, a_entries) = sparse(&a, n);
+        let a2 = a.view((0, 0), (dy, dy)) * a.rows(0, dy);
+        let (a2_start, a2_entries) = sparse(&a2, dy);
         // |A_d| in the max norm: the largest absolute row sum of the dynamic block.
         let norm = (0..dy).map(|r| (0..dy).map(|c| a[(r, c)].abs()).sum::<Real>()).fold(0.0, Real::max);
         // Past |A_d| h = MAX_NORM_H the tube factor e^{|A_d| h} > 1e21 refuses every step, and
@@ -488,6 +501,8 @@ impl System {
             key,
             a_start,
             a_entries,
+            a2_start,
+            a2_entries,
             tube: if usable { h * h / 2.0 * (norm * h).exp() } else { Real::INFINITY },
             norm,
             threshold: if usable { threshold(n) } else { u32::MAX },
@@ -610,7 +625,7 @@ impl ExactStep {
 }
 
 impl System {
-    /// The certificate: with z_d'(0) = rows of A z and z_d''(0) = A_d z_d'(0), every robot
+    /// The certificate: with p_i'(0) = rows of A z and z_d''(0) = A_d A z, every robot
     /// stays within tube |z_d''(0)| of the segment p_i(0) + t p_i'(0), t in [0, h], and that
     /// tube keeps clear of every safe annulus.
     fn certify(&self, sc: &Scenario, y: &[Real], z: &[Real], zd: &mut [Real], h: Real, tube: Real) -> bool {
@@ -618,36 +633,32 @@ impl System {
         let dy = Dims { n }.dynamic();
         // (x, y) pairs, as in `apply`: one index check per term.
         let zp: &[[Real; 2]] = bytemuck::cast_slice(z);
-        let zdp: &mut [[Real; 2]] = bytemuck::cast_slice_mut(&mut zd[..2 * dy]);
-        for (r, o) in zdp.iter_mut().enumerate() {
+        let product = |start: &[usize], entries: &[(usize, Real)], r: usize| {
             let (mut sx, mut sy) = (0.0, 0.0);
-            for &(c, a) in &self.a_entries[self.a_start[r]..self.a_start[r + 1]] {
+            for &(c, a) in &entries[start[r]..start[r + 1]] {
                 let zc = zp[c];
                 sx += a * zc[0];
                 sy += a * zc[1];
             }
-            *o = [sx, sy];
-        }
-        let zdp: &[[Real; 2]] = zdp;
-        let (mut mx, mut my) = (0.0, 0.0);
+            [sx, sy]
+        };
+        let (mut mx, mut my): (Real, Real) = (0.0, 0.0);
         for r in 0..dy {
-            let (mut sx, mut sy) = (0.0, 0.0);
-            // A_d's columns are the first dy, and each row's entries are in column order.
-            for &(c, a) in self.a_entries[self.a_start[r]..self.a_start[r + 1]].iter().take_while(|e| e.0 < dy) {
-                let zc = zdp[c];
-                sx += a * zc[0];
-                sy += a * zc[1];
-            }
-            mx = Real::max(mx, sx.abs());
-            my = Real::max(my, sy.abs());
+            let [sx, sy] = product(&self.a2_start, &self.a2_entries, r);
+            mx = mx.max(sx.abs());
+            my = my.max(sy.abs());
+        }
+        let vel: &mut [[Real; 2]] = bytemuck::cast_slice_mut(&mut zd[..2 * n]);
+        for (i, v) in vel.iter_mut().enumerate() {
+            *v = product(&self.a_start, &self.a_entries, i);
         }
         let rho = tube * (mx * mx + my * my).sqrt();
         if !rho.is_finite() {
             return false;
         }
         let p0s = Layout { n }.p(y);
-        for (i, &p0) in p0s.iter().enumerate() {
-            let seg = h * Vec2::new(zd[2 * i], zd[2 * i + 1]);
+        for (&p0, v) in p0s.iter().zip(vel.iter()) {
+            let seg = h * Vec2::new(v[0], v[1]);
             let len2 = seg.norm_squared();
             let inv_len2 = if len2 > 0.0 { 1.0 / len2 } else { 0.0 };
             let scale = p0.norm() + seg.norm();
