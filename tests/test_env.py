@@ -102,6 +102,42 @@ def test_same_seed_same_500_steps(mode):
     assert not _same(a, c), "a different seed gave the same episode"
 
 
+def _fixed_family(name):
+    """Family `name` with 4 robots and its largest obstacle count (a batch needs one shape)."""
+    import json
+    import os
+
+    with open(os.path.join(os.path.dirname(__file__), "..", "envs", f"{name}.json"), encoding="utf-8") as f:
+        d = json.load(f)
+    d["agents"] = 4
+    count = d["obstacles"]["count"]
+    d["obstacles"]["count"] = max(count) if isinstance(count, list) else count
+    return fg.scenarios.Family.from_json(json.dumps(d))
+
+
+@pytest.mark.parametrize("scenario", ["paper_fig1_v0", "paper_fig2_v0", "random_sparse_v0"])
+def test_a_reset_with_a_seed_replays_a_fresh_env_bit_for_bit(scenario):
+    # After an episode (whose exact free-space steps the integrator had started taking), a
+    # reset with seed s must give the trajectory of a fresh env reset with s: the float64
+    # positions, not only the float32 observations.
+    source = _fixed_family(scenario) if scenario.startswith("random") else scenario
+
+    def roll(env, seed):
+        env.reset(seed=seed)
+        rng = np.random.default_rng(1)
+        out = []
+        for _ in range(80):
+            env.step(rng.uniform(-1, 1, (1, len(env.agents), 2)))
+            out.append(env.outputs["positions"].copy())
+        return np.array(out)
+
+    used = fg.BatchEnv(source, 1, max_cycles=1000)
+    roll(used, 5)
+    again = roll(used, 5)
+    fresh = roll(fg.BatchEnv(source, 1, max_cycles=1000), 5)
+    assert again.tobytes() == fresh.tobytes(), f"max difference {np.abs(again - fresh).max():.3g}"
+
+
 def test_infos_carry_the_same_numeric_keys_from_reset_on():
     env = formation_v0.parallel_env("paper_fig1_v0", controlled=[0, 2], shield="cbf")
     _, infos = env.reset(seed=0)

@@ -12,6 +12,7 @@
 //! agent-steps/s and a hash of the outputs' bits (equal hashes: the same outputs).
 
 use formation_core::env::EnvOptions;
+use formation_core::scenario::family::Family;
 use formation_core::Scenario;
 use formation_core::{Autoreset, BatchEnv};
 fn main() {
@@ -21,9 +22,14 @@ fn main() {
     let threads: usize = a[3].parse().unwrap();
     let path = a.get(4).map(String::as_str).unwrap_or("/tmp/bench_n3_m2.json");
     let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{path}: {e} (see the header of this file)"));
-    let sc = Scenario::from_json(&text).unwrap();
     let o = EnvOptions { max_cycles: Some(1000), ..EnvOptions::default() };
-    let mut batch = BatchEnv::new(sc, o, b, threads, Autoreset::NextStep).unwrap();
+    // A family file (with its robot and obstacle counts fixed, as benchmarks/throughput.py
+    // writes them) draws a new layout at every reset.
+    let mut batch = if text.contains("\"family\"") {
+        BatchEnv::from_family(Family::from_json(&text).unwrap(), o, b, threads, Autoreset::NextStep).unwrap()
+    } else {
+        BatchEnv::new(Scenario::from_json(&text).unwrap(), o, b, threads, Autoreset::NextStep).unwrap()
+    };
     let k = batch.num_agents();
     let mut out = batch.buffers();
     let seeds: Vec<u64> = (0..b as u64).collect();

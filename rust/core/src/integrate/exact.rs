@@ -530,6 +530,14 @@ impl ExactStep {
         ExactStep { sys, certified: 0, exp: None, sub: None }
     }
 
+    /// Back to the state of a new one (the same system): no certified step counted, no
+    /// exponential held.
+    pub(crate) fn restart(&mut self) {
+        self.certified = 0;
+        self.exp = None;
+        self.sub = None;
+    }
+
     /// Whether this system is the one of `sc` with these input kinds (`check_key`: compare the
     /// graph and gains too, after a reset, where a family env may have drawn a new layout).
     pub(crate) fn fits(&self, sc: &Scenario, kinds: &[Kind], check_key: bool) -> bool {

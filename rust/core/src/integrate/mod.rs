@@ -301,6 +301,11 @@ impl Integrator {
     pub fn reset(&mut self) {
         self.mem.reset(self.set.dt);
         self.exact_recheck = true;
+        // The exact step waits for its threshold again: an episode's trajectory must not
+        // depend on the episodes before it (a reset with a seed replays a fresh env's).
+        if let Some(e) = self.exact.as_deref_mut() {
+            e.restart();
+        }
         self.stats = Stats::default();
     }
 
