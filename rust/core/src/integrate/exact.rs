@@ -27,8 +27,9 @@
 //! of the second derivative), so |p_i''(t)| <= e^{|A_d| h} |z_d''(0)| in the max norm, and by
 //! Taylor's theorem p_i stays within rho = h^2 / 2 e^{|A_d| h} |(z_x'', z_y'')(0)| of the
 //! segment p_i(0) + t p_i'(0), t in [0, h]. The step is exact when that tube keeps a margin from
-//! every annulus boundary. The certificate needs only A (sparse), not the exponential, so a
-//! refused step costs a few dozen multiplications.
+//! every annulus boundary. A robot whose velocity depends on no dynamic state (mode `replace`:
+//! p_i' = v_i) moves on the segment itself, and its tube has radius 0. The certificate needs
+//! only A (sparse), not the exponential, so a refused step costs a few dozen multiplications.
 
 use std::sync::{Arc, Mutex};
 
@@ -81,6 +82,9 @@ pub(crate) struct System {
     /// as above.
     a2_start: Vec<usize>,
     a2_entries: Vec<(usize, Real)>,
+    /// Robots whose velocity depends on no dynamic state (mode `replace`: p_i' = v_i): they
+    /// move on the segment itself, with no tube around it.
+    straight: Vec<bool>,
     /// h^2 / 2 e^{|A_d| h}: the radius, per unit of |z_d''(0)|, of the tube around the segment
     /// from p_i(0) along h p_i'(0) that holds p_i over the step (Taylor's remainder).
     tube: Real,
@@ -488,6 +492,7 @@ impl System {
         let (a_start, a_entries) = sparse(&a, n);
         let a2 = a.view((0, 0), (dy, dy)) * a.rows(0, dy);
         let (a2_start, a2_entries) = sparse(&a2, dy);
+        let straight = (0..n).map(|i| (0..dy).all(|c| a[(i, c)] == 0.0)).collect();
         // |A_d| in the max norm: the largest absolute row sum of the dynamic block.
         let norm = (0..dy).map(|r| (0..dy).map(|c| a[(r, c)].abs()).sum::<Real>()).fold(0.0, Real::max);
         // Past |A_d| h = MAX_NORM_H the tube factor e^{|A_d| h} > 1e21 refuses every step, and
@@ -503,6 +508,7 @@ impl System {
             a_entries,
             a2_start,
             a2_entries,
+            straight,
             tube: if usable { h * h / 2.0 * (norm * h).exp() } else { Real::INFINITY },
             norm,
             threshold: if usable { threshold(n) } else { u32::MAX },
@@ -650,22 +656,27 @@ impl System {
             }
             [sx, sy]
         };
-        let (mut mx, mut my): (Real, Real) = (0.0, 0.0);
-        for r in 0..dy {
-            let [sx, sy] = product(&self.a2_start, &self.a2_entries, r);
-            mx = mx.max(sx.abs());
-            my = my.max(sy.abs());
+        // The tube's radius: 0 when every robot moves straight (z_d'' is then not needed).
+        let mut rho = 0.0;
+        if self.straight.iter().any(|&s| !s) {
+            let (mut mx, mut my): (Real, Real) = (0.0, 0.0);
+            for r in 0..dy {
+                let [sx, sy] = product(&self.a2_start, &self.a2_entries, r);
+                mx = mx.max(sx.abs());
+                my = my.max(sy.abs());
+            }
+            rho = tube * (mx * mx + my * my).sqrt();
+            if !rho.is_finite() {
+                return false;
+            }
         }
         let vel: &mut [[Real; 2]] = bytemuck::cast_slice_mut(&mut zd[..2 * n]);
         for (i, v) in vel.iter_mut().enumerate() {
             *v = product(&self.a_start, &self.a_entries, i);
         }
-        let rho = tube * (mx * mx + my * my).sqrt();
-        if !rho.is_finite() {
-            return false;
-        }
         let p0s = Layout { n }.p(y);
-        for (&p0, v) in p0s.iter().zip(vel.iter()) {
+        for ((&p0, v), &straight) in p0s.iter().zip(vel.iter()).zip(&self.straight) {
+            let rho = if straight { 0.0 } else { rho };
             let seg = h * Vec2::new(v[0], v[1]);
             let len2 = seg.norm_squared();
             let inv_len2 = if len2 > 0.0 { 1.0 / len2 } else { 0.0 };
