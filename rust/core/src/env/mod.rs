@@ -639,21 +639,17 @@ impl Env {
     /// Writes the global state into `out` (length `state_dim`).
     pub fn write_state(&self, out: &mut [f32]) {
         let n = self.sc.num_agents();
-        let y = &self.state.y;
-        let mut w = 0;
-        for v in y.iter().take(4 * n + 2) {
-            out[w] = (*v as f32).clamp(-OBS_BOUND, OBS_BOUND);
-            w += 1;
+        let (dynamic, rest) = out.split_at_mut(4 * n + 2);
+        for (o, v) in dynamic.iter_mut().zip(&self.state.y[..4 * n + 2]) {
+            *o = (*v as f32).clamp(-OBS_BOUND, OBS_BOUND);
         }
-        for v in [self.sc.goal.x, self.sc.goal.y] {
-            out[w] = v as f32;
-            w += 1;
-        }
-        for ob in &self.sc.obstacles {
-            for v in [ob.center.x, ob.center.y, ob.radius] {
-                out[w] = v as f32;
-                w += 1;
-            }
+        let (goal, obstacles) = rest.split_at_mut(2);
+        goal[0] = self.sc.goal.x as f32;
+        goal[1] = self.sc.goal.y as f32;
+        for (o, ob) in obstacles.chunks_exact_mut(3).zip(&self.sc.obstacles) {
+            o[0] = ob.center.x as f32;
+            o[1] = ob.center.y as f32;
+            o[2] = ob.radius as f32;
         }
     }
 }
