@@ -554,33 +554,41 @@ impl Env {
         // `u_formation` and `formation_error`, so the same bits.
         let mut ferr_seen: Real = 0.0;
         const T: usize = Term::COUNT;
-        for (c, &i) in self.spec.controlled.iter().enumerate() {
+        // Every per-agent slice cut to k up front: no index checks in the loop.
+        let k = self.spec.controlled.len();
+        let (clearance, cost) = (&mut out.clearance[..k], &mut out.cost[..k]);
+        let reference = &mut out.reference_action[..2 * k];
+        let (feasible, correction) = (&mut out.cbf_feasible[..k], &mut out.shield_correction[..k]);
+        let (own_feasible, own_correction) = (&self.cbf_feasible[..k], &self.correction[..k]);
+        let offsets = &self.sc.offsets[..n];
+        let (u_max, cost_margin) = (self.opts.u_max, self.opts.cost_margin);
+        for (c, (&i, t)) in self.spec.controlled.iter().zip(self.terms[..k * T].chunks_exact_mut(T)).enumerate() {
+            let (pi, di) = (p[i], min_d[i]);
             let mut fe = 0.0;
             let mut acc = Vec2::zeros();
             for (j, wij) in self.sc.graph.neighbours(i) {
-                let e = (p[j] - p[i]) - (self.sc.offsets[j] - self.sc.offsets[i]);
+                let e = (p[j] - pi) - (offsets[j] - offsets[i]);
                 let en = e.norm();
                 fe += en;
                 ferr_seen = ferr_seen.max(en);
                 acc += wij * e;
             }
-            let t = &mut self.terms[c * T..(c + 1) * T];
             if stepped {
                 t[Term::Formation as usize] = -w.formation * fe;
                 t[Term::Centroid as usize] = -w.centroid * cen_d;
                 t[Term::Progress as usize] = w.progress * progress;
-                t[Term::Collision as usize] = if min_d[i] < 0.0 { -w.collision } else { 0.0 };
+                t[Term::Collision as usize] = if di < 0.0 { -w.collision } else { 0.0 };
             } else {
                 t.iter_mut().for_each(|x| *x = 0.0);
             }
-            out.clearance[c] = if no_obstacles { CLEARANCE_NONE } else { min_d[i] };
-            out.cost[c] = if min_d[i] < self.opts.cost_margin { 1.0 } else { 0.0 };
+            clearance[c] = if no_obstacles { CLEARANCE_NONE } else { di };
+            cost[c] = if di < cost_margin { 1.0 } else { 0.0 };
             let law = g.c_f * acc + ug + zeta[i];
-            let u = law / self.opts.u_max;
-            out.reference_action[2 * c] = u.x;
-            out.reference_action[2 * c + 1] = u.y;
-            out.cbf_feasible[c] = self.cbf_feasible[c];
-            out.shield_correction[c] = self.correction[c];
+            let u = law / u_max;
+            reference[2 * c] = u.x;
+            reference[2 * c + 1] = u.y;
+            feasible[c] = own_feasible[c];
+            correction[c] = own_correction[c];
         }
         let ferr = if self.spec.controlled.len() == n {
             ferr_seen
@@ -590,11 +598,11 @@ impl Env {
         self.success = ferr < self.opts.success_tol && cen_d < self.opts.success_tol;
         // The success term needs the flag, which needs every agent's formation error.
         let bonus = if stepped && self.success { w.success } else { 0.0 };
-        for c in 0..self.spec.controlled.len() {
-            let t = &mut self.terms[c * T..(c + 1) * T];
+        let rewards = out.reward[..k].iter_mut().zip(out.reward_terms[..k * T].chunks_exact_mut(T));
+        for ((r, rt), t) in rewards.zip(self.terms[..k * T].chunks_exact_mut(T)) {
             t[Term::Success as usize] = bonus;
-            out.reward[c] = t.iter().sum();
-            out.reward_terms[c * T..(c + 1) * T].copy_from_slice(t);
+            *r = t.iter().sum();
+            rt.copy_from_slice(t);
         }
         if stepped {
             self.terminated = (self.opts.terminate_on_collision && self.collision)

@@ -9,10 +9,10 @@ pub struct Graph {
     n: usize,
     edges: Vec<(usize, usize)>,
     weights: Vec<Real>,
-    /// Neighbours of agent i are `nbr[start[i]..start[i + 1]]`.
+    /// Neighbours of agent i with their weights are `adj[start[i]..start[i + 1]]` (one slice
+    /// per lookup: the right-hand side and the outputs walk them for every agent).
     start: Vec<usize>,
-    nbr: Vec<usize>,
-    nbr_w: Vec<Real>,
+    adj: Vec<(usize, Real)>,
 }
 
 impl Graph {
@@ -55,23 +55,14 @@ impl Graph {
             start[i + 1] = start[i] + deg[i];
         }
         let mut fill = start.clone();
-        let mut nbr = vec![0usize; start[n]];
-        let mut nbr_w = vec![0.0; start[n]];
+        let mut adj = vec![(0usize, 0.0); start[n]];
         for (e, &[i, j]) in edges.iter().enumerate() {
             for (a, b) in [(i, j), (j, i)] {
-                nbr[fill[a]] = b;
-                nbr_w[fill[a]] = weights[e];
+                adj[fill[a]] = (b, weights[e]);
                 fill[a] += 1;
             }
         }
-        let g = Graph {
-            n,
-            edges: edges.iter().map(|&[i, j]| (i, j)).collect(),
-            weights: weights.to_vec(),
-            start,
-            nbr,
-            nbr_w,
-        };
+        let g = Graph { n, edges: edges.iter().map(|&[i, j]| (i, j)).collect(), weights: weights.to_vec(), start, adj };
         let unreached = g.unreached_from_0();
         if !unreached.is_empty() {
             return Err(Error::invalid(
@@ -118,8 +109,7 @@ impl Graph {
     /// Neighbours j in N_i with their weights w_ij.
     #[inline]
     pub fn neighbours(&self, i: usize) -> impl Iterator<Item = (usize, Real)> + '_ {
-        let r = self.start[i]..self.start[i + 1];
-        self.nbr[r.clone()].iter().copied().zip(self.nbr_w[r].iter().copied())
+        self.adj[self.start[i]..self.start[i + 1]].iter().copied()
     }
 
     /// Degree of agent i.
