@@ -76,3 +76,18 @@ def test_a_family_given_as_a_dict_is_a_family_in_every_face():
         fg.BatchEnv(doc, num_envs=2).reset(seed=5)[0].tobytes()
         == fg.BatchEnv("random_n4_v0", num_envs=2).reset(seed=5)[0].tobytes()
     )
+
+
+def test_a_drawn_layout_carries_its_exact_step_policy_through_json():
+    # A family's layouts wait for the exact step's threshold each episode (their graph may
+    # change at every reset); a fixed scenario does not. The setting travels in the JSON, so a
+    # saved layout replays the bench's and the family env's run bit for bit.
+    drawn = fg.sample_scenario("random_sparse_v0", 3)
+    assert '"exact_amortize":true' in drawn.to_json().replace(" ", "")
+    assert "exact_amortize" not in fg.load_scenario("paper_fig1_v0").to_json()
+    again = fg.Scenario.from_json(drawn.to_json())
+    a, b = fg.simulate(drawn), fg.simulate(again)
+    assert a.p.tobytes() == b.p.tobytes() and a.zeta.tobytes() == b.zeta.tobytes()
+    eager = fg.simulate(drawn, sim={"exact_amortize": False})
+    assert eager.p.tobytes() != a.p.tobytes()  # the policy changes which steps are exact
+    assert np.abs(eager.p - a.p).max() < 1e-6

@@ -327,3 +327,20 @@ mod family_envs {
         assert!(layouts.len() >= 4 * b, "{} layouts", layouts.len());
     }
 }
+
+#[test]
+fn a_drawn_layout_reads_back_from_its_json_as_the_same_bits() {
+    // Every float of a layout (drawn positions, offsets, radii) must survive to_json and
+    // from_json exactly: a run's scenario.json replays the run. serde_json's default float
+    // parser was 1 ulp off on some of them.
+    use formation_core::Scenario;
+    for name in FAMILIES {
+        let fam = builtin::family(name).unwrap();
+        for seed in 0..30 {
+            let sc = fam.sample(seed).unwrap().scenario;
+            let back = Scenario::from_json(&sc.to_json()).unwrap();
+            assert_eq!(back.spec(), sc.spec(), "{name} seed {seed}");
+            assert!(back.spec().sim.exact_amortize, "a drawn layout keeps its exact-step policy");
+        }
+    }
+}

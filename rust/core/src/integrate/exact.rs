@@ -90,7 +90,8 @@ pub(crate) struct System {
     tube: Real,
     /// |A_d| in the max norm (the tube of a substep is h_s^2 / 2 e^{|A_d| h_s}).
     norm: Real,
-    /// Certified steps before the exponential is fetched (see [`threshold`]).
+    /// Certified steps a family layout waits for before the exponential is fetched (see
+    /// [`threshold`]); u32::MAX: never usable.
     threshold: u32,
 }
 
@@ -99,7 +100,9 @@ pub(crate) struct System {
 #[derive(Debug, Clone)]
 pub(crate) struct ExactStep {
     sys: Arc<System>,
-    /// Certified steps seen so far with this system.
+    /// Wait for the threshold (`sim.exact_amortize`: a layout drawn from a family).
+    wait: bool,
+    /// Certified steps seen so far with this system (in this episode).
     certified: u32,
     exp: Option<Arc<Exponential>>,
     /// The substep map of the last k asked for: (k, its tube factor, e^{A h / k} and its effort
@@ -145,12 +148,15 @@ pub(crate) struct Powers {
     maps: Vec<Map>,
 }
 
-/// Certified steps an env waits for before it computes (or fetches) the exponential: about the
-/// steps whose savings pay for one exponential of the 2 (4N + 2) Van Loan matrix (0.07 ms at
-/// N = 3, 6 ms at N = 20 on the reference machine, against 1 to 15 us saved per step), so that
-/// a family env whose layout (graph) changes at every reset and whose episodes are short or
-/// crowded does not pay more for exponentials than it saves. 10 at N = 3, 21 at N = 4, 270 at
-/// N = 10, 2,000 at N = 20. A pure function of N: every env decides alone, deterministically.
+/// Certified steps a layout drawn from a family (`sim.exact_amortize`) waits for, per episode,
+/// before it computes (or fetches) the exponential: about the steps whose savings pay for one exponential of the
+/// 2 (4N + 2) Van Loan matrix (0.07 ms at N = 3, 6 ms at N = 20 on the reference machine,
+/// against 1 to 15 us saved per step), so that a family env whose graph changes at every reset
+/// and whose episodes are short or crowded does not pay more for exponentials than it saves.
+/// 10 at N = 3, 21 at N = 4, 270 at N = 10, 2,000 at N = 20. A pure function of N: every env
+/// decides alone, deterministically. A fixed scenario's graph never changes, and its
+/// exponential is computed once per process: it takes the exact step from the first certified
+/// one (waiting cost N = 10 envs 30 RK4 steps per episode, 11x the exact step's cost).
 fn threshold(n: usize) -> u32 {
     let dim = (4 * n + 2) as Real;
     (10.0 * (dim / 14.0).powi(3)).ceil().max(1.0) as u32
@@ -519,7 +525,7 @@ impl System {
 impl ExactStep {
     /// The system of `sc`'s graph and gains, step h and these input kinds (shared, from the
     /// process-wide list, or built).
-    pub(crate) fn new(sc: &Scenario, kinds: &[Kind], h: Real) -> ExactStep {
+    pub(crate) fn new(sc: &Scenario, kinds: &[Kind], h: Real, wait: bool) -> ExactStep {
         let k = key(sc, kinds, h);
         // A poisoned lock only means another thread panicked while holding it; the list itself
         // is always valid.
@@ -533,7 +539,7 @@ impl ExactStep {
             c.push(sys.clone());
             sys
         });
-        ExactStep { sys, certified: 0, exp: None, sub: None }
+        ExactStep { sys, wait, certified: 0, exp: None, sub: None }
     }
 
     /// Back to the state of a new one (the same system): no certified step counted, no
@@ -613,14 +619,14 @@ impl ExactStep {
         true
     }
 
-    /// Counts a certified step; true once the threshold is reached (the exponential is then
-    /// fetched, the first time), false before.
+    /// Counts a certified step; true once the exponential may be used (fetched the first time):
+    /// at once, or for a family layout once the threshold is reached.
     fn after_certified(&mut self, sc: &Scenario) -> bool {
         self.certified = self.certified.saturating_add(1);
         if self.exp.is_none() {
             let sys = &self.sys;
             // (u32::MAX: never, see `System::build`.)
-            if self.certified < sys.threshold || sys.threshold == u32::MAX {
+            if sys.threshold == u32::MAX || (self.wait && self.certified < sys.threshold) {
                 return false;
             }
             self.exp = Some(Exponential::get(sc, &sys.kinds, sys.h, &sys.key));
@@ -756,9 +762,8 @@ mod tests {
                     ix.advance(&sx, &mut yx, &inputs, &mut NoObserver).unwrap();
                     ir.advance(&sr, &mut yr, &inputs, &mut NoObserver).unwrap();
                 }
-                // All but the first threshold(3) - 1 = 9 (integrated while the env "decides"
-                // whether the exponential pays).
-                assert_eq!(ix.stats.exact_steps, 200 - (threshold(3) as u64 - 1), "{name}");
+                // Every step (a fixed scenario does not wait for the threshold).
+                assert_eq!(ix.stats.exact_steps, 200, "{name}");
                 assert_eq!(ir.stats.exact_steps, 0);
                 for (k, (a, b)) in yx.y.iter().zip(&yr.y).enumerate() {
                     let tol = 1e-10 * (1.0 + b.abs());
@@ -766,6 +771,34 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn a_fixed_scenario_steps_exactly_at_once_and_a_family_layout_after_the_threshold() {
+        let run = |family: bool| {
+            let mut spec = free_space(true).spec().clone();
+            spec.sim.exact_amortize = family;
+            let sc = Scenario::new(spec).unwrap();
+            let mut integ = Integrator::new(&sc);
+            let mut st = WorldState::initial(&sc);
+            let mut exact = vec![];
+            for episode in 0..2 {
+                if episode > 0 {
+                    integ.reset();
+                    st = WorldState::initial(&sc);
+                }
+                for _ in 0..50 {
+                    integ.advance(&sc, &mut st, &[], &mut NoObserver).unwrap();
+                }
+                exact.push(integ.stats.exact_steps);
+            }
+            (exact, st.y)
+        };
+        let ((fixed, y_fixed), (family, y_family)) = (run(false), run(true));
+        assert_eq!(fixed, vec![50, 50]);
+        // The first threshold(3) - 1 = 9 certified steps of each episode by RK4, then exact.
+        assert_eq!(family, vec![50 - (threshold(3) as u64 - 1); 2]);
+        assert_ne!(y_fixed, y_family);
     }
 
     #[test]

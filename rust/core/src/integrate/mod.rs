@@ -145,6 +145,10 @@ pub(crate) struct Settings {
     pub(crate) max_rhs_evals: u64,
     /// `sim.exact_free_space`.
     pub(crate) exact_free_space: bool,
+    /// `sim.exact_amortize` (a layout drawn from a family, whose next layout may have another
+    /// graph): the exact step waits for `exact::threshold` certified steps per episode before
+    /// it computes an exponential.
+    pub(crate) exact_wait: bool,
 }
 
 /// What the integrator remembers from one step to the next (besides the state itself).
@@ -280,6 +284,7 @@ impl Integrator {
             max_events: s.max_events,
             max_rhs_evals: s.max_rhs_evals,
             exact_free_space: s.exact_free_space,
+            exact_wait: s.exact_amortize,
         };
         Integrator {
             set,
@@ -301,8 +306,8 @@ impl Integrator {
     pub fn reset(&mut self) {
         self.mem.reset(self.set.dt);
         self.exact_recheck = true;
-        // The exact step waits for its threshold again: an episode's trajectory must not
-        // depend on the episodes before it (a reset with a seed replays a fresh env's).
+        // A family env's exact step waits for its threshold again: an episode's trajectory
+        // must not depend on the episodes before it (a reset with a seed replays a fresh env's).
         if let Some(e) = self.exact.as_deref_mut() {
             e.restart();
         }
@@ -488,7 +493,7 @@ impl Stepper<'_> {
         let fits = system.as_ref().is_some_and(|e| e.fits(self.sc, &s.kinds, std::mem::take(recheck)));
         if !fits {
             *recheck = false;
-            *system = Some(Box::new(ExactStep::new(self.sc, &s.kinds, self.set.dt)));
+            *system = Some(Box::new(ExactStep::new(self.sc, &s.kinds, self.set.dt, self.set.exact_wait)));
         }
         // Some: set just above if it was not.
         system.as_deref_mut().expect("the exact step's system was just set")

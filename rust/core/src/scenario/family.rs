@@ -508,7 +508,7 @@ impl Family {
             r_safe,
             goal: s.goal,
             gamma: [0.0, 0.0],
-            sim: s.sim.clone(),
+            sim: SimSpec { exact_amortize: true, ..s.sim.clone() },
             metrics: s.metrics.clone(),
             reward: s.reward.clone(),
         };

@@ -109,6 +109,12 @@ pub struct SimSpec {
     /// integrated by `integrator` with crossings located one by one, as before (the reference
     /// setting for comparisons with earlier results).
     pub exact_free_space: bool,
+    /// Set on the layouts a family draws (never needed by hand): each episode then integrates
+    /// its first free steps (`integrate::exact::threshold`: 10 at N = 3, 270 at N = 10) with
+    /// `integrator` before the exact step computes its matrix exponential, since the next
+    /// layout's graph, and so its exponential, may be new. Written to JSON only when true.
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub exact_amortize: bool,
 }
 
 /// See [`SimSpec::law_sampling`].
@@ -133,6 +139,7 @@ impl Default for SimSpec {
             law_sampling: LawSampling::Continuous,
             max_rhs_evals: DEFAULT_MAX_RHS_EVALS,
             exact_free_space: true,
+            exact_amortize: false,
         }
     }
 }
