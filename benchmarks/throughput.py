@@ -14,8 +14,12 @@ Measured, all with random actions and time per step only (action generation excl
   each step from a pool) and the paper's law (mode residual, zero actions), autoreset on, with
   the exact free-space step on (the default) and off (`sim.exact_free_space = false`: the
   integrators alone, as before), 1 thread and all cores; the free-space layout as a labelled row;
-- formation-gym BatchEnv: B x N x obstacles, default integrator settings (RK4, 8 substeps) and
-  the 1-substep figure, with 1 thread and all cores; env-steps/s and agent-steps/s;
+- formation-gym BatchEnv: B x N x obstacles on layouts with the obstacles in the path (drawn
+  once from random_dense_v0 with N robots and m obstacles, then a fixed scenario), default
+  integrator settings (RK4, 8 substeps), random actions, 1 thread and all cores; the cost per
+  env step against N (deg + m) from the same cells;
+- N = 3, 2 obstacles out of reach (free space: what the NumPy version models), default and
+  1 substep, beside the peers;
 - formation-gym parallel_env (one env, Python dicts included): steps/s, us/step;
 - VMAS `navigation` on CPU (torch), same N and B;
 - PettingZoo MPE2 `simple_spread` (v4 in mpe2 1.2, v3 before; one env, parallel API);
@@ -83,13 +87,47 @@ def timeit(step, min_time: float, max_iters: int = 100000, repeats: int = 3) -> 
     return best
 
 
-def bench_batch(n, m, b, threads, substeps, min_time):
+def in_path_scenario(n: int, m: int) -> dict:
+    """A layout with the obstacles in the robots' path: random_dense_v0's draw of seed 0 with n
+    robots and m obstacles (start, goal and obstacle field of that family), as a fixed scenario
+    at the default integrator settings."""
     import formation_gym as fg
 
-    env = fg.BatchEnv(scenario(n, m, substeps), b, num_threads=threads, max_cycles=1000)
+    with open(os.path.join(HERE, "..", "envs", "random_dense_v0.json"), encoding="utf-8") as f:
+        d = json.load(f)
+    d["agents"] = n
+    d["obstacles"]["count"] = m
+    drawn = json.loads(fg.scenarios.Family.from_json(json.dumps(d)).sample(0)[0].to_json())
+    drawn["name"] = f"in_path_n{n}_m{m}"
+    drawn["sim"] = {"dt": 0.01, "t_final": 1000.0}
+    return drawn
+
+
+def bench_batch(n, m, b, threads, substeps, min_time, layout="path"):
+    """Agent-steps/s of BatchEnv on `layout` "path" (`in_path_scenario`) or "free"
+    (`scenario`: the obstacles out of reach), random actions as in `bench_workload`, after a
+    warm-up of 100 steps or 2 s."""
+    import formation_gym as fg
+
+    if layout == "path":
+        d = in_path_scenario(n, m)
+        d["sim"]["substeps"] = substeps
+    else:
+        d = scenario(n, m, substeps)
+    env = fg.BatchEnv(d, b, num_threads=threads, max_cycles=1000)
     env.reset(seed=0)
-    a = np.random.default_rng(0).uniform(-1, 1, (b, n, 2))
-    s = timeit(lambda: env.step(a), min_time)
+    rng = np.random.default_rng(0)
+    pool = [rng.uniform(-1, 1, (b, n, 2)) for _ in range(16)]
+    it = [0]
+
+    def step():
+        env.step(pool[it[0] % len(pool)])
+        it[0] += 1
+
+    t0 = time.perf_counter()
+    while it[0] < 100 and time.perf_counter() - t0 < 2.0:
+        step()
+    s = timeit(step, min_time)
     return {"env_steps_s": b / s, "agent_steps_s": b * n / s, "bytes_per_env": env.bytes_per_env}
 
 
@@ -414,11 +452,14 @@ def main():
         if n * b > 65536 * 10:  # keep the N = 50, B = 65536 cell out: ~1.5 GB and minutes
             continue
         r = bench_batch(n, m, b, th, 8, min_time)
-        res["batch"].append({"n": n, "m": m, "b": b, "threads": th, "substeps": 8, **r})
-    for th in sorted({1, cores}):
-        for b in [1, 4096] if not quick else [1, 1024]:
-            r = bench_batch(3, 2, b, th, 1, min_time)
-            res["batch"].append({"n": 3, "m": 2, "b": b, "threads": th, "substeps": 1, **r})
+        res["batch"].append({"layout": "path", "n": n, "m": m, "b": b, "threads": th, "substeps": 8, **r})
+    # Free space (obstacles out of reach), N = 3, 2 obstacles: the layout the NumPy version models.
+    for b in Bs:
+        r = bench_batch(3, 2, b, cores, 8, min_time, layout="free")
+        res["batch"].append({"layout": "free", "n": 3, "m": 2, "b": b, "threads": cores, "substeps": 8, **r})
+    for b in [1, 4096] if not quick else [1, 1024]:
+        r = bench_batch(3, 2, b, cores, 1, min_time, layout="free")
+        res["batch"].append({"layout": "free", "n": 3, "m": 2, "b": b, "threads": cores, "substeps": 1, **r})
     res["parallel_env"] = bench_parallel_env(min_time)
     res["peers"]["mpe2_simple_spread"] = bench_mpe2(min_time)
     vm, npy = [], []
@@ -478,7 +519,9 @@ def table(res):
     if res.get("workloads"):
         lines += [workloads_table(res["workloads"], cores, res.get("vmas_workloads")), ""]
     lines += [
-        "Agent-steps/s of `BatchEnv` (default RK4, 8 substeps; random actions), 1 thread / all cores:",
+        "Agent-steps/s of `BatchEnv` on layouts with the obstacles in the path (random_dense_v0's "
+        "draw of seed 0 with N robots and m obstacles, as a fixed scenario; default RK4, 8 substeps; "
+        "random actions, autoreset on), 1 thread / all cores:",
         "",
         "| N | obstacles | " + " | ".join(f"B = {b}" for b in sorted({r["b"] for r in res["batch"]})) + " |",
         "|---|---|" + "---|" * len({r["b"] for r in res["batch"]}),
@@ -488,21 +531,22 @@ def table(res):
         for m in sorted({r["m"] for r in res["batch"]}):
             cells = []
             for b in Bs:
-                one = get(res["batch"], n=n, m=m, b=b, threads=1, substeps=8)
-                allc = get(res["batch"], n=n, m=m, b=b, threads=cores, substeps=8)
+                one = get(res["batch"], layout="path", n=n, m=m, b=b, threads=1, substeps=8)
+                allc = get(res["batch"], layout="path", n=n, m=m, b=b, threads=cores, substeps=8)
                 cells.append("-" if not one else f"{fmt(one['agent_steps_s'])} / {fmt(allc['agent_steps_s'])}")
             lines.append(f"| {n} | {m} | " + " | ".join(cells) + " |")
     lines += [
         "",
-        "N = 3, 2 obstacles, side by side (agent-steps/s, all cores; ratios are formation-gym / peer):",
+        "N = 3, 2 obstacles out of reach (free space: the layout the NumPy version models), side by "
+        "side (agent-steps/s, all cores; ratios are formation-gym / peer):",
         "",
         "| B | formation-gym, 1 substep | formation-gym, default (8) | NumPy same law, 1 substep | NumPy, 8 "
         "| VMAS navigation CPU | ratio vs VMAS (1 substep / default) | ratio vs NumPy (same substeps) |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for b in Bs:
-        f1 = get(res["batch"], n=3, m=2, b=b, threads=cores, substeps=1)
-        f8 = get(res["batch"], n=3, m=2, b=b, threads=cores, substeps=8)
+        f1 = get(res["batch"], layout="free", n=3, m=2, b=b, threads=cores, substeps=1)
+        f8 = get(res["batch"], layout="free", n=3, m=2, b=b, threads=cores, substeps=8)
         n1 = get(res["peers"]["numpy_same_law"], n=3, b=b, substeps=1)
         n8 = get(res["peers"]["numpy_same_law"], n=3, b=b, substeps=8)
         v = get(res["peers"]["vmas_navigation_cpu"], n=3, b=b)
@@ -534,22 +578,23 @@ def table(res):
     ]
     lines += [
         "",
-        "Cost per env step against N x (mean degree + obstacles), B = 1024, 1 thread, default integrator:",
+        "Cost per env step against N x (mean degree + obstacles), B = 1024, 1 thread, default integrator, "
+        "the in-path layouts above:",
         "",
         "| N | obstacles | N (deg + m) | us per env step | ns per unit of N (deg + m) |",
         "|---|---|---|---|---|",
     ]
     for n in sorted({r["n"] for r in res["batch"]}):
         for m in sorted({r["m"] for r in res["batch"]}):
-            r = get(res["batch"], n=n, m=m, b=1024, threads=1, substeps=8)
+            r = get(res["batch"], layout="path", n=n, m=m, b=1024, threads=1, substeps=8)
             if not r:
                 continue
-            d = scenario(n, m)
+            d = in_path_scenario(n, m)
             deg = 2 * len(d["graph"]["edges"]) / n
             units = n * (deg + m)
             us = 1e6 / r["env_steps_s"]
             lines.append(f"| {n} | {m} | {units:.0f} | {us:.2f} | {1e3 * us / units:.0f} |")
-    bpe = get(res["batch"], n=3, m=2, b=1, threads=1, substeps=8)
+    bpe = get(res["batch"], layout="path", n=3, m=2, b=1, threads=1, substeps=8)
     lines += [
         "",
         f"Memory: {bpe['bytes_per_env']} bytes of core buffers per env (N = 3, 2 obstacles)"
