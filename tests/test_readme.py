@@ -18,3 +18,16 @@ def test_readme_has_examples():
 def test_readme_example_runs(k, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     exec(compile(BLOCKS[k], f"README block {k}", "exec"), {})
+
+
+def test_readme_metrics_table_is_what_the_first_command_prints():
+    # The table under "The command prints a metrics table" is `formation-gym run`'s output on
+    # the built-in default, so it must change when the core's results or work counts do.
+    import formation_gym as fg
+    from formation_gym.cli import _summary
+
+    with open(README, encoding="utf-8") as f:
+        text = f.read()
+    after = text.split("The command prints a metrics table:", 1)[1]
+    shown = re.search(r"```text\n(.*?)```", after, re.S).group(1).strip()
+    assert shown == _summary(fg.simulate("paper_fig1_v0").metrics).strip()
