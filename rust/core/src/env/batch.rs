@@ -13,7 +13,7 @@
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, OnceLock};
 
-use crate::env::outputs::Dims;
+use crate::env::outputs::{Dims, EnvSizes};
 use crate::env::{Env, EnvOptions, EnvSpec, OutputBuffers, Outputs};
 use crate::error::{Error, Result};
 use crate::scenario::family::Family;
@@ -286,11 +286,12 @@ fn leaf(
     cancel: &AtomicBool,
 ) -> Result<()> {
     let mut result = Ok(());
+    let sizes = EnvSizes::of(d);
     for (j, (env, e)) in envs.iter_mut().zip(ended.iter_mut()).enumerate() {
         if cancel.load(Ordering::Relaxed) {
             return Err(Error::Cancelled);
         }
-        let (mut one, rest) = out.split_at(1, d);
+        let (mut one, rest) = out.split_first(&sizes);
         out = rest;
         if let Err(err) = f(first + j, env, e, &mut one) {
             if result.is_ok() {

@@ -186,6 +186,18 @@ macro_rules! define {
             }
         }
 
+        /// One env's length of every output field, for sizes `d`.
+        #[derive(Clone, Copy, Debug)]
+        pub struct EnvSizes {
+            $(pub $name: usize,)*
+        }
+
+        impl EnvSizes {
+            pub fn of(d: Dims) -> Self {
+                EnvSizes { $($name: d.len(&[$(Dim::$dim),*]),)* }
+            }
+        }
+
         /// Caller-owned output buffers of one step of B envs (row-major, B first); for one env
         /// a step writes into an `Outputs` of B = 1.
         #[derive(Debug)]
@@ -211,6 +223,14 @@ macro_rules! define {
             /// Splits after the first `envs` envs (sizes `d`).
             pub fn split_at(self, envs: usize, d: Dims) -> (Outputs<'a>, Outputs<'a>) {
                 $(let $name = self.$name.split_at_mut(envs * d.len(&[$(Dim::$dim),*]));)*
+                (Outputs { $($name: $name.0,)* }, Outputs { $($name: $name.1,)* })
+            }
+
+            /// Splits off the first env, of sizes `s` (the batch's per-env loop: the sizes are
+            /// worked out once per leaf, not once per env and field).
+            #[inline]
+            pub fn split_first(self, s: &EnvSizes) -> (Outputs<'a>, Outputs<'a>) {
+                $(let $name = self.$name.split_at_mut(s.$name);)*
                 (Outputs { $($name: $name.0,)* }, Outputs { $($name: $name.1,)* })
             }
 
@@ -247,6 +267,9 @@ mod tests {
         head.check(2, D).unwrap();
         tail.check(3, D).unwrap();
         assert!(tail.check(2, D).unwrap_err().to_string().starts_with("outputs.obs: expected 144 values"));
+        let (one, rest) = tail.split_first(&EnvSizes::of(D));
+        one.check(1, D).unwrap();
+        rest.check(2, D).unwrap();
     }
 
     #[test]
