@@ -372,10 +372,14 @@ fn rhs_held<F: Fn(usize) -> Rims>(
     for i in 0..n {
         // Eq. (8): ualpha_i / c_alpha, summed over the active annuli.
         let mut a = Vec2::zeros();
-        let off_i = off(i);
-        for (k, o) in sc.obstacles.iter().enumerate() {
-            if active[i * m + k] && off_i[0] != Some(i * m + k) && off_i[1] != Some(i * m + k) {
-                a += alpha_active(p[i], o);
+        // Robot i's switches as one slice (one index check); most robots have none on.
+        let on_i = &active[i * m..(i + 1) * m];
+        if on_i.contains(&true) {
+            let off_i = off(i);
+            for (k, (o, &on)) in sc.obstacles.iter().zip(on_i).enumerate() {
+                if on && off_i[0] != Some(i * m + k) && off_i[1] != Some(i * m + k) {
+                    a += alpha_active(p[i], o);
+                }
             }
         }
         let input = inputs.get(i).copied().unwrap_or_default();
