@@ -2,9 +2,10 @@
 //! ([`crate::env::spec::obs_blocks`]): the spec is the only description of the layout.
 
 use crate::env::Env;
+use crate::model::avoidance::nearest_boundary_point_at;
 use crate::model::dynamics::Layout;
 use crate::model::group::{centroid, u_group};
-use crate::{Real, Vec2};
+use crate::Real;
 
 use super::spec::{BlockKind, OBS_BOUND};
 
@@ -75,10 +76,9 @@ pub(super) fn write_obs(env: &Env, obs: &mut [f32], near: &mut Near) {
                 BlockKind::Obstacles => {
                     near.clear();
                     for (k, ob) in sc.obstacles.iter().enumerate() {
-                        // boundary_distance and nearest_boundary_point's arithmetic, with one
-                        // square root.
-                        let r = p[i] - ob.center;
-                        let dist = r.norm();
+                        // boundary_distance's arithmetic, keeping the centre distance for
+                        // nearest_boundary_point_at (one square root per obstacle).
+                        let dist = (p[i] - ob.center).norm();
                         let d = dist - ob.radius;
                         if d <= env.opts.sensing_radius {
                             near.push((d, k, dist));
@@ -88,9 +88,7 @@ pub(super) fn write_obs(env: &Env, obs: &mut [f32], near: &mut Near) {
                         near.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
                     }
                     for &(_, k, dist) in near.iter().take(slots) {
-                        let ob = &sc.obstacles[k];
-                        let n = if dist > 0.0 { (p[i] - ob.center) / dist } else { Vec2::new(1.0, 0.0) };
-                        let v = (ob.center + ob.radius * n) - p[i];
+                        let v = nearest_boundary_point_at(p[i], &sc.obstacles[k], dist) - p[i];
                         o.put([v.x, v.y, 1.0]);
                     }
                     o.pad(end);

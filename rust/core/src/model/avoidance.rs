@@ -50,12 +50,17 @@ pub fn annulus_switch(p_i: Vec2, obstacle: &Obstacle, r_safe: Real) -> Real {
 
 #[inline]
 fn outward_normal(p_i: Vec2, obstacle: &Obstacle) -> (Vec2, Real) {
-    let r = p_i - obstacle.center;
-    let dist = r.norm();
+    let dist = (p_i - obstacle.center).norm();
+    (normal_at(p_i, obstacle, dist), dist)
+}
+
+/// The outward unit normal at p_i, given dist = ||p_i - c_k|| ((1, 0) at the centre).
+#[inline]
+fn normal_at(p_i: Vec2, obstacle: &Obstacle, dist: Real) -> Vec2 {
     if dist > 0.0 {
-        (r / dist, dist)
+        (p_i - obstacle.center) / dist
     } else {
-        (Vec2::new(1.0, 0.0), 0.0)
+        Vec2::new(1.0, 0.0)
     }
 }
 
@@ -64,6 +69,13 @@ fn outward_normal(p_i: Vec2, obstacle: &Obstacle) -> (Vec2, Real) {
 pub fn nearest_boundary_point(p_i: Vec2, obstacle: &Obstacle) -> Vec2 {
     let (n, _) = outward_normal(p_i, obstacle);
     obstacle.center + obstacle.radius * n
+}
+
+/// Eq. (9) with dist = ||p_i - c_k|| already known (the obstacle sensor ranks obstacles by it,
+/// then needs the points of the nearest: one square root for both).
+#[inline]
+pub(crate) fn nearest_boundary_point_at(p_i: Vec2, obstacle: &Obstacle, dist: Real) -> Vec2 {
+    obstacle.center + obstacle.radius * normal_at(p_i, obstacle, dist)
 }
 
 /// Eq. (8): barrier repulsion alpha_i^k, (p_i - p*_{i,k}) / ||p_i - p*_{i,k}||^2 inside the safe
