@@ -256,7 +256,7 @@ impl Stepper<'_> {
         Ok(t)
     }
 
-    fn toggle<O: Observer>(&mut self, state: &mut WorldState, pair: usize, t: Real, obs: &mut O) {
+    pub(crate) fn toggle<O: Observer>(&mut self, state: &mut WorldState, pair: usize, t: Real, obs: &mut O) {
         let m = self.set.m;
         state.active[pair] = !state.active[pair];
         self.mem.just_toggled = Some(pair);

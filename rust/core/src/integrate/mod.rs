@@ -21,6 +21,7 @@
 //! | `rk4.rs` | classic RK4 at a fixed substep, and the switch-at-every-stage fallback |
 //! | `dopri5.rs` | error-controlled Dormand-Prince 5(4) |
 //! | `exact.rs` | the exact step where no robot can reach a safe annulus: the closed loop is linear there |
+//! | `straight.rs` | the step near a rim when every robot's velocity is held: crossings from quadratics |
 //! | `events.rs` | crossing detection (Hermite interpolant), location (Illinois), the shared crossing handler |
 //! | `scratch.rs` | the work vectors ([`Scratch`]) |
 
@@ -32,6 +33,7 @@ mod events;
 mod exact;
 mod rk4;
 mod scratch;
+mod straight;
 
 pub(crate) use scratch::Scratch;
 
@@ -121,6 +123,9 @@ pub struct Stats {
     pub exact_steps: u64,
     /// RK4 substeps taken in closed form within env steps that were not (near a rim).
     pub exact_substeps: u64,
+    /// Env steps near a rim taken on the robots' segments (every velocity held, mode
+    /// `replace`: crossings from quadratics, only zeta integrated; `straight.rs`).
+    pub straight_steps: u64,
     /// Times a robot started sliding on a rim (the equivalent control replaced the chattering
     /// switch; `dynamics::rhs_sliding`).
     pub sliding_entries: u64,
@@ -417,6 +422,10 @@ impl Integrator {
             }
         }
         match set.method {
+            // Every robot on a held velocity: the crossings are known in advance.
+            Method::Rk4 if set.exact_free_space && set.m > 0 && st.moves_straight() => {
+                st.straight_step(state, t0, t1, obs)?;
+            }
             Method::Rk4 => {
                 let h = set.dt / set.substeps as Real;
                 for j in 0..set.substeps {

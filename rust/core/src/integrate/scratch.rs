@@ -29,6 +29,10 @@ pub(crate) struct Scratch {
     pub(crate) kinds: Vec<Kind>,
     /// The held input v of each agent in the current step (`exact.rs`).
     pub(crate) vs: Vec<Vec2>,
+    /// The state at the start of a straight step (`straight.rs`).
+    pub(crate) y0: Vec<Real>,
+    /// A straight step's switch toggles, (time in the step, pair): at most 3 per pair.
+    pub(crate) toggles: Vec<(Real, usize)>,
 }
 
 impl Scratch {
@@ -47,6 +51,8 @@ impl Scratch {
             ez: vec![0.0; 3 * len - 3],
             kinds: Vec::with_capacity((len - 3) / 4),
             vs: Vec::with_capacity((len - 3) / 4),
+            y0: z(),
+            toggles: Vec::with_capacity(3 * pairs),
         }
     }
 
@@ -63,7 +69,9 @@ impl Scratch {
             + self.yp.capacity()
             + self.f0.capacity()
             + self.f1.capacity()
-            + self.ez.capacity())
+            + self.ez.capacity()
+            + self.y0.capacity())
+            + 16 * self.toggles.capacity()
             + 16 * self.vs.capacity()
             + self.kinds.capacity()
             + self.stage_active.capacity()
