@@ -473,7 +473,34 @@ fn apply(m: &Map, z: &[Real], y: &[Real], out: &mut [Real]) {
     out[e] = y[e] + effort;
 }
 
+/// Eq. (10) with alpha = 0: the zeta rows of a step map applied to y (N points into `zeta`),
+/// false (nothing written) if a zeta row reads a state other than zeta.
+fn zeta_rows(m: &Map, n: usize, y: &[Real], zeta: &mut [Vec2]) -> bool {
+    let d = Dims { n };
+    let yp: &[[Real; 2]] = bytemuck::cast_slice(&y[..2 * d.dynamic()]);
+    let rows = d.zeta()..d.gamma();
+    if m.phi[m.phi_start[rows.start]..m.phi_start[rows.end]].iter().any(|&(c, _)| !rows.contains(&c)) {
+        return false;
+    }
+    for (r, z) in rows.zip(zeta.iter_mut()) {
+        let (mut sx, mut sy) = (0.0, 0.0);
+        for &(c, a) in &m.phi[m.phi_start[r]..m.phi_start[r + 1]] {
+            let yc = yp[c];
+            sx += a * yc[0];
+            sy += a * yc[1];
+        }
+        *z = Vec2::new(sx, sy);
+    }
+    true
+}
+
 impl Powers {
+    /// zeta at the j-th inner point (1 <= j < k) of a step from y, as [`ExactStep::free_zeta`]
+    /// gives the end's.
+    pub(crate) fn zeta_at(&self, j: usize, n: usize, y: &[Real], zeta: &mut [Vec2]) -> bool {
+        zeta_rows(&self.maps[j - 1], n, y, zeta)
+    }
+
     /// The state at the j-th inner point (1 <= j < k) of a step from y, whose augmented state
     /// `z` the step has filled (`ExactStep::step`), into `out`.
     pub(crate) fn point(&self, j: usize, y: &[Real], z: &[Real], out: &mut [Real]) {
@@ -617,6 +644,19 @@ impl ExactStep {
         let Some((_, _, map)) = self.sub.as_ref() else { return false };
         apply(map, z, y, out);
         true
+    }
+
+    /// Eq. (10) with alpha = 0 over the whole step, for a step whose robots all move straight
+    /// and meet no annulus (`straight.rs` has shown it): zeta(h) = the zeta rows of e^{Ah}
+    /// applied to y, into `zeta` (N points). Counts as a certified step; false (nothing
+    /// written) while the exponential may not be used yet, or if a zeta row reads a state
+    /// other than zeta (not so in mode `replace`, where eq. (10) alone drives zeta).
+    pub(crate) fn free_zeta(&mut self, sc: &Scenario, y: &[Real], zeta: &mut [Vec2]) -> bool {
+        if !self.after_certified(sc) {
+            return false;
+        }
+        let Some(e) = self.exp.as_deref() else { return false };
+        zeta_rows(&e.map, self.sys.n, y, zeta)
     }
 
     /// Counts a certified step; true once the exponential may be used (fetched the first time):

@@ -408,6 +408,14 @@ impl Integrator {
                 st.set_rims(i, kept, t0, obs);
             }
         }
+        // Every robot on a held velocity (RK4): the crossings are known in advance, and a step
+        // that meets none is exact (`straight.rs`).
+        if set.exact_free_space && set.method == Method::Rk4 && set.m > 0 && st.moves_straight() {
+            let e = st.fit_exact(&mut self.exact, &mut self.exact_recheck);
+            st.straight_step(e, state, t0, t1, obs)?;
+            state.step += 1;
+            return Ok(());
+        }
         let free = !state.active.iter().any(|&a| a);
         // The exact step's system, when it may serve: the whole step, or RK4's substeps.
         let mut exact = if set.exact_free_space && (free || set.method == Method::Rk4) {
@@ -422,10 +430,6 @@ impl Integrator {
             }
         }
         match set.method {
-            // Every robot on a held velocity: the crossings are known in advance.
-            Method::Rk4 if set.exact_free_space && set.m > 0 && st.moves_straight() => {
-                st.straight_step(state, t0, t1, obs)?;
-            }
             Method::Rk4 => {
                 let h = set.dt / set.substeps as Real;
                 for j in 0..set.substeps {

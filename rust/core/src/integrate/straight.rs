@@ -6,9 +6,10 @@
 //! cut at the crossings. No crossing is searched for, none can be missed (a segment meets a
 //! circle at most twice), and the work is bounded: no event budget, no fallback.
 
+use super::exact::ExactStep;
 use super::{Observer, Stepper, WorldState};
 use crate::error::Result;
-use crate::model::avoidance::{alpha_active, zeta_rate};
+use crate::model::avoidance::alpha_active;
 use crate::model::dynamics::{AgentInput, Layout};
 use crate::model::group::centroid;
 use crate::scenario::{Obstacle, Scenario};
@@ -78,17 +79,26 @@ pub(crate) fn toggles(p0: Vec2, v: Vec2, o: &Obstacle, r_safe: Real, on: bool, h
     out
 }
 
+/// What a straight step's pieces share: eq. (6)'s rate at the start, goal - centroid, the
+/// mean velocity (the centroid's), and the effort's constant rate sum |v_i|^2.
+#[derive(Clone, Copy)]
+struct Segments {
+    rate0: Vec2,
+    vbar: Vec2,
+    effort_rate: Real,
+}
+
 /// Eq. (8) along the segments: c_alpha times the sum of the active annuli's alpha at each robot's
 /// position p0_i + t v_i, into `f` (zero for a robot with none on).
-fn forcing(sc: &Scenario, p0: &[Vec2], v: &[AgentInput], active: &[bool], t: Real, f: &mut [Vec2]) {
+fn forcing(sc: &Scenario, p0: &[Vec2], vs: &[Vec2], active: &[bool], t: Real, f: &mut [Vec2]) {
     let m = sc.num_obstacles();
-    for (i, fi) in f.iter_mut().enumerate() {
+    for (i, ((fi, &p0), &v)) in f.iter_mut().zip(p0).zip(vs).enumerate() {
         let on_i = &active[i * m..(i + 1) * m];
         *fi = Vec2::zeros();
         if !on_i.contains(&true) {
             continue;
         }
-        let p = p0[i] + t * velocity(v[i]);
+        let p = p0 + t * v;
         for (o, _) in sc.obstacles.iter().zip(on_i).filter(|(_, &on)| on) {
             *fi += alpha_active(p, o);
         }
@@ -96,18 +106,43 @@ fn forcing(sc: &Scenario, p0: &[Vec2], v: &[AgentInput], active: &[bool], t: Rea
     }
 }
 
+/// Eq. (10): dzeta_i/dt = c_zeta sum_j w_ij (zeta_j - zeta_i) + f_i, into `k`.
+fn zeta_rates(sc: &Scenario, z: &[Vec2], f: Option<&[Vec2]>, k: &mut [Vec2]) {
+    let c = sc.gains.c_zeta;
+    for (i, ki) in k.iter_mut().enumerate() {
+        let mut acc = Vec2::zeros();
+        for (j, w) in sc.graph.neighbours(i) {
+            acc += w * (z[j] - z[i]);
+        }
+        *ki = match f {
+            Some(f) => c * acc + f[i],
+            None => c * acc,
+        };
+    }
+}
+
+/// Eq. (1): p_i(b) = p_i(0) + b v_i; eq. (6): dgamma/dt = goal - centroid(t), the centroid
+/// moving at the mean velocity; the effort at its constant rate: into `out` (y's layout; zeta
+/// left as it is), b from the step's start y0.
+fn closed_form(l: Layout, y0: &[Real], vs: &[Vec2], seg: Segments, b: Real, out: &mut [Real]) {
+    let p: &mut [Vec2] = bytemuck::cast_slice_mut(&mut out[..2 * l.n]);
+    for ((p, &p0), &v) in p.iter_mut().zip(l.p(y0)).zip(vs) {
+        *p = p0 + b * v;
+    }
+    let gamma = l.gamma_of(y0) + b * seg.rate0 - (0.5 * b * b) * seg.vbar;
+    out[l.gamma()] = gamma.x;
+    out[l.gamma() + 1] = gamma.y;
+    out[l.effort()] = y0[l.effort()] + b * seg.effort_rate;
+}
+
+/// The forcing, if any switch is on.
+fn f_of(f: &[Vec2], forced: bool) -> Option<&[Vec2]> {
+    Some(f).filter(|_| forced)
+}
+
 /// The first n points of a work vector.
 fn v2(x: &mut [Real], n: usize) -> &mut [Vec2] {
     bytemuck::cast_slice_mut(&mut x[..2 * n])
-}
-
-#[inline]
-fn velocity(u: AgentInput) -> Vec2 {
-    match u {
-        AgentInput::Replace(v) => v,
-        // `moves_straight` admits no other mode.
-        _ => Vec2::zeros(),
-    }
 }
 
 impl Stepper<'_> {
@@ -120,24 +155,31 @@ impl Stepper<'_> {
     }
 
     /// The env step [t0, t1] on the robots' segments (module docs): the crossings' times from
-    /// the quadratics, the state at each substep end and crossing in closed form but for zeta,
-    /// which RK4 integrates piece by piece; every point and crossing reported as the located
-    /// integrators report them.
+    /// the quadratics; where there are none and no switch is on, zeta from e^{Ah} (`e`, the
+    /// exact step's system) and the step is exact; otherwise the state at each substep end and
+    /// crossing in closed form but for zeta, which RK4 integrates piece by piece. Every point
+    /// and crossing is reported as the located integrators report them. The held velocities
+    /// are `Scratch::vs` (`fit_exact`).
     pub(crate) fn straight_step<O: Observer>(
         &mut self,
+        e: &mut ExactStep,
         state: &mut WorldState,
         t0: Real,
         t1: Real,
         obs: &mut O,
     ) -> Result<()> {
-        let (sc, set, inputs) = (self.sc, self.set, self.inputs);
+        let (sc, set) = (self.sc, self.set);
         let (l, m, h) = (set.layout, set.m, set.dt);
-        {
+        let n = l.n;
+        let seg = {
             let s = &mut *self.s;
             s.y0.copy_from_slice(&state.y);
             s.toggles.clear();
-            for (i, (&p0, &u)) in l.p(&state.y).iter().zip(inputs).enumerate() {
-                let v = velocity(u);
+            let p0s = l.p(&s.y0);
+            let (mut vbar, mut effort_rate) = (Vec2::zeros(), 0.0);
+            for (i, (&p0, &v)) in p0s.iter().zip(&s.vs).enumerate() {
+                vbar += v;
+                effort_rate += v.norm_squared();
                 let reach = v.norm() * h;
                 for (k, o) in sc.obstacles.iter().enumerate() {
                     let pair = i * m + k;
@@ -156,6 +198,39 @@ impl Stepper<'_> {
             }
             // Time order; a pair's own toggles are in time order already and keep it.
             s.toggles.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+            Segments { rate0: sc.goal - centroid(p0s), vbar: vbar / n as Real, effort_rate }
+        };
+        // No crossing and every switch off: the step is linear, exact in closed form. An
+        // observer that wants the inner points gets them from e^{A j h / k}; the end point is
+        // the same either way, so the trajectory's bits do not depend on the observer.
+        if self.s.toggles.is_empty() && !state.active.contains(&true) {
+            let s = &mut *self.s;
+            if e.free_zeta(sc, &s.y0, v2(&mut s.ytmp, n)) {
+                if obs.wants_substep_points() && set.substeps > 1 {
+                    let k = set.substeps;
+                    let powers = e.powers(sc, k);
+                    for j in 1..k as usize {
+                        let b = j as Real * (h / k as Real);
+                        let s = &mut *self.s;
+                        if !powers.zeta_at(j, n, &s.y0, v2(&mut s.yp, n)) {
+                            break;
+                        }
+                        s.yp.copy_within(..2 * n, l.zeta());
+                        closed_form(l, &s.y0, &s.vs, seg, b, &mut s.yp);
+                        Self::check_finite(&s.yp, t0 + b)?;
+                        obs.point(t0 + b, &s.yp, &state.active);
+                    }
+                }
+                let s = &mut *self.s;
+                closed_form(l, &s.y0, &s.vs, seg, h, &mut state.y);
+                state.y[l.zeta()..l.gamma()].copy_from_slice(&s.ytmp[..2 * n]);
+                self.stats.exact_steps += 1;
+                self.mem.f0_valid = false;
+                self.mem.just_toggled = None;
+                Self::check_finite(&state.y, t1)?;
+                obs.point(t1, &state.y, &state.active);
+                return Ok(());
+            }
         }
         let substeps = set.substeps;
         let hs = h / substeps as Real;
@@ -164,7 +239,7 @@ impl Stepper<'_> {
             let bj = if j == substeps { h } else { j as Real * hs };
             loop {
                 let Some(&(te, _)) = self.s.toggles.get(next).filter(|e| e.0 <= bj) else {
-                    self.straight_piece(state, a, bj);
+                    self.straight_piece(state, seg, a, bj);
                     a = bj;
                     let t = if j == substeps { t1 } else { t0 + bj };
                     Self::check_finite(&state.y, t)?;
@@ -172,7 +247,7 @@ impl Stepper<'_> {
                     break;
                 };
                 if te > a {
-                    self.straight_piece(state, a, te);
+                    self.straight_piece(state, seg, a, te);
                     a = te;
                 }
                 let t = if te >= h { t1 } else { t0 + te };
@@ -197,62 +272,44 @@ impl Stepper<'_> {
         Ok(())
     }
 
-    /// [a, b] (times from the env step's start, whose state is `Scratch::y0`) with the switches
-    /// held: p, gamma and the effort at b in closed form, zeta by one RK4 step of eq. (10) forced
-    /// by eq. (8) at the positions on the segments.
-    fn straight_piece(&mut self, state: &mut WorldState, a: Real, b: Real) {
-        let (sc, inputs) = (self.sc, self.inputs);
+    /// [a, b] (times from the env step's start) with the switches held: p, gamma and the
+    /// effort at b in closed form, zeta by one RK4 step of eq. (10) forced by eq. (8) at the
+    /// positions on the segments (unforced while no switch is on).
+    fn straight_piece(&mut self, state: &mut WorldState, seg: Segments, a: Real, b: Real) {
+        {
+            let s = &*self.s;
+            closed_form(self.set.layout, &s.y0, &s.vs, seg, b, &mut state.y);
+        }
+        let sc = self.sc;
         let l: Layout = self.set.layout;
         let n = l.n;
         let s = &mut *self.s;
-        let y0 = &s.y0;
-        let p0 = l.p(y0);
-        let g = &sc.gains;
-        // Eq. (1): p_i(b) = p_i(0) + b v_i. Eq. (6): dgamma/dt = goal - centroid(t), the centroid
-        // moving at the mean velocity. Effort: its rate sum |v_i|^2 is constant.
-        let (mut vbar, mut effort_rate) = (Vec2::zeros(), 0.0);
-        for (i, &u) in inputs.iter().enumerate() {
-            let v = velocity(u);
-            let p = p0[i] + b * v;
-            state.y[2 * i] = p.x;
-            state.y[2 * i + 1] = p.y;
-            vbar += v;
-            effort_rate += v.norm_squared();
-        }
-        vbar /= n as Real;
-        let rate0 = sc.goal - centroid(p0);
-        let gamma = l.gamma_of(y0) + b * rate0 - (0.5 * b * b) * vbar;
-        state.y[l.gamma()] = gamma.x;
-        state.y[l.gamma() + 1] = gamma.y;
-        state.y[l.effort()] = y0[l.effort()] + b * effort_rate;
-        // Eq. (10) by RK4 over tau = b - a: the forcing at a, the midpoint and b.
+        let p0 = l.p(&s.y0);
         let tau = b - a;
         let [k1, k2, k3, k4, fa, fm, fb] = &mut s.k;
         let (fa, fm, fb) = (v2(fa, n), v2(fm, n), v2(fb, n));
-        forcing(sc, p0, inputs, &state.active, a, fa);
-        forcing(sc, p0, inputs, &state.active, 0.5 * (a + b), fm);
-        forcing(sc, p0, inputs, &state.active, b, fb);
+        let forced = state.active.contains(&true);
+        if forced {
+            forcing(sc, p0, &s.vs, &state.active, a, fa);
+            forcing(sc, p0, &s.vs, &state.active, 0.5 * (a + b), fm);
+            forcing(sc, p0, &s.vs, &state.active, b, fb);
+        }
         let (k1, k2, k3, k4) = (v2(k1, n), v2(k2, n), v2(k3, n), v2(k4, n));
-        let zt: &mut [Vec2] = bytemuck::cast_slice_mut(&mut s.ytmp[..2 * n]);
+        let zt = v2(&mut s.ytmp, n);
         let z: &mut [Vec2] = bytemuck::cast_slice_mut(&mut state.y[l.zeta()..l.gamma()]);
-        let rate = |z: &[Vec2], f: &[Vec2], k: &mut [Vec2]| {
-            for i in 0..n {
-                k[i] = zeta_rate(i, z, &sc.graph, f[i], g.c_zeta);
-            }
-        };
-        rate(z, fa, k1);
+        zeta_rates(sc, z, f_of(fa, forced), k1);
         for i in 0..n {
             zt[i] = z[i] + (0.5 * tau) * k1[i];
         }
-        rate(zt, fm, k2);
+        zeta_rates(sc, zt, f_of(fm, forced), k2);
         for i in 0..n {
             zt[i] = z[i] + (0.5 * tau) * k2[i];
         }
-        rate(zt, fm, k3);
+        zeta_rates(sc, zt, f_of(fm, forced), k3);
         for i in 0..n {
             zt[i] = z[i] + tau * k3[i];
         }
-        rate(zt, fb, k4);
+        zeta_rates(sc, zt, f_of(fb, forced), k4);
         for i in 0..n {
             z[i] += (tau / 6.0) * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]);
         }
@@ -379,5 +436,83 @@ mod against_dopri5 {
         // Positions to rounding; zeta within RK4's error at 8 substeps (5e-10 here).
         assert!(err < 1e-8, "worst relative error {err:e}");
         assert_eq!(ours.active, reference.active);
+    }
+}
+
+#[cfg(test)]
+mod free_space {
+    use crate::integrate::{Integrator, NoObserver, WorldState};
+    use crate::model::dynamics::AgentInput;
+    use crate::scenario::{builtin, Method, Scenario};
+    use crate::{Real, Vec2};
+
+    fn far(method: Method, exact: bool) -> Scenario {
+        let mut spec = builtin::load("paper_fig1_v0").unwrap().spec().clone();
+        for o in &mut spec.obstacles {
+            o.center = [o.center[0] - 100.0, o.center[1] - 100.0];
+        }
+        spec.sim.integrator = method;
+        spec.sim.exact_free_space = exact;
+        spec.sim.rtol = 1e-13;
+        spec.sim.atol = 1e-15;
+        Scenario::new(spec).unwrap()
+    }
+
+    #[test]
+    fn a_straight_step_that_meets_no_annulus_is_exact() {
+        // Mode replace under RK4, no annulus within reach: every step closed form (zeta from
+        // e^{Ah}), equal to dopri5 at rtol 1e-13 with the exact step off.
+        let (ours, reference) = (far(Method::Rk4, true), far(Method::Dopri5, false));
+        let inputs: Vec<AgentInput> =
+            (0..3).map(|i| AgentInput::Replace(Vec2::new(1.5 - i as Real, 0.5 * i as Real - 2.0))).collect();
+        let (mut io, mut ir) = (Integrator::new(&ours), Integrator::new(&reference));
+        let mut yo = WorldState::initial(&ours);
+        for (k, x) in yo.y[6..14].iter_mut().enumerate() {
+            *x = 0.3 * k as Real - 1.0;
+        }
+        let mut yr = yo.clone();
+        for _ in 0..200 {
+            io.advance(&ours, &mut yo, &inputs, &mut NoObserver).unwrap();
+            ir.advance(&reference, &mut yr, &inputs, &mut NoObserver).unwrap();
+        }
+        assert_eq!((io.stats.exact_steps, io.stats.straight_steps, io.stats.rhs_evals), (200, 0, 0), "{:?}", io.stats);
+        for (k, (a, b)) in yo.y.iter().zip(&yr.y).enumerate() {
+            assert!((a - b).abs() < 1e-10 * (1.0 + b.abs()), "y[{k}] = {a} vs dopri5 {b}");
+        }
+    }
+
+    /// Counts the points; wants the inner ones.
+    #[derive(Default)]
+    struct Points(usize);
+    impl crate::integrate::Observer for Points {
+        fn point(&mut self, _: Real, _: &[Real], _: &[bool]) {
+            self.0 += 1;
+        }
+        fn crossing(&mut self, _: crate::integrate::Crossing) {}
+        fn wants_substep_points(&self) -> bool {
+            true
+        }
+    }
+
+    #[test]
+    fn the_trajectory_does_not_depend_on_whether_the_observer_wants_the_inner_points() {
+        // paper_fig1 with the robots driven through the obstacles and out (exact steps far
+        // off, straight pieces near): the same bits with and without the inner points, and
+        // the observer sees every substep's end.
+        let sc = builtin::load("paper_fig1_v0").unwrap();
+        let (mut a, mut b) = (Integrator::new(&sc), Integrator::new(&sc));
+        let (mut ya, mut yb) = (WorldState::initial(&sc), WorldState::initial(&sc));
+        let mut pts = Points::default();
+        for k in 0..300 {
+            let v = Vec2::new(0.0, if k < 150 { -2.0 } else { 2.0 });
+            let inputs = [AgentInput::Replace(v), AgentInput::Replace(0.5 * v), AgentInput::Replace(-v)];
+            a.invalidate();
+            b.invalidate();
+            a.advance(&sc, &mut ya, &inputs, &mut NoObserver).unwrap();
+            b.advance(&sc, &mut yb, &inputs, &mut pts).unwrap();
+            assert_eq!(ya, yb, "step {k}");
+        }
+        assert!(a.stats.exact_steps > 50 && a.stats.straight_steps > 50 && a.stats.crossings > 0, "{:?}", a.stats);
+        assert!(pts.0 as u64 >= 300 * sc.sim().substeps as u64, "{} points", pts.0);
     }
 }
