@@ -473,19 +473,17 @@ fn apply(m: &Map, z: &[Real], y: &[Real], out: &mut [Real]) {
     out[e] = y[e] + effort;
 }
 
-/// Eq. (10) with alpha = 0: the zeta rows of a step map applied to y (N points into `zeta`),
-/// false (nothing written) if a zeta row reads a state other than zeta.
+/// Eq. (10) with alpha = 0: the zeta rows of a step map applied to y (N points into `zeta`);
+/// false (`zeta` unspecified) if a zeta row reads a state other than zeta.
 fn zeta_rows(m: &Map, n: usize, y: &[Real], zeta: &mut [Vec2]) -> bool {
     let d = Dims { n };
-    let yp: &[[Real; 2]] = bytemuck::cast_slice(&y[..2 * d.dynamic()]);
-    let rows = d.zeta()..d.gamma();
-    if m.phi[m.phi_start[rows.start]..m.phi_start[rows.end]].iter().any(|&(c, _)| !rows.contains(&c)) {
-        return false;
-    }
-    for (r, z) in rows.zip(zeta.iter_mut()) {
+    let yz: &[[Real; 2]] = bytemuck::cast_slice(&y[2 * d.zeta()..2 * d.gamma()]);
+    let rows = &m.phi_start[d.zeta()..=d.gamma()];
+    for (w, z) in rows.windows(2).zip(zeta.iter_mut()) {
         let (mut sx, mut sy) = (0.0, 0.0);
-        for &(c, a) in &m.phi[m.phi_start[r]..m.phi_start[r + 1]] {
-            let yc = yp[c];
+        for &(c, a) in &m.phi[w[0]..w[1]] {
+            // Columns below zeta's are wrapped to large indices, so one check covers both ends.
+            let Some(yc) = yz.get(c.wrapping_sub(n)) else { return false };
             sx += a * yc[0];
             sy += a * yc[1];
         }
@@ -648,8 +646,8 @@ impl ExactStep {
 
     /// Eq. (10) with alpha = 0 over the whole step, for a step whose robots all move straight
     /// and meet no annulus (`straight.rs` has shown it): zeta(h) = the zeta rows of e^{Ah}
-    /// applied to y, into `zeta` (N points). Counts as a certified step; false (nothing
-    /// written) while the exponential may not be used yet, or if a zeta row reads a state
+    /// applied to y, into `zeta` (N points). Counts as a certified step; false (`zeta`
+    /// unspecified) while the exponential may not be used yet, or if a zeta row reads a state
     /// other than zeta (not so in mode `replace`, where eq. (10) alone drives zeta).
     pub(crate) fn free_zeta(&mut self, sc: &Scenario, y: &[Real], zeta: &mut [Vec2]) -> bool {
         if !self.after_certified(sc) {

@@ -109,15 +109,16 @@ fn forcing(sc: &Scenario, p0: &[Vec2], vs: &[Vec2], active: &[bool], t: Real, f:
 /// Eq. (10): dzeta_i/dt = c_zeta sum_j w_ij (zeta_j - zeta_i) + f_i, into `k`.
 fn zeta_rates(sc: &Scenario, z: &[Vec2], f: Option<&[Vec2]>, k: &mut [Vec2]) {
     let c = sc.gains.c_zeta;
-    for (i, ki) in k.iter_mut().enumerate() {
+    let n = z.len();
+    for (i, (ki, &zi)) in k[..n].iter_mut().zip(z).enumerate() {
         let mut acc = Vec2::zeros();
         for (j, w) in sc.graph.neighbours(i) {
-            acc += w * (z[j] - z[i]);
+            acc += w * (z[j] - zi);
         }
-        *ki = match f {
-            Some(f) => c * acc + f[i],
-            None => c * acc,
-        };
+        *ki = c * acc;
+        if let Some(f) = f {
+            *ki += f[i];
+        }
     }
 }
 
