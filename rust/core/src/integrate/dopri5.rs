@@ -81,7 +81,7 @@ pub(crate) fn dopri_error(
 impl Stepper<'_> {
     /// One Dormand-Prince trial step of size h from the state with the switch held: writes
     /// `y1` and `f1`, returns the scaled error norm.
-    fn dopri_trial(&mut self, state: &WorldState, h: Real) -> Real {
+    pub(crate) fn dopri_trial(&mut self, state: &WorldState, h: Real) -> Real {
         let (sc, inputs, active, sliding) = (self.sc, self.inputs, &state.active, self.mem.sliding_slots());
         let mut f = |y: &[Real], dy: &mut [Real]| rhs_sliding(sc, y, active, inputs, sliding, dy);
         let s = &mut *self.s;

@@ -408,11 +408,13 @@ impl Integrator {
                 st.set_rims(i, kept, t0, obs);
             }
         }
-        // Every robot on a held velocity (RK4): the crossings are known in advance, and a step
-        // that meets none is exact (`straight.rs`).
-        if set.exact_free_space && set.method == Method::Rk4 && set.m > 0 && st.moves_straight() {
+        // Every robot on a held velocity: the crossings are known in advance, and a step that
+        // meets none is exact (`straight.rs`).
+        if set.exact_free_space && set.m > 0 && st.moves_straight() {
             let e = st.fit_exact(&mut self.exact, &mut self.exact_recheck);
             st.straight_step(e, state, t0, t1, obs)?;
+            let used = self.stats.rhs_evals - evals_at_start;
+            self.stats.max_step_rhs_evals = self.stats.max_step_rhs_evals.max(used);
             state.step += 1;
             return Ok(());
         }

@@ -1,18 +1,19 @@
-//! The env step near a rim when every robot's velocity is held (mode `replace`: eq. (1) with
-//! u_i = v_i). The robots move on straight segments, so each safe-annulus crossing (the switch
-//! of eq. (8)) is a root of a quadratic in t, known before anything is integrated; gamma
-//! (eq. (6)) and the control effort are polynomials in t. Only zeta (eq. (10), forced by eq. (8)
-//! along the known path) needs a quadrature: RK4 on zeta's own equation, on the substep grid
-//! cut at the crossings. No crossing is searched for, none can be missed (a segment meets a
-//! circle at most twice), and the work is bounded: no event budget, no fallback.
+//! The env step when every robot's velocity is held (mode `replace`: eq. (1) with u_i = v_i).
+//! The robots move on straight segments, so each safe-annulus crossing (the switch of eq. (8))
+//! is a root of a quadratic in t, known before anything is integrated; gamma (eq. (6)) and the
+//! control effort are polynomials in t. A step that meets no annulus with every switch off is
+//! exact (zeta from e^{Ah}). Otherwise only zeta (eq. (10), forced by eq. (8) along the known
+//! path) needs a quadrature between the crossings: RK4 on zeta's own equation on the substep
+//! grid, or error-controlled dopri5 on the state. No crossing is searched for, none can be
+//! missed (a segment meets a circle at most twice), and there is no event budget or fallback.
 
 use super::exact::ExactStep;
 use super::{Observer, Stepper, WorldState};
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::model::avoidance::alpha_active;
 use crate::model::dynamics::{AgentInput, Layout};
 use crate::model::group::centroid;
-use crate::scenario::{Obstacle, Scenario};
+use crate::scenario::{Method, Obstacle, Scenario};
 use crate::{Real, Vec2};
 
 /// Rounding band of s = ||p - c|| - R - R_safe, relative to the coordinates' size: within it the
@@ -233,22 +234,23 @@ impl Stepper<'_> {
                 return Ok(());
             }
         }
-        let substeps = set.substeps;
-        let hs = h / substeps as Real;
+        // RK4 on the substep grid; dopri5 over the whole step, its own steps in each piece.
+        let grid = if set.method == Method::Rk4 { set.substeps } else { 1 };
+        let hs = h / grid as Real;
         let (mut a, mut next) = (0.0, 0);
-        for j in 1..=substeps {
-            let bj = if j == substeps { h } else { j as Real * hs };
+        for j in 1..=grid {
+            let bj = if j == grid { h } else { j as Real * hs };
             loop {
                 let Some(&(te, _)) = self.s.toggles.get(next).filter(|e| e.0 <= bj) else {
-                    self.straight_piece(state, seg, a, bj);
+                    self.piece(state, seg, a, bj, t0, obs)?;
                     a = bj;
-                    let t = if j == substeps { t1 } else { t0 + bj };
+                    let t = if j == grid { t1 } else { t0 + bj };
                     Self::check_finite(&state.y, t)?;
                     obs.point(t, &state.y, &state.active);
                     break;
                 };
                 if te > a {
-                    self.straight_piece(state, seg, a, te);
+                    self.piece(state, seg, a, te, t0, obs)?;
                     a = te;
                 }
                 let t = if te >= h { t1 } else { t0 + te };
@@ -262,6 +264,8 @@ impl Stepper<'_> {
                     }
                     next += 1;
                 }
+                // The field changed.
+                self.mem.f0_valid = false;
                 obs.point(t, &state.y, &state.active);
                 if te >= bj {
                     break;
@@ -270,6 +274,78 @@ impl Stepper<'_> {
         }
         self.stats.straight_steps += 1;
         self.mem.f0_valid = false;
+        Ok(())
+    }
+
+    /// [a, b] (times from the env step's start t0) with the switches held, by the scenario's
+    /// method; the points inside it reported (dopri5's accepted steps), the one at b left to
+    /// the caller.
+    fn piece<O: Observer>(
+        &mut self,
+        state: &mut WorldState,
+        seg: Segments,
+        a: Real,
+        b: Real,
+        t0: Real,
+        obs: &mut O,
+    ) -> Result<()> {
+        match self.set.method {
+            Method::Rk4 => {
+                self.straight_piece(state, seg, a, b);
+                Ok(())
+            }
+            Method::Dopri5 => self.dopri_piece(state, a, b, t0, obs),
+        }
+    }
+
+    /// [a, b] by error-controlled Dormand-Prince on the whole state with the switches held
+    /// (reference quality for zeta; p, gamma and the effort it integrates exactly, their
+    /// derivatives being polynomials of degree <= 1).
+    fn dopri_piece<O: Observer>(
+        &mut self,
+        state: &mut WorldState,
+        a: Real,
+        b: Real,
+        t0: Real,
+        obs: &mut O,
+    ) -> Result<()> {
+        let mut t = a;
+        while t < b {
+            self.check_budget(t0 + t)?;
+            if !self.mem.f0_valid {
+                self.eval_f0(state);
+            }
+            let rest = b - t;
+            let mut h = self.mem.h_adapt.min(rest);
+            // Avoid a sliver step at the end of the piece.
+            if rest - h < 1e-3 * h {
+                h = rest;
+            }
+            if h <= 1e-13 * (1.0 + (t0 + t).abs()) && h < rest {
+                return Err(Error::Diverged { time: t0 + t, message: format!("step size underflow (h = {h:e})") });
+            }
+            let err = self.dopri_trial(state, h);
+            if !err.is_finite() || err > 1.0 {
+                self.stats.rejected += 1;
+                let f = if err.is_finite() { (0.9 * err.powf(-0.2)).max(0.2) } else { 0.2 };
+                self.mem.h_adapt = h * f;
+                continue;
+            }
+            self.stats.steps += 1;
+            let grow = if err > 0.0 { (0.9 * err.powf(-0.2)).clamp(0.2, 5.0) } else { 5.0 };
+            std::mem::swap(&mut state.y, &mut self.s.y1);
+            std::mem::swap(&mut self.s.f0, &mut self.s.f1);
+            if h < rest || grow < 1.0 {
+                self.mem.h_adapt = h * grow;
+            }
+            if h == rest {
+                break;
+            }
+            t += h;
+            Self::check_finite(&state.y, t0 + t)?;
+            obs.point(t0 + t, &state.y, &state.active);
+        }
+        self.mem.just_toggled = None;
         Ok(())
     }
 
@@ -426,17 +502,27 @@ mod against_dopri5 {
             s.max_events = 1000;
         });
         let (reference, ref_x, _) = run(&refsc, 400);
-        assert!(st.straight_steps > 20 && ours_x.len() > 20, "{st:?}, {} crossings", ours_x.len());
-        assert_eq!(ours_x.len(), ref_x.len());
-        for (a, b) in ours_x.iter().zip(&ref_x) {
-            assert!(a.agent == b.agent && a.obstacle == b.obstacle && a.entering == b.entering, "{a:?} vs {b:?}");
-            // The reference locates to 1e-12 s (`events::EVENT_TIME_TOL`).
-            assert!((a.time - b.time).abs() < 1e-11, "{a:?} vs {b:?}");
+        // RK4 (the default) and dopri5 at its default tolerances, both on the straight step.
+        let dp = with(&base, |s| s.integrator = Method::Dopri5);
+        let (ours_dp, ours_dp_x, st_dp) = run(&dp, 400);
+        for (name, (y, xs, st), tol) in
+            [("rk4", (&ours, &ours_x, &st), 1e-8), ("dopri5", (&ours_dp, &ours_dp_x, &st_dp), 1e-8)]
+        {
+            assert!(st.straight_steps > 20 && xs.len() > 20, "{name}: {st:?}, {} crossings", xs.len());
+            assert_eq!(st.fallback_steps, 0, "{name}");
+            assert_eq!(xs.len(), ref_x.len(), "{name}");
+            for (a, b) in xs.iter().zip(&ref_x) {
+                assert!(a.agent == b.agent && a.obstacle == b.obstacle && a.entering == b.entering, "{a:?} vs {b:?}");
+                // The reference locates to 1e-12 s (`events::EVENT_TIME_TOL`).
+                assert!((a.time - b.time).abs() < 1e-11, "{name}: {a:?} vs {b:?}");
+            }
+            let err = y.y.iter().zip(&reference.y).map(|(a, b)| (a - b).abs() / (1.0 + b.abs())).fold(0.0, Real::max);
+            eprintln!("{name}: worst relative error {err:e}, {st:?}");
+            // Positions to rounding; zeta within RK4's error at 8 substeps (5e-10 here), or
+            // dopri5's tolerance.
+            assert!(err < tol, "{name}: worst relative error {err:e}");
+            assert_eq!(y.active, reference.active, "{name}");
         }
-        let err = ours.y.iter().zip(&reference.y).map(|(a, b)| (a - b).abs() / (1.0 + b.abs())).fold(0.0, Real::max);
-        // Positions to rounding; zeta within RK4's error at 8 substeps (5e-10 here).
-        assert!(err < 1e-8, "worst relative error {err:e}");
-        assert_eq!(ours.active, reference.active);
     }
 }
 
