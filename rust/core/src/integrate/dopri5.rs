@@ -92,6 +92,32 @@ impl Stepper<'_> {
         dopri_error(&s.k, &s.f1, &state.y, &s.y1, h, self.set.atol, self.set.rtol)
     }
 
+    /// The size of the next trial step at t with `rest` of the stretch left: the adapted size,
+    /// or the rest rather than leave a sliver; Err on underflow.
+    pub(crate) fn trial_size(&self, t: Real, rest: Real) -> Result<Real> {
+        let mut h = self.mem.h_adapt.min(rest);
+        if rest - h < 1e-3 * h {
+            h = rest;
+        }
+        if h <= 1e-13 * (1.0 + t.abs()) && h < rest {
+            return Err(Error::Diverged { time: t, message: format!("step size underflow (h = {h:e})") });
+        }
+        Ok(h)
+    }
+
+    /// A trial of size h with error norm `err`: None if rejected (the next size shrunk), else
+    /// the factor for the next size (counted as a step).
+    pub(crate) fn judge(&mut self, h: Real, err: Real) -> Option<Real> {
+        if !err.is_finite() || err > 1.0 {
+            self.stats.rejected += 1;
+            let f = if err.is_finite() { (0.9 * err.powf(-0.2)).max(0.2) } else { 0.2 };
+            self.mem.h_adapt = h * f;
+            return None;
+        }
+        self.stats.steps += 1;
+        Some(if err > 0.0 { (0.9 * err.powf(-0.2)).clamp(0.2, 5.0) } else { 5.0 })
+    }
+
     /// Integrates [ta, tb] with error-controlled Dormand-Prince, locating crossings.
     pub(crate) fn dopri_segment<O: Observer>(
         &mut self,
@@ -125,24 +151,10 @@ impl Stepper<'_> {
                 self.fallback(state, t, tb, nsub, obs)?;
                 break;
             }
-            let mut h = self.mem.h_adapt.min(rest);
-            // Avoid a sliver step at the end of the env step.
-            if rest - h < 1e-3 * h {
-                h = rest;
-            }
-            if h <= 1e-13 * (1.0 + t.abs()) && h < rest {
-                return Err(Error::Diverged { time: t, message: format!("step size underflow (h = {h:e})") });
-            }
+            let h = self.trial_size(t, rest)?;
             let err = self.dopri_trial(state, h);
-            if !err.is_finite() || err > 1.0 {
-                self.stats.rejected += 1;
-                let f = if err.is_finite() { (0.9 * err.powf(-0.2)).max(0.2) } else { 0.2 };
-                self.mem.h_adapt = h * f;
-                continue;
-            }
-            self.stats.steps += 1;
+            let Some(grow) = self.judge(h, err) else { continue };
             let found = self.find_crossing(&state.y, h, &state.active);
-            let grow = if err > 0.0 { (0.9 * err.powf(-0.2)).clamp(0.2, 5.0) } else { 5.0 };
             match found {
                 None => {
                     std::mem::swap(&mut state.y, &mut self.s.y1);

@@ -9,7 +9,7 @@
 
 use super::exact::ExactStep;
 use super::{Observer, Stepper, WorldState};
-use crate::error::{Error, Result};
+use crate::error::Result;
 use crate::model::avoidance::alpha_active;
 use crate::model::dynamics::{AgentInput, Layout};
 use crate::model::group::centroid;
@@ -316,23 +316,9 @@ impl Stepper<'_> {
                 self.eval_f0(state);
             }
             let rest = b - t;
-            let mut h = self.mem.h_adapt.min(rest);
-            // Avoid a sliver step at the end of the piece.
-            if rest - h < 1e-3 * h {
-                h = rest;
-            }
-            if h <= 1e-13 * (1.0 + (t0 + t).abs()) && h < rest {
-                return Err(Error::Diverged { time: t0 + t, message: format!("step size underflow (h = {h:e})") });
-            }
+            let h = self.trial_size(t0 + t, rest)?;
             let err = self.dopri_trial(state, h);
-            if !err.is_finite() || err > 1.0 {
-                self.stats.rejected += 1;
-                let f = if err.is_finite() { (0.9 * err.powf(-0.2)).max(0.2) } else { 0.2 };
-                self.mem.h_adapt = h * f;
-                continue;
-            }
-            self.stats.steps += 1;
-            let grow = if err > 0.0 { (0.9 * err.powf(-0.2)).clamp(0.2, 5.0) } else { 5.0 };
+            let Some(grow) = self.judge(h, err) else { continue };
             std::mem::swap(&mut state.y, &mut self.s.y1);
             std::mem::swap(&mut self.s.f0, &mut self.s.f1);
             if h < rest || grow < 1.0 {
