@@ -336,13 +336,30 @@ impl Stepper<'_> {
     }
 
     /// [a, b] (times from the env step's start) with the switches held: p, gamma and the
-    /// effort at b in closed form, zeta by one RK4 step of eq. (10) forced by eq. (8) at the
-    /// positions on the segments (unforced while no switch is on).
+    /// effort at b in closed form, zeta by RK4 on eq. (10) forced by eq. (8) at the positions on
+    /// the segments (unforced while no switch is on): one step, or [`refinement`]'s where a
+    /// segment nears an obstacle's boundary.
     fn straight_piece(&mut self, state: &mut WorldState, seg: Segments, a: Real, b: Real) {
         {
             let s = &*self.s;
             closed_form(self.set.layout, &s.y0, &s.vs, seg, b, &mut state.y);
         }
+        let forced = state.active.contains(&true);
+        let k = if forced {
+            refinement(self.sc, self.set.layout.p(&self.s.y0), &self.s.vs, &state.active, a, b)
+        } else {
+            1
+        };
+        for j in 0..k {
+            let ta = if j == 0 { a } else { a + (b - a) * (j as Real / k as Real) };
+            let tb = if j + 1 == k { b } else { a + (b - a) * ((j + 1) as Real / k as Real) };
+            self.rk4_zeta(state, ta, tb, forced);
+        }
+        self.mem.just_toggled = None;
+    }
+
+    /// One RK4 step of eq. (10) over [a, b] on the segments, forced (eq. (8)) if `forced`.
+    fn rk4_zeta(&mut self, state: &mut WorldState, a: Real, b: Real, forced: bool) {
         let sc = self.sc;
         let l: Layout = self.set.layout;
         let n = l.n;
@@ -351,7 +368,6 @@ impl Stepper<'_> {
         let tau = b - a;
         let [k1, k2, k3, k4, fa, fm, fb] = &mut s.k;
         let (fa, fm, fb) = (v2(fa, n), v2(fm, n), v2(fb, n));
-        let forced = state.active.contains(&true);
         if forced {
             forcing(sc, p0, &s.vs, &state.active, a, fa);
             forcing(sc, p0, &s.vs, &state.active, 0.5 * (a + b), fm);
@@ -376,7 +392,56 @@ impl Stepper<'_> {
         for i in 0..n {
             z[i] += (tau / 6.0) * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]);
         }
-        self.mem.just_toggled = None;
+    }
+}
+
+/// Steps per unit of (distance travelled / distance to the obstacle's boundary) in
+/// [`refinement`]: eq. (8)'s alpha = n / |d| varies on the scale |d|, so RK4 resolves it once
+/// a step moves the robot a small fraction of |d|.
+const STEPS_PER_SCALE: Real = 8.0;
+
+/// Most RK4 steps one piece is split into (bounded work: a piece of 1.25 ms at 10 m/s across
+/// the boundary asks for 100).
+const MAX_REFINEMENT: usize = 256;
+
+/// Eq. (8) near an obstacle's boundary: the RK4 steps [a, b] needs so that no robot with an
+/// annulus on moves more than 1 / [`STEPS_PER_SCALE`] of its distance to that obstacle's
+/// boundary, or to its centre, where the normal turns (at least `MIN_DISTANCE`, where the
+/// barrier saturates), in one step. 1 away from
+/// the boundaries (the annulus is R_safe wide: 0.5 m in the paper), many where a robot in mode
+/// `replace` drives into or through an obstacle, where alpha peaks at 1.5 / `MIN_DISTANCE`.
+fn refinement(sc: &Scenario, p0: &[Vec2], vs: &[Vec2], active: &[bool], a: Real, b: Real) -> usize {
+    let m = sc.num_obstacles();
+    let mut k: Real = 1.0;
+    for (i, (&p0, &v)) in p0.iter().zip(vs).enumerate() {
+        let travel = v.norm() * (b - a);
+        if travel == 0.0 {
+            continue;
+        }
+        let on_i = &active[i * m..(i + 1) * m];
+        for (o, _) in sc.obstacles.iter().zip(on_i).filter(|(_, &on)| on) {
+            // |d| = | ||p(t) - c|| - R | over the segment: 0 if it crosses the circle, else the
+            // nearer of its nearest point and its ends.
+            let (pa, pb) = (p0 + a * v - o.center, p0 + b * v - o.center);
+            let seg = pb - pa;
+            let t = (-pa.dot(&seg) / seg.norm_squared()).clamp(0.0, 1.0);
+            let near = (pa + t * seg).norm();
+            let far = pa.norm().max(pb.norm());
+            let d = if near <= o.radius && o.radius <= far {
+                0.0
+            } else {
+                (near - o.radius).abs().min((far - o.radius).abs())
+            };
+            // Near the centre the normal n turns on the scale of the distance to it.
+            let scale = d.min(near).max(crate::model::avoidance::MIN_DISTANCE);
+            k = k.max((STEPS_PER_SCALE * travel / scale).ceil());
+        }
+    }
+    // NaN (a non-finite state) takes one step, and the state check reports it.
+    if k.is_nan() {
+        1
+    } else {
+        (k as usize).min(MAX_REFINEMENT)
     }
 }
 
@@ -452,6 +517,12 @@ mod against_dopri5 {
     /// i mod m, clear of the obstacle itself: towards a point 2.5 m on one side of it, then on
     /// the other (every 0.6 s), at 6 m/s, turned by a pseudo-random angle each step.
     fn run(sc: &Scenario, steps: u64) -> (WorldState, Vec<Crossing>, crate::integrate::Stats) {
+        run_with(sc, steps, 0.3)
+    }
+
+    /// [`run`] with the paths `lateral` R_safe off the obstacles' centre line plus their
+    /// radius (negative: through the obstacles).
+    fn run_with(sc: &Scenario, steps: u64, lateral: Real) -> (WorldState, Vec<Crossing>, crate::integrate::Stats) {
         let mut integ = Integrator::new(sc);
         let mut state = WorldState::initial(sc);
         let mut log = Log::default();
@@ -462,7 +533,8 @@ mod against_dopri5 {
                 .map(|i| {
                     let side = if (k / 60) % 2 == 0 { 1.0 } else { -1.0 };
                     let o = &sc.obstacles[i % m];
-                    let target = o.center + Vec2::new(side * 2.5, o.radius + 0.3 * sc.r_safe);
+                    let off = if lateral < 0.0 { 0.0 } else { o.radius + lateral * sc.r_safe };
+                    let target = o.center + Vec2::new(side * 2.5, off);
                     let d = (target - p[i]).normalize();
                     let th = 0.1 * (((k * 7919 + i as u64 * 104729) % 1000) as Real / 1000.0 - 0.5);
                     let (c, s) = (th.cos(), th.sin());
@@ -474,6 +546,28 @@ mod against_dopri5 {
             integ.advance(sc, &mut state, &inputs, &mut log).unwrap();
         }
         (state, log.0, integ.stats)
+    }
+
+    #[test]
+    fn zeta_stays_accurate_when_a_robot_drives_through_an_obstacle() {
+        // Through the obstacles (near their centres): eq. (8)'s alpha peaks at 1.5 /
+        // MIN_DISTANCE on each boundary and its normal turns at the centre. RK4 in one step
+        // per substep was 14% off in zeta here after 4 s; the refined pieces follow the
+        // converged reference.
+        let base = builtin::load("paper_fig1_v0").unwrap();
+        let (ours, _, st) = run_with(&base, 400, -1.0);
+        let refsc = with(&base, |s| {
+            s.integrator = Method::Dopri5;
+            s.rtol = 1e-12;
+            s.atol = 1e-12;
+            s.exact_free_space = false;
+            s.max_events = 1000;
+        });
+        let (reference, _, _) = run_with(&refsc, 400, -1.0);
+        assert!(st.straight_steps > 100, "{st:?}");
+        let err = ours.y.iter().zip(&reference.y).map(|(a, b)| (a - b).abs() / (1.0 + b.abs())).fold(0.0, Real::max);
+        // 8.4e-7 at STEPS_PER_SCALE = 8 (1.2e-5 at 4).
+        assert!(err < 2e-6, "worst relative error {err:e}: {:?} vs {:?}", ours.y, reference.y);
     }
 
     #[test]
@@ -503,7 +597,6 @@ mod against_dopri5 {
                 assert!((a.time - b.time).abs() < 1e-11, "{name}: {a:?} vs {b:?}");
             }
             let err = y.y.iter().zip(&reference.y).map(|(a, b)| (a - b).abs() / (1.0 + b.abs())).fold(0.0, Real::max);
-            eprintln!("{name}: worst relative error {err:e}, {st:?}");
             // Positions to rounding; zeta within RK4's error at 8 substeps (5e-10 here), or
             // dopri5's tolerance.
             assert!(err < tol, "{name}: worst relative error {err:e}");
