@@ -198,8 +198,10 @@ impl Stepper<'_> {
                     s.toggles.extend(ts[..nt].iter().map(|&t| (t, pair)));
                 }
             }
-            // Time order; a pair's own toggles are in time order already and keep it.
-            s.toggles.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+            // Time order, then pair: a total order in which only equal entries tie, so the
+            // unstable sort (no allocation, unlike the stable one beyond 20 entries) is
+            // deterministic; a pair's own toggles stay in time order.
+            s.toggles.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
             Segments { rate0: sc.goal - centroid(p0s), vbar: vbar / n as Real, effort_rate }
         };
         // No crossing and every switch off: the step is linear, exact in closed form. An
