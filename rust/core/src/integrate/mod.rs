@@ -21,7 +21,7 @@
 //! | `rk4.rs` | classic RK4 at a fixed substep, and the switch-at-every-stage fallback |
 //! | `dopri5.rs` | error-controlled Dormand-Prince 5(4) |
 //! | `exact.rs` | the exact step where no robot can reach a safe annulus: the closed loop is linear there |
-//! | `straight.rs` | the step near a rim when every robot's velocity is held: crossings from quadratics |
+//! | `straight.rs` | the step when every robot's velocity is held: crossings from quadratics, only zeta integrated |
 //! | `events.rs` | crossing detection (Hermite interpolant), location (Illinois), the shared crossing handler |
 //! | `scratch.rs` | the work vectors ([`Scratch`]) |
 
