@@ -355,13 +355,16 @@ impl Stepper<'_> {
         for j in 0..k {
             let ta = if j == 0 { a } else { a + (b - a) * (j as Real / k as Real) };
             let tb = if j + 1 == k { b } else { a + (b - a) * ((j + 1) as Real / k as Real) };
-            self.rk4_zeta(state, ta, tb, forced);
+            // A refined piece's steps meet: the forcing at a step's end is the next one's start.
+            self.rk4_zeta(state, ta, tb, forced, j > 0);
         }
         self.mem.just_toggled = None;
     }
 
-    /// One RK4 step of eq. (10) over [a, b] on the segments, forced (eq. (8)) if `forced`.
-    fn rk4_zeta(&mut self, state: &mut WorldState, a: Real, b: Real, forced: bool) {
+    /// One RK4 step of eq. (10) over [a, b] on the segments, forced (eq. (8)) if `forced`;
+    /// `fa_known`: the forcing at a is in `Scratch::k[4]` already (the previous step's end,
+    /// which this step leaves there in turn).
+    fn rk4_zeta(&mut self, state: &mut WorldState, a: Real, b: Real, forced: bool, fa_known: bool) {
         let sc = self.sc;
         let l: Layout = self.set.layout;
         let n = l.n;
@@ -371,7 +374,9 @@ impl Stepper<'_> {
         let [k1, k2, k3, k4, fa, fm, fb] = &mut s.k;
         let (fa, fm, fb) = (v2(fa, n), v2(fm, n), v2(fb, n));
         if forced {
-            forcing(sc, p0, &s.vs, &state.active, a, fa);
+            if !fa_known {
+                forcing(sc, p0, &s.vs, &state.active, a, fa);
+            }
             forcing(sc, p0, &s.vs, &state.active, 0.5 * (a + b), fm);
             forcing(sc, p0, &s.vs, &state.active, b, fb);
         }
@@ -393,6 +398,9 @@ impl Stepper<'_> {
         zeta_rates(sc, zt, f_of(fb, forced), k4);
         for i in 0..n {
             z[i] += (tau / 6.0) * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]);
+        }
+        if forced {
+            s.k.swap(4, 6);
         }
     }
 }
@@ -550,6 +558,22 @@ mod against_dopri5 {
         (state, log.0, integ.stats)
     }
 
+    /// The reference: dopri5 at rtol 1e-12 with the exact and straight steps off.
+    fn converged(base: &Scenario) -> Scenario {
+        with(base, |s| {
+            s.integrator = Method::Dopri5;
+            s.rtol = 1e-12;
+            s.atol = 1e-12;
+            s.exact_free_space = false;
+            s.max_events = 1000;
+        })
+    }
+
+    /// The worst of |a - b| / (1 + |b|).
+    fn worst(a: &[Real], b: &[Real]) -> Real {
+        a.iter().zip(b).map(|(a, b)| (a - b).abs() / (1.0 + b.abs())).fold(0.0, Real::max)
+    }
+
     #[test]
     fn zeta_stays_accurate_when_a_robot_drives_through_an_obstacle() {
         // Through the obstacles (near their centres): eq. (8)'s alpha peaks at 1.5 /
@@ -558,16 +582,10 @@ mod against_dopri5 {
         // converged reference.
         let base = builtin::load("paper_fig1_v0").unwrap();
         let (ours, _, st) = run_with(&base, 400, -1.0);
-        let refsc = with(&base, |s| {
-            s.integrator = Method::Dopri5;
-            s.rtol = 1e-12;
-            s.atol = 1e-12;
-            s.exact_free_space = false;
-            s.max_events = 1000;
-        });
+        let refsc = converged(&base);
         let (reference, _, _) = run_with(&refsc, 400, -1.0);
         assert!(st.straight_steps > 100, "{st:?}");
-        let err = ours.y.iter().zip(&reference.y).map(|(a, b)| (a - b).abs() / (1.0 + b.abs())).fold(0.0, Real::max);
+        let err = worst(&ours.y, &reference.y);
         // 8.4e-7 at STEPS_PER_SCALE = 8 (1.2e-5 at 4).
         assert!(err < 2e-6, "worst relative error {err:e}: {:?} vs {:?}", ours.y, reference.y);
     }
@@ -576,13 +594,7 @@ mod against_dopri5 {
     fn the_straight_step_matches_a_converged_dopri5_on_paths_through_the_annuli() {
         let base = builtin::load("paper_fig1_v0").unwrap();
         let (ours, ours_x, st) = run(&base, 400);
-        let refsc = with(&base, |s| {
-            s.integrator = Method::Dopri5;
-            s.rtol = 1e-12;
-            s.atol = 1e-12;
-            s.exact_free_space = false;
-            s.max_events = 1000;
-        });
+        let refsc = converged(&base);
         let (reference, ref_x, _) = run(&refsc, 400);
         // RK4 (the default) and dopri5 at its default tolerances, both on the straight step.
         let dp = with(&base, |s| s.integrator = Method::Dopri5);
@@ -598,7 +610,7 @@ mod against_dopri5 {
                 // The reference locates to 1e-12 s (`events::EVENT_TIME_TOL`).
                 assert!((a.time - b.time).abs() < 1e-11, "{name}: {a:?} vs {b:?}");
             }
-            let err = y.y.iter().zip(&reference.y).map(|(a, b)| (a - b).abs() / (1.0 + b.abs())).fold(0.0, Real::max);
+            let err = worst(&y.y, &reference.y);
             // Positions to rounding; zeta within RK4's error at 8 substeps (5e-10 here), or
             // dopri5's tolerance.
             assert!(err < tol, "{name}: worst relative error {err:e}");
