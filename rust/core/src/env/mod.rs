@@ -51,7 +51,9 @@ pub struct Env {
     init: WorldState,
     state: WorldState,
     integ: Integrator,
-    rng: ChaCha8Rng,
+    /// What a step does not touch, boxed: a batch steps B of these structs, and the hot
+    /// fields then share a few cache lines (2,384 -> about 700 bytes inline at N = 3).
+    cold: Box<Cold>,
     scratch_effort: Vec<Real>,
     scratch_min_d: Vec<Real>,
     scratch_near: observe::Near,
@@ -65,8 +67,6 @@ pub struct Env {
     ep_return: Vec<Real>,
     /// Minimum clearance of any robot over the episode so far.
     ep_min_clearance: Real,
-    /// Sums and extremes over the inner steps of one `action_repeat` step (empty without).
-    repeat: OutputBuffers,
     cycles: usize,
     prev_centroid_dist: Real,
     /// Episode ended by collision or success.
@@ -77,13 +77,21 @@ pub struct Env {
     pub success: bool,
     /// Some robot was inside an obstacle during the last step.
     pub collision: bool,
-    /// Outputs of an env stepped on its own ([`Env::step`]); empty in a batch.
-    own: OutputBuffers,
-    recorder: Option<Recorder>,
     /// Set for an env that draws a new layout from a family at each reset.
     family: Option<Arc<Family>>,
     /// Seed and draws of the current layout (family envs).
     layout: (u64, u32),
+}
+
+/// The env's fields that a batch step leaves alone (or that only some options use).
+#[derive(Clone, Debug)]
+struct Cold {
+    rng: ChaCha8Rng,
+    /// Sums and extremes over the inner steps of one `action_repeat` step (empty without).
+    repeat: OutputBuffers,
+    /// Outputs of an env stepped on its own ([`Env::step`]); empty in a batch.
+    own: OutputBuffers,
+    recorder: Option<Recorder>,
 }
 
 struct StepWatch<'a> {
@@ -161,7 +169,12 @@ impl Env {
         let state = WorldState::initial(&sc);
         let mut env = Env {
             init: state.clone(),
-            rng: ChaCha8Rng::seed_from_u64(0),
+            cold: Box::new(Cold {
+                rng: ChaCha8Rng::seed_from_u64(0),
+                repeat: if opts.action_repeat > 1 { OutputBuffers::new(1, spec.dims()) } else { OutputBuffers::default() },
+                own: OutputBuffers::new(1, spec.dims()),
+                recorder: None,
+            }),
             scratch_effort: vec![0.0; k],
             scratch_min_d: vec![0.0; n],
             scratch_near: Vec::with_capacity(m),
@@ -171,15 +184,12 @@ impl Env {
             cbf_feasible: vec![true; k],
             ep_return: vec![0.0; k],
             ep_min_clearance: Real::INFINITY,
-            repeat: if opts.action_repeat > 1 { OutputBuffers::new(1, spec.dims()) } else { OutputBuffers::default() },
             cycles: 0,
             prev_centroid_dist: 0.0,
             terminated: false,
             truncated: false,
             success: false,
             collision: false,
-            own: OutputBuffers::new(1, spec.dims()),
-            recorder: None,
             family: None,
             layout: (0, 0),
             max_cycles: r.max_cycles,
@@ -217,7 +227,7 @@ impl Env {
 
     /// Frees the env's own output buffers: a batch env writes into the batch's slices.
     pub(crate) fn drop_own_outputs(&mut self) {
-        self.own = OutputBuffers::default();
+        self.cold.own = OutputBuffers::default();
     }
 
     /// Heap and inline bytes this env holds (its scenario and spec, shared in a batch, not
@@ -226,8 +236,9 @@ impl Env {
         fn v<T>(x: &Vec<T>) -> usize {
             x.capacity() * std::mem::size_of::<T>()
         }
-        let o = &self.own;
+        let o = &self.cold.own;
         std::mem::size_of::<Env>()
+            + std::mem::size_of::<Cold>()
             + v(&self.init.y)
             + v(&self.init.active)
             + v(&self.state.y)
@@ -309,7 +320,7 @@ impl Env {
     }
     /// The outputs of the last [`Env::step`] or [`Env::reset`] (an env stepped on its own).
     pub fn outputs(&self) -> &OutputBuffers {
-        &self.own
+        &self.cold.own
     }
 
     /// Resets to the scenario's initial state, jittered by `reset_noise` with draws from a
@@ -330,25 +341,25 @@ impl Env {
     }
 
     fn with_own_outputs<R>(&mut self, f: impl FnOnce(&mut Self, &mut Outputs) -> R) -> R {
-        let mut own = std::mem::take(&mut self.own);
+        let mut own = std::mem::take(&mut self.cold.own);
         if own.obs.is_empty() {
             // A batch env stepped on its own: allocate its buffers again.
             own = OutputBuffers::new(1, self.spec.dims());
         }
         let r = f(self, &mut own.outputs());
-        self.own = own;
+        self.cold.own = own;
         r
     }
 
     /// [`Env::reset`], writing the outputs into `out` (one env's: its own, or a batch's slice).
     pub fn reset_into(&mut self, seed: Option<u64>, out: &mut Outputs) -> Result<()> {
         if let Some(s) = seed {
-            self.rng = ChaCha8Rng::seed_from_u64(s);
+            self.cold.rng = ChaCha8Rng::seed_from_u64(s);
         }
         if self.family.is_some() {
             let layout_seed = match seed {
                 Some(s) => s,
-                None => self.rng.random::<u64>(),
+                None => self.cold.rng.random::<u64>(),
             };
             self.draw_layout(layout_seed)?;
         }
@@ -357,7 +368,7 @@ impl Env {
             for i in 0..self.sc.num_agents() {
                 // Redraw while inside an obstacle (bounded: keeps the nominal start after 100).
                 for _ in 0..100 {
-                    let q = self.p0[i] + self.opts.reset_noise * Vec2::new(gauss(&mut self.rng), gauss(&mut self.rng));
+                    let q = self.p0[i] + self.opts.reset_noise * Vec2::new(gauss(&mut self.cold.rng), gauss(&mut self.cold.rng));
                     if self.sc.obstacles.iter().all(|o| boundary_distance(q, o) > 0.0) {
                         self.state.y[2 * i] = q.x;
                         self.state.y[2 * i + 1] = q.y;
@@ -381,8 +392,8 @@ impl Env {
         let p = Layout { n: self.sc.num_agents() }.p(&self.state.y);
         self.prev_centroid_dist = (centroid(p) - self.sc.goal).norm();
         if self.opts.record_metrics {
-            self.recorder = Some(Recorder::new(&self.sc, &self.state.y, &self.state.active));
-            if let Some(r) = self.recorder.as_mut() {
+            self.cold.recorder = Some(Recorder::new(&self.sc, &self.state.y, &self.state.active));
+            if let Some(r) = self.cold.recorder.as_mut() {
                 r.sample(&self.sc, 0.0, &self.state.y);
             }
         }
@@ -401,7 +412,7 @@ impl Env {
         if rep == 1 {
             return self.step_once(actions, out);
         }
-        let mut acc = std::mem::take(&mut self.repeat);
+        let mut acc = std::mem::take(&mut self.cold.repeat);
         let mut result = Ok(());
         for r in 0..rep {
             result = self.step_once(actions, out);
@@ -439,7 +450,7 @@ impl Env {
             out.collision[0] = acc.collision[0];
             self.collision = acc.collision[0];
         }
-        self.repeat = acc;
+        self.cold.repeat = acc;
         result
     }
 
@@ -503,7 +514,7 @@ impl Env {
         self.integ.invalidate();
         let mut min_d = std::mem::take(&mut self.scratch_min_d);
         min_d.iter_mut().for_each(|d| *d = Real::INFINITY);
-        let mut watch = StepWatch { sc: &self.sc, min_d: &mut min_d, rec: self.recorder.as_mut() };
+        let mut watch = StepWatch { sc: &self.sc, min_d: &mut min_d, rec: self.cold.recorder.as_mut() };
         let r = if self.integ.has_scratch() {
             self.integ.advance(&self.sc, &mut self.state, &self.inputs, &mut watch)
         } else {
@@ -518,7 +529,7 @@ impl Env {
         };
         if r.is_ok() {
             self.cycles += 1;
-            if let Some(rec) = self.recorder.as_mut() {
+            if let Some(rec) = self.cold.recorder.as_mut() {
                 rec.sample(&self.sc, self.state.step as Real * self.sc.sim().dt, &self.state.y);
             }
             let w_effort = self.sc.spec().reward.effort;
@@ -641,7 +652,7 @@ impl Env {
     /// Metrics of the episode so far, as `simulate` reports them (`record_metrics` must be on).
     pub fn episode_metrics(&self) -> Option<Metrics> {
         let t_end = self.state.step as Real * self.sc.sim().dt;
-        self.recorder.as_ref().map(|r| r.clone().finish(&self.sc, t_end, &self.state.y, self.integ.stats))
+        self.cold.recorder.as_ref().map(|r| r.clone().finish(&self.sc, t_end, &self.state.y, self.integ.stats))
     }
 
     /// Writes the global state into `out` (length `state_dim`).
