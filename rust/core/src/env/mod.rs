@@ -171,7 +171,11 @@ impl Env {
             init: state.clone(),
             cold: Box::new(Cold {
                 rng: ChaCha8Rng::seed_from_u64(0),
-                repeat: if opts.action_repeat > 1 { OutputBuffers::new(1, spec.dims()) } else { OutputBuffers::default() },
+                repeat: if opts.action_repeat > 1 {
+                    OutputBuffers::new(1, spec.dims())
+                } else {
+                    OutputBuffers::default()
+                },
                 own: OutputBuffers::new(1, spec.dims()),
                 recorder: None,
             }),
@@ -368,7 +372,8 @@ impl Env {
             for i in 0..self.sc.num_agents() {
                 // Redraw while inside an obstacle (bounded: keeps the nominal start after 100).
                 for _ in 0..100 {
-                    let q = self.p0[i] + self.opts.reset_noise * Vec2::new(gauss(&mut self.cold.rng), gauss(&mut self.cold.rng));
+                    let q = self.p0[i]
+                        + self.opts.reset_noise * Vec2::new(gauss(&mut self.cold.rng), gauss(&mut self.cold.rng));
                     if self.sc.obstacles.iter().all(|o| boundary_distance(q, o) > 0.0) {
                         self.state.y[2 * i] = q.x;
                         self.state.y[2 * i + 1] = q.y;
