@@ -47,8 +47,6 @@ pub struct Env {
     /// Shared by the envs of a batch.
     spec: Arc<EnvSpec>,
     max_cycles: usize,
-    p0: Vec<Vec2>,
-    init: WorldState,
     state: WorldState,
     integ: Integrator,
     /// What a step does not touch, boxed: a batch steps B of these structs, and the hot
@@ -58,8 +56,6 @@ pub struct Env {
     scratch_min_d: Vec<Real>,
     scratch_near: observe::Near,
     inputs: Vec<AgentInput>,
-    /// Weighted reward terms per agent, (k, Term::COUNT).
-    terms: Vec<Real>,
     /// |u applied - u requested| / u_max per agent at the last step.
     correction: Vec<Real>,
     cbf_feasible: Vec<bool>,
@@ -86,6 +82,9 @@ pub struct Env {
 /// The env's fields that a batch step leaves alone (or that only some options use).
 #[derive(Clone, Debug)]
 struct Cold {
+    /// The layout's start positions and initial state (a reset's).
+    p0: Vec<Vec2>,
+    init: WorldState,
     rng: ChaCha8Rng,
     /// Sums and extremes over the inner steps of one `action_repeat` step (empty without).
     repeat: OutputBuffers,
@@ -131,9 +130,12 @@ impl Observer for StepWatch<'_> {
     }
 }
 
+/// Most controlled agents whose step efforts [`Env::step`] keeps on the stack.
+const EFFORT_ON_STACK: usize = 16;
+
 thread_local! {
     /// Integrator work vectors of this thread, lent to the batch envs it steps.
-    static SCRATCH: std::cell::RefCell<Box<Scratch>> = std::cell::RefCell::new(Box::default());
+    static SCRATCH: std::cell::RefCell<Option<Box<Scratch>>> = const { std::cell::RefCell::new(None) };
 }
 
 impl Env {
@@ -168,8 +170,9 @@ impl Env {
         let k = r.controlled.len();
         let state = WorldState::initial(&sc);
         let mut env = Env {
-            init: state.clone(),
             cold: Box::new(Cold {
+                p0: sc.initial_positions(),
+                init: state.clone(),
                 rng: ChaCha8Rng::seed_from_u64(0),
                 repeat: if opts.action_repeat > 1 {
                     OutputBuffers::new(1, spec.dims())
@@ -179,11 +182,10 @@ impl Env {
                 own: OutputBuffers::new(1, spec.dims()),
                 recorder: None,
             }),
-            scratch_effort: vec![0.0; k],
+            scratch_effort: if k > EFFORT_ON_STACK { vec![0.0; k] } else { Vec::new() },
             scratch_min_d: vec![0.0; n],
             scratch_near: Vec::with_capacity(m),
             inputs: vec![AgentInput::Law; n],
-            terms: vec![0.0; k * Term::COUNT],
             correction: vec![0.0; k],
             cbf_feasible: vec![true; k],
             ep_return: vec![0.0; k],
@@ -197,7 +199,6 @@ impl Env {
             family: None,
             layout: (0, 0),
             max_cycles: r.max_cycles,
-            p0: sc.initial_positions(),
             integ: Integrator::new(&sc),
             state,
             spec,
@@ -243,16 +244,15 @@ impl Env {
         let o = &self.cold.own;
         std::mem::size_of::<Env>()
             + std::mem::size_of::<Cold>()
-            + v(&self.init.y)
-            + v(&self.init.active)
+            + v(&self.cold.init.y)
+            + v(&self.cold.init.active)
             + v(&self.state.y)
             + v(&self.state.active)
-            + v(&self.p0)
+            + v(&self.cold.p0)
             + v(&self.scratch_effort)
             + v(&self.scratch_min_d)
             + v(&self.scratch_near)
             + v(&self.inputs)
-            + v(&self.terms)
             + v(&self.correction)
             + v(&self.cbf_feasible)
             + v(&self.ep_return)
@@ -273,8 +273,8 @@ impl Env {
         let sc = s.scenario;
         debug_assert_eq!(sc.num_agents(), self.sc.num_agents());
         debug_assert_eq!(sc.num_obstacles(), self.sc.num_obstacles());
-        self.init = WorldState::initial(&sc);
-        self.p0 = sc.initial_positions();
+        self.cold.init = WorldState::initial(&sc);
+        self.cold.p0 = sc.initial_positions();
         // The integrator's settings and sizes are the family's, the same for every draw.
         self.max_cycles = self.opts.max_cycles.unwrap_or(sc.steps);
         self.sc = Arc::new(sc);
@@ -367,12 +367,12 @@ impl Env {
             };
             self.draw_layout(layout_seed)?;
         }
-        self.state.clone_from(&self.init);
+        self.state.clone_from(&self.cold.init);
         if self.opts.reset_noise > 0.0 {
             for i in 0..self.sc.num_agents() {
                 // Redraw while inside an obstacle (bounded: keeps the nominal start after 100).
                 for _ in 0..100 {
-                    let q = self.p0[i]
+                    let q = self.cold.p0[i]
                         + self.opts.reset_noise * Vec2::new(gauss(&mut self.cold.rng), gauss(&mut self.cold.rng));
                     if self.sc.obstacles.iter().all(|o| boundary_distance(q, o) > 0.0) {
                         self.state.y[2 * i] = q.x;
@@ -389,7 +389,6 @@ impl Env {
         self.truncated = false;
         self.success = false;
         self.collision = false;
-        self.terms.iter_mut().for_each(|r| *r = 0.0);
         self.correction.iter_mut().for_each(|r| *r = 0.0);
         self.cbf_feasible.iter_mut().for_each(|f| *f = true);
         self.ep_return.iter_mut().for_each(|r| *r = 0.0);
@@ -405,7 +404,7 @@ impl Env {
         let mut min_d = std::mem::take(&mut self.scratch_min_d);
         min_d.iter_mut().for_each(|d| *d = Real::INFINITY);
         StepWatch { sc: &self.sc, min_d: &mut min_d, rec: None }.point(0.0, &self.state.y, &self.state.active);
-        self.finish_outputs(&min_d, false, out);
+        self.finish_outputs(&min_d, None, out);
         self.scratch_min_d = min_d;
         Ok(())
     }
@@ -479,7 +478,11 @@ impl Env {
         }
         let u_max = self.opts.u_max;
         let scale = if self.opts.mode == Mode::Residual { self.opts.residual_scale.unwrap_or(u_max) } else { u_max };
-        let mut effort = std::mem::take(&mut self.scratch_effort);
+        // Each agent's ||u||^2, on the stack for up to EFFORT_ON_STACK agents (one cache line
+        // fewer per env step in a batch), else in the env's own vector.
+        let mut heap = std::mem::take(&mut self.scratch_effort);
+        let mut stack = [0.0; EFFORT_ON_STACK];
+        let effort: &mut [Real] = if k <= EFFORT_ON_STACK { &mut stack[..k] } else { &mut heap[..k] };
         let l = Layout { n: self.sc.num_agents() };
         let (p, zeta) = (l.p(&self.state.y), l.zetas(&self.state.y));
         let g = &self.sc.gains;
@@ -537,19 +540,17 @@ impl Env {
             if let Some(rec) = self.cold.recorder.as_mut() {
                 rec.sample(&self.sc, self.state.step as Real * self.sc.sim().dt, &self.state.y);
             }
-            let w_effort = self.sc.spec().reward.effort;
-            for (c, e) in effort.iter().enumerate() {
-                self.terms[c * Term::COUNT + Term::Effort as usize] = -w_effort * e;
-            }
-            self.finish_outputs(&min_d, true, out);
+            self.finish_outputs(&min_d, Some(effort), out);
         }
         self.scratch_min_d = min_d;
-        self.scratch_effort = effort;
+        self.scratch_effort = heap;
         r
     }
 
-    /// Every output at the current state; `stepped` is false after a reset (rewards 0).
-    fn finish_outputs(&mut self, min_d: &[Real], stepped: bool, out: &mut Outputs) {
+    /// Every output at the current state; `effort` is each agent's ||u||^2 over the step just
+    /// taken, `None` after a reset (rewards 0).
+    fn finish_outputs(&mut self, min_d: &[Real], effort: Option<&[Real]>, out: &mut Outputs) {
+        let stepped = effort.is_some();
         let n = self.sc.num_agents();
         let l = Layout { n };
         let y = &self.state.y;
@@ -578,7 +579,9 @@ impl Env {
         let (own_feasible, own_correction) = (&self.cbf_feasible[..k], &self.correction[..k]);
         let offsets = &self.sc.offsets[..n];
         let (u_max, cost_margin) = (self.opts.u_max, self.opts.cost_margin);
-        for (c, (&i, t)) in self.spec.controlled.iter().zip(self.terms[..k * T].chunks_exact_mut(T)).enumerate() {
+        // The terms go straight into the outputs (no per-env copy to keep in cache).
+        let terms = out.reward_terms[..k * T].chunks_exact_mut(T);
+        for (c, (&i, t)) in self.spec.controlled.iter().zip(terms).enumerate() {
             let (pi, di) = (p[i], min_d[i]);
             let mut fe = 0.0;
             let mut acc = Vec2::zeros();
@@ -589,8 +592,9 @@ impl Env {
                 ferr_seen = ferr_seen.max(en);
                 acc += wij * e;
             }
-            if stepped {
+            if let Some(effort) = effort {
                 t[Term::Formation as usize] = -w.formation * fe;
+                t[Term::Effort as usize] = -w.effort * effort[c];
                 t[Term::Centroid as usize] = -w.centroid * cen_d;
                 t[Term::Progress as usize] = w.progress * progress;
                 t[Term::Collision as usize] = if di < 0.0 { -w.collision } else { 0.0 };
@@ -614,11 +618,9 @@ impl Env {
         self.success = ferr < self.opts.success_tol && cen_d < self.opts.success_tol;
         // The success term needs the flag, which needs every agent's formation error.
         let bonus = if stepped && self.success { w.success } else { 0.0 };
-        let rewards = out.reward[..k].iter_mut().zip(out.reward_terms[..k * T].chunks_exact_mut(T));
-        for ((r, rt), t) in rewards.zip(self.terms[..k * T].chunks_exact_mut(T)) {
+        for (r, t) in out.reward[..k].iter_mut().zip(out.reward_terms[..k * T].chunks_exact_mut(T)) {
             t[Term::Success as usize] = bonus;
             *r = t.iter().sum();
-            rt.copy_from_slice(t);
         }
         if stepped {
             self.terminated = (self.opts.terminate_on_collision && self.collision)

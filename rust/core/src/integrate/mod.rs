@@ -244,8 +244,9 @@ impl Memory {
 #[derive(Clone, Debug)]
 pub(crate) struct Integrator {
     set: Settings,
-    /// Boxed, so that lending it to a batch env swaps a pointer, not 13 vectors.
-    s: Box<Scratch>,
+    /// Boxed, so that lending it to a batch env swaps a pointer, not 13 vectors; `None` in a
+    /// batch env, which borrows its thread's (nothing of it is read per step).
+    s: Option<Box<Scratch>>,
     mem: Memory,
     /// The exact step's system for the current scenario and input kinds.
     exact: Option<Box<ExactStep>>,
@@ -293,7 +294,7 @@ impl Integrator {
         };
         Integrator {
             set,
-            s: Box::new(Scratch::sized(layout.len(), layout.n * sc.num_obstacles())),
+            s: Some(Box::new(Scratch::sized(layout.len(), layout.n * sc.num_obstacles()))),
             mem: Memory::new(s.dt, layout.n, layout.n * sc.num_obstacles()),
             exact: None,
             exact_recheck: false,
@@ -323,24 +324,24 @@ impl Integrator {
     /// batch keeps none of its own and borrows its thread's for each step. The cached
     /// derivative is dropped, since the vectors now come from elsewhere. `other` is resized
     /// if it does not fit (the first time only, per thread and shape).
-    pub fn lend_scratch(&mut self, other: &mut Box<Scratch>) {
+    pub fn lend_scratch(&mut self, other: &mut Option<Box<Scratch>>) {
         let (len, pairs) = (self.set.layout.len(), self.pairs());
         std::mem::swap(&mut self.s, other);
-        if !self.s.fits(len, pairs) {
-            *self.s = Scratch::sized(len, pairs);
+        if !self.s.as_ref().is_some_and(|s| s.fits(len, pairs)) {
+            self.s = Some(Box::new(Scratch::sized(len, pairs)));
         }
         self.mem.f0_valid = false;
     }
 
     /// Hands the work vectors back (after [`Integrator::lend_scratch`]).
-    pub fn return_scratch(&mut self, other: &mut Box<Scratch>) {
+    pub fn return_scratch(&mut self, other: &mut Option<Box<Scratch>>) {
         std::mem::swap(&mut self.s, other);
         self.mem.f0_valid = false;
     }
 
     /// Gives up the work vectors (a batch env borrows its thread's instead).
     pub fn drop_scratch(&mut self) {
-        *self.s = Scratch::default();
+        self.s = None;
         self.mem.f0_valid = false;
     }
 
@@ -352,12 +353,12 @@ impl Integrator {
         // The work vectors (when the integrator holds its own) and the per-robot and per-pair
         // memory of the sliding treatment.
         let m = &self.mem;
-        self.s.memory_bytes() + v(&m.sliding) + v(&m.crossed_in_step) + v(&m.bounces)
+        self.s.as_ref().map_or(0, |s| s.memory_bytes()) + v(&m.sliding) + v(&m.crossed_in_step) + v(&m.bounces)
     }
 
     /// Whether the integrator holds its own work vectors.
     pub fn has_scratch(&self) -> bool {
-        self.s.fits(self.set.layout.len(), self.pairs())
+        self.s.as_ref().is_some_and(|s| s.fits(self.set.layout.len(), self.pairs()))
     }
 
     /// Forget the cached derivative (call when the state or the inputs change from outside).
@@ -377,11 +378,15 @@ impl Integrator {
         let t0 = state.step as Real * set.dt;
         let t1 = (state.step + 1) as Real * set.dt;
         let evals_at_start = self.stats.rhs_evals;
+        // Only an env without its own vectors that was not lent its thread's gets here without:
+        // it sizes its own (once).
+        let (len, pairs) = (set.layout.len(), set.layout.n * set.m);
+        let s = self.s.get_or_insert_with(|| Box::new(Scratch::sized(len, pairs)));
         let mut st = Stepper {
             set,
             sc,
             inputs,
-            s: &mut self.s,
+            s,
             mem: &mut self.mem,
             stats: &mut self.stats,
             evals_at_start,
