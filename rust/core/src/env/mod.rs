@@ -52,6 +52,8 @@ pub struct Env {
     /// What a step does not touch, boxed: a batch steps B of these structs, and the hot
     /// fields then share a few cache lines (2,384 -> about 700 bytes inline at N = 3).
     cold: Box<Cold>,
+    /// Metrics of the episode (`record_metrics`); checked at every step, so not in `cold`.
+    recorder: Option<Box<Recorder>>,
     scratch_effort: Vec<Real>,
     scratch_min_d: Vec<Real>,
     scratch_near: observe::Near,
@@ -90,7 +92,6 @@ struct Cold {
     repeat: OutputBuffers,
     /// Outputs of an env stepped on its own ([`Env::step`]); empty in a batch.
     own: OutputBuffers,
-    recorder: Option<Recorder>,
 }
 
 struct StepWatch<'a> {
@@ -180,8 +181,8 @@ impl Env {
                     OutputBuffers::default()
                 },
                 own: OutputBuffers::new(1, spec.dims()),
-                recorder: None,
             }),
+            recorder: None,
             scratch_effort: if k > EFFORT_ON_STACK { vec![0.0; k] } else { Vec::new() },
             scratch_min_d: vec![0.0; n],
             scratch_near: Vec::with_capacity(m),
@@ -396,8 +397,8 @@ impl Env {
         let p = Layout { n: self.sc.num_agents() }.p(&self.state.y);
         self.prev_centroid_dist = (centroid(p) - self.sc.goal).norm();
         if self.opts.record_metrics {
-            self.cold.recorder = Some(Recorder::new(&self.sc, &self.state.y, &self.state.active));
-            if let Some(r) = self.cold.recorder.as_mut() {
+            self.recorder = Some(Box::new(Recorder::new(&self.sc, &self.state.y, &self.state.active)));
+            if let Some(r) = self.recorder.as_mut() {
                 r.sample(&self.sc, 0.0, &self.state.y);
             }
         }
@@ -522,7 +523,7 @@ impl Env {
         self.integ.invalidate();
         let mut min_d = std::mem::take(&mut self.scratch_min_d);
         min_d.iter_mut().for_each(|d| *d = Real::INFINITY);
-        let mut watch = StepWatch { sc: &self.sc, min_d: &mut min_d, rec: self.cold.recorder.as_mut() };
+        let mut watch = StepWatch { sc: &self.sc, min_d: &mut min_d, rec: self.recorder.as_deref_mut() };
         let r = if self.integ.has_scratch() {
             self.integ.advance(&self.sc, &mut self.state, &self.inputs, &mut watch)
         } else {
@@ -537,7 +538,7 @@ impl Env {
         };
         if r.is_ok() {
             self.cycles += 1;
-            if let Some(rec) = self.cold.recorder.as_mut() {
+            if let Some(rec) = self.recorder.as_deref_mut() {
                 rec.sample(&self.sc, self.state.step as Real * self.sc.sim().dt, &self.state.y);
             }
             self.finish_outputs(&min_d, Some(effort), out);
@@ -659,7 +660,7 @@ impl Env {
     /// Metrics of the episode so far, as `simulate` reports them (`record_metrics` must be on).
     pub fn episode_metrics(&self) -> Option<Metrics> {
         let t_end = self.state.step as Real * self.sc.sim().dt;
-        self.cold.recorder.as_ref().map(|r| r.clone().finish(&self.sc, t_end, &self.state.y, self.integ.stats))
+        self.recorder.as_ref().map(|r| r.clone().finish(&self.sc, t_end, &self.state.y, self.integ.stats))
     }
 
     /// Writes the global state into `out` (length `state_dim`).

@@ -249,7 +249,7 @@ pub(crate) struct Integrator {
     s: Option<Box<Scratch>>,
     mem: Memory,
     /// The exact step's system for the current scenario and input kinds.
-    exact: Option<Box<ExactStep>>,
+    exact: Option<ExactStep>,
     /// Set by `reset`: compare the exact step's system with the scenario's graph and gains at
     /// the next step (a family env draws a new layout at each reset).
     exact_recheck: bool,
@@ -314,7 +314,7 @@ impl Integrator {
         self.exact_recheck = true;
         // A family env's exact step waits for its threshold again: an episode's trajectory
         // must not depend on the episodes before it (a reset with a seed replays a fresh env's).
-        if let Some(e) = self.exact.as_deref_mut() {
+        if let Some(e) = self.exact.as_mut() {
             e.restart();
         }
         self.stats = Stats::default();
@@ -507,16 +507,16 @@ impl Stepper<'_> {
     /// The exact step's system for this env step's input kinds (built or fetched if the kinds,
     /// or after a reset the graph and gains, changed); the kinds and held inputs are left in
     /// `Scratch::{kinds, vs}`.
-    fn fit_exact<'e>(&mut self, system: &'e mut Option<Box<ExactStep>>, recheck: &mut bool) -> &'e mut ExactStep {
+    fn fit_exact<'e>(&mut self, system: &'e mut Option<ExactStep>, recheck: &mut bool) -> &'e mut ExactStep {
         let s = &mut *self.s;
         exact::kinds_of(self.inputs, self.set.layout.n, &mut s.kinds, &mut s.vs);
         let fits = system.as_ref().is_some_and(|e| e.fits(self.sc, &s.kinds, std::mem::take(recheck)));
         if !fits {
             *recheck = false;
-            *system = Some(Box::new(ExactStep::new(self.sc, &s.kinds, self.set.dt, self.set.exact_wait)));
+            *system = None;
         }
-        // Some: set just above if it was not.
-        system.as_deref_mut().expect("the exact step's system was just set")
+        // Inline (not boxed): a batch env reads it at every step.
+        system.get_or_insert_with(|| ExactStep::new(self.sc, &s.kinds, self.set.dt, self.set.exact_wait))
     }
 
     /// One RK4 substep ending at tb in closed form, if no robot can reach a safe annulus within
