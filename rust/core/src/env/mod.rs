@@ -50,7 +50,7 @@ pub struct Env {
     state: WorldState,
     integ: Integrator,
     /// What a step does not touch, boxed: a batch steps B of these structs, and the hot
-    /// fields then share a few cache lines (2,384 -> about 700 bytes inline at N = 3).
+    /// fields then share a few cache lines (`size_of::<Env>()` 2,384 -> 848 bytes).
     cold: Box<Cold>,
     /// Metrics of the episode (`record_metrics`); checked at every step, so not in `cold`.
     recorder: Option<Box<Recorder>>,

@@ -380,7 +380,7 @@ impl Integrator {
         let evals_at_start = self.stats.rhs_evals;
         // Only an env without its own vectors that was not lent its thread's gets here without:
         // it sizes its own (once).
-        let (len, pairs) = (set.layout.len(), set.layout.n * set.m);
+        let (len, pairs) = (set.layout.len(), self.pairs());
         let s = self.s.get_or_insert_with(|| Box::new(Scratch::sized(len, pairs)));
         let mut st = Stepper {
             set,
