@@ -16,6 +16,7 @@
 
 pub mod env;
 pub mod error;
+mod hint;
 pub mod integrate;
 pub mod model;
 pub mod run;

@@ -77,6 +77,38 @@ fn batch_results_do_not_depend_on_threads_and_autoreset_happens() {
 }
 
 #[test]
+fn a_batch_too_large_for_the_caches_prefetches_and_each_env_is_its_single_run() {
+    // Leaf edges (16 envs) and the ends: the loop that asks for the next envs' lines must
+    // step every env with its own actions and outputs.
+    let sc = builtin::load("paper_fig1_v0").unwrap();
+    let o = EnvOptions { reset_noise: 0.2, max_cycles: Some(20), ..EnvOptions::default() };
+    let b = 2048;
+    let mut batch = BatchEnv::new(sc.clone(), o.clone(), b, 2, Autoreset::NextStep).unwrap();
+    assert!(batch.prefetches());
+    let k = batch.num_agents();
+    let mut out = batch.buffers();
+    let seeds: Vec<u64> = (0..b as u64).collect();
+    batch.reset(&seeds, &[], out.outputs()).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(4);
+    let actions: Vec<Vec<f64>> = (0..30).map(|_| random_actions(&mut rng, b * k * 2)).collect();
+    for a in &actions {
+        batch.step(a, out.outputs()).unwrap();
+    }
+    for e in [0, 1, 2, 15, 16, 17, 1000, b - 2, b - 1] {
+        let mut one = BatchEnv::new(sc.clone(), o.clone(), 1, 1, Autoreset::NextStep).unwrap();
+        assert!(!one.prefetches());
+        let mut o1 = one.buffers();
+        one.reset(&[e as u64], &[], o1.outputs()).unwrap();
+        for a in &actions {
+            one.step(&a[e * k * 2..(e + 1) * k * 2], o1.outputs()).unwrap();
+        }
+        let w = o1.obs.len();
+        assert_eq!(&out.obs[e * w..(e + 1) * w], &o1.obs[..], "env {e}");
+        assert_eq!(&out.reward[e * k..(e + 1) * k], &o1.reward[..], "env {e}");
+    }
+}
+
+#[test]
 fn non_finite_action_is_an_error_naming_the_agent_not_a_panic() {
     let sc = builtin::load("paper_fig1_v0").unwrap();
     let mut env = Env::new(sc, EnvOptions::default()).unwrap();

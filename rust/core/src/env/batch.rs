@@ -59,6 +59,8 @@ pub struct BatchEnv {
     cancel: Arc<AtomicBool>,
     /// A step was cancelled part way: some envs stepped, others not, until a reset of all.
     interrupted: bool,
+    /// The batch is too large for the caches: the step loop prefetches ([`PREFETCH_ABOVE`]).
+    prefetch: bool,
 }
 
 impl BatchEnv {
@@ -98,6 +100,7 @@ impl BatchEnv {
         proto.share_scratch();
         proto.drop_own_outputs();
         let spec = proto.spec_arc();
+        let prefetch = (proto.memory_bytes() + spec.dims().bytes()).saturating_mul(num_envs) > PREFETCH_ABOVE;
         Ok(BatchEnv {
             dims: spec.dims(),
             spec,
@@ -108,6 +111,7 @@ impl BatchEnv {
             pool: OnceLock::new(),
             cancel: Arc::new(AtomicBool::new(false)),
             interrupted: false,
+            prefetch,
         })
     }
 
@@ -139,6 +143,11 @@ impl BatchEnv {
         } else {
             self.threads
         }
+    }
+    /// Whether the step loop asks for each env's cache lines ahead (a batch over
+    /// [`PREFETCH_ABOVE`] bytes); a hint that changes no result.
+    pub fn prefetches(&self) -> bool {
+        self.prefetch
     }
     /// Env b.
     pub fn env(&self, b: usize) -> &Env {
@@ -231,19 +240,18 @@ impl BatchEnv {
     /// caller's thread for one thread or a small batch (waking pool threads costs tens of
     /// microseconds). The first error in env order is returned.
     fn run(&mut self, out: Outputs, f: &EnvFn<'_>) -> Result<()> {
-        let d = self.dims;
         let parallel = self.threads != 1 && self.envs.len() >= INLINE_BELOW;
+        let job = Job { d: self.dims, f, cancel: &self.cancel, ahead: self.prefetch };
         let (envs, ended) = (&mut self.envs[..], &mut self.ended[..]);
-        let cancel = &*self.cancel;
         let r = if !parallel {
-            leaf(0, envs, ended, out, d, f, cancel)
+            leaf(0, envs, ended, out, job)
         } else {
             let threads = self.threads;
             let pool = self.pool.get_or_init(|| {
                 rayon::ThreadPoolBuilder::new().num_threads(threads).build().map_err(|e| e.to_string())
             });
             match pool {
-                Ok(pool) => pool.install(|| split(0, envs, ended, out, d, f, cancel)),
+                Ok(pool) => pool.install(|| split(0, envs, ended, out, job)),
                 Err(e) => Err(Error::setting("num_threads", format!("cannot start the thread pool: {e}"))),
             }
         };
@@ -261,6 +269,10 @@ type EnvFn<'f> = dyn Fn(usize, &mut Env, &mut bool, &mut Outputs) -> Result<()> 
 const INLINE_BELOW: usize = 8;
 /// Envs per leaf of the parallel split: small enough to balance envs whose cost differs 100x.
 const LEAF: usize = 16;
+/// A batch whose envs and outputs hold more bytes than this asks for each env's lines before
+/// its step: measured at paper_fig1_v0, B = 4096 (about 10 MB) +10% env steps/s on 2 cores, at
+/// B = 2048 +2%, at B <= 1024 (under 3 MB, in the caches) -3% (the requests' instructions).
+const PREFETCH_ABOVE: usize = 4 << 20;
 
 fn check_size(num_envs: usize, n: usize, threads: usize) -> Result<()> {
     if num_envs == 0 {
@@ -275,25 +287,37 @@ fn check_size(num_envs: usize, n: usize, threads: usize) -> Result<()> {
     check_threads("num_threads", threads)
 }
 
-/// The envs one after another, each with its slice of the outputs.
-fn leaf(
-    first: usize,
-    envs: &mut [Env],
-    ended: &mut [bool],
-    mut out: Outputs,
+/// What every leaf of one batch call shares.
+#[derive(Clone, Copy)]
+struct Job<'a, 'f> {
     d: Dims,
-    f: &EnvFn<'_>,
-    cancel: &AtomicBool,
-) -> Result<()> {
+    f: &'a EnvFn<'f>,
+    cancel: &'a AtomicBool,
+    /// Ask for the next envs' lines ahead ([`PREFETCH_ABOVE`]).
+    ahead: bool,
+}
+
+/// The envs one after another, each with its slice of the outputs.
+fn leaf(first: usize, envs: &mut [Env], ended: &mut [bool], mut out: Outputs, job: Job<'_, '_>) -> Result<()> {
     let mut result = Ok(());
-    let sizes = EnvSizes::of(d);
-    for (j, (env, e)) in envs.iter_mut().zip(ended.iter_mut()).enumerate() {
-        if cancel.load(Ordering::Relaxed) {
+    let sizes = EnvSizes::of(job.d);
+    for j in 0..envs.len() {
+        if job.ahead {
+            // Two envs ahead its fields, one ahead the vectors they point to (`crate::hint`).
+            if let Some(x) = envs.get(j + 2) {
+                x.prefetch_fields();
+            }
+            if let Some(x) = envs.get(j + 1) {
+                x.prefetch_vectors();
+            }
+        }
+        let (Some(env), Some(e)) = (envs.get_mut(j), ended.get_mut(j)) else { break };
+        if job.cancel.load(Ordering::Relaxed) {
             return Err(Error::Cancelled);
         }
         let (mut one, rest) = out.split_first(&sizes);
         out = rest;
-        if let Err(err) = f(first + j, env, e, &mut one) {
+        if let Err(err) = (job.f)(first + j, env, e, &mut one) {
             if result.is_ok() {
                 result = Err(err);
             }
@@ -303,24 +327,15 @@ fn leaf(
 }
 
 /// Halves envs and outputs down to leaves of [`LEAF`] envs, in parallel.
-fn split(
-    first: usize,
-    envs: &mut [Env],
-    ended: &mut [bool],
-    out: Outputs,
-    d: Dims,
-    f: &EnvFn<'_>,
-    cancel: &AtomicBool,
-) -> Result<()> {
+fn split(first: usize, envs: &mut [Env], ended: &mut [bool], out: Outputs, job: Job<'_, '_>) -> Result<()> {
     if envs.len() <= LEAF {
-        return leaf(first, envs, ended, out, d, f, cancel);
+        return leaf(first, envs, ended, out, job);
     }
     let mid = envs.len() / 2;
     let (ea, eb) = envs.split_at_mut(mid);
     let (da, db) = ended.split_at_mut(mid);
-    let (oa, ob) = out.split_at(mid, d);
-    let (ra, rb) =
-        rayon::join(|| split(first, ea, da, oa, d, f, cancel), || split(first + mid, eb, db, ob, d, f, cancel));
+    let (oa, ob) = out.split_at(mid, job.d);
+    let (ra, rb) = rayon::join(|| split(first, ea, da, oa, job), || split(first + mid, eb, db, ob, job));
     // The first error in env order; a cancellation wins over nothing else.
     ra.and(rb)
 }

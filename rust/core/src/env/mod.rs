@@ -43,7 +43,8 @@ use crate::{Real, Vec2};
 pub struct Env {
     /// Shared by the envs of a batch: read-only, so B envs read one copy (cache-friendly).
     sc: Arc<Scenario>,
-    opts: EnvOptions,
+    /// Shared by the envs of a batch, like the scenario (144 bytes that every step reads).
+    opts: Arc<EnvOptions>,
     /// Shared by the envs of a batch.
     spec: Arc<EnvSpec>,
     max_cycles: usize,
@@ -203,7 +204,7 @@ impl Env {
             integ: Integrator::new(&sc),
             state,
             spec,
-            opts,
+            opts: Arc::new(opts),
             sc,
         };
         env.reset(None)?;
@@ -234,6 +235,49 @@ impl Env {
     /// Frees the env's own output buffers: a batch env writes into the batch's slices.
     pub(crate) fn drop_own_outputs(&mut self) {
         self.cold.own = OutputBuffers::default();
+    }
+
+    /// Asks for the lines of this struct that a step reads (the batch loop does so two envs
+    /// ahead, see [`crate::hint`]; field by field, since the compiler orders the fields).
+    #[inline(always)]
+    fn prefetch_fields(&self) {
+        use crate::hint::line;
+        line(&self.sc);
+        line(&self.opts);
+        line(&self.spec);
+        line(&self.max_cycles);
+        line(&self.state.step);
+        line(&self.state.y);
+        line(&self.state.active);
+        self.integ.prefetch_fields();
+        line(&self.recorder);
+        line(&self.scratch_effort);
+        line(&self.scratch_min_d);
+        line(&self.scratch_near);
+        line(&self.inputs);
+        line(&self.correction);
+        line(&self.cbf_feasible);
+        line(&self.ep_return);
+        line(&self.ep_min_clearance);
+        line(&self.cycles);
+        line(&self.prev_centroid_dist);
+        line(&self.terminated);
+        line(&self.family);
+    }
+
+    /// Asks for the vectors a step reads and writes (one env ahead: their pointers are in the
+    /// lines [`Env::prefetch_fields`] asked for).
+    #[inline(always)]
+    fn prefetch_vectors(&self) {
+        use crate::hint::lines;
+        lines(&self.state.y);
+        lines(&self.state.active);
+        lines(&self.inputs);
+        lines(&self.correction);
+        lines(&self.cbf_feasible);
+        lines(&self.ep_return);
+        lines(&self.scratch_min_d);
+        self.integ.prefetch_vectors();
     }
 
     /// Heap and inline bytes this env holds (its scenario and spec, shared in a batch, not

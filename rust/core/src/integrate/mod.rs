@@ -37,6 +37,8 @@ mod straight;
 
 pub(crate) use scratch::Scratch;
 
+use std::sync::Arc;
+
 use exact::ExactStep;
 
 use crate::error::{Error, Result};
@@ -243,7 +245,8 @@ impl Memory {
 /// Stepper with its scratch buffers; one per env, never serialised.
 #[derive(Clone, Debug)]
 pub(crate) struct Integrator {
-    set: Settings,
+    /// Shared by the envs of a batch (a scenario's constants, 64 bytes every step reads).
+    set: Arc<Settings>,
     /// Boxed, so that lending it to a batch env swaps a pointer, not 13 vectors; `None` in a
     /// batch env, which borrows its thread's (nothing of it is read per step).
     s: Option<Box<Scratch>>,
@@ -293,13 +296,35 @@ impl Integrator {
             exact_wait: s.exact_amortize,
         };
         Integrator {
-            set,
+            set: Arc::new(set),
             s: Some(Box::new(Scratch::sized(layout.len(), layout.n * sc.num_obstacles()))),
             mem: Memory::new(s.dt, layout.n, layout.n * sc.num_obstacles()),
             exact: None,
             exact_recheck: false,
             stats: Stats::default(),
         }
+    }
+
+    /// [`crate::env::Env`]'s prefetch of its fields, for the integrator's.
+    #[inline(always)]
+    pub(crate) fn prefetch_fields(&self) {
+        use crate::hint::line;
+        line(&self.set);
+        line(&self.s);
+        line(&self.mem.f0_valid);
+        line(&self.mem.sliding);
+        line(&self.mem.crossed_in_step);
+        line(&self.exact);
+        line(&self.exact_recheck);
+        line(&self.stats.rhs_evals);
+        line(&self.stats.sliding_time);
+    }
+
+    /// The vectors every step touches.
+    #[inline(always)]
+    pub(crate) fn prefetch_vectors(&self) {
+        crate::hint::lines(&self.mem.sliding);
+        crate::hint::lines(&self.mem.crossed_in_step);
     }
 
     fn pairs(&self) -> usize {
