@@ -93,6 +93,44 @@ pub(crate) struct System {
     /// Certified steps a family layout waits for before the exponential is fetched (see
     /// [`threshold`]); u32::MAX: never usable.
     threshold: u32,
+    /// Eq. (10)'s diffusion in its eigenbasis, for the straight step's pieces (`straight.rs`).
+    modes: Option<Modes>,
+}
+
+/// Eq. (10)'s diffusion, dzeta/dt = -c_zeta (L x I) zeta, in the eigenbasis of the graph's
+/// Laplacian: L is symmetric (the graph is undirected), L = V diag(lambda) V^T with V
+/// orthogonal, so e^{-c_zeta L t} = V diag(e^{-rate t}) V^T for every t at the cost of N
+/// exponentials.
+#[derive(Debug)]
+pub(crate) struct Modes {
+    /// c_zeta lambda_k >= 0 per mode.
+    pub(crate) rate: Vec<Real>,
+    /// V, row-major N x N: v[i * N + k] is robot i's part of mode k.
+    pub(crate) v: Vec<Real>,
+    /// V^T, row-major: mode k's column of V is vt[k * N..(k + 1) * N].
+    pub(crate) vt: Vec<Real>,
+}
+
+/// Most sweeps nalgebra's symmetric eigensolver may take: a small Laplacian converges in a
+/// handful; past this (entries near the largest float) the straight step keeps RK4.
+const EIGEN_MAX_SWEEPS: usize = 1000;
+
+impl Modes {
+    pub(crate) fn of(sc: &Scenario) -> Option<Modes> {
+        let n = sc.num_agents();
+        let l = DMatrix::from_row_slice(n, n, &sc.graph.laplacian());
+        let e = nalgebra::linalg::SymmetricEigen::try_new(l, Real::EPSILON, EIGEN_MAX_SWEEPS)?;
+        // L is positive semi-definite: a negative eigenvalue is rounding of a zero one.
+        let rate: Vec<Real> = e.eigenvalues.iter().map(|&x| sc.gains.c_zeta * x.max(0.0)).collect();
+        let (mut v, mut vt) = (vec![0.0; n * n], vec![0.0; n * n]);
+        for i in 0..n {
+            for k in 0..n {
+                v[i * n + k] = e.eigenvectors[(i, k)];
+                vt[k * n + i] = e.eigenvectors[(i, k)];
+            }
+        }
+        rate.iter().chain(&v).all(|x| x.is_finite()).then_some(Modes { rate, v, vt })
+    }
 }
 
 /// One env's exact step: its system, the certified steps it has seen with it, and the
@@ -543,6 +581,7 @@ impl System {
             tube: if usable { h * h / 2.0 * (norm * h).exp() } else { Real::INFINITY },
             norm,
             threshold: if usable { threshold(n) } else { u32::MAX },
+            modes: Modes::of(sc),
         }
     }
 }
@@ -670,6 +709,11 @@ impl ExactStep {
             self.exp = Some(Exponential::get(sc, &sys.kinds, sys.h, &sys.key));
         }
         true
+    }
+
+    /// Eq. (10)'s diffusion modes (None: the straight step integrates zeta by RK4).
+    pub(crate) fn modes(&self) -> Option<&Modes> {
+        self.sys.modes.as_ref()
     }
 
     /// The inner points' maps for k points per step; call only after `step` returned true (the

@@ -3,11 +3,12 @@
 //! is a root of a quadratic in t, known before anything is integrated; gamma (eq. (6)) and the
 //! control effort are polynomials in t. A step that meets no annulus with every switch off is
 //! exact (zeta from e^{Ah}). Otherwise only zeta (eq. (10), forced by eq. (8) along the known
-//! path) needs a quadrature between the crossings: RK4 on zeta's own equation on the substep
-//! grid, or error-controlled dopri5 on the state. No crossing is searched for, none can be
+//! path) needs a quadrature between the crossings: under RK4, zeta's own equation on the
+//! substep grid in the modes of the graph's diffusion (each mode's decay exact, the forcing by
+//! Simpson's rule at RK4's nodes: [`modal_zeta`]), or error-controlled dopri5 on the state. No crossing is searched for, none can be
 //! missed (a segment meets a circle at most twice), and there is no event budget or fallback.
 
-use super::exact::ExactStep;
+use super::exact::{ExactStep, Modes};
 use super::{Observer, Stepper, WorldState};
 use crate::error::Result;
 use crate::model::avoidance::alpha_active;
@@ -123,6 +124,40 @@ fn zeta_rates(sc: &Scenario, z: &[Vec2], f: Option<&[Vec2]>, k: &mut [Vec2]) {
     }
 }
 
+/// Eq. (10) over a step of length tau in the diffusion's modes (`exact::Modes`): with q = V^T
+/// zeta and g = V^T f, q_k' = -rate_k q_k + g_k(t), so q_k(tau) = e^{-rate_k tau} q_k(0) +
+/// int_0^tau e^{-rate_k (tau - s)} g_k(s) ds. The first term is exact; the integral is
+/// Simpson's rule on the forcing of eq. (8) at the nodes RK4 uses (start, midpoint, end:
+/// `f`), fourth order like RK4, and an unforced step (`f` None) is exact. `q` is work space
+/// (N points).
+fn modal_zeta(modes: &Modes, z: &mut [Vec2], f: Option<[&[Vec2]; 3]>, tau: Real, q: &mut [Vec2]) {
+    let n = z.len();
+    for ((qk, &r), col) in q[..n].iter_mut().zip(&modes.rate).zip(modes.vt.chunks_exact(n)) {
+        let half = (-r * (0.5 * tau)).exp();
+        let full = half * half;
+        // Mode k's parts, V^T x = sum_i v_ik x_i down mode k's column, in one pass.
+        let mut qz = Vec2::zeros();
+        *qk = if let Some([fa, fm, fb]) = f {
+            let (mut ga, mut gm, mut gb) = (Vec2::zeros(), Vec2::zeros(), Vec2::zeros());
+            for ((((&c, &zi), &a), &m), &b) in col.iter().zip(&*z).zip(fa).zip(fm).zip(fb) {
+                qz += c * zi;
+                ga += c * a;
+                gm += c * m;
+                gb += c * b;
+            }
+            full * qz + (tau / 6.0) * (full * ga + (4.0 * half) * gm + gb)
+        } else {
+            for (&c, &zi) in col.iter().zip(&*z) {
+                qz += c * zi;
+            }
+            full * qz
+        };
+    }
+    for (zi, row) in z.iter_mut().zip(modes.v.chunks_exact(n)) {
+        *zi = row.iter().zip(&q[..n]).fold(Vec2::zeros(), |acc, (&c, &qk)| acc + c * qk);
+    }
+}
+
 /// Eq. (1): p_i(b) = p_i(0) + b v_i; eq. (6): dgamma/dt = goal - centroid(t), the centroid
 /// moving at the mean velocity; the effort at its constant rate: into `out` (y's layout; zeta
 /// left as it is), b from the step's start y0.
@@ -159,7 +194,7 @@ impl Stepper<'_> {
     /// The env step [t0, t1] on the robots' segments (module docs): the crossings' times from
     /// the quadratics; where there are none and no switch is on, zeta from e^{Ah} (`e`, the
     /// exact step's system) and the step is exact; otherwise the state at each substep end and
-    /// crossing in closed form but for zeta, which RK4 integrates piece by piece. Every point
+    /// crossing in closed form but for zeta, integrated piece by piece. Every point
     /// and crossing is reported as the located integrators report them. The held velocities
     /// are `Scratch::vs` (`fit_exact`).
     pub(crate) fn straight_step<O: Observer>(
@@ -236,7 +271,9 @@ impl Stepper<'_> {
                 return Ok(());
             }
         }
-        // RK4 on the substep grid; dopri5 over the whole step, its own steps in each piece.
+        // RK4 (on zeta: its modes) on the substep grid; dopri5 over the whole step, its own
+        // steps in each piece.
+        let modes = e.modes();
         let grid = if set.method == Method::Rk4 { set.substeps } else { 1 };
         let hs = h / grid as Real;
         let (mut a, mut next) = (0.0, 0);
@@ -244,7 +281,7 @@ impl Stepper<'_> {
             let bj = if j == grid { h } else { j as Real * hs };
             loop {
                 let Some(&(te, _)) = self.s.toggles.get(next).filter(|e| e.0 <= bj) else {
-                    self.piece(state, seg, a, bj, t0, obs)?;
+                    self.piece(state, seg, modes, a, bj, t0, obs)?;
                     a = bj;
                     let t = if j == grid { t1 } else { t0 + bj };
                     Self::check_finite(&state.y, t)?;
@@ -252,7 +289,7 @@ impl Stepper<'_> {
                     break;
                 };
                 if te > a {
-                    self.piece(state, seg, a, te, t0, obs)?;
+                    self.piece(state, seg, modes, a, te, t0, obs)?;
                     a = te;
                 }
                 let t = if te >= h { t1 } else { t0 + te };
@@ -280,12 +317,14 @@ impl Stepper<'_> {
     }
 
     /// [a, b] (times from the env step's start t0) with the switches held, by the scenario's
-    /// method; the points inside it reported (dopri5's accepted steps), the one at b left to
-    /// the caller.
+    /// method (RK4: zeta in the diffusion's `modes` if given); the points inside it reported
+    /// (dopri5's accepted steps), the one at b left to the caller.
+    #[allow(clippy::too_many_arguments)]
     fn piece<O: Observer>(
         &mut self,
         state: &mut WorldState,
         seg: Segments,
+        modes: Option<&Modes>,
         a: Real,
         b: Real,
         t0: Real,
@@ -293,7 +332,7 @@ impl Stepper<'_> {
     ) -> Result<()> {
         match self.set.method {
             Method::Rk4 => {
-                self.straight_piece(state, seg, a, b);
+                self.straight_piece(state, seg, a, b, modes);
                 Ok(())
             }
             Method::Dopri5 => self.dopri_piece(state, a, b, t0, obs),
@@ -338,10 +377,11 @@ impl Stepper<'_> {
     }
 
     /// [a, b] (times from the env step's start) with the switches held: p, gamma and the
-    /// effort at b in closed form, zeta by RK4 on eq. (10) forced by eq. (8) at the positions on
-    /// the segments (unforced while no switch is on): one step, or [`refinement`]'s where a
-    /// segment nears an obstacle's boundary.
-    fn straight_piece(&mut self, state: &mut WorldState, seg: Segments, a: Real, b: Real) {
+    /// effort at b in closed form, zeta by eq. (10) forced by eq. (8) at the positions on the
+    /// segments (unforced while no switch is on), in the diffusion's modes ([`modal_zeta`]; RK4
+    /// if the system has none): one step, or [`refinement`]'s where a segment nears an
+    /// obstacle's boundary.
+    fn straight_piece(&mut self, state: &mut WorldState, seg: Segments, a: Real, b: Real, modes: Option<&Modes>) {
         {
             let s = &*self.s;
             closed_form(self.set.layout, &s.y0, &s.vs, seg, b, &mut state.y);
@@ -356,9 +396,37 @@ impl Stepper<'_> {
             let ta = if j == 0 { a } else { a + (b - a) * (j as Real / k as Real) };
             let tb = if j + 1 == k { b } else { a + (b - a) * ((j + 1) as Real / k as Real) };
             // A refined piece's steps meet: the forcing at a step's end is the next one's start.
-            self.rk4_zeta(state, ta, tb, forced, j > 0);
+            match modes {
+                Some(modes) => self.modal_step(modes, state, ta, tb, forced, j > 0),
+                None => self.rk4_zeta(state, ta, tb, forced, j > 0),
+            }
         }
         self.mem.just_toggled = None;
+    }
+
+    /// One step of eq. (10) over [a, b] on the segments in the diffusion's modes
+    /// ([`modal_zeta`]), forced (eq. (8)) if `forced`; `fa_known` as in [`Stepper::rk4_zeta`].
+    fn modal_step(&mut self, modes: &Modes, state: &mut WorldState, a: Real, b: Real, forced: bool, fa_known: bool) {
+        let sc = self.sc;
+        let l: Layout = self.set.layout;
+        let n = l.n;
+        let s = &mut *self.s;
+        let p0 = l.p(&s.y0);
+        let [q, _, _, _, fa, fm, fb] = &mut s.k;
+        let (q, fa, fm, fb) = (v2(q, n), v2(fa, n), v2(fm, n), v2(fb, n));
+        if forced {
+            if !fa_known {
+                forcing(sc, p0, &s.vs, &state.active, a, fa);
+            }
+            forcing(sc, p0, &s.vs, &state.active, 0.5 * (a + b), fm);
+            forcing(sc, p0, &s.vs, &state.active, b, fb);
+        }
+        let z: &mut [Vec2] = bytemuck::cast_slice_mut(&mut state.y[l.zeta()..l.gamma()]);
+        let f = if forced { Some([&fa[..], &fm[..], &fb[..]]) } else { None };
+        modal_zeta(modes, z, f, b - a, q);
+        if forced {
+            s.k.swap(4, 6);
+        }
     }
 
     /// One RK4 step of eq. (10) over [a, b] on the segments, forced (eq. (8)) if `forced`;
@@ -461,6 +529,57 @@ mod tests {
 
     fn disc(cx: Real, cy: Real, r: Real) -> Obstacle {
         Obstacle { center: Vec2::new(cx, cy), radius: r }
+    }
+
+    #[test]
+    fn a_modal_step_is_the_diffusion_exactly_and_simpson_in_the_forcing() {
+        // Unforced: e^{-c_zeta L tau} z by nalgebra's matrix exponential. Forced (a constant
+        // forcing): RK4 on eq. (10) at 10^4 steps, within Simpson's bound on the integral of
+        // e^{-rate (tau - s)}, tau (rate tau)^4 / 2880 per unit of forcing (4.2e-13 off here,
+        // one RK4 step 2.9e-10).
+        let sc = crate::scenario::builtin::load("paper_fig1_v0").unwrap();
+        let n = sc.num_agents();
+        let modes = Modes::of(&sc).unwrap();
+        let z0: Vec<Vec2> = (0..n).map(|i| Vec2::new(0.3 * i as Real - 0.5, 1.0 / (1.0 + i as Real))).collect();
+        // The longest piece RK4 takes: one substep.
+        let tau = sc.sim().dt / sc.sim().substeps as Real;
+        let mut q = vec![Vec2::zeros(); n];
+        let mut z = z0.clone();
+        modal_zeta(&modes, &mut z, None, tau, &mut q);
+        let l = nalgebra::DMatrix::from_row_slice(n, n, &sc.graph.laplacian());
+        let e = (l * (-sc.gains.c_zeta * tau)).exp();
+        for i in 0..n {
+            let want = (0..n).fold(Vec2::zeros(), |acc, j| acc + e[(i, j)] * z0[j]);
+            assert!((z[i] - want).norm() < 1e-14, "robot {i}: {} vs {want}", z[i]);
+        }
+        let f: Vec<Vec2> = (0..n).map(|i| Vec2::new(1.0, -0.5 * i as Real)).collect();
+        let mut z = z0.clone();
+        modal_zeta(&modes, &mut z, Some([&f, &f, &f]), tau, &mut q);
+        let (steps, mut r) = (10_000, z0.clone());
+        let h = tau / steps as Real;
+        let (mut k, mut t) = (vec![vec![Vec2::zeros(); n]; 4], vec![Vec2::zeros(); n]);
+        for _ in 0..steps {
+            zeta_rates(&sc, &r, Some(&f), &mut k[0]);
+            for (c, w) in [(1, 0.5), (2, 0.5), (3, 1.0)] {
+                for i in 0..n {
+                    t[i] = r[i] + (w * h) * k[c - 1][i];
+                }
+                zeta_rates(&sc, &t, Some(&f), &mut k[c]);
+            }
+            for i in 0..n {
+                r[i] += (h / 6.0) * (k[0][i] + 2.0 * k[1][i] + 2.0 * k[2][i] + k[3][i]);
+            }
+        }
+        let rmax = modes.rate.iter().fold(0.0, |a: Real, &b| a.max(b));
+        let fsum: Real = f.iter().map(|x| x.norm()).sum();
+        // |v_ik| <= 1: a mode's forcing is at most fsum, and a robot sums N modes.
+        let bound = n as Real * fsum * tau * (rmax * tau).powi(4) / 2880.0;
+        for i in 0..n {
+            assert!((z[i] - r[i]).norm() < bound, "robot {i}: {} vs {} (bound {bound:e})", z[i], r[i]);
+        }
+        // Sum of zeta over the robots: the diffusion keeps it, the forcing adds N f tau.
+        let sum = |v: &[Vec2]| v.iter().fold(Vec2::zeros(), |a, &x| a + x);
+        assert!((sum(&z) - sum(&z0) - tau * sum(&f)).norm() < 1e-14);
     }
 
     #[test]
@@ -611,8 +730,8 @@ mod against_dopri5 {
                 assert!((a.time - b.time).abs() < 1e-11, "{name}: {a:?} vs {b:?}");
             }
             let err = worst(&y.y, &reference.y);
-            // Positions to rounding; zeta within RK4's error at 8 substeps (5e-10 here), or
-            // dopri5's tolerance.
+            // Positions to rounding; zeta within the modal steps' error at 8 substeps (4.4e-10
+            // here; 5e-10 with RK4 on zeta), or dopri5's tolerance.
             assert!(err < tol, "{name}: worst relative error {err:e}");
             assert_eq!(y.active, reference.active, "{name}");
         }
