@@ -1,9 +1,10 @@
 //! Software prefetch for the batch loop: a hint to the CPU, with no effect on any result.
 //!
 //! A batch of thousands of envs does not fit in the cache, so each env's step begins with
-//! misses on its fields, then on the vectors they point to, then on its slice of the outputs,
-//! one after another. Asking for the next envs' lines while this one steps lets them arrive
-//! together (measured in the README's "where the time goes"). A no-op off x86-64.
+//! misses on its fields, then on the vectors they point to, one after another (its slices of
+//! the outputs follow each other in memory, which the hardware prefetcher streams). Asking for
+//! the next envs' lines while this one steps lets them arrive together (measured in the
+//! README's section on batched stepping). A no-op off x86-64.
 
 /// Asks for the cache line holding `x`.
 #[inline(always)]

@@ -144,8 +144,8 @@ impl BatchEnv {
             self.threads
         }
     }
-    /// Whether the step loop asks for each env's cache lines ahead (a batch over
-    /// [`PREFETCH_ABOVE`] bytes); a hint that changes no result.
+    /// Whether the step loop asks for each env's cache lines ahead (a batch whose envs and
+    /// outputs hold over 4 MiB); a hint that changes no result.
     pub fn prefetches(&self) -> bool {
         self.prefetch
     }

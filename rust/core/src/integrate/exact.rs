@@ -111,15 +111,15 @@ pub(crate) struct Modes {
     pub(crate) vt: Vec<Real>,
 }
 
-/// Most sweeps nalgebra's symmetric eigensolver may take: a small Laplacian converges in a
-/// handful; past this (entries near the largest float) the straight step keeps RK4.
-const EIGEN_MAX_SWEEPS: usize = 1000;
+/// Most iterations nalgebra's symmetric eigensolver may take (bounded work): a small
+/// Laplacian converges in a handful; past this the straight step keeps RK4 on zeta.
+const EIGEN_MAX_ITERATIONS: usize = 1000;
 
 impl Modes {
     pub(crate) fn of(sc: &Scenario) -> Option<Modes> {
         let n = sc.num_agents();
         let l = DMatrix::from_row_slice(n, n, &sc.graph.laplacian());
-        let e = nalgebra::linalg::SymmetricEigen::try_new(l, Real::EPSILON, EIGEN_MAX_SWEEPS)?;
+        let e = nalgebra::linalg::SymmetricEigen::try_new(l, Real::EPSILON, EIGEN_MAX_ITERATIONS)?;
         // L is positive semi-definite: a negative eigenvalue is rounding of a zero one.
         let rate: Vec<Real> = e.eigenvalues.iter().map(|&x| sc.gains.c_zeta * x.max(0.0)).collect();
         let (mut v, mut vt) = (vec![0.0; n * n], vec![0.0; n * n]);

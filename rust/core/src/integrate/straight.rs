@@ -5,8 +5,9 @@
 //! exact (zeta from e^{Ah}). Otherwise only zeta (eq. (10), forced by eq. (8) along the known
 //! path) needs a quadrature between the crossings: under RK4, zeta's own equation on the
 //! substep grid in the modes of the graph's diffusion (each mode's decay exact, the forcing by
-//! Simpson's rule at RK4's nodes: [`modal_zeta`]), or error-controlled dopri5 on the state. No crossing is searched for, none can be
-//! missed (a segment meets a circle at most twice), and there is no event budget or fallback.
+//! Simpson's rule at RK4's nodes: [`modal_zeta`]), or error-controlled dopri5 on the state. No
+//! crossing is searched for, none can be missed (a segment meets a circle at most twice), and
+//! there is no event budget or fallback.
 
 use super::exact::{ExactStep, Modes};
 use super::{Observer, Stepper, WorldState};
