@@ -51,7 +51,8 @@ pub struct Env {
     state: WorldState,
     integ: Integrator,
     /// What a step does not touch, boxed: a batch steps B of these structs, and the hot
-    /// fields then share a few cache lines (`size_of::<Env>()` 2,384 -> 848 bytes).
+    /// fields then share a few cache lines (`size_of::<Env>()` 2,384 -> 848 bytes; 600 with
+    /// the options and the integrator's settings shared).
     cold: Box<Cold>,
     /// Metrics of the episode (`record_metrics`); checked at every step, so not in `cold`.
     recorder: Option<Box<Recorder>>,
