@@ -18,6 +18,20 @@ use crate::model::group::centroid;
 use crate::scenario::{Method, Obstacle, Scenario};
 use crate::{Real, Vec2};
 
+#[cfg(test)]
+thread_local! {
+    /// Tests only: the straight step takes RK4 on zeta, as for a system without modes (the
+    /// eigensolver failed), so that the fallback is checked on scenarios that do have them.
+    pub(crate) static RK4_ON_ZETA: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+fn rk4_on_zeta() -> bool {
+    #[cfg(test)]
+    return RK4_ON_ZETA.with(|c| c.get());
+    #[cfg(not(test))]
+    false
+}
+
 /// Rounding band of s = ||p - c|| - R - R_safe, relative to the coordinates' size: within it the
 /// side of a rim is read from the direction of motion, so that a crossing located at a step's
 /// end is not logged again, as a zero-length exit and re-entry, at the next step's start.
@@ -274,7 +288,7 @@ impl Stepper<'_> {
         }
         // RK4 (on zeta: its modes) on the substep grid; dopri5 over the whole step, its own
         // steps in each piece.
-        let modes = e.modes();
+        let modes = e.modes().filter(|_| !rk4_on_zeta());
         let grid = if set.method == Method::Rk4 { set.substeps } else { 1 };
         let hs = h / grid as Real;
         let (mut a, mut next) = (0.0, 0);
@@ -708,6 +722,23 @@ mod against_dopri5 {
         let err = worst(&ours.y, &reference.y);
         // 8.4e-7 at STEPS_PER_SCALE = 8 (1.2e-5 at 4).
         assert!(err < 2e-6, "worst relative error {err:e}: {:?} vs {:?}", ours.y, reference.y);
+    }
+
+    #[test]
+    fn without_the_modes_rk4_on_zeta_follows_the_converged_reference_too() {
+        // The fallback of a system whose eigensolver fails: forced here on a scenario that has
+        // modes. Its own bits (so it ran), within the same bound of the reference.
+        let base = builtin::load("paper_fig1_v0").unwrap();
+        let (modal, _, _) = run_with(&base, 400, -1.0);
+        super::RK4_ON_ZETA.with(|c| c.set(true));
+        let (rk4, _, st) = run_with(&base, 400, -1.0);
+        super::RK4_ON_ZETA.with(|c| c.set(false));
+        let (reference, _, _) = run_with(&converged(&base), 400, -1.0);
+        assert!(st.straight_steps > 100, "{st:?}");
+        assert_ne!(rk4.y, modal.y, "the fallback took the modal path");
+        let err = worst(&rk4.y, &reference.y);
+        // 8.41e-7 (the modal step's 8.42e-7: the forcing's quadrature dominates both).
+        assert!(err < 2e-6, "worst relative error {err:e}");
     }
 
     #[test]
