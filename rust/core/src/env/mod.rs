@@ -532,9 +532,13 @@ impl Env {
         let l = Layout { n: self.sc.num_agents() };
         let (p, zeta) = (l.p(&self.state.y), l.zetas(&self.state.y));
         let g = &self.sc.gains;
-        // Eq. (6) once for all agents; eq. (2) per agent only where the mode needs it.
-        let ug = u_group(centroid(p), l.gamma_of(&self.state.y), self.sc.goal, g.c_p, g.c_i);
+        // Eq. (6) once for all agents and eq. (2) per agent, only where the mode needs them.
         let with_law = self.opts.mode != Mode::Replace;
+        let ug = if with_law {
+            u_group(centroid(p), l.gamma_of(&self.state.y), self.sc.goal, g.c_p, g.c_i)
+        } else {
+            Vec2::zeros()
+        };
         for (c, &i) in self.spec.controlled.iter().enumerate() {
             let (a0, a1) = (actions[2 * c].clamp(-1.0, 1.0), actions[2 * c + 1].clamp(-1.0, 1.0));
             let law = if with_law {
@@ -562,7 +566,8 @@ impl Env {
                 }
             };
             effort[c] = u0.norm_squared();
-            self.correction[c] = (u0 - req).norm() / u_max;
+            // 0 without a shield (u0 == req), as the division would give, at no square root.
+            self.correction[c] = if u0 == req { 0.0 } else { (u0 - req).norm() / u_max };
             self.inputs[i] = input;
         }
         self.integ.invalidate();
