@@ -25,22 +25,20 @@ impl Put<'_> {
         }
         self.w += K;
     }
-    /// Zero padding up to `end` (a block's end).
+    /// Zero padding to the block's end.
     #[inline]
-    fn pad(&mut self, end: usize) {
-        self.o[self.w..end].fill(0.0);
-        self.w = end;
+    fn pad(&mut self) {
+        self.o[self.w..].fill(0.0);
+        self.w = self.o.len();
     }
 }
-
-/// Most blocks an observation has (one per [`BlockKind`]).
-const MAX_BLOCKS: usize = 6;
 
 /// Scratch of the obstacle sensor: (boundary distance, obstacle, distance to its centre).
 pub(super) type Near = Vec<(Real, usize, Real)>;
 
 /// Writes the (k, obs_dim) observations of `env` into `obs`. `near` is scratch for the
 /// obstacle sensor (no allocation once it has the obstacle count's capacity).
+#[inline(never)]
 pub(super) fn write_obs(env: &Env, obs: &mut [f32], near: &mut Near) {
     let sc = &env.sc;
     let spec = &env.spec;
@@ -48,32 +46,43 @@ pub(super) fn write_obs(env: &Env, obs: &mut [f32], near: &mut Near) {
     let y = &env.state.y;
     let p = l.p(y);
     let zeta = l.zetas(y);
-    let g = &sc.gains;
-    let ug = u_group(centroid(p), l.gamma_of(y), sc.goal, g.c_p, g.c_i);
     let dim = spec.obs_dim();
-    // The blocks' (kind, end, slots) once per call, not per agent (the spec builds them in
-    // order and back to back, so one cursor walks a row).
-    debug_assert!(spec.obs_blocks.len() <= MAX_BLOCKS);
-    let mut blocks = [(BlockKind::Zeta, 0, 0); MAX_BLOCKS];
-    for (slot, b) in blocks.iter_mut().zip(&spec.obs_blocks) {
-        *slot = (b.kind, b.offset + b.len(), b.slots);
+    if dim == 0 {
+        return;
     }
-    let blocks = &blocks[..spec.obs_blocks.len()];
-    for (c, &i) in spec.controlled.iter().enumerate() {
-        let mut o = Put { o: &mut obs[c * dim..(c + 1) * dim], w: 0 };
-        for &(kind, end, slots) in blocks {
-            match kind {
-                BlockKind::Zeta => o.put([zeta[i].x, zeta[i].y]),
-                BlockKind::UGroup => o.put([ug.x, ug.y]),
-                BlockKind::Neighbours => {
+    // Block by block, each over all agents' rows: one dispatch per block, not per block and
+    // agent, and short loop bodies. Not inlined into `finish_outputs`: the two together kept
+    // too much live (spills); 5% faster so (interleaved best-of-10 batchprof runs).
+    for b in &spec.obs_blocks {
+        let r = b.range();
+        let rows = obs.chunks_exact_mut(dim).zip(&spec.controlled).map(|(row, &i)| (&mut row[r.clone()], i));
+        match b.kind {
+            BlockKind::Zeta => {
+                for (row, i) in rows {
+                    Put { o: row, w: 0 }.put([zeta[i].x, zeta[i].y]);
+                }
+            }
+            BlockKind::UGroup => {
+                let g = &sc.gains;
+                let ug = u_group(centroid(p), l.gamma_of(y), sc.goal, g.c_p, g.c_i);
+                for (row, _) in rows {
+                    Put { o: row, w: 0 }.put([ug.x, ug.y]);
+                }
+            }
+            BlockKind::Neighbours => {
+                for (row, i) in rows {
+                    let mut o = Put { o: row, w: 0 };
                     for (j, _) in sc.graph.neighbours(i) {
                         let r = p[j] - p[i];
                         let d = sc.offsets[j] - sc.offsets[i];
                         o.put([r.x, r.y, d.x, d.y, zeta[j].x, zeta[j].y, 1.0]);
                     }
-                    o.pad(end);
+                    o.pad();
                 }
-                BlockKind::Obstacles => {
+            }
+            BlockKind::Obstacles => {
+                for (row, i) in rows {
+                    let mut o = Put { o: row, w: 0 };
                     near.clear();
                     for (k, ob) in sc.obstacles.iter().enumerate() {
                         // boundary_distance's arithmetic, keeping the centre distance for
@@ -87,24 +96,31 @@ pub(super) fn write_obs(env: &Env, obs: &mut [f32], near: &mut Near) {
                     if near.len() > 1 {
                         near.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
                     }
-                    for &(_, k, dist) in near.iter().take(slots) {
+                    for &(_, k, dist) in near.iter().take(b.slots) {
                         let v = nearest_boundary_point_at(p[i], &sc.obstacles[k], dist) - p[i];
                         o.put([v.x, v.y, 1.0]);
                     }
-                    o.pad(end);
+                    o.pad();
                 }
-                BlockKind::Positions => {
+            }
+            BlockKind::Positions => {
+                for (row, _) in rows {
+                    let mut o = Put { o: row, w: 0 };
                     for q in p {
                         o.put([q.x, q.y]);
                     }
+                    debug_assert_eq!(o.w, o.o.len(), "block {:?}", b.kind);
                 }
-                BlockKind::ObstacleGeometry => {
+            }
+            BlockKind::ObstacleGeometry => {
+                for (row, _) in rows {
+                    let mut o = Put { o: row, w: 0 };
                     for ob in &sc.obstacles {
                         o.put([ob.center.x, ob.center.y, ob.radius]);
                     }
+                    debug_assert_eq!(o.w, o.o.len(), "block {:?}", b.kind);
                 }
             }
-            debug_assert_eq!(o.w, end, "block {kind:?}");
         }
     }
 }
