@@ -108,12 +108,12 @@ impl Observer for StepWatch<'_> {
             Observing { sc: self.sc, rec: r }.point(t, y, active);
         }
         let p = Layout { n: self.sc.num_agents() }.p(y);
-        for (i, pi) in p.iter().enumerate() {
+        for (pi, min_d) in p.iter().zip(self.min_d.iter_mut()) {
             for o in &self.sc.obstacles {
-                let d = boundary_distance(*pi, o);
-                if d < self.min_d[i] {
-                    self.min_d[i] = d;
-                }
+                // min, not a branch on d (a mispredicted one waited for the square root); the
+                // same value (min keeps the number against a NaN, as `d < min_d` did; d is
+                // never -0: ||p - c|| - R with R > 0).
+                *min_d = min_d.min(boundary_distance(*pi, o));
             }
         }
     }

@@ -37,7 +37,7 @@ impl Put<'_> {
 pub(super) type Near = Vec<(Real, usize, Real)>;
 
 /// Writes the (k, obs_dim) observations of `env` into `obs`. `near` is scratch for the
-/// obstacle sensor (no allocation once it has the obstacle count's capacity).
+/// obstacle sensor (no allocation once it has the obstacle count's length).
 #[inline(never)]
 pub(super) fn write_obs(env: &Env, obs: &mut [f32], near: &mut Near) {
     let sc = &env.sc;
@@ -81,18 +81,23 @@ pub(super) fn write_obs(env: &Env, obs: &mut [f32], near: &mut Near) {
                 }
             }
             BlockKind::Obstacles => {
+                let sensing = env.opts.sensing_radius;
+                near.resize(sc.num_obstacles(), (0.0, 0, 0.0));
                 for (row, i) in rows {
                     let mut o = Put { o: row, w: 0 };
-                    near.clear();
+                    // Each obstacle is written to the next free entry, which only one in range
+                    // keeps: no branch on the distance (a mispredicted one waited for the
+                    // square root).
+                    let mut kept = 0;
                     for (k, ob) in sc.obstacles.iter().enumerate() {
                         // boundary_distance's arithmetic, keeping the centre distance for
                         // nearest_boundary_point_at (one square root per obstacle).
                         let dist = (p[i] - ob.center).norm();
                         let d = dist - ob.radius;
-                        if d <= env.opts.sensing_radius {
-                            near.push((d, k, dist));
-                        }
+                        near[kept] = (d, k, dist);
+                        kept += usize::from(d <= sensing);
                     }
+                    let near = &mut near[..kept];
                     if near.len() > 1 {
                         near.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
                     }
