@@ -57,8 +57,6 @@ pub struct Env {
     /// Metrics of the episode (`record_metrics`); checked at every step, so not in `cold`.
     recorder: Option<Box<Recorder>>,
     scratch_effort: Vec<Real>,
-    scratch_min_d: Vec<Real>,
-    scratch_near: observe::Near,
     inputs: Vec<AgentInput>,
     /// |u applied - u requested| / u_max per agent at the last step.
     correction: Vec<Real>,
@@ -139,6 +137,10 @@ const EFFORT_ON_STACK: usize = 16;
 thread_local! {
     /// Integrator work vectors of this thread, lent to the batch envs it steps.
     static SCRATCH: std::cell::RefCell<Option<Box<Scratch>>> = const { std::cell::RefCell::new(None) };
+    /// The outputs' work vectors of this thread, used by every env it steps: each robot's
+    /// least boundary distance over a step, and the obstacle sensor's scratch. In the thread,
+    /// not in each env, so that a batch of B envs does not carry B of them through the caches.
+    static SENSE: std::cell::RefCell<(Vec<Real>, observe::Near)> = const { std::cell::RefCell::new((Vec::new(), Vec::new())) };
 }
 
 impl Env {
@@ -186,8 +188,6 @@ impl Env {
             }),
             recorder: None,
             scratch_effort: if k > EFFORT_ON_STACK { vec![0.0; k] } else { Vec::new() },
-            scratch_min_d: vec![0.0; n],
-            scratch_near: Vec::with_capacity(m),
             inputs: vec![AgentInput::Law; n],
             correction: vec![0.0; k],
             cbf_feasible: vec![true; k],
@@ -253,8 +253,6 @@ impl Env {
         self.integ.prefetch_fields();
         line(&self.recorder);
         line(&self.scratch_effort);
-        line(&self.scratch_min_d);
-        line(&self.scratch_near);
         line(&self.inputs);
         line(&self.correction);
         line(&self.cbf_feasible);
@@ -277,7 +275,6 @@ impl Env {
         lines(&self.correction);
         lines(&self.cbf_feasible);
         lines(&self.ep_return);
-        lines(&self.scratch_min_d);
         self.integ.prefetch_vectors();
     }
 
@@ -296,8 +293,6 @@ impl Env {
             + v(&self.state.active)
             + v(&self.cold.p0)
             + v(&self.scratch_effort)
-            + v(&self.scratch_min_d)
-            + v(&self.scratch_near)
             + v(&self.inputs)
             + v(&self.correction)
             + v(&self.cbf_feasible)
@@ -447,11 +442,13 @@ impl Env {
                 r.sample(&self.sc, 0.0, &self.state.y);
             }
         }
-        let mut min_d = std::mem::take(&mut self.scratch_min_d);
-        min_d.iter_mut().for_each(|d| *d = Real::INFINITY);
-        StepWatch { sc: &self.sc, min_d: &mut min_d, rec: None }.point(0.0, &self.state.y, &self.state.active);
-        self.finish_outputs(&min_d, None, out);
-        self.scratch_min_d = min_d;
+        SENSE.with(|cell| {
+            let (min_d, near) = &mut *cell.borrow_mut();
+            min_d.clear();
+            min_d.resize(self.sc.num_agents(), Real::INFINITY);
+            StepWatch { sc: &self.sc, min_d, rec: None }.point(0.0, &self.state.y, &self.state.active);
+            self.finish_outputs(min_d, near, None, out);
+        });
         Ok(())
     }
 
@@ -571,36 +568,40 @@ impl Env {
             self.inputs[i] = input;
         }
         self.integ.invalidate();
-        let mut min_d = std::mem::take(&mut self.scratch_min_d);
-        min_d.iter_mut().for_each(|d| *d = Real::INFINITY);
-        let mut watch = StepWatch { sc: &self.sc, min_d: &mut min_d, rec: self.recorder.as_deref_mut() };
-        let r = if self.integ.has_scratch() {
-            self.integ.advance(&self.sc, &mut self.state, &self.inputs, &mut watch)
-        } else {
-            // A batch env: borrow this thread's work vectors (see `Scratch`).
-            SCRATCH.with(|cell| {
-                let mut s = cell.borrow_mut();
-                self.integ.lend_scratch(&mut s);
-                let r = self.integ.advance(&self.sc, &mut self.state, &self.inputs, &mut watch);
-                self.integ.return_scratch(&mut s);
-                r
-            })
-        };
-        if r.is_ok() {
-            self.cycles += 1;
-            if let Some(rec) = self.recorder.as_deref_mut() {
-                rec.sample(&self.sc, self.state.step as Real * self.sc.sim().dt, &self.state.y);
+        let r = SENSE.with(|cell| {
+            let (min_d, near) = &mut *cell.borrow_mut();
+            min_d.clear();
+            min_d.resize(self.sc.num_agents(), Real::INFINITY);
+            let mut watch = StepWatch { sc: &self.sc, min_d, rec: self.recorder.as_deref_mut() };
+            let r = if self.integ.has_scratch() {
+                self.integ.advance(&self.sc, &mut self.state, &self.inputs, &mut watch)
+            } else {
+                // A batch env: borrow this thread's work vectors (see `Scratch`).
+                SCRATCH.with(|cell| {
+                    let mut s = cell.borrow_mut();
+                    self.integ.lend_scratch(&mut s);
+                    let r = self.integ.advance(&self.sc, &mut self.state, &self.inputs, &mut watch);
+                    self.integ.return_scratch(&mut s);
+                    r
+                })
+            };
+            if r.is_ok() {
+                self.cycles += 1;
+                if let Some(rec) = self.recorder.as_deref_mut() {
+                    rec.sample(&self.sc, self.state.step as Real * self.sc.sim().dt, &self.state.y);
+                }
+                self.finish_outputs(min_d, near, Some(effort), out);
             }
-            self.finish_outputs(&min_d, Some(effort), out);
-        }
-        self.scratch_min_d = min_d;
+            r
+        });
         self.scratch_effort = heap;
         r
     }
 
-    /// Every output at the current state; `effort` is each agent's ||u||^2 over the step just
-    /// taken, `None` after a reset (rewards 0).
-    fn finish_outputs(&mut self, min_d: &[Real], effort: Option<&[Real]>, out: &mut Outputs) {
+    /// Every output at the current state; `min_d` is each robot's least boundary distance over
+    /// the step, `near` the obstacle sensor's scratch (both [`SENSE`]'s), `effort` each agent's
+    /// ||u||^2 over the step just taken, `None` after a reset (rewards 0).
+    fn finish_outputs(&mut self, min_d: &[Real], near: &mut observe::Near, effort: Option<&[Real]>, out: &mut Outputs) {
         let stepped = effort.is_some();
         let n = self.sc.num_agents();
         let l = Layout { n };
@@ -702,9 +703,7 @@ impl Env {
         }
         out.positions.copy_from_slice(&y[..2 * n]);
         self.write_state(out.state);
-        let mut near = std::mem::take(&mut self.scratch_near);
-        observe::write_obs(self, out.obs, &mut near);
-        self.scratch_near = near;
+        observe::write_obs(self, out.obs, near);
     }
 
     /// Metrics of the episode so far, as `simulate` reports them (`record_metrics` must be on).
