@@ -56,8 +56,6 @@ pub struct Env {
     cold: Box<Cold>,
     /// Metrics of the episode (`record_metrics`); checked at every step, so not in `cold`.
     recorder: Option<Box<Recorder>>,
-    scratch_effort: Vec<Real>,
-    inputs: Vec<AgentInput>,
     /// |u applied - u requested| / u_max per agent at the last step.
     correction: Vec<Real>,
     cbf_feasible: Vec<bool>,
@@ -131,16 +129,40 @@ impl Observer for StepWatch<'_> {
     }
 }
 
-/// Most controlled agents whose step efforts [`Env::step`] keeps on the stack.
-const EFFORT_ON_STACK: usize = 16;
-
 thread_local! {
     /// Integrator work vectors of this thread, lent to the batch envs it steps.
     static SCRATCH: std::cell::RefCell<Option<Box<Scratch>>> = const { std::cell::RefCell::new(None) };
-    /// The outputs' work vectors of this thread, used by every env it steps: each robot's
-    /// least boundary distance over a step, and the obstacle sensor's scratch. In the thread,
-    /// not in each env, so that a batch of B envs does not carry B of them through the caches.
-    static SENSE: std::cell::RefCell<(Vec<Real>, observe::Near)> = const { std::cell::RefCell::new((Vec::new(), Vec::new())) };
+    /// The work vectors of one env step, in the thread, not in each env, so that a batch of B
+    /// envs does not carry B of them through the caches (see [`StepScratch`]).
+    static STEP: std::cell::RefCell<StepScratch> = const { std::cell::RefCell::new(StepScratch::new()) };
+}
+
+/// What an env step needs only while it runs.
+struct StepScratch {
+    /// Each robot's input over the step (the law's for those no policy drives).
+    inputs: Vec<AgentInput>,
+    /// Each controlled agent's ||u||^2 over the step.
+    effort: Vec<Real>,
+    /// Each robot's least boundary distance over the step's points.
+    min_d: Vec<Real>,
+    /// The obstacle sensor's scratch.
+    near: observe::Near,
+}
+
+impl StepScratch {
+    const fn new() -> Self {
+        StepScratch { inputs: Vec::new(), effort: Vec::new(), min_d: Vec::new(), near: Vec::new() }
+    }
+
+    /// Ready for a step of n robots, k of them controlled (no allocation once sized).
+    fn start(&mut self, n: usize, k: usize) {
+        self.inputs.clear();
+        self.inputs.resize(n, AgentInput::Law);
+        self.effort.clear();
+        self.effort.resize(k, 0.0);
+        self.min_d.clear();
+        self.min_d.resize(n, Real::INFINITY);
+    }
 }
 
 impl Env {
@@ -187,8 +209,6 @@ impl Env {
                 own: OutputBuffers::new(1, spec.dims()),
             }),
             recorder: None,
-            scratch_effort: if k > EFFORT_ON_STACK { vec![0.0; k] } else { Vec::new() },
-            inputs: vec![AgentInput::Law; n],
             correction: vec![0.0; k],
             cbf_feasible: vec![true; k],
             ep_return: vec![0.0; k],
@@ -252,8 +272,6 @@ impl Env {
         line(&self.state.active);
         self.integ.prefetch_fields();
         line(&self.recorder);
-        line(&self.scratch_effort);
-        line(&self.inputs);
         line(&self.correction);
         line(&self.cbf_feasible);
         line(&self.ep_return);
@@ -271,7 +289,6 @@ impl Env {
         use crate::hint::lines;
         lines(&self.state.y);
         lines(&self.state.active);
-        lines(&self.inputs);
         lines(&self.correction);
         lines(&self.cbf_feasible);
         lines(&self.ep_return);
@@ -292,8 +309,6 @@ impl Env {
             + v(&self.state.y)
             + v(&self.state.active)
             + v(&self.cold.p0)
-            + v(&self.scratch_effort)
-            + v(&self.inputs)
             + v(&self.correction)
             + v(&self.cbf_feasible)
             + v(&self.ep_return)
@@ -442,12 +457,11 @@ impl Env {
                 r.sample(&self.sc, 0.0, &self.state.y);
             }
         }
-        SENSE.with(|cell| {
-            let (min_d, near) = &mut *cell.borrow_mut();
-            min_d.clear();
-            min_d.resize(self.sc.num_agents(), Real::INFINITY);
-            StepWatch { sc: &self.sc, min_d, rec: None }.point(0.0, &self.state.y, &self.state.active);
-            self.finish_outputs(min_d, near, None, out);
+        STEP.with(|cell| {
+            let s = &mut *cell.borrow_mut();
+            s.start(self.sc.num_agents(), 0);
+            StepWatch { sc: &self.sc, min_d: &mut s.min_d, rec: None }.point(0.0, &self.state.y, &self.state.active);
+            self.finish_outputs(&s.min_d, &mut s.near, None, out);
         });
         Ok(())
     }
@@ -521,11 +535,14 @@ impl Env {
         }
         let u_max = self.opts.u_max;
         let scale = if self.opts.mode == Mode::Residual { self.opts.residual_scale.unwrap_or(u_max) } else { u_max };
-        // Each agent's ||u||^2, on the stack for up to EFFORT_ON_STACK agents (one cache line
-        // fewer per env step in a batch), else in the env's own vector.
-        let mut heap = std::mem::take(&mut self.scratch_effort);
-        let mut stack = [0.0; EFFORT_ON_STACK];
-        let effort: &mut [Real] = if k <= EFFORT_ON_STACK { &mut stack[..k] } else { &mut heap[..k] };
+        STEP.with(|cell| self.step_with(&mut cell.borrow_mut(), actions, scale, out))
+    }
+
+    /// [`Env::step_once`] after the actions' checks, with this thread's work vectors.
+    fn step_with(&mut self, s: &mut StepScratch, actions: &[Real], scale: Real, out: &mut Outputs) -> Result<()> {
+        let u_max = self.opts.u_max;
+        s.start(self.sc.num_agents(), self.spec.controlled.len());
+        let StepScratch { inputs, effort, min_d, near } = s;
         let l = Layout { n: self.sc.num_agents() };
         let (p, zeta) = (l.p(&self.state.y), l.zetas(&self.state.y));
         let g = &self.sc.gains;
@@ -565,41 +582,34 @@ impl Env {
             effort[c] = u0.norm_squared();
             // 0 without a shield (u0 == req), as the division would give, at no square root.
             self.correction[c] = if u0 == req { 0.0 } else { (u0 - req).norm() / u_max };
-            self.inputs[i] = input;
+            inputs[i] = input;
         }
         self.integ.invalidate();
-        let r = SENSE.with(|cell| {
-            let (min_d, near) = &mut *cell.borrow_mut();
-            min_d.clear();
-            min_d.resize(self.sc.num_agents(), Real::INFINITY);
-            let mut watch = StepWatch { sc: &self.sc, min_d, rec: self.recorder.as_deref_mut() };
-            let r = if self.integ.has_scratch() {
-                self.integ.advance(&self.sc, &mut self.state, &self.inputs, &mut watch)
-            } else {
-                // A batch env: borrow this thread's work vectors (see `Scratch`).
-                SCRATCH.with(|cell| {
-                    let mut s = cell.borrow_mut();
-                    self.integ.lend_scratch(&mut s);
-                    let r = self.integ.advance(&self.sc, &mut self.state, &self.inputs, &mut watch);
-                    self.integ.return_scratch(&mut s);
-                    r
-                })
-            };
-            if r.is_ok() {
-                self.cycles += 1;
-                if let Some(rec) = self.recorder.as_deref_mut() {
-                    rec.sample(&self.sc, self.state.step as Real * self.sc.sim().dt, &self.state.y);
-                }
-                self.finish_outputs(min_d, near, Some(effort), out);
+        let mut watch = StepWatch { sc: &self.sc, min_d, rec: self.recorder.as_deref_mut() };
+        let r = if self.integ.has_scratch() {
+            self.integ.advance(&self.sc, &mut self.state, inputs, &mut watch)
+        } else {
+            // A batch env: borrow this thread's work vectors (see `Scratch`).
+            SCRATCH.with(|cell| {
+                let mut s = cell.borrow_mut();
+                self.integ.lend_scratch(&mut s);
+                let r = self.integ.advance(&self.sc, &mut self.state, inputs, &mut watch);
+                self.integ.return_scratch(&mut s);
+                r
+            })
+        };
+        if r.is_ok() {
+            self.cycles += 1;
+            if let Some(rec) = self.recorder.as_deref_mut() {
+                rec.sample(&self.sc, self.state.step as Real * self.sc.sim().dt, &self.state.y);
             }
-            r
-        });
-        self.scratch_effort = heap;
+            self.finish_outputs(min_d, near, Some(effort), out);
+        }
         r
     }
 
     /// Every output at the current state; `min_d` is each robot's least boundary distance over
-    /// the step, `near` the obstacle sensor's scratch (both [`SENSE`]'s), `effort` each agent's
+    /// the step, `near` the obstacle sensor's scratch (both [`STEP`]'s), `effort` each agent's
     /// ||u||^2 over the step just taken, `None` after a reset (rewards 0).
     fn finish_outputs(&mut self, min_d: &[Real], near: &mut observe::Near, effort: Option<&[Real]>, out: &mut Outputs) {
         let stepped = effort.is_some();
