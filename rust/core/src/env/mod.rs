@@ -533,14 +533,13 @@ impl Env {
                 });
             }
         }
-        let u_max = self.opts.u_max;
-        let scale = if self.opts.mode == Mode::Residual { self.opts.residual_scale.unwrap_or(u_max) } else { u_max };
-        STEP.with(|cell| self.step_with(&mut cell.borrow_mut(), actions, scale, out))
+        STEP.with(|cell| self.step_with(&mut cell.borrow_mut(), actions, out))
     }
 
     /// [`Env::step_once`] after the actions' checks, with this thread's work vectors.
-    fn step_with(&mut self, s: &mut StepScratch, actions: &[Real], scale: Real, out: &mut Outputs) -> Result<()> {
+    fn step_with(&mut self, s: &mut StepScratch, actions: &[Real], out: &mut Outputs) -> Result<()> {
         let u_max = self.opts.u_max;
+        let scale = if self.opts.mode == Mode::Residual { self.opts.residual_scale.unwrap_or(u_max) } else { u_max };
         s.start(self.sc.num_agents(), self.spec.controlled.len());
         let StepScratch { inputs, effort, min_d, near } = s;
         let l = Layout { n: self.sc.num_agents() };
@@ -713,7 +712,7 @@ impl Env {
         }
         out.positions.copy_from_slice(&y[..2 * n]);
         self.write_state(out.state);
-        observe::write_obs(self, out.obs, near);
+        observe::write_obs(self, ug, out.obs, near);
     }
 
     /// Metrics of the episode so far, as `simulate` reports them (`record_metrics` must be on).

@@ -4,8 +4,7 @@
 use crate::env::Env;
 use crate::model::avoidance::nearest_boundary_point_at;
 use crate::model::dynamics::Layout;
-use crate::model::group::{centroid, u_group};
-use crate::Real;
+use crate::{Real, Vec2};
 
 use super::spec::{BlockKind, OBS_BOUND};
 
@@ -36,10 +35,11 @@ impl Put<'_> {
 /// Scratch of the obstacle sensor: (boundary distance, obstacle, distance to its centre).
 pub(super) type Near = Vec<(Real, usize, Real)>;
 
-/// Writes the (k, obs_dim) observations of `env` into `obs`. `near` is scratch for the
-/// obstacle sensor (no allocation once it has the obstacle count's length).
+/// Writes the (k, obs_dim) observations of `env` into `obs`; `ug` is eq. (6) at its state (the
+/// outputs have it already). `near` is scratch for the obstacle sensor (no allocation once it
+/// has the obstacle count's length).
 #[inline(never)]
-pub(super) fn write_obs(env: &Env, obs: &mut [f32], near: &mut Near) {
+pub(super) fn write_obs(env: &Env, ug: Vec2, obs: &mut [f32], near: &mut Near) {
     let sc = &env.sc;
     let spec = &env.spec;
     let l = Layout { n: sc.num_agents() };
@@ -63,8 +63,6 @@ pub(super) fn write_obs(env: &Env, obs: &mut [f32], near: &mut Near) {
                 }
             }
             BlockKind::UGroup => {
-                let g = &sc.gains;
-                let ug = u_group(centroid(p), l.gamma_of(y), sc.goal, g.c_p, g.c_i);
                 for (row, _) in rows {
                     Put { o: row, w: 0 }.put([ug.x, ug.y]);
                 }
