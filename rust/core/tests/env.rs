@@ -82,9 +82,15 @@ fn a_batch_too_large_for_the_caches_prefetches_and_each_env_is_its_single_run() 
     // step every env with its own actions and outputs.
     let sc = builtin::load("paper_fig1_v0").unwrap();
     let o = EnvOptions { reset_noise: 0.2, max_cycles: Some(20), ..EnvOptions::default() };
-    let b = 2048;
+    // Just over this machine's threshold (its last-level cache), a multiple of the leaf.
+    let probe = BatchEnv::new(sc.clone(), o.clone(), 16, 1, Autoreset::NextStep).unwrap();
+    assert!(!probe.prefetches());
+    let per_env = probe.env(0).memory_bytes() + probe.spec().dims().bytes();
+    let b = (formation_core::env::batch::prefetch_above() / per_env + 1).next_multiple_of(16);
     let mut batch = BatchEnv::new(sc.clone(), o.clone(), b, 2, Autoreset::NextStep).unwrap();
     assert!(batch.prefetches());
+    let smaller = BatchEnv::new(sc.clone(), o.clone(), b - 32, 2, Autoreset::NextStep).unwrap();
+    assert!(!smaller.prefetches(), "{} envs of {per_env} bytes", b - 32);
     let k = batch.num_agents();
     let mut out = batch.buffers();
     let seeds: Vec<u64> = (0..b as u64).collect();
@@ -94,7 +100,7 @@ fn a_batch_too_large_for_the_caches_prefetches_and_each_env_is_its_single_run() 
     for a in &actions {
         batch.step(a, out.outputs()).unwrap();
     }
-    for e in [0, 1, 2, 15, 16, 17, 1000, b - 2, b - 1] {
+    for e in [0, 1, 2, 15, 16, 17, b / 2, b - 2, b - 1] {
         let mut one = BatchEnv::new(sc.clone(), o.clone(), 1, 1, Autoreset::NextStep).unwrap();
         assert!(!one.prefetches());
         let mut o1 = one.buffers();

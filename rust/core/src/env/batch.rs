@@ -59,7 +59,7 @@ pub struct BatchEnv {
     cancel: Arc<AtomicBool>,
     /// A step was cancelled part way: some envs stepped, others not, until a reset of all.
     interrupted: bool,
-    /// The batch is too large for the caches: the step loop prefetches ([`PREFETCH_ABOVE`]).
+    /// The batch is too large for the caches: the step loop prefetches ([`prefetch_above`]).
     prefetch: bool,
 }
 
@@ -100,7 +100,7 @@ impl BatchEnv {
         proto.share_scratch();
         proto.drop_own_outputs();
         let spec = proto.spec_arc();
-        let prefetch = (proto.memory_bytes() + spec.dims().bytes()).saturating_mul(num_envs) > PREFETCH_ABOVE;
+        let prefetch = (proto.memory_bytes() + spec.dims().bytes()).saturating_mul(num_envs) > prefetch_above();
         Ok(BatchEnv {
             dims: spec.dims(),
             spec,
@@ -145,7 +145,7 @@ impl BatchEnv {
         }
     }
     /// Whether the step loop asks for each env's cache lines ahead (a batch whose envs and
-    /// outputs hold over 4 MiB); a hint that changes no result.
+    /// outputs hold more than [`prefetch_above`] bytes); a hint that changes no result.
     pub fn prefetches(&self) -> bool {
         self.prefetch
     }
@@ -269,10 +269,13 @@ type EnvFn<'f> = dyn Fn(usize, &mut Env, &mut bool, &mut Outputs) -> Result<()> 
 const INLINE_BELOW: usize = 8;
 /// Envs per leaf of the parallel split: small enough to balance envs whose cost differs 100x.
 const LEAF: usize = 16;
-/// A batch whose envs and outputs hold more bytes than this asks for each env's lines before
-/// its step: measured at paper_fig1_v0, B = 4096 (about 10 MB) +10% env steps/s on 2 cores, at
-/// B = 2048 +2%, at B <= 1024 (under 3 MB, in the caches) -3% (the requests' instructions).
-const PREFETCH_ABOVE: usize = 4 << 20;
+/// A batch whose envs and outputs hold more bytes than this machine's last-level cache asks for
+/// each env's lines before its step (`crate::hint`): measured at paper_fig1_v0, B = 4096 (about
+/// 10 MB), 2 cores, +7.5% env steps/s with an 8 MiB L3 and -7% with a 32 MiB one; in the cache,
+/// -3% to -8% (the requests' instructions).
+pub fn prefetch_above() -> usize {
+    crate::hint::last_level_cache_bytes()
+}
 
 fn check_size(num_envs: usize, n: usize, threads: usize) -> Result<()> {
     if num_envs == 0 {
@@ -293,7 +296,7 @@ struct Job<'a, 'f> {
     d: Dims,
     f: &'a EnvFn<'f>,
     cancel: &'a AtomicBool,
-    /// Ask for the next envs' lines ahead ([`PREFETCH_ABOVE`]).
+    /// Ask for the next envs' lines ahead ([`prefetch_above`]).
     ahead: bool,
 }
 
