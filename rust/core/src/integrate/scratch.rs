@@ -33,6 +33,9 @@ pub(crate) struct Scratch {
     pub(crate) y0: Vec<Real>,
     /// A straight step's switch toggles, (time in the step, pair): at most 3 per pair.
     pub(crate) toggles: Vec<(Real, usize)>,
+    /// A straight step's forcing (eq. (8)) at this time from its start, with the switches as
+    /// they are now, is in `k[4]` (the last piece's end): the next piece starts from it.
+    pub(crate) forcing_at: Option<Real>,
 }
 
 impl Scratch {
@@ -53,6 +56,7 @@ impl Scratch {
             vs: Vec::with_capacity((len - 3) / 4),
             y0: z(),
             toggles: Vec::with_capacity(3 * pairs),
+            forcing_at: None,
         }
     }
 

@@ -227,6 +227,7 @@ impl Stepper<'_> {
             let s = &mut *self.s;
             s.y0.copy_from_slice(&state.y);
             s.toggles.clear();
+            s.forcing_at = None;
             let p0s = l.p(&s.y0);
             let (mut vbar, mut effort_rate) = (Vec2::zeros(), 0.0);
             for (i, (&p0, &v)) in p0s.iter().zip(&s.vs).enumerate() {
@@ -320,6 +321,7 @@ impl Stepper<'_> {
                 }
                 // The field changed.
                 self.mem.f0_valid = false;
+                self.s.forcing_at = None;
                 obs.point(t, &state.y, &state.active);
                 if te >= bj {
                     break;
@@ -402,6 +404,8 @@ impl Stepper<'_> {
             closed_form(self.set.layout, &s.y0, &s.vs, seg, b, &mut state.y);
         }
         let forced = state.active.contains(&true);
+        // The previous piece ended at a with these switches: its end's forcing is this start's.
+        let carried = forced && self.s.forcing_at == Some(a);
         let k = if forced {
             refinement(self.sc, self.set.layout.p(&self.s.y0), &self.s.vs, &state.active, a, b)
         } else {
@@ -412,10 +416,11 @@ impl Stepper<'_> {
             let tb = if j + 1 == k { b } else { a + (b - a) * ((j + 1) as Real / k as Real) };
             // A refined piece's steps meet: the forcing at a step's end is the next one's start.
             match modes {
-                Some(modes) => self.modal_step(modes, state, ta, tb, forced, j > 0),
-                None => self.rk4_zeta(state, ta, tb, forced, j > 0),
+                Some(modes) => self.modal_step(modes, state, ta, tb, forced, j > 0 || carried),
+                None => self.rk4_zeta(state, ta, tb, forced, j > 0 || carried),
             }
         }
+        self.s.forcing_at = Some(b).filter(|_| forced);
         self.mem.just_toggled = None;
     }
 
