@@ -318,9 +318,7 @@ fn leaf(first: usize, envs: &mut [Env], ended: &mut [bool], mut out: Outputs, jo
         if job.cancel.load(Ordering::Relaxed) {
             return Err(Error::Cancelled);
         }
-        let (mut one, rest) = out.split_first(&sizes);
-        out = rest;
-        if let Err(err) = (job.f)(first + j, env, e, &mut one) {
+        if let Err(err) = (job.f)(first + j, env, e, &mut out.env(j, &sizes)) {
             if result.is_ok() {
                 result = Err(err);
             }

@@ -156,12 +156,19 @@ impl StepScratch {
 
     /// Ready for a step of n robots, k of them controlled (no allocation once sized).
     fn start(&mut self, n: usize, k: usize) {
-        self.inputs.clear();
-        self.inputs.resize(n, AgentInput::Law);
-        self.effort.clear();
-        self.effort.resize(k, 0.0);
-        self.min_d.clear();
-        self.min_d.resize(n, Real::INFINITY);
+        // A fill where the length is right already (every step but a thread's first for a
+        // shape): plain stores, not `resize`'s loop.
+        fn fit<T: Copy>(v: &mut Vec<T>, len: usize, x: T) {
+            if v.len() == len {
+                v.fill(x);
+            } else {
+                v.clear();
+                v.resize(len, x);
+            }
+        }
+        fit(&mut self.inputs, n, AgentInput::Law);
+        fit(&mut self.effort, k, 0.0);
+        fit(&mut self.min_d, n, Real::INFINITY);
     }
 }
 

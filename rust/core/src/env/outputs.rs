@@ -226,12 +226,11 @@ macro_rules! define {
                 (Outputs { $($name: $name.0,)* }, Outputs { $($name: $name.1,)* })
             }
 
-            /// Splits off the first env, of sizes `s` (the batch's per-env loop: the sizes are
-            /// worked out once per leaf, not once per env and field).
+            /// Env j's part (sizes `s`): the batch's per-env loop, one view per env, not a
+            /// split of what is left at each env.
             #[inline]
-            pub fn split_first(self, s: &EnvSizes) -> (Outputs<'a>, Outputs<'a>) {
-                $(let $name = self.$name.split_at_mut(s.$name);)*
-                (Outputs { $($name: $name.0,)* }, Outputs { $($name: $name.1,)* })
+            pub fn env(&mut self, j: usize, s: &EnvSizes) -> Outputs<'_> {
+                Outputs { $($name: &mut self.$name[j * s.$name..(j + 1) * s.$name],)* }
             }
 
             /// A shorter-lived view of the same buffers.
@@ -263,13 +262,19 @@ mod tests {
         assert_eq!(b.terminated.len(), 5);
         let out = b.outputs();
         out.check(5, D).unwrap();
-        let (head, tail) = out.split_at(2, D);
+        let (head, mut tail) = out.split_at(2, D);
         head.check(2, D).unwrap();
         tail.check(3, D).unwrap();
         assert!(tail.check(2, D).unwrap_err().to_string().starts_with("outputs.obs: expected 144 values"));
-        let (one, rest) = tail.split_first(&EnvSizes::of(D));
-        one.check(1, D).unwrap();
-        rest.check(2, D).unwrap();
+        let s = EnvSizes::of(D);
+        for j in 0..3 {
+            let one = tail.env(j, &s);
+            one.check(1, D).unwrap();
+            one.obs[0] = j as f32 + 1.0;
+            one.terminated[0] = j == 1;
+        }
+        assert_eq!([tail.obs[0], tail.obs[3 * 24], tail.obs[2 * 3 * 24]], [1.0, 2.0, 3.0]);
+        assert_eq!(&tail.terminated[..], &[false, true, false]);
     }
 
     #[test]
