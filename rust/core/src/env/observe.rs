@@ -32,6 +32,26 @@ impl Put<'_> {
     }
 }
 
+/// One block of every agent's row, with the agent: rows split off one after another (no
+/// division for a chunk count, as `chunks_exact_mut` takes).
+struct Rows<'a, 'b> {
+    obs: &'a mut [f32],
+    dim: usize,
+    block: std::ops::Range<usize>,
+    agents: std::slice::Iter<'b, usize>,
+}
+
+impl<'a> Iterator for Rows<'a, '_> {
+    type Item = (&'a mut [f32], usize);
+    #[inline]
+    fn next(&mut self) -> Option<Self::Item> {
+        let &i = self.agents.next()?;
+        let (row, rest) = std::mem::take(&mut self.obs).split_at_mut(self.dim);
+        self.obs = rest;
+        Some((&mut row[self.block.clone()], i))
+    }
+}
+
 /// Scratch of the obstacle sensor: (boundary distance, obstacle, distance to its centre).
 pub(super) type Near = Vec<(Real, usize, Real)>;
 
@@ -53,9 +73,12 @@ pub(super) fn write_obs(env: &Env, ug: Vec2, obs: &mut [f32], near: &mut Near) {
     // Block by block, each over all agents' rows: one dispatch per block, not per block and
     // agent, and short loop bodies. Not inlined into `finish_outputs`: the two together kept
     // too much live (spills); 5% faster so (interleaved best-of-10 batchprof runs).
-    for b in &spec.obs_blocks {
-        let r = b.range();
-        let rows = obs.chunks_exact_mut(dim).zip(&spec.controlled).map(|(row, &i)| (&mut row[r.clone()], i));
+    // The blocks are contiguous: each ends where the next begins (no sum over a slot's
+    // values per block and step).
+    let ends = spec.obs_blocks.iter().skip(1).map(|b| b.offset).chain([dim]);
+    for (b, end) in spec.obs_blocks.iter().zip(ends) {
+        debug_assert_eq!(b.range(), b.offset..end);
+        let rows = Rows { obs: &mut *obs, dim, block: b.offset..end, agents: spec.controlled.iter() };
         match b.kind {
             BlockKind::Zeta => {
                 for (row, i) in rows {
