@@ -206,6 +206,19 @@ def bench_workloads(b, threads_list, min_time, names=WORKLOADS):
     return rows
 
 
+def vmas_figure(vmas):
+    """The VMAS figure a ratio is against, with the two measurements it is the faster of."""
+    if not vmas:
+        return "not installed"
+    runs = vmas.get("runs")
+    if not runs:
+        return f"{fmt(vmas['agent_steps_s'])} agent-steps/s"
+    return (
+        f"{fmt(vmas['agent_steps_s'])} agent-steps/s, the faster of two measurements just before and"
+        f" just after these rows: {fmt(runs[0])} and {fmt(runs[1])}"
+    )
+
+
 def workloads_table(rows, cores, vmas=None):
     def get(**kw):
         for r in rows:
@@ -218,7 +231,7 @@ def workloads_table(rows, cores, vmas=None):
         f"Agent-steps/s of `BatchEnv`, B = {b}, default integrator settings, autoreset on; exact "
         "free-space steps on (the default) / off (the integrators alone, as before), 1 thread and "
         f"{cores} cores; the last column against VMAS `navigation` on CPU, N = 3, the same B and"
-        f" cores, same run ({fmt(vmas and vmas['agent_steps_s'])} agent-steps/s):",
+        f" cores, same run ({vmas_figure(vmas)}):",
         "",
         "| workload | policy | 1 thread, exact / off | speed-up | all cores, exact / off | speed-up | vs VMAS |",
         "|---|---|---|---|---|---|---|",
@@ -355,6 +368,19 @@ class NumpyBatch:
         return (self.g["c_f"] * (self.L @ (self.off - self.p)) + ug + self.z) / self.u_max
 
 
+def bench_vmas_around(run, n, b, threads, min_time):
+    """`run()` with VMAS measured just before and just after it: its result and the faster of
+    the two VMAS figures (both kept under "runs"), so that a ratio against VMAS is not inflated
+    by a slow minute of this machine's. None for VMAS where it is not installed."""
+    before = bench_vmas(n, b, threads, min_time)
+    out = run()
+    after = bench_vmas(n, b, threads, min_time)
+    if before is None or after is None:
+        return out, None
+    best = max(before, after, key=lambda r: r["agent_steps_s"])
+    return out, {**best, "runs": [before["agent_steps_s"], after["agent_steps_s"]]}
+
+
 def bench_numpy(n, m, b, substeps, min_time):
     env = NumpyBatch(scenario(n, m, substeps), b)
     a = np.random.default_rng(0).uniform(-1, 1, (b, n, 2))
@@ -412,8 +438,10 @@ def main():
     if args.workloads_only:
         cores = os.cpu_count() or 1
         t0 = time.time()
-        rows = bench_workloads(4096, sorted({1, cores}), args.min_time or 0.5, args.workloads)
-        vm = bench_vmas(3, 4096, cores, args.min_time or 0.5)
+        mt = args.min_time or 0.5
+        rows, vm = bench_vmas_around(
+            lambda: bench_workloads(4096, sorted({1, cores}), mt, args.workloads), 3, 4096, cores, mt
+        )
         res = {"cpu": cpu_model(), "cores": cores, "versions": versions(), "workloads": rows, "vmas_workloads": vm}
         res["seconds"] = time.time() - t0
         os.makedirs(os.path.join(HERE, "results"), exist_ok=True)
@@ -438,10 +466,15 @@ def main():
     res = {"cpu": cpu_model(), "cores": cores, "versions": versions(), "batch": [], "peers": {}}
     t_start = time.time()
     wb = 1024 if quick else 4096
-    res["workloads"] = bench_workloads(
-        wb, sorted({1, cores}), min_time, WORKLOADS[:1] + WORKLOADS[-1:] if quick else WORKLOADS
+    res["workloads"], res["vmas_workloads"] = bench_vmas_around(
+        lambda: bench_workloads(
+            wb, sorted({1, cores}), min_time, WORKLOADS[:1] + WORKLOADS[-1:] if quick else WORKLOADS
+        ),
+        3,
+        wb,
+        cores,
+        max(min_time, 0.5),
     )
-    res["vmas_workloads"] = bench_vmas(3, wb, cores, max(min_time, 0.5))
     try:
         from tqdm import tqdm
     except ImportError:  # pragma: no cover
