@@ -85,7 +85,7 @@ fn a_batch_too_large_for_the_caches_prefetches_and_each_env_is_its_single_run() 
     // Just over this machine's threshold (its last-level cache), a multiple of the leaf.
     let probe = BatchEnv::new(sc.clone(), o.clone(), 16, 1, Autoreset::NextStep).unwrap();
     assert!(!probe.prefetches());
-    let per_env = probe.env(0).memory_bytes() + probe.spec().dims().bytes();
+    let per_env = probe.footprint_per_env();
     let b = (formation_core::env::batch::prefetch_above() / per_env + 1).next_multiple_of(16);
     let mut batch = BatchEnv::new(sc.clone(), o.clone(), b, 2, Autoreset::NextStep).unwrap();
     assert!(batch.prefetches());

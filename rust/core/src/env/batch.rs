@@ -100,7 +100,7 @@ impl BatchEnv {
         proto.share_scratch();
         proto.drop_own_outputs();
         let spec = proto.spec_arc();
-        let prefetch = (proto.memory_bytes() + spec.dims().bytes()).saturating_mul(num_envs) > prefetch_above();
+        let prefetch = footprint(&proto, spec.dims()).saturating_mul(num_envs) > prefetch_above();
         Ok(BatchEnv {
             dims: spec.dims(),
             spec,
@@ -148,6 +148,10 @@ impl BatchEnv {
     /// outputs hold more than [`prefetch_above`] bytes); a hint that changes no result.
     pub fn prefetches(&self) -> bool {
         self.prefetch
+    }
+    /// Bytes one env and its outputs hold: what the prefetch gate multiplies by B.
+    pub fn footprint_per_env(&self) -> usize {
+        footprint(&self.envs[0], self.dims)
     }
     /// Env b.
     pub fn env(&self, b: usize) -> &Env {
@@ -275,6 +279,11 @@ const LEAF: usize = 16;
 /// -3% to -8% (the requests' instructions).
 pub fn prefetch_above() -> usize {
     crate::hint::last_level_cache_bytes()
+}
+
+/// An env's bytes and its outputs' (the shared scenario and the thread scratch not counted).
+fn footprint(env: &Env, d: Dims) -> usize {
+    env.memory_bytes() + d.bytes()
 }
 
 fn check_size(num_envs: usize, n: usize, threads: usize) -> Result<()> {
