@@ -247,6 +247,19 @@ def test_sigterm_mid_stream_ends_streams_and_exits_0():
         server.stop()
 
 
+def _stop(pid: int) -> None:
+    """SIGSTOP, returning once the kernel has stopped the process: kill() only queues the
+    signal, and a request sent in between could still be answered."""
+    os.kill(pid, signal.SIGSTOP)
+    deadline = time.monotonic() + 5
+    while time.monotonic() < deadline:
+        with open(f"/proc/{pid}/status") as f:
+            if next(line for line in f if line.startswith("State:")).split()[1] == "T":
+                return
+        time.sleep(0.001)
+    raise AssertionError(f"process {pid} did not stop within 5 s of SIGSTOP")
+
+
 def _rss_kb(pid: int) -> int:
     with open(f"/proc/{pid}/status") as f:
         return next(int(line.split()[1]) for line in f if line.startswith("VmRSS:"))
@@ -335,7 +348,7 @@ def test_a_stopped_server_is_a_deadline_error_within_the_client_timeout():
         env.reset(seed=0)
         a = np.zeros((4, 3, 2), np.float32)
         env.step(a)
-        os.kill(server.proc.pid, signal.SIGSTOP)
+        _stop(server.proc.pid)
         try:
             t0 = time.monotonic()
             with pytest.raises(formation_gym.remote.RemoteError, match="no reply to step within timeout = 1.0 s") as e:
@@ -362,7 +375,7 @@ def test_a_plain_connection_times_out_too():
     try:
         c = connect(server.address, timeout=0.5)
         world, _ = open_world(c)
-        os.kill(server.proc.pid, signal.SIGSTOP)
+        _stop(server.proc.pid)
         try:
             t0 = time.monotonic()
             with pytest.raises(formation_gym.remote.RemoteError, match="DEADLINE_EXCEEDED"):
