@@ -161,6 +161,9 @@ pub(crate) struct Map {
     /// `w[previous end..end]`.
     w_rows: Vec<(usize, usize)>,
     w: Vec<(usize, Real)>,
+    /// The zeta rows read only zeta (eq. (10) alone drives it, as in mode `replace`): then
+    /// [`zeta_rows`] serves, and writes all of its output or nothing.
+    zeta_closed: bool,
 }
 
 /// e^{Ah} and the effort form of one key, shared by every env that has it.
@@ -454,7 +457,10 @@ impl Map {
                 w_rows.push((r, w.len()));
             }
         }
-        Map { phi_start, phi, w_rows, w }
+        let d = Dims { n: (dim - 2) / 4 };
+        let zeta_closed =
+            phi[phi_start[d.zeta()]..phi_start[d.gamma()]].iter().all(|&(c, _)| (d.zeta()..d.gamma()).contains(&c));
+        Map { phi_start, phi, w_rows, w, zeta_closed }
     }
 }
 
@@ -512,15 +518,19 @@ fn apply(m: &Map, z: &[Real], y: &[Real], out: &mut [Real]) {
 }
 
 /// Eq. (10) with alpha = 0: the zeta rows of a step map applied to y (N points into `zeta`);
-/// false (`zeta` unspecified) if a zeta row reads a state other than zeta.
+/// false (`zeta` untouched) if a zeta row reads a state other than zeta.
 fn zeta_rows(m: &Map, n: usize, y: &[Real], zeta: &mut [Vec2]) -> bool {
+    if !m.zeta_closed {
+        return false;
+    }
     let d = Dims { n };
     let yz: &[[Real; 2]] = bytemuck::cast_slice(&y[2 * d.zeta()..2 * d.gamma()]);
     let rows = &m.phi_start[d.zeta()..=d.gamma()];
     for (w, z) in rows.windows(2).zip(zeta.iter_mut()) {
         let (mut sx, mut sy) = (0.0, 0.0);
         for &(c, a) in &m.phi[w[0]..w[1]] {
-            // Columns below zeta's are wrapped to large indices, so one check covers both ends.
+            // Columns below zeta's are wrapped to large indices, so one check covers both ends
+            // (never fails: `zeta_closed`).
             let Some(yc) = yz.get(c.wrapping_sub(n)) else { return false };
             sx += a * yc[0];
             sy += a * yc[1];
@@ -686,7 +696,7 @@ impl ExactStep {
     /// Eq. (10) with alpha = 0 over the whole step, for a step whose robots all move straight
     /// and meet no annulus (`straight.rs` has shown it): zeta(h) = the zeta rows of e^{Ah}
     /// applied to y, into `zeta` (N points). Counts as a certified step; false (`zeta`
-    /// unspecified) while the exponential may not be used yet, or if a zeta row reads a state
+    /// untouched) while the exponential may not be used yet, or if a zeta row reads a state
     /// other than zeta (not so in mode `replace`, where eq. (10) alone drives zeta).
     pub(crate) fn free_zeta(&mut self, sc: &Scenario, y: &[Real], zeta: &mut [Vec2]) -> bool {
         if !self.after_certified(sc) {
@@ -788,12 +798,11 @@ impl System {
 
 /// The input kinds and held inputs of a step (`inputs` empty: every agent on the law).
 pub(crate) fn kinds_of(inputs: &[AgentInput], n: usize, kinds: &mut Vec<Kind>, vs: &mut Vec<Vec2>) {
-    kinds.clear();
-    vs.clear();
-    for i in 0..n {
-        let (k, v) = Kind::of(inputs.get(i).copied().unwrap_or_default());
-        kinds.push(k);
-        vs.push(v);
+    // Written in place once sized (every step but the first): no capacity check per push.
+    kinds.resize(n, Kind::Law);
+    vs.resize(n, Vec2::zeros());
+    for (i, (k, v)) in kinds.iter_mut().zip(vs.iter_mut()).enumerate() {
+        (*k, *v) = Kind::of(inputs.get(i).copied().unwrap_or_default());
     }
 }
 

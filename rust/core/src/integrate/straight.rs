@@ -146,6 +146,27 @@ fn zeta_rates(sc: &Scenario, z: &[Vec2], f: Option<&[Vec2]>, k: &mut [Vec2]) {
 /// `f`), fourth order like RK4, and an unforced step (`f` None) is exact. `q` is work space
 /// (N points).
 fn modal_zeta(modes: &Modes, z: &mut [Vec2], f: Option<[&[Vec2]; 3]>, tau: Real, q: &mut [Vec2]) {
+    // The small groups (the paper's 3, the families' 4) in fixed-size arrays: unrolled, the
+    // decays computed before the sums (`exp` is a call, around which they would spill), the
+    // same operations in the same order, so the same bits as the loop below.
+    macro_rules! fixed {
+        ($($n:literal)*) => {
+            match z.len() {
+                $($n => {
+                    if let Ok(z) = <&mut [Vec2; $n]>::try_from(&mut *z) {
+                        return modal_zeta_n::<$n>(modes, z, f, tau);
+                    }
+                })*
+                _ => {}
+            }
+        };
+    }
+    fixed!(2 3 4 5 6);
+    modal_zeta_any(modes, z, f, tau, q);
+}
+
+/// [`modal_zeta`] for any N.
+fn modal_zeta_any(modes: &Modes, z: &mut [Vec2], f: Option<[&[Vec2]; 3]>, tau: Real, q: &mut [Vec2]) {
     let n = z.len();
     for ((qk, &r), col) in q[..n].iter_mut().zip(&modes.rate).zip(modes.vt.chunks_exact(n)) {
         let half = (-r * (0.5 * tau)).exp();
@@ -170,6 +191,42 @@ fn modal_zeta(modes: &Modes, z: &mut [Vec2], f: Option<[&[Vec2]; 3]>, tau: Real,
     }
     for (zi, row) in z.iter_mut().zip(modes.v.chunks_exact(n)) {
         *zi = row.iter().zip(&q[..n]).fold(Vec2::zeros(), |acc, (&c, &qk)| acc + c * qk);
+    }
+}
+
+/// [`modal_zeta`] for N robots known at compile time.
+fn modal_zeta_n<const N: usize>(modes: &Modes, z: &mut [Vec2; N], f: Option<[&[Vec2]; 3]>, tau: Real) {
+    let (rate, vt, v) = (&modes.rate[..N], &modes.vt[..N * N], &modes.v[..N * N]);
+    let mut half = [0.0; N];
+    for (h, &r) in half.iter_mut().zip(rate) {
+        *h = (-r * (0.5 * tau)).exp();
+    }
+    let mut q = [Vec2::zeros(); N];
+    for (k, (qk, &half)) in q.iter_mut().zip(&half).enumerate() {
+        let full = half * half;
+        let col = &vt[k * N..(k + 1) * N];
+        let mut qz = Vec2::zeros();
+        *qk = if let Some([fa, fm, fb]) = f {
+            let (fa, fm, fb) = (&fa[..N], &fm[..N], &fb[..N]);
+            let (mut ga, mut gm, mut gb) = (Vec2::zeros(), Vec2::zeros(), Vec2::zeros());
+            for i in 0..N {
+                let c = col[i];
+                qz += c * z[i];
+                ga += c * fa[i];
+                gm += c * fm[i];
+                gb += c * fb[i];
+            }
+            full * qz + (tau / 6.0) * (full * ga + (4.0 * half) * gm + gb)
+        } else {
+            for i in 0..N {
+                qz += col[i] * z[i];
+            }
+            full * qz
+        };
+    }
+    for (i, zi) in z.iter_mut().enumerate() {
+        let row = &v[i * N..(i + 1) * N];
+        *zi = row.iter().zip(&q).fold(Vec2::zeros(), |acc, (&c, &qk)| acc + c * qk);
     }
 }
 
@@ -260,8 +317,14 @@ impl Stepper<'_> {
         // the same either way, so the trajectory's bits do not depend on the observer.
         if self.s.toggles.is_empty() && !state.active.contains(&true) {
             let s = &mut *self.s;
-            if e.free_zeta(sc, &s.y0, v2(&mut s.ytmp, n)) {
-                if obs.wants_substep_points() && set.substeps > 1 {
+            // zeta(h) straight into the state (free_zeta writes all of it or nothing), unless
+            // the inner points come first: one of them may fail the finiteness check, which
+            // must leave the state as it was.
+            let inner = obs.wants_substep_points() && set.substeps > 1;
+            let zeta: &mut [Vec2] =
+                if inner { v2(&mut s.ytmp, n) } else { bytemuck::cast_slice_mut(&mut state.y[l.zeta()..l.gamma()]) };
+            if e.free_zeta(sc, &s.y0, zeta) {
+                if inner {
                     let k = set.substeps;
                     let powers = e.powers(sc, k);
                     for j in 1..k as usize {
@@ -275,10 +338,10 @@ impl Stepper<'_> {
                         Self::check_finite(&s.yp, t0 + b)?;
                         obs.point(t0 + b, &s.yp, &state.active);
                     }
+                    state.y[l.zeta()..l.gamma()].copy_from_slice(&self.s.ytmp[..2 * n]);
                 }
                 let s = &mut *self.s;
                 closed_form(l, &s.y0, &s.vs, seg, h, &mut state.y);
-                state.y[l.zeta()..l.gamma()].copy_from_slice(&s.ytmp[..2 * n]);
                 self.stats.exact_steps += 1;
                 self.mem.f0_valid = false;
                 self.mem.just_toggled = None;
@@ -549,6 +612,40 @@ mod tests {
 
     fn disc(cx: Real, cy: Real, r: Real) -> Obstacle {
         Obstacle { center: Vec2::new(cx, cy), radius: r }
+    }
+
+    #[test]
+    fn the_fixed_size_modal_step_gives_the_loops_bits() {
+        // Arbitrary modes and states (the step does not need V orthogonal), signed zeros
+        // among them, for every size `modal_zeta` unrolls and the first one it does not.
+        let mut x: u64 = 0x2545_F491_4F6C_DD1D;
+        let mut next = || {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            match x % 7 {
+                0 => 0.0,
+                1 => -0.0,
+                _ => (x >> 11) as Real / (1u64 << 53) as Real * 4.0 - 2.0,
+            }
+        };
+        for n in 2..=7 {
+            let modes = Modes {
+                rate: (0..n).map(|_| next().abs() * 30.0).collect(),
+                v: (0..n * n).map(|_| next()).collect(),
+                vt: (0..n * n).map(|_| next()).collect(),
+            };
+            let mut pts = || (0..n).map(|_| Vec2::new(next(), next())).collect::<Vec<_>>();
+            let (z0, fa, fm, fb) = (pts(), pts(), pts(), pts());
+            for forced in [false, true] {
+                let f = Some([&fa[..], &fm[..], &fb[..]]).filter(|_| forced);
+                let (mut a, mut b, mut q) = (z0.clone(), z0.clone(), vec![Vec2::zeros(); n]);
+                modal_zeta(&modes, &mut a, f, 1.25e-3, &mut q);
+                modal_zeta_any(&modes, &mut b, f, 1.25e-3, &mut q);
+                let bits = |z: &[Vec2]| z.iter().flat_map(|p| [p.x.to_bits(), p.y.to_bits()]).collect::<Vec<_>>();
+                assert_eq!(bits(&a), bits(&b), "n = {n}, forced = {forced}");
+            }
+        }
     }
 
     #[test]
