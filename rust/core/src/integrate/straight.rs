@@ -123,6 +123,27 @@ fn forcing(sc: &Scenario, p0: &[Vec2], vs: &[Vec2], active: &[bool], t: Real, f:
     }
 }
 
+/// [`forcing`] at a step's midpoint and end (`ts`) in one pass over the robots and their
+/// switches: the same operations for each, so the same bits as two calls.
+fn forcing_mid_end(sc: &Scenario, p0: &[Vec2], vs: &[Vec2], active: &[bool], ts: [Real; 2], f: [&mut [Vec2]; 2]) {
+    let m = sc.num_obstacles();
+    let [fm, fb] = f;
+    for (i, (((fm, fb), &p0), &v)) in fm.iter_mut().zip(fb.iter_mut()).zip(p0).zip(vs).enumerate() {
+        let on_i = &active[i * m..(i + 1) * m];
+        (*fm, *fb) = (Vec2::zeros(), Vec2::zeros());
+        if !on_i.contains(&true) {
+            continue;
+        }
+        let (pm, pb) = (p0 + ts[0] * v, p0 + ts[1] * v);
+        for (o, _) in sc.obstacles.iter().zip(on_i).filter(|(_, &on)| on) {
+            *fm += alpha_active(pm, o);
+            *fb += alpha_active(pb, o);
+        }
+        *fm *= sc.gains.c_alpha;
+        *fb *= sc.gains.c_alpha;
+    }
+}
+
 /// Eq. (10): dzeta_i/dt = c_zeta sum_j w_ij (zeta_j - zeta_i) + f_i, into `k`.
 fn zeta_rates(sc: &Scenario, z: &[Vec2], f: Option<&[Vec2]>, k: &mut [Vec2]) {
     let c = sc.gains.c_zeta;
@@ -501,8 +522,7 @@ impl Stepper<'_> {
             if !fa_known {
                 forcing(sc, p0, &s.vs, &state.active, a, fa);
             }
-            forcing(sc, p0, &s.vs, &state.active, 0.5 * (a + b), fm);
-            forcing(sc, p0, &s.vs, &state.active, b, fb);
+            forcing_mid_end(sc, p0, &s.vs, &state.active, [0.5 * (a + b), b], [fm, fb]);
         }
         let z: &mut [Vec2] = bytemuck::cast_slice_mut(&mut state.y[l.zeta()..l.gamma()]);
         let f = if forced { Some([&fa[..], &fm[..], &fb[..]]) } else { None };
@@ -528,8 +548,7 @@ impl Stepper<'_> {
             if !fa_known {
                 forcing(sc, p0, &s.vs, &state.active, a, fa);
             }
-            forcing(sc, p0, &s.vs, &state.active, 0.5 * (a + b), fm);
-            forcing(sc, p0, &s.vs, &state.active, b, fb);
+            forcing_mid_end(sc, p0, &s.vs, &state.active, [0.5 * (a + b), b], [fm, fb]);
         }
         let (k1, k2, k3, k4) = (v2(k1, n), v2(k2, n), v2(k3, n), v2(k4, n));
         let zt = v2(&mut s.ytmp, n);
@@ -612,6 +631,28 @@ mod tests {
 
     fn disc(cx: Real, cy: Real, r: Real) -> Obstacle {
         Obstacle { center: Vec2::new(cx, cy), radius: r }
+    }
+
+    #[test]
+    fn the_forcing_at_two_nodes_in_one_pass_gives_two_calls_bits() {
+        // paper_fig1_v0's obstacles and gains; robots at and around the rims, every pattern of
+        // switches of the first two robots.
+        let sc = crate::scenario::builtin::load("paper_fig1_v0").unwrap();
+        let (n, m) = (sc.num_agents(), sc.num_obstacles());
+        let p0: Vec<Vec2> = (0..n).map(|i| Vec2::new(3.2 + 0.4 * i as Real, 6.1 - 0.9 * i as Real)).collect();
+        let vs: Vec<Vec2> = (0..n).map(|i| Vec2::new(-7.0 + 3.0 * i as Real, 4.5 - i as Real)).collect();
+        for pattern in 0..1u32 << (2 * m) {
+            let active: Vec<bool> = (0..n * m).map(|p| p < 2 * m && pattern >> p & 1 == 1).collect();
+            let ts = [6.25e-4, 1.25e-3];
+            let (mut fm, mut fb) = (vec![Vec2::zeros(); n], vec![Vec2::zeros(); n]);
+            forcing_mid_end(&sc, &p0, &vs, &active, ts, [&mut fm, &mut fb]);
+            let (mut gm, mut gb) = (vec![Vec2::repeat(7.0); n], vec![Vec2::repeat(7.0); n]);
+            forcing(&sc, &p0, &vs, &active, ts[0], &mut gm);
+            forcing(&sc, &p0, &vs, &active, ts[1], &mut gb);
+            let bits = |z: &[Vec2]| z.iter().flat_map(|p| [p.x.to_bits(), p.y.to_bits()]).collect::<Vec<_>>();
+            assert_eq!((bits(&fm), bits(&fb)), (bits(&gm), bits(&gb)), "switches {pattern:b}");
+            assert_eq!(pattern == 0, fm.iter().all(|f| *f == Vec2::zeros()), "switches {pattern:b}");
+        }
     }
 
     #[test]
