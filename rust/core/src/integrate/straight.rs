@@ -594,11 +594,15 @@ fn refinement(sc: &Scenario, p0: &[Vec2], vs: &[Vec2], active: &[bool], a: Real,
     let m = sc.num_obstacles();
     let mut k: Real = 1.0;
     for (i, (&p0, &v)) in p0.iter().zip(vs).enumerate() {
+        // A robot with no switch on first: no square root for it.
+        let on_i = &active[i * m..(i + 1) * m];
+        if !on_i.contains(&true) {
+            continue;
+        }
         let travel = v.norm() * (b - a);
         if travel == 0.0 {
             continue;
         }
-        let on_i = &active[i * m..(i + 1) * m];
         for (o, _) in sc.obstacles.iter().zip(on_i).filter(|(_, &on)| on) {
             // |d| = | ||p(t) - c|| - R | over the segment: 0 if it crosses the circle, else the
             // nearer of its nearest point and its ends.
