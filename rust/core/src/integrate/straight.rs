@@ -105,42 +105,36 @@ struct Segments {
     effort_rate: Real,
 }
 
-/// Eq. (8) along the segments: c_alpha times the sum of the active annuli's alpha at each robot's
-/// position p0_i + t v_i, into `f` (zero for a robot with none on).
-fn forcing(sc: &Scenario, p0: &[Vec2], vs: &[Vec2], active: &[bool], t: Real, f: &mut [Vec2]) {
+/// Eq. (8) along the segments at K times `ts`: c_alpha times the sum of the active annuli's alpha
+/// at each robot's position p0_i + t v_i, into `f[j]` for `ts[j]` (zero for a robot with none
+/// on). One pass over the robots and their switches serves all K (a step's midpoint and end);
+/// each time gets the same operations as alone, so the same bits.
+fn forcing<const K: usize>(
+    sc: &Scenario,
+    p0: &[Vec2],
+    vs: &[Vec2],
+    active: &[bool],
+    ts: [Real; K],
+    mut f: [&mut [Vec2]; K],
+) {
     let m = sc.num_obstacles();
-    for (i, ((fi, &p0), &v)) in f.iter_mut().zip(p0).zip(vs).enumerate() {
+    for (i, (&p0, &v)) in p0.iter().zip(vs).enumerate() {
         let on_i = &active[i * m..(i + 1) * m];
-        *fi = Vec2::zeros();
+        for fj in f.iter_mut() {
+            fj[i] = Vec2::zeros();
+        }
         if !on_i.contains(&true) {
             continue;
         }
-        let p = p0 + t * v;
+        let p = ts.map(|t| p0 + t * v);
         for (o, _) in sc.obstacles.iter().zip(on_i).filter(|(_, &on)| on) {
-            *fi += alpha_active(p, o);
+            for (fj, &pj) in f.iter_mut().zip(&p) {
+                fj[i] += alpha_active(pj, o);
+            }
         }
-        *fi *= sc.gains.c_alpha;
-    }
-}
-
-/// [`forcing`] at a step's midpoint and end (`ts`) in one pass over the robots and their
-/// switches: the same operations for each, so the same bits as two calls.
-fn forcing_mid_end(sc: &Scenario, p0: &[Vec2], vs: &[Vec2], active: &[bool], ts: [Real; 2], f: [&mut [Vec2]; 2]) {
-    let m = sc.num_obstacles();
-    let [fm, fb] = f;
-    for (i, (((fm, fb), &p0), &v)) in fm.iter_mut().zip(fb.iter_mut()).zip(p0).zip(vs).enumerate() {
-        let on_i = &active[i * m..(i + 1) * m];
-        (*fm, *fb) = (Vec2::zeros(), Vec2::zeros());
-        if !on_i.contains(&true) {
-            continue;
+        for fj in f.iter_mut() {
+            fj[i] *= sc.gains.c_alpha;
         }
-        let (pm, pb) = (p0 + ts[0] * v, p0 + ts[1] * v);
-        for (o, _) in sc.obstacles.iter().zip(on_i).filter(|(_, &on)| on) {
-            *fm += alpha_active(pm, o);
-            *fb += alpha_active(pb, o);
-        }
-        *fm *= sc.gains.c_alpha;
-        *fb *= sc.gains.c_alpha;
     }
 }
 
@@ -520,9 +514,9 @@ impl Stepper<'_> {
         let (q, fa, fm, fb) = (v2(q, n), v2(fa, n), v2(fm, n), v2(fb, n));
         if forced {
             if !fa_known {
-                forcing(sc, p0, &s.vs, &state.active, a, fa);
+                forcing(sc, p0, &s.vs, &state.active, [a], [fa]);
             }
-            forcing_mid_end(sc, p0, &s.vs, &state.active, [0.5 * (a + b), b], [fm, fb]);
+            forcing(sc, p0, &s.vs, &state.active, [0.5 * (a + b), b], [fm, fb]);
         }
         let z: &mut [Vec2] = bytemuck::cast_slice_mut(&mut state.y[l.zeta()..l.gamma()]);
         let f = if forced { Some([&fa[..], &fm[..], &fb[..]]) } else { None };
@@ -546,9 +540,9 @@ impl Stepper<'_> {
         let (fa, fm, fb) = (v2(fa, n), v2(fm, n), v2(fb, n));
         if forced {
             if !fa_known {
-                forcing(sc, p0, &s.vs, &state.active, a, fa);
+                forcing(sc, p0, &s.vs, &state.active, [a], [fa]);
             }
-            forcing_mid_end(sc, p0, &s.vs, &state.active, [0.5 * (a + b), b], [fm, fb]);
+            forcing(sc, p0, &s.vs, &state.active, [0.5 * (a + b), b], [fm, fb]);
         }
         let (k1, k2, k3, k4) = (v2(k1, n), v2(k2, n), v2(k3, n), v2(k4, n));
         let zt = v2(&mut s.ytmp, n);
@@ -649,10 +643,10 @@ mod tests {
             let active: Vec<bool> = (0..n * m).map(|p| p < 2 * m && pattern >> p & 1 == 1).collect();
             let ts = [6.25e-4, 1.25e-3];
             let (mut fm, mut fb) = (vec![Vec2::zeros(); n], vec![Vec2::zeros(); n]);
-            forcing_mid_end(&sc, &p0, &vs, &active, ts, [&mut fm, &mut fb]);
+            forcing(&sc, &p0, &vs, &active, ts, [&mut fm, &mut fb]);
             let (mut gm, mut gb) = (vec![Vec2::repeat(7.0); n], vec![Vec2::repeat(7.0); n]);
-            forcing(&sc, &p0, &vs, &active, ts[0], &mut gm);
-            forcing(&sc, &p0, &vs, &active, ts[1], &mut gb);
+            forcing(&sc, &p0, &vs, &active, [ts[0]], [&mut gm]);
+            forcing(&sc, &p0, &vs, &active, [ts[1]], [&mut gb]);
             let bits = |z: &[Vec2]| z.iter().flat_map(|p| [p.x.to_bits(), p.y.to_bits()]).collect::<Vec<_>>();
             assert_eq!((bits(&fm), bits(&fb)), (bits(&gm), bits(&gb)), "switches {pattern:b}");
             assert_eq!(pattern == 0, fm.iter().all(|f| *f == Vec2::zeros()), "switches {pattern:b}");
