@@ -154,6 +154,23 @@ fn zeta_rates(sc: &Scenario, z: &[Vec2], f: Option<&[Vec2]>, k: &mut [Vec2]) {
     }
 }
 
+/// e^{-rate tau / 2}, a mode's decay over half the step, with `last` the last (rate, decay)
+/// computed: a repeated rate (a symmetric graph's modes pair up: paper_fig1_v0's are 30, 0, 30)
+/// reuses it, and the graph's zero mode (its rate clamped to exactly 0) decays by exactly
+/// 1 = e^{-0}: the same values as the call, without it.
+#[inline]
+fn half_decay(r: Real, tau: Real, last: &mut (Real, Real)) -> Real {
+    if r == 0.0 {
+        1.0
+    } else if r == last.0 {
+        last.1
+    } else {
+        let x = (-r * (0.5 * tau)).exp();
+        *last = (r, x);
+        x
+    }
+}
+
 /// Eq. (10) over a step of length tau in the diffusion's modes (`exact::Modes`): with q = V^T
 /// zeta and g = V^T f, q_k' = -rate_k q_k + g_k(t), so q_k(tau) = e^{-rate_k tau} q_k(0) +
 /// int_0^tau e^{-rate_k (tau - s)} g_k(s) ds. The first term is exact; the integral is
@@ -183,8 +200,9 @@ fn modal_zeta(modes: &Modes, z: &mut [Vec2], f: Option<[&[Vec2]; 3]>, tau: Real,
 /// [`modal_zeta`] for any N.
 fn modal_zeta_any(modes: &Modes, z: &mut [Vec2], f: Option<[&[Vec2]; 3]>, tau: Real, q: &mut [Vec2]) {
     let n = z.len();
+    let mut last = (Real::NAN, 0.0);
     for ((qk, &r), col) in q[..n].iter_mut().zip(&modes.rate).zip(modes.vt.chunks_exact(n)) {
-        let half = (-r * (0.5 * tau)).exp();
+        let half = half_decay(r, tau, &mut last);
         let full = half * half;
         // Mode k's parts, V^T x = sum_i v_ik x_i down mode k's column, in one pass.
         let mut qz = Vec2::zeros();
@@ -213,8 +231,9 @@ fn modal_zeta_any(modes: &Modes, z: &mut [Vec2], f: Option<[&[Vec2]; 3]>, tau: R
 fn modal_zeta_n<const N: usize>(modes: &Modes, z: &mut [Vec2; N], f: Option<[&[Vec2]; 3]>, tau: Real) {
     let (rate, vt, v) = (&modes.rate[..N], &modes.vt[..N * N], &modes.v[..N * N]);
     let mut half = [0.0; N];
+    let mut last = (Real::NAN, 0.0);
     for (h, &r) in half.iter_mut().zip(rate) {
-        *h = (-r * (0.5 * tau)).exp();
+        *h = half_decay(r, tau, &mut last);
     }
     let mut q = [Vec2::zeros(); N];
     for (k, (qk, &half)) in q.iter_mut().zip(&half).enumerate() {
@@ -650,6 +669,16 @@ mod tests {
             let bits = |z: &[Vec2]| z.iter().flat_map(|p| [p.x.to_bits(), p.y.to_bits()]).collect::<Vec<_>>();
             assert_eq!((bits(&fm), bits(&fb)), (bits(&gm), bits(&gb)), "switches {pattern:b}");
             assert_eq!(pattern == 0, fm.iter().all(|f| *f == Vec2::zeros()), "switches {pattern:b}");
+        }
+    }
+
+    #[test]
+    fn a_reused_or_zero_mode_decay_is_the_calls_value() {
+        let tau: Real = 1.25e-3;
+        let mut last = (Real::NAN, 0.0);
+        for r in [30.0, 0.0, 30.0, 7.5, 30.0, 0.0, 1e-300, 7.5_f64] {
+            let want: Real = (-r * (0.5 * tau)).exp();
+            assert_eq!(half_decay(r, tau, &mut last).to_bits(), want.to_bits(), "rate {r}");
         }
     }
 
