@@ -247,22 +247,26 @@ def test_sigterm_mid_stream_ends_streams_and_exits_0():
         server.stop()
 
 
+def _status(pid: int, key: str) -> str:
+    """The first value of line `key` (e.g. "State:") in /proc/pid/status."""
+    with open(f"/proc/{pid}/status") as f:
+        return next(line.split()[1] for line in f if line.startswith(key))
+
+
 def _stop(pid: int) -> None:
     """SIGSTOP, returning once the kernel has stopped the process: kill() only queues the
     signal, and a request sent in between could still be answered."""
     os.kill(pid, signal.SIGSTOP)
     deadline = time.monotonic() + 5
     while time.monotonic() < deadline:
-        with open(f"/proc/{pid}/status") as f:
-            if next(line for line in f if line.startswith("State:")).split()[1] == "T":
-                return
+        if _status(pid, "State:") == "T":
+            return
         time.sleep(0.001)
     raise AssertionError(f"process {pid} did not stop within 5 s of SIGSTOP")
 
 
 def _rss_kb(pid: int) -> int:
-    with open(f"/proc/{pid}/status") as f:
-        return next(int(line.split()[1]) for line in f if line.startswith("VmRSS:"))
+    return int(_status(pid, "VmRSS:"))
 
 
 def test_a_half_open_peer_is_dropped_by_keepalive():
