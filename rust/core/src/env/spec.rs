@@ -126,6 +126,18 @@ impl ObsBlock {
 pub(crate) const NEIGHBOUR_SLOT: &[(&str, usize)] = &[("rel_position", 2), ("rel_offset", 2), ("zeta", 2), ("mask", 1)];
 /// Slot of a sensed obstacle: p*_{i,k} - p_i (eq. (9)), mask.
 pub(crate) const OBSTACLE_SLOT: &[(&str, usize)] = &[("rel_boundary_point", 2), ("mask", 1)];
+/// Values in a neighbour's and an obstacle's slot (each written as one fixed-size array).
+pub(crate) const NEIGHBOUR_LEN: usize = values(NEIGHBOUR_SLOT);
+pub(crate) const OBSTACLE_LEN: usize = values(OBSTACLE_SLOT);
+
+const fn values(slot: &[(&str, usize)]) -> usize {
+    let (mut i, mut sum) = (0, 0);
+    while i < slot.len() {
+        sum += slot[i].1;
+        i += 1;
+    }
+    sum
+}
 
 /// The observation layout: blocks in order, each at its offset.
 pub(crate) fn obs_blocks(
