@@ -233,7 +233,8 @@ impl BatchEnv {
                 env.reset_into(None, o)?;
                 *ended = false;
             } else {
-                env.step_into(&actions[b_idx * 2 * k..(b_idx + 1) * 2 * k], o)?;
+                // Checked above for the whole batch.
+                env.step_checked(&actions[b_idx * 2 * k..(b_idx + 1) * 2 * k], o)?;
                 *ended = env.terminated || env.truncated;
             }
             Ok(())

@@ -476,6 +476,35 @@ impl Env {
     /// [`Env::step`], writing the outputs into `out` (one env's: its own, or a batch's slice).
     /// With `action_repeat` > 1, that many env steps with the same action (see the option).
     pub fn step_into(&mut self, actions: &[Real], out: &mut Outputs) -> Result<()> {
+        self.check_actions(actions)?;
+        self.step_checked(actions, out)
+    }
+
+    /// The actions' length and finiteness; the error names the agent and the value.
+    fn check_actions(&self, actions: &[Real]) -> Result<()> {
+        let k = self.spec.controlled.len();
+        if actions.len() != 2 * k {
+            return Err(Error::Action {
+                path: "actions".into(),
+                message: format!("expected {} values ({k} agents x 2), got {}", 2 * k, actions.len()),
+            });
+        }
+        for (c, &i) in self.spec.controlled.iter().enumerate() {
+            let (ax, ay) = (actions[2 * c], actions[2 * c + 1]);
+            if !ax.is_finite() || !ay.is_finite() {
+                return Err(Error::Action {
+                    path: format!("agent_{i}"),
+                    message: format!("action must be finite, got [{ax}, {ay}]"),
+                });
+            }
+        }
+        Ok(())
+    }
+
+    /// [`Env::step_into`] with actions [`Env::check_actions`] passed (a batch checks all of
+    /// its envs' at once, before any env steps).
+    pub(crate) fn step_checked(&mut self, actions: &[Real], out: &mut Outputs) -> Result<()> {
+        debug_assert!(self.check_actions(actions).is_ok());
         let rep = self.opts.action_repeat;
         if rep == 1 {
             return self.step_once(actions, out);
@@ -522,24 +551,8 @@ impl Env {
         result
     }
 
-    /// One env step of dt.
+    /// One env step of dt, on checked actions.
     fn step_once(&mut self, actions: &[Real], out: &mut Outputs) -> Result<()> {
-        let k = self.spec.controlled.len();
-        if actions.len() != 2 * k {
-            return Err(Error::Action {
-                path: "actions".into(),
-                message: format!("expected {} values ({k} agents x 2), got {}", 2 * k, actions.len()),
-            });
-        }
-        for (c, &i) in self.spec.controlled.iter().enumerate() {
-            let (ax, ay) = (actions[2 * c], actions[2 * c + 1]);
-            if !ax.is_finite() || !ay.is_finite() {
-                return Err(Error::Action {
-                    path: format!("agent_{i}"),
-                    message: format!("action must be finite, got [{ax}, {ay}]"),
-                });
-            }
-        }
         STEP.with(|cell| self.step_with(&mut cell.borrow_mut(), actions, out))
     }
 
