@@ -631,9 +631,12 @@ fn refinement(sc: &Scenario, p0: &[Vec2], vs: &[Vec2], active: &[bool], a: Real,
             };
             // Near the centre the normal n turns on the scale of the distance to it.
             let scale = d.min(near).max(crate::model::avoidance::MIN_DISTANCE);
-            k = k.max((STEPS_PER_SCALE * travel / scale).ceil());
+            k = k.max(STEPS_PER_SCALE * travel / scale);
         }
     }
+    // Rounded up once: ceil is monotonic, so the max of the ceilings (a libm call each, on a
+    // baseline x86-64 build).
+    let k = k.ceil();
     // NaN (a non-finite state) takes one step, and the state check reports it.
     if k.is_nan() {
         1
