@@ -129,6 +129,7 @@ pub(super) fn write_obs(env: &Env, ug: Vec2, obs: &mut [f32], near: &mut Near) {
 /// (scratch of the obstacle count's length).
 #[inline]
 fn sensed<'n>(p_i: Vec2, obstacles: &[Obstacle], sensing: Real, near: &'n mut [Sensed]) -> &'n mut [Sensed] {
+    let near = &mut near[..obstacles.len()];
     // Every distance into its own entry first: no entry's place waits for another's square root.
     let mut kept = 0;
     for (k, (ob, e)) in obstacles.iter().zip(near.iter_mut()).enumerate() {
@@ -140,13 +141,13 @@ fn sensed<'n>(p_i: Vec2, obstacles: &[Obstacle], sensing: Real, near: &'n mut [S
         kept += usize::from(d <= sensing);
     }
     if kept > 0 && kept < near.len() {
-        // Those in range to the front, in index order.
+        // Those in range to the front, in index order: each entry is written to the next free
+        // place, which only one in range keeps (no branch on the distance).
         let mut w = 0;
         for r in 0..near.len() {
-            if near[r].0 <= sensing {
-                near[w] = near[r];
-                w += 1;
-            }
+            let e = near[r];
+            near[w] = e;
+            w += usize::from(e.0 <= sensing);
         }
     }
     let near = &mut near[..kept];
@@ -195,7 +196,9 @@ mod tests {
                     .filter(|e| e.0 <= sensing)
                     .collect();
                 want.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-                let mut near = vec![(0.0, 0, 0.0); m];
+                // Scratch longer than the obstacles, holding stale entries that would be in
+                // range: only the first m entries are the sensor's.
+                let mut near = vec![(-1.0, 99, 0.0); m + 2];
                 let got = sensed(p, &obstacles, sensing, &mut near);
                 assert_eq!(got.len(), want.len(), "m {m} case {case}");
                 for (g, w) in got.iter().zip(&want) {
