@@ -129,26 +129,16 @@ pub(super) fn write_obs(env: &Env, ug: Vec2, obs: &mut [f32], near: &mut Near) {
 /// (scratch of the obstacle count's length).
 #[inline]
 fn sensed<'n>(p_i: Vec2, obstacles: &[Obstacle], sensing: Real, near: &'n mut [Sensed]) -> &'n mut [Sensed] {
-    let near = &mut near[..obstacles.len()];
-    // Every distance into its own entry first: no entry's place waits for another's square root.
+    // Each obstacle is written to the next free entry, which only one in range keeps: no
+    // branch on the distance (a mispredicted one waited for the square root).
     let mut kept = 0;
-    for (k, (ob, e)) in obstacles.iter().zip(near.iter_mut()).enumerate() {
+    for (k, ob) in obstacles.iter().enumerate() {
         // boundary_distance's arithmetic, keeping the centre distance for
         // nearest_boundary_point_at (one square root per obstacle).
         let dist = (p_i - ob.center).norm();
         let d = dist - ob.radius;
-        *e = (d, k, dist);
+        near[kept] = (d, k, dist);
         kept += usize::from(d <= sensing);
-    }
-    if kept > 0 && kept < near.len() {
-        // Those in range to the front, in index order: each entry is written to the next free
-        // place, which only one in range keeps (no branch on the distance).
-        let mut w = 0;
-        for r in 0..near.len() {
-            let e = near[r];
-            near[w] = e;
-            w += usize::from(e.0 <= sensing);
-        }
     }
     let near = &mut near[..kept];
     // A total order, so the one result. Two in range is the common case near the paper's

@@ -106,7 +106,7 @@ pub struct ObsBlock {
 impl ObsBlock {
     /// Values in one slot.
     pub fn slot_len(&self) -> usize {
-        self.slot.iter().map(|s| s.1).sum()
+        values(self.slot)
     }
     /// Values in the block.
     pub fn len(&self) -> usize {
@@ -130,6 +130,7 @@ pub(crate) const OBSTACLE_SLOT: &[(&str, usize)] = &[("rel_boundary_point", 2), 
 pub(crate) const NEIGHBOUR_LEN: usize = values(NEIGHBOUR_SLOT);
 pub(crate) const OBSTACLE_LEN: usize = values(OBSTACLE_SLOT);
 
+/// Values in a slot: the sum of its fields' lengths (const, for the writer's array sizes).
 const fn values(slot: &[(&str, usize)]) -> usize {
     let (mut i, mut sum) = (0, 0);
     while i < slot.len() {
