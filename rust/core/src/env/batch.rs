@@ -207,7 +207,9 @@ impl BatchEnv {
                 message: format!("expected {} values (B={b} x {k} agents x 2), got {}", b * k * 2, actions.len()),
             });
         }
-        if let Some(pos) = actions.iter().position(|a| !a.is_finite()) {
+        // The vectorised check first; the search for the first bad value only on failure.
+        if let Some(pos) = (!crate::all_finite(actions)).then(|| actions.iter().position(|a| !a.is_finite())).flatten()
+        {
             let (e, rest) = (pos / (2 * k), pos % (2 * k));
             let i = self.spec.controlled[rest / 2];
             return Err(Error::Action {

@@ -498,7 +498,7 @@ impl Stepper<'_> {
     }
 
     pub(crate) fn check_finite(y: &[Real], t: Real) -> Result<()> {
-        if y.iter().all(|x| x.is_finite()) {
+        if crate::all_finite(y) {
             Ok(())
         } else {
             Err(Error::Diverged { time: t, message: "the state became non-finite".into() })
