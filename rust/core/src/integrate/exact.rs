@@ -164,6 +164,9 @@ pub(crate) struct Map {
     /// The zeta rows read only zeta (eq. (10) alone drives it, as in mode `replace`): then
     /// [`zeta_rows`] serves, and writes all of its output or nothing.
     zeta_closed: bool,
+    /// The zeta rows as a dense N x N matrix (row-major) when each has all N zeta columns (a
+    /// connected graph's diffusion: every entry of e^{-c_zeta L tau} is positive); else empty.
+    zeta_dense: Vec<Real>,
 }
 
 /// e^{Ah} and the effort form of one key, shared by every env that has it.
@@ -460,7 +463,13 @@ impl Map {
         let d = Dims { n: (dim - 2) / 4 };
         let zeta_closed =
             phi[phi_start[d.zeta()]..phi_start[d.gamma()]].iter().all(|&(c, _)| (d.zeta()..d.gamma()).contains(&c));
-        Map { phi_start, phi, w_rows, w, zeta_closed }
+        let zeta_rows = &phi[phi_start[d.zeta()]..phi_start[d.gamma()]];
+        let zeta_dense = if zeta_closed && zeta_rows.len() == d.n * d.n {
+            zeta_rows.iter().map(|&(_, a)| a).collect()
+        } else {
+            vec![]
+        };
+        Map { phi_start, phi, w_rows, w, zeta_closed, zeta_dense }
     }
 }
 
@@ -525,6 +534,19 @@ fn zeta_rows(m: &Map, n: usize, y: &[Real], zeta: &mut [Vec2]) -> bool {
     }
     let d = Dims { n };
     let yz: &[[Real; 2]] = bytemuck::cast_slice(&y[2 * d.zeta()..2 * d.gamma()]);
+    // The small groups (the paper's 3, the families' 4) dense and unrolled: the same products
+    // summed in the same column order from 0, so the sparse loop's bits.
+    macro_rules! fixed {
+        ($($n:literal)*) => {
+            if m.zeta_dense.len() == n * n {
+                match n {
+                    $($n => return dense_zeta_rows::<$n>(&m.zeta_dense, yz, zeta),)*
+                    _ => {}
+                }
+            }
+        };
+    }
+    fixed!(2 3 4 5 6);
     let rows = &m.phi_start[d.zeta()..=d.gamma()];
     for (w, z) in rows.windows(2).zip(zeta.iter_mut()) {
         let (mut sx, mut sy) = (0.0, 0.0);
@@ -534,6 +556,21 @@ fn zeta_rows(m: &Map, n: usize, y: &[Real], zeta: &mut [Vec2]) -> bool {
             let Some(yc) = yz.get(c.wrapping_sub(n)) else { return false };
             sx += a * yc[0];
             sy += a * yc[1];
+        }
+        *z = Vec2::new(sx, sy);
+    }
+    true
+}
+
+/// [`zeta_rows`] for N robots known at compile time, from the dense rows.
+fn dense_zeta_rows<const N: usize>(a: &[Real], yz: &[[Real; 2]], zeta: &mut [Vec2]) -> bool {
+    let yz: &[[Real; 2]; N] = yz.try_into().expect("N zeta points");
+    for (row, z) in a.chunks_exact(N).zip(&mut zeta[..N]) {
+        let row: &[Real; N] = row.try_into().expect("rows of N");
+        let (mut sx, mut sy) = (0.0, 0.0);
+        for c in 0..N {
+            sx += row[c] * yz[c][0];
+            sy += row[c] * yz[c][1];
         }
         *z = Vec2::new(sx, sy);
     }
@@ -890,6 +927,50 @@ mod tests {
         // The first threshold(3) - 1 = 9 certified steps of each episode by RK4, then exact.
         assert_eq!(family, vec![50 - (threshold(3) as u64 - 1); 2]);
         assert_ne!(y_fixed, y_family);
+    }
+
+    #[test]
+    fn the_dense_zeta_rows_give_the_sparse_loops_bits() {
+        // Arbitrary zeta rows and states, signed zeros among them, for every N the dense path
+        // unrolls and the first one it does not; the same map with its dense copy dropped takes
+        // the sparse loop.
+        let mut x: u64 = 0x9E37_79B9_7F4A_7C15;
+        let mut next = || {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            match x % 9 {
+                0 => 0.0,
+                1 => -0.0,
+                _ => (x >> 11) as Real / (1u64 << 53) as Real * 6.0 - 3.0,
+            }
+        };
+        for n in 1..=7 {
+            let d = Dims { n };
+            for _ in 0..50 {
+                // Rows p (empty), zeta (all N zeta columns), gamma (empty).
+                let mut phi_start = vec![0; d.zeta() + 1];
+                let mut phi = vec![];
+                for _ in 0..n {
+                    phi.extend((0..n).map(|c| (d.zeta() + c, next())));
+                    phi_start.push(phi.len());
+                }
+                let zeta_dense = phi.iter().map(|e| e.1).collect();
+                let mut m = Map { phi_start, phi, w_rows: vec![], w: vec![], zeta_closed: true, zeta_dense };
+                let y: Vec<Real> = (0..2 * d.dynamic() + 1).map(|_| next()).collect();
+                let (mut dense, mut sparse) = (vec![Vec2::repeat(7.0); n], vec![Vec2::repeat(7.0); n]);
+                assert!(zeta_rows(&m, n, &y, &mut dense));
+                m.zeta_dense.clear();
+                assert!(zeta_rows(&m, n, &y, &mut sparse));
+                let bits = |z: &[Vec2]| z.iter().flat_map(|p| [p.x.to_bits(), p.y.to_bits()]).collect::<Vec<_>>();
+                assert_eq!(bits(&dense), bits(&sparse), "n {n}");
+                assert!(dense.iter().all(|z| *z != Vec2::repeat(7.0)), "n {n}: every row written");
+            }
+        }
+        // The paper's connected graph under `replace`: the dense rows serve.
+        let kinds = [Kind::Replace; 3];
+        let m = Map::of(&van_loan(&free_space(true), &kinds, 0.01).exp(), &Pattern::of(&free_space(true), &kinds));
+        assert!(m.zeta_closed && m.zeta_dense.len() == 9, "{:?}", m.zeta_dense);
     }
 
     #[test]
