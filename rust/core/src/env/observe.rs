@@ -88,25 +88,35 @@ pub(super) fn write_obs(env: &Env, ug: Vec2, obs: &mut [f32], near: &mut Near) {
             BlockKind::Neighbours => {
                 for (row, i) in rows {
                     let (pi, oi) = (p[i], sc.offsets[i]);
-                    let mut slots = slots::<NEIGHBOUR_LEN>(row);
-                    for ((j, _), s) in sc.graph.neighbours(i).zip(&mut slots) {
-                        let (r, d) = (p[j] - pi, sc.offsets[j] - oi);
-                        put(s, [r.x, r.y, d.x, d.y, zeta[j].x, zeta[j].y, 1.0]);
+                    let mut neighbours = sc.graph.neighbours(i);
+                    // A neighbour or zeros per slot in one loop (not a memset call, as above).
+                    for s in slots::<NEIGHBOUR_LEN>(row) {
+                        match neighbours.next() {
+                            Some((j, _)) => {
+                                let (r, d) = (p[j] - pi, sc.offsets[j] - oi);
+                                put(s, [r.x, r.y, d.x, d.y, zeta[j].x, zeta[j].y, 1.0]);
+                            }
+                            None => *s = [0.0; NEIGHBOUR_LEN],
+                        }
                     }
-                    slots.for_each(|s| *s = [0.0; NEIGHBOUR_LEN]);
                 }
             }
             BlockKind::Obstacles => {
                 let sensing = env.opts.sensing_radius;
                 near.resize(sc.num_obstacles(), (0.0, 0, 0.0));
                 for (row, i) in rows {
-                    let mut slots = slots::<OBSTACLE_LEN>(row);
-                    for (&(_, k, dist), s) in sensed(p[i], &sc.obstacles, sensing, near).iter().zip(&mut slots) {
-                        let v = nearest_boundary_point_at(p[i], &sc.obstacles[k], dist) - p[i];
-                        put(s, [v.x, v.y, 1.0]);
+                    let found = sensed(p[i], &sc.obstacles, sensing, near);
+                    // Each slot an obstacle or zeros in one loop: a loop of zeros alone is
+                    // turned into a call to memset for a few values (measured: one per row).
+                    for (j, s) in slots::<OBSTACLE_LEN>(row).enumerate() {
+                        match found.get(j) {
+                            Some(&(_, k, dist)) => {
+                                let v = nearest_boundary_point_at(p[i], &sc.obstacles[k], dist) - p[i];
+                                put(s, [v.x, v.y, 1.0]);
+                            }
+                            None => *s = [0.0; OBSTACLE_LEN],
+                        }
                     }
-                    // Fixed-size zeros, not a call to memset for a few values.
-                    slots.for_each(|s| *s = [0.0; OBSTACLE_LEN]);
                 }
             }
             BlockKind::Positions => {
