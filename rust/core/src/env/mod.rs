@@ -103,7 +103,10 @@ impl Observer for StepWatch<'_> {
         if let Some(r) = self.rec.as_deref_mut() {
             Observing { sc: self.sc, rec: r }.point(t, y, active);
         }
-        let p = Layout { n: self.sc.num_agents() }.p(y);
+        self.positions(t, Layout { n: self.sc.num_agents() }.p(y));
+    }
+    /// The least boundary distances over the step's points, these positions among them.
+    fn positions(&mut self, _t: Real, p: &[Vec2]) {
         for (pi, min_d) in p.iter().zip(self.min_d.iter_mut()) {
             for o in &self.sc.obstacles {
                 // min, not a branch on d (a mispredicted one waited for the square root); the

@@ -81,6 +81,10 @@ pub trait Observer {
     fn wants_substep_points(&self) -> bool {
         false
     }
+    /// The robots' positions at a point of the substep grid that a straight step (every robot
+    /// on a held velocity) passes without stopping, for an observer that does not want the
+    /// substep points: what [`Observer::point`] would have had of them there. Default: ignored.
+    fn positions(&mut self, _t: Real, _p: &[crate::Vec2]) {}
 }
 
 /// An observer that ignores everything.

@@ -3,9 +3,10 @@
 //! is a root of a quadratic in t, known before anything is integrated; gamma (eq. (6)) and the
 //! control effort are polynomials in t. A step that meets no annulus with every switch off is
 //! exact (zeta from e^{Ah}). Otherwise only zeta (eq. (10), forced by eq. (8) along the known
-//! path) needs a quadrature between the crossings: under RK4, zeta's own equation on the
-//! substep grid in the modes of the graph's diffusion (each mode's decay exact, the forcing by
-//! Simpson's rule at RK4's nodes: [`modal_zeta`]), or error-controlled dopri5 on the state. No
+//! path) needs a quadrature between the crossings: under RK4, zeta's own equation in the modes
+//! of the graph's diffusion, each piece between crossings whole (each mode's decay exact, the
+//! forcing by three-point Gauss-Legendre, refined near the boundaries: [`modal_zeta`]; the
+//! substep grid only where points are reported), or error-controlled dopri5 on the state. No
 //! crossing is searched for, none can be missed (a segment meets a circle at most twice), and
 //! there is no event budget or fallback.
 
@@ -154,29 +155,44 @@ fn zeta_rates(sc: &Scenario, z: &[Vec2], f: Option<&[Vec2]>, k: &mut [Vec2]) {
     }
 }
 
-/// e^{-rate tau / 2}, a mode's decay over half the step, with `last` the last (rate, decay)
-/// computed: a repeated rate (a symmetric graph's modes pair up: paper_fig1_v0's are 30, 0, 30)
-/// reuses it, and the graph's zero mode (its rate clamped to exactly 0) decays by exactly
-/// 1 = e^{-0}: the same values as the call, without it.
+/// Gauss-Legendre's three nodes on [0, 1] are 1/2 - C, 1/2 and 1/2 + C, with C = sqrt(15) / 10,
+/// and its weights 5/18, 4/9, 5/18: exact for polynomials up to degree 5.
+const GL3_C: Real = 0.387_298_334_620_741_7;
+const GL3_W: [Real; 3] = [5.0 / 18.0, 4.0 / 9.0, 5.0 / 18.0];
+
+/// The times of [`GL3_C`]'s nodes in [a, b].
+fn gl3_nodes(a: Real, b: Real) -> [Real; 3] {
+    let tau = b - a;
+    [a + (0.5 - GL3_C) * tau, a + 0.5 * tau, a + (0.5 + GL3_C) * tau]
+}
+
+/// A mode's decays over a step of length tau: e^{-rate tau}, then e^{-rate (tau - s_j)} from
+/// each Gauss-Legendre node s_j to the end (weights folded in), with `last` the last
+/// (rate, decays) computed: a repeated rate (a symmetric graph's modes pair up: paper_fig1_v0's
+/// are 30, 0, 30) reuses them, and the graph's zero mode (its rate clamped to exactly 0) decays
+/// by exactly 1 = e^{-0}, without the calls.
 #[inline]
-fn half_decay(r: Real, tau: Real, last: &mut (Real, Real)) -> Real {
+fn decays(r: Real, tau: Real, last: &mut (Real, [Real; 4])) -> [Real; 4] {
     if r == 0.0 {
-        1.0
+        [1.0, GL3_W[0], GL3_W[1], GL3_W[2]]
     } else if r == last.0 {
         last.1
     } else {
-        let x = (-r * (0.5 * tau)).exp();
-        *last = (r, x);
-        x
+        let half = (-r * (0.5 * tau)).exp();
+        let off = (-r * (GL3_C * tau)).exp();
+        // tau - s_j = (1/2 + C) tau, tau / 2, (1/2 - C) tau.
+        let d = [half * half, GL3_W[0] * (half * off), GL3_W[1] * half, GL3_W[2] * (half / off)];
+        *last = (r, d);
+        d
     }
 }
 
 /// Eq. (10) over a step of length tau in the diffusion's modes (`exact::Modes`): with q = V^T
 /// zeta and g = V^T f, q_k' = -rate_k q_k + g_k(t), so q_k(tau) = e^{-rate_k tau} q_k(0) +
 /// int_0^tau e^{-rate_k (tau - s)} g_k(s) ds. The first term is exact; the integral is
-/// Simpson's rule on the forcing of eq. (8) at the nodes RK4 uses (start, midpoint, end:
-/// `f`), fourth order like RK4, and an unforced step (`f` None) is exact. `q` is work space
-/// (N points).
+/// three-point Gauss-Legendre on the whole integrand, the forcing of eq. (8) at the nodes
+/// ([`gl3_nodes`]: `f`), sixth order, and an unforced step (`f` None) is exact. `q` is work
+/// space (N points).
 fn modal_zeta(modes: &Modes, z: &mut [Vec2], f: Option<[&[Vec2]; 3]>, tau: Real, q: &mut [Vec2]) {
     // The small groups (the paper's 3, the families' 4) in fixed-size arrays: unrolled, the
     // decays computed before the sums (`exp` is a call, around which they would spill), the
@@ -200,21 +216,20 @@ fn modal_zeta(modes: &Modes, z: &mut [Vec2], f: Option<[&[Vec2]; 3]>, tau: Real,
 /// [`modal_zeta`] for any N.
 fn modal_zeta_any(modes: &Modes, z: &mut [Vec2], f: Option<[&[Vec2]; 3]>, tau: Real, q: &mut [Vec2]) {
     let n = z.len();
-    let mut last = (Real::NAN, 0.0);
+    let mut last = (Real::NAN, [0.0; 4]);
     for ((qk, &r), col) in q[..n].iter_mut().zip(&modes.rate).zip(modes.vt.chunks_exact(n)) {
-        let half = half_decay(r, tau, &mut last);
-        let full = half * half;
+        let [full, d1, d2, d3] = decays(r, tau, &mut last);
         // Mode k's parts, V^T x = sum_i v_ik x_i down mode k's column, in one pass.
         let mut qz = Vec2::zeros();
-        *qk = if let Some([fa, fm, fb]) = f {
-            let (mut ga, mut gm, mut gb) = (Vec2::zeros(), Vec2::zeros(), Vec2::zeros());
-            for ((((&c, &zi), &a), &m), &b) in col.iter().zip(&*z).zip(fa).zip(fm).zip(fb) {
+        *qk = if let Some([f1, f2, f3]) = f {
+            let (mut g1, mut g2, mut g3) = (Vec2::zeros(), Vec2::zeros(), Vec2::zeros());
+            for ((((&c, &zi), &a), &m), &b) in col.iter().zip(&*z).zip(f1).zip(f2).zip(f3) {
                 qz += c * zi;
-                ga += c * a;
-                gm += c * m;
-                gb += c * b;
+                g1 += c * a;
+                g2 += c * m;
+                g3 += c * b;
             }
-            full * qz + (tau / 6.0) * (full * ga + (4.0 * half) * gm + gb)
+            full * qz + tau * (d1 * g1 + d2 * g2 + d3 * g3)
         } else {
             for (&c, &zi) in col.iter().zip(&*z) {
                 qz += c * zi;
@@ -230,27 +245,26 @@ fn modal_zeta_any(modes: &Modes, z: &mut [Vec2], f: Option<[&[Vec2]; 3]>, tau: R
 /// [`modal_zeta`] for N robots known at compile time.
 fn modal_zeta_n<const N: usize>(modes: &Modes, z: &mut [Vec2; N], f: Option<[&[Vec2]; 3]>, tau: Real) {
     let (rate, vt, v) = (&modes.rate[..N], &modes.vt[..N * N], &modes.v[..N * N]);
-    let mut half = [0.0; N];
-    let mut last = (Real::NAN, 0.0);
-    for (h, &r) in half.iter_mut().zip(rate) {
-        *h = half_decay(r, tau, &mut last);
+    let mut dec = [[0.0; 4]; N];
+    let mut last = (Real::NAN, [0.0; 4]);
+    for (d, &r) in dec.iter_mut().zip(rate) {
+        *d = decays(r, tau, &mut last);
     }
     let mut q = [Vec2::zeros(); N];
-    for (k, (qk, &half)) in q.iter_mut().zip(&half).enumerate() {
-        let full = half * half;
+    for (k, (qk, &[full, d1, d2, d3])) in q.iter_mut().zip(&dec).enumerate() {
         let col = &vt[k * N..(k + 1) * N];
         let mut qz = Vec2::zeros();
-        *qk = if let Some([fa, fm, fb]) = f {
-            let (fa, fm, fb) = (&fa[..N], &fm[..N], &fb[..N]);
-            let (mut ga, mut gm, mut gb) = (Vec2::zeros(), Vec2::zeros(), Vec2::zeros());
+        *qk = if let Some([f1, f2, f3]) = f {
+            let (f1, f2, f3) = (&f1[..N], &f2[..N], &f3[..N]);
+            let (mut g1, mut g2, mut g3) = (Vec2::zeros(), Vec2::zeros(), Vec2::zeros());
             for i in 0..N {
                 let c = col[i];
                 qz += c * z[i];
-                ga += c * fa[i];
-                gm += c * fm[i];
-                gb += c * fb[i];
+                g1 += c * f1[i];
+                g2 += c * f2[i];
+                g3 += c * f3[i];
             }
-            full * qz + (tau / 6.0) * (full * ga + (4.0 * half) * gm + gb)
+            full * qz + tau * (d1 * g1 + d2 * g2 + d3 * g3)
         } else {
             for i in 0..N {
                 qz += col[i] * z[i];
@@ -389,21 +403,32 @@ impl Stepper<'_> {
         let modes = e.modes().filter(|_| !rk4_on_zeta());
         let grid = if set.method == Method::Rk4 { set.substeps } else { 1 };
         let hs = h / grid as Real;
+        // In the modes, zeta's quadrature is sixth order over a whole piece between crossings
+        // (`modal_zeta`), so under RK4 the substep grid is only where points are reported.
+        let whole = set.method == Method::Rk4 && modes.is_some();
+        // Where the reported inner points' zeta (in `Scratch::yp`) is, if ahead of the path's.
+        let mut shadow = None;
         let (mut a, mut next) = (0.0, 0);
         for j in 1..=grid {
             let bj = if j == grid { h } else { j as Real * hs };
             loop {
                 let Some(&(te, _)) = self.s.toggles.get(next).filter(|e| e.0 <= bj) else {
-                    self.piece(state, seg, modes, a, bj, t0, obs)?;
-                    a = bj;
                     let t = if j == grid { t1 } else { t0 + bj };
-                    Self::check_finite(&state.y, t)?;
-                    obs.point(t, &state.y, &state.active);
+                    match modes.filter(|_| whole && j < grid) {
+                        Some(modes) => shadow = Some(self.inner_point(state, seg, modes, a, shadow, bj, t, obs)?),
+                        None => {
+                            self.piece(state, seg, modes, a, bj, t0, obs)?;
+                            a = bj;
+                            Self::check_finite(&state.y, t)?;
+                            obs.point(t, &state.y, &state.active);
+                        }
+                    }
                     break;
                 };
                 if te > a {
                     self.piece(state, seg, modes, a, te, t0, obs)?;
                     a = te;
+                    shadow = None;
                 }
                 let t = if te >= h { t1 } else { t0 + te };
                 Self::check_finite(&state.y, t)?;
@@ -428,6 +453,50 @@ impl Stepper<'_> {
         self.stats.straight_steps += 1;
         self.mem.f0_valid = false;
         Ok(())
+    }
+
+    /// A point of the substep grid at b inside a piece integrated whole from a (`whole` in
+    /// [`Stepper::straight_step`]): the robots' positions, all that an observer that does not
+    /// want the substep points reads ([`Observer::positions`]), or the whole state for one
+    /// that does, zeta carried in `Scratch::yp` from `shadow` (the last such point in the
+    /// piece; None: from a), off the path, which does not depend on it. Returns b.
+    #[allow(clippy::too_many_arguments)]
+    fn inner_point<O: Observer>(
+        &mut self,
+        state: &WorldState,
+        seg: Segments,
+        modes: &Modes,
+        a: Real,
+        shadow: Option<Real>,
+        b: Real,
+        t: Real,
+        obs: &mut O,
+    ) -> Result<Real> {
+        let l = self.set.layout;
+        let mut yp = std::mem::take(&mut self.s.yp);
+        if obs.wants_substep_points() {
+            if shadow.is_none() {
+                yp[l.zeta()..l.gamma()].copy_from_slice(&state.y[l.zeta()..l.gamma()]);
+            }
+            let from = shadow.unwrap_or(a);
+            self.modal_piece(modes, &state.active, bytemuck::cast_slice_mut(&mut yp[l.zeta()..l.gamma()]), from, b);
+            closed_form(l, &self.s.y0, &self.s.vs, seg, b, &mut yp);
+            let finite = Self::check_finite(&yp, t);
+            if finite.is_ok() {
+                obs.point(t, &yp, &state.active);
+            }
+            self.s.yp = yp;
+            finite?;
+        } else {
+            // closed_form's positions (the same bits).
+            let p = v2(&mut yp, l.n);
+            for ((p, &p0), &v) in p.iter_mut().zip(l.p(&self.s.y0)).zip(&self.s.vs) {
+                *p = p0 + b * v;
+            }
+            obs.positions(t, p);
+            self.s.yp = yp;
+        }
+        Ok(b)
     }
 
     /// [a, b] (times from the env step's start t0) with the switches held, by the scenario's
@@ -500,48 +569,85 @@ impl Stepper<'_> {
             let s = &*self.s;
             closed_form(self.set.layout, &s.y0, &s.vs, seg, b, &mut state.y);
         }
-        let forced = state.active.contains(&true);
-        // The previous piece ended at a with these switches: its end's forcing is this start's.
-        let carried = forced && self.s.forcing_at == Some(a);
-        let k = if forced {
-            refinement(self.sc, self.set.layout.p(&self.s.y0), &self.s.vs, &state.active, a, b)
-        } else {
-            1
-        };
-        for j in 0..k {
-            let ta = if j == 0 { a } else { a + (b - a) * (j as Real / k as Real) };
-            let tb = if j + 1 == k { b } else { a + (b - a) * ((j + 1) as Real / k as Real) };
-            // A refined piece's steps meet: the forcing at a step's end is the next one's start.
-            match modes {
-                Some(modes) => self.modal_step(modes, state, ta, tb, forced, j > 0 || carried),
-                None => self.rk4_zeta(state, ta, tb, forced, j > 0 || carried),
+        let zeta = self.set.layout.zeta()..self.set.layout.gamma();
+        match modes {
+            Some(modes) => self.modal_piece(modes, &state.active, bytemuck::cast_slice_mut(&mut state.y[zeta]), a, b),
+            None => {
+                let forced = state.active.contains(&true);
+                let k = if forced {
+                    refinement(self.sc, self.set.layout.p(&self.s.y0), &self.s.vs, &state.active, a, b)
+                } else {
+                    1
+                };
+                // The previous piece ended at a with these switches: its end's forcing is this
+                // start's (RK4's nodes include the ends).
+                let carried = forced && self.s.forcing_at == Some(a);
+                for j in 0..k {
+                    let ta = if j == 0 { a } else { a + (b - a) * (j as Real / k as Real) };
+                    let tb = if j + 1 == k { b } else { a + (b - a) * ((j + 1) as Real / k as Real) };
+                    // A refined piece's steps meet: the forcing at a step's end is the next one's.
+                    self.rk4_zeta(state, ta, tb, forced, j > 0 || carried);
+                }
+                self.s.forcing_at = Some(b).filter(|_| forced);
             }
         }
-        self.s.forcing_at = Some(b).filter(|_| forced);
         self.mem.just_toggled = None;
     }
 
-    /// One step of eq. (10) over [a, b] on the segments in the diffusion's modes
-    /// ([`modal_zeta`]), forced (eq. (8)) if `forced`; `fa_known` as in [`Stepper::rk4_zeta`].
-    fn modal_step(&mut self, modes: &Modes, state: &mut WorldState, a: Real, b: Real, forced: bool, fa_known: bool) {
-        let sc = self.sc;
-        let l: Layout = self.set.layout;
-        let n = l.n;
-        let s = &mut *self.s;
-        let p0 = l.p(&s.y0);
-        let [q, _, _, _, fa, fm, fb] = &mut s.k;
-        let (q, fa, fm, fb) = (v2(q, n), v2(fa, n), v2(fm, n), v2(fb, n));
-        if forced {
-            if !fa_known {
-                forcing(sc, p0, &s.vs, &state.active, [a], [fa]);
-            }
-            forcing(sc, p0, &s.vs, &state.active, [0.5 * (a + b), b], [fm, fb]);
+    /// Eq. (10) over [a, b] on the segments in the diffusion's modes, the switches `active`
+    /// throughout: zeta `z` at a into zeta at b. Unforced, one exact step. Forced, the
+    /// [`refinement`] of the whole piece if it asks for no more steps than the substeps the
+    /// piece spans (away from the boundaries: one), else each stretch of the substep grid with
+    /// its own, so that the steps are short only where a robot nears a boundary.
+    fn modal_piece(&mut self, modes: &Modes, active: &[bool], z: &mut [Vec2], a: Real, b: Real) {
+        if !active.contains(&true) {
+            return self.modal_steps(modes, active, z, a, b, 1, false);
         }
-        let z: &mut [Vec2] = bytemuck::cast_slice_mut(&mut state.y[l.zeta()..l.gamma()]);
-        let f = if forced { Some([&fa[..], &fm[..], &fb[..]]) } else { None };
-        modal_zeta(modes, z, f, b - a, q);
-        if forced {
-            s.k.swap(4, 6);
+        let (sc, l) = (self.sc, self.set.layout);
+        let k = refinement(sc, l.p(&self.s.y0), &self.s.vs, active, a, b);
+        // The grid's points strictly inside (a, b), as `straight_step` computes them.
+        let hs = self.set.dt / self.set.substeps as Real;
+        let first = (a / hs) as usize + 1;
+        let inner = (first..self.set.substeps as usize).take_while(|&j| (j as Real * hs) < b);
+        if k <= inner.clone().count() + 1 {
+            return self.modal_steps(modes, active, z, a, b, k, true);
+        }
+        let mut from = a;
+        for t in inner.map(|j| j as Real * hs).filter(|&t| t > a).chain([b]) {
+            let k = refinement(sc, l.p(&self.s.y0), &self.s.vs, active, from, t);
+            self.modal_steps(modes, active, z, from, t, k, true);
+            from = t;
+        }
+    }
+
+    /// Eq. (10) over [a, b] on the segments in k equal steps in the diffusion's modes
+    /// ([`modal_zeta`]), forced (eq. (8) at each step's nodes) if `forced`: zeta `z` at a into
+    /// zeta at b. The switches are `active` throughout.
+    #[allow(clippy::too_many_arguments)]
+    fn modal_steps(
+        &mut self,
+        modes: &Modes,
+        active: &[bool],
+        z: &mut [Vec2],
+        a: Real,
+        b: Real,
+        k: usize,
+        forced: bool,
+    ) {
+        let sc = self.sc;
+        let n = self.set.layout.n;
+        let s = &mut *self.s;
+        let p0 = self.set.layout.p(&s.y0);
+        let [q, _, _, _, f1, f2, f3] = &mut s.k;
+        let (q, f1, f2, f3) = (v2(q, n), v2(f1, n), v2(f2, n), v2(f3, n));
+        for j in 0..k {
+            let ta = if j == 0 { a } else { a + (b - a) * (j as Real / k as Real) };
+            let tb = if j + 1 == k { b } else { a + (b - a) * ((j + 1) as Real / k as Real) };
+            if forced {
+                forcing(sc, p0, &s.vs, active, gl3_nodes(ta, tb), [&mut *f1, &mut *f2, &mut *f3]);
+            }
+            let f = if forced { Some([&f1[..], &f2[..], &f3[..]]) } else { None };
+            modal_zeta(modes, z, f, tb - ta, q);
         }
     }
 
@@ -593,8 +699,8 @@ impl Stepper<'_> {
 /// a step moves the robot a small fraction of |d|.
 const STEPS_PER_SCALE: Real = 8.0;
 
-/// Most RK4 steps one piece is split into (bounded work: a piece of 1.25 ms at 10 m/s across
-/// the boundary asks for 100).
+/// Most steps one piece of the substep grid is split into (bounded work: a piece of 1.25 ms at
+/// 10 m/s across the boundary asks for 100).
 const MAX_REFINEMENT: usize = 256;
 
 /// Eq. (8) near an obstacle's boundary: the RK4 steps [a, b] needs so that no robot with an
@@ -677,11 +783,24 @@ mod tests {
 
     #[test]
     fn a_reused_or_zero_mode_decay_is_the_calls_value() {
-        let tau: Real = 1.25e-3;
-        let mut last = (Real::NAN, 0.0);
+        let tau: Real = 1e-2;
+        let mut last = (Real::NAN, [0.0; 4]);
         for r in [30.0, 0.0, 30.0, 7.5, 30.0, 0.0, 1e-300, 7.5_f64] {
-            let want: Real = (-r * (0.5 * tau)).exp();
-            assert_eq!(half_decay(r, tau, &mut last).to_bits(), want.to_bits(), "rate {r}");
+            let mut fresh = (Real::NAN, [0.0; 4]);
+            let want = decays(r, tau, &mut fresh);
+            let bits = |d: [Real; 4]| d.map(Real::to_bits);
+            assert_eq!(bits(decays(r, tau, &mut last)), bits(want), "rate {r}");
+            // The decays to the end from the nodes, weights divided out.
+            let exact = [
+                (-r * tau).exp(),
+                (-r * (0.5 + GL3_C) * tau).exp(),
+                (-r * 0.5 * tau).exp(),
+                (-r * (0.5 - GL3_C) * tau).exp(),
+            ];
+            for (j, (&d, &e)) in want.iter().zip(&exact).enumerate() {
+                let w = if j == 0 { 1.0 } else { GL3_W[j - 1] };
+                assert!((d / w - e).abs() <= 4.0 * Real::EPSILON * e, "rate {r}, node {j}: {d} vs {w} x {e}");
+            }
         }
     }
 
@@ -720,17 +839,16 @@ mod tests {
     }
 
     #[test]
-    fn a_modal_step_is_the_diffusion_exactly_and_simpson_in_the_forcing() {
+    fn a_modal_step_is_the_diffusion_exactly_and_gauss_legendre_in_the_forcing() {
         // Unforced: e^{-c_zeta L tau} z by nalgebra's matrix exponential. Forced (a constant
-        // forcing): RK4 on eq. (10) at 10^4 steps, within Simpson's bound on the integral of
-        // e^{-rate (tau - s)}, tau (rate tau)^4 / 2880 per unit of forcing (4.2e-13 off here,
-        // one RK4 step 2.9e-10).
+        // forcing): RK4 on eq. (10) at 10^4 steps, within three-point Gauss-Legendre's bound on
+        // the integral of e^{-rate (tau - s)}, tau (rate tau)^6 / 2016000 per unit of forcing.
         let sc = crate::scenario::builtin::load("paper_fig1_v0").unwrap();
         let n = sc.num_agents();
         let modes = Modes::of(&sc).unwrap();
         let z0: Vec<Vec2> = (0..n).map(|i| Vec2::new(0.3 * i as Real - 0.5, 1.0 / (1.0 + i as Real))).collect();
-        // The longest piece RK4 takes: one substep.
-        let tau = sc.sim().dt / sc.sim().substeps as Real;
+        // The longest piece: a whole env step.
+        let tau = sc.sim().dt;
         let mut q = vec![Vec2::zeros(); n];
         let mut z = z0.clone();
         modal_zeta(&modes, &mut z, None, tau, &mut q);
@@ -761,7 +879,7 @@ mod tests {
         let rmax = modes.rate.iter().fold(0.0, |a: Real, &b| a.max(b));
         let fsum: Real = f.iter().map(|x| x.norm()).sum();
         // |v_ik| <= 1: a mode's forcing is at most fsum, and a robot sums N modes.
-        let bound = n as Real * fsum * tau * (rmax * tau).powi(4) / 2880.0;
+        let bound = n as Real * fsum * tau * (rmax * tau).powi(6) / 2_016_000.0;
         for i in 0..n {
             assert!((z[i] - r[i]).norm() < bound, "robot {i}: {} vs {} (bound {bound:e})", z[i], r[i]);
         }
@@ -893,8 +1011,8 @@ mod against_dopri5 {
         let (reference, _, _) = run_with(&refsc, 400, -1.0);
         assert!(st.straight_steps > 100, "{st:?}");
         let err = worst(&ours.y, &reference.y);
-        // 8.4e-7 at STEPS_PER_SCALE = 8 (1.2e-5 at 4).
-        assert!(err < 2e-6, "worst relative error {err:e}: {:?} vs {:?}", ours.y, reference.y);
+        // 1.7e-7 at STEPS_PER_SCALE = 8 (8.4e-7 with Simpson's rule per refined RK4 substep).
+        assert!(err < 1e-6, "worst relative error {err:e}: {:?} vs {:?}", ours.y, reference.y);
     }
 
     #[test]
@@ -910,7 +1028,7 @@ mod against_dopri5 {
         assert!(st.straight_steps > 100, "{st:?}");
         assert_ne!(rk4.y, modal.y, "the fallback took the modal path");
         let err = worst(&rk4.y, &reference.y);
-        // 8.41e-7 (the modal step's 8.42e-7: the forcing's quadrature dominates both).
+        // 8.41e-7 (RK4's fourth-order forcing quadrature; the modal step's Gauss-Legendre 1.7e-7).
         assert!(err < 2e-6, "worst relative error {err:e}");
     }
 
@@ -924,7 +1042,7 @@ mod against_dopri5 {
         let dp = with(&base, |s| s.integrator = Method::Dopri5);
         let (ours_dp, ours_dp_x, st_dp) = run(&dp, 400);
         for (name, (y, xs, st), tol) in
-            [("rk4", (&ours, &ours_x, &st), 1e-8), ("dopri5", (&ours_dp, &ours_dp_x, &st_dp), 1e-8)]
+            [("rk4", (&ours, &ours_x, &st), 1e-10), ("dopri5", (&ours_dp, &ours_dp_x, &st_dp), 1e-8)]
         {
             assert!(st.straight_steps > 20 && xs.len() > 20, "{name}: {st:?}, {} crossings", xs.len());
             assert_eq!(st.fallback_steps, 0, "{name}");
@@ -935,8 +1053,9 @@ mod against_dopri5 {
                 assert!((a.time - b.time).abs() < 1e-11, "{name}: {a:?} vs {b:?}");
             }
             let err = worst(&y.y, &reference.y);
-            // Positions to rounding; zeta within the modal steps' error at 8 substeps (4.4e-10
-            // here; 5e-10 with RK4 on zeta), or dopri5's tolerance.
+            // Positions to rounding; zeta within the modal steps' error (1.1e-11 here, the
+            // forcing by Gauss-Legendre over each piece between crossings; 4.4e-10 by Simpson's
+            // rule per substep), or dopri5's tolerance (1.2e-10).
             assert!(err < tol, "{name}: worst relative error {err:e}");
             assert_eq!(y.active, reference.active, "{name}");
         }
