@@ -46,8 +46,24 @@ pub(crate) fn all_finite(xs: &[Real]) -> bool {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
+
+    /// A xorshift64 stream for the bit-identity tests: uniform in [-half, half), with 0.0 and
+    /// -0.0 each one draw in `zero_one_in` (signed zeros are where reordered sums differ).
+    pub(crate) fn draws(seed: u64, zero_one_in: u64, half: Real) -> impl FnMut() -> Real {
+        let mut x = seed;
+        move || {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            match x % zero_one_in {
+                0 => 0.0,
+                1 => -0.0,
+                _ => (x >> 11) as Real / (1u64 << 53) as Real * (2.0 * half) - half,
+            }
+        }
+    }
 
     #[test]
     fn all_finite_is_the_short_circuiting_checks_answer() {

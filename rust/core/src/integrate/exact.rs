@@ -934,17 +934,7 @@ mod tests {
         // Arbitrary zeta rows and states, signed zeros among them, for every N the dense path
         // unrolls and the first one it does not; the same map with its dense copy dropped takes
         // the sparse loop.
-        let mut x: u64 = 0x9E37_79B9_7F4A_7C15;
-        let mut next = || {
-            x ^= x << 13;
-            x ^= x >> 7;
-            x ^= x << 17;
-            match x % 9 {
-                0 => 0.0,
-                1 => -0.0,
-                _ => (x >> 11) as Real / (1u64 << 53) as Real * 6.0 - 3.0,
-            }
-        };
+        let mut next = crate::tests::draws(0x9E37_79B9_7F4A_7C15, 9, 3.0);
         for n in 1..=7 {
             let d = Dims { n };
             for _ in 0..50 {

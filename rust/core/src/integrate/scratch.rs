@@ -34,7 +34,8 @@ pub(crate) struct Scratch {
     /// A straight step's switch toggles, (time in the step, pair): at most 3 per pair.
     pub(crate) toggles: Vec<(Real, usize)>,
     /// A straight step's forcing (eq. (8)) at this time from its start, with the switches as
-    /// they are now, is in `k[4]` (the last piece's end): the next piece starts from it.
+    /// they are now, is in `k[4]` (the last piece's end): the next piece starts from it (RK4
+    /// on zeta only: the modal pieces' Gauss-Legendre nodes are inside each step).
     pub(crate) forcing_at: Option<Real>,
 }
 

@@ -605,15 +605,17 @@ impl Stepper<'_> {
         }
         let (sc, l) = (self.sc, self.set.layout);
         let k = refinement(sc, l.p(&self.s.y0), &self.s.vs, active, a, b);
-        // The grid's points strictly inside (a, b), as `straight_step` computes them.
+        // The grid's points strictly inside (a, b), as `straight_step` computes them (a / hs
+        // may round below an a on the grid: the filter drops that point).
         let hs = self.set.dt / self.set.substeps as Real;
         let first = (a / hs) as usize + 1;
-        let inner = (first..self.set.substeps as usize).take_while(|&j| (j as Real * hs) < b);
+        let inner =
+            (first..self.set.substeps as usize).map(|j| j as Real * hs).filter(|&t| t > a).take_while(|&t| t < b);
         if k <= inner.clone().count() + 1 {
             return self.modal_steps(modes, active, z, a, b, k, true);
         }
         let mut from = a;
-        for t in inner.map(|j| j as Real * hs).filter(|&t| t > a).chain([b]) {
+        for t in inner.chain([b]) {
             let k = refinement(sc, l.p(&self.s.y0), &self.s.vs, active, from, t);
             self.modal_steps(modes, active, z, from, t, k, true);
             from = t;
@@ -808,17 +810,7 @@ mod tests {
     fn the_fixed_size_modal_step_gives_the_loops_bits() {
         // Arbitrary modes and states (the step does not need V orthogonal), signed zeros
         // among them, for every size `modal_zeta` unrolls and the first one it does not.
-        let mut x: u64 = 0x2545_F491_4F6C_DD1D;
-        let mut next = || {
-            x ^= x << 13;
-            x ^= x >> 7;
-            x ^= x << 17;
-            match x % 7 {
-                0 => 0.0,
-                1 => -0.0,
-                _ => (x >> 11) as Real / (1u64 << 53) as Real * 4.0 - 2.0,
-            }
-        };
+        let mut next = crate::tests::draws(0x2545_F491_4F6C_DD1D, 7, 2.0);
         for n in 2..=7 {
             let modes = Modes {
                 rate: (0..n).map(|_| next().abs() * 30.0).collect(),
