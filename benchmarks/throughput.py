@@ -419,6 +419,11 @@ def versions():
             out[mod] = getattr(m, "__version__", "?")
         except ImportError:
             out[mod] = None
+    if out["formation_gym"] is not None:
+        # "pgo" for a build of scripts/build_pgo, "release" for pip's.
+        import formation_gym._core as core
+
+        out["formation_gym build"] = getattr(core, "__build__", "?")
     return out
 
 

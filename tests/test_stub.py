@@ -25,7 +25,7 @@ with open(STUB, encoding="utf-8") as _f:
     TREE = ast.parse(_f.read(), filename=str(STUB))
 
 # Module-level names the stub declares and the module has, though they start with "_".
-DUNDER_NAMES = {"__version__"}
+DUNDER_NAMES = {"__version__", "__build__"}
 
 
 def public(name: str) -> bool:
