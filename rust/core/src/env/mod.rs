@@ -157,21 +157,25 @@ impl StepScratch {
         StepScratch { inputs: Vec::new(), effort: Vec::new(), min_d: Vec::new(), near: Vec::new() }
     }
 
-    /// Ready for a step of n robots, k of them controlled (no allocation once sized).
+    /// Ready for a step of n robots, k of them controlled (no allocation once sized). The
+    /// step writes every agent's input and effort, so those are filled only where they are
+    /// not (a fill of a few zeros is a call to memset, measured: one per env step).
     fn start(&mut self, n: usize, k: usize) {
-        // A fill where the length is right already (every step but a thread's first for a
-        // shape): plain stores, not `resize`'s loop.
+        // Sized where the length is wrong (a thread's first step for a shape).
         fn fit<T: Copy>(v: &mut Vec<T>, len: usize, x: T) {
-            if v.len() == len {
-                v.fill(x);
-            } else {
+            if v.len() != len {
                 v.clear();
                 v.resize(len, x);
             }
         }
         fit(&mut self.inputs, n, AgentInput::Law);
+        if k < n {
+            // The robots no policy drives follow the law.
+            self.inputs.fill(AgentInput::Law);
+        }
         fit(&mut self.effort, k, 0.0);
         fit(&mut self.min_d, n, Real::INFINITY);
+        self.min_d.fill(Real::INFINITY);
     }
 }
 
@@ -702,32 +706,35 @@ impl Env {
         self.success = ferr < self.opts.success_tol && cen_d < self.opts.success_tol;
         // The success term needs the flag, which needs every agent's formation error.
         let bonus = if stepped && self.success { w.success } else { 0.0 };
-        for (r, t) in out.reward[..k].iter_mut().zip(out.reward_terms[..k * T].chunks_exact_mut(T)) {
-            t[Term::Success as usize] = bonus;
-            *r = t.iter().sum();
-        }
         if stepped {
             self.terminated = (self.opts.terminate_on_collision && self.collision)
                 || (self.opts.terminate_on_success && self.success);
             self.truncated = !self.terminated && self.cycles >= self.max_cycles;
-            for (r, x) in self.ep_return.iter_mut().zip(out.reward.iter()) {
-                *r += x;
-            }
             self.ep_min_clearance = min_d.iter().fold(self.ep_min_clearance, |a, &d| a.min(d));
+        }
+        let ended = self.terminated || self.truncated;
+        // Reward, return and the episode's return in one loop (a loop of zeros alone is a call
+        // to memset, measured: one per env step).
+        let rows = out.reward[..k].iter_mut().zip(out.reward_terms[..k * T].chunks_exact_mut(T));
+        let returns = self.ep_return[..k].iter_mut().zip(&mut out.episode_return[..k]);
+        for ((r, t), (ret, ep)) in rows.zip(returns) {
+            t[Term::Success as usize] = bonus;
+            *r = t.iter().sum();
+            if stepped {
+                *ret += *r;
+            }
+            *ep = if ended { *ret } else { 0.0 };
         }
         out.terminated[0] = self.terminated;
         out.truncated[0] = self.truncated;
         out.success[0] = self.success;
         out.collision[0] = self.collision;
-        let ended = self.terminated || self.truncated;
         if ended {
-            out.episode_return.copy_from_slice(&self.ep_return);
             out.episode_length[0] = self.cycles as u32;
             out.episode_formation_error[0] = ferr;
             out.episode_centroid_error[0] = cen_d;
             out.episode_min_clearance[0] = if no_obstacles { CLEARANCE_NONE } else { self.ep_min_clearance };
         } else {
-            out.episode_return.iter_mut().for_each(|x| *x = 0.0);
             out.episode_length[0] = 0;
             out.episode_formation_error[0] = 0.0;
             out.episode_centroid_error[0] = 0.0;
