@@ -208,8 +208,8 @@ impl BatchEnv {
             });
         }
         // The vectorised check first; the search for the first bad value only on failure.
-        if let Some(pos) = (!crate::all_finite(actions)).then(|| actions.iter().position(|a| !a.is_finite())).flatten()
-        {
+        let bad = if crate::all_finite(actions) { None } else { actions.iter().position(|a| !a.is_finite()) };
+        if let Some(pos) = bad {
             let (e, rest) = (pos / (2 * k), pos % (2 * k));
             let i = self.spec.controlled[rest / 2];
             return Err(Error::Action {

@@ -282,14 +282,18 @@ fn modal_zeta_n<const N: usize>(modes: &Modes, z: &mut [Vec2; N], f: Option<[&[V
 /// moving at the mean velocity; the effort at its constant rate: into `out` (y's layout; zeta
 /// left as it is), b from the step's start y0.
 fn closed_form(l: Layout, y0: &[Real], vs: &[Vec2], seg: Segments, b: Real, out: &mut [Real]) {
-    let p: &mut [Vec2] = bytemuck::cast_slice_mut(&mut out[..2 * l.n]);
-    for ((p, &p0), &v) in p.iter_mut().zip(l.p(y0)).zip(vs) {
-        *p = p0 + b * v;
-    }
+    positions_at(l, y0, vs, b, v2(out, l.n));
     let gamma = l.gamma_of(y0) + b * seg.rate0 - (0.5 * b * b) * seg.vbar;
     out[l.gamma()] = gamma.x;
     out[l.gamma() + 1] = gamma.y;
     out[l.effort()] = y0[l.effort()] + b * seg.effort_rate;
+}
+
+/// The robots' positions at b on their segments, p_i(b) = p_i(0) + b v_i, into `p`.
+fn positions_at(l: Layout, y0: &[Real], vs: &[Vec2], b: Real, p: &mut [Vec2]) {
+    for ((p, &p0), &v) in p.iter_mut().zip(l.p(y0)).zip(vs) {
+        *p = p0 + b * v;
+    }
 }
 
 /// The forcing, if any switch is on.
@@ -488,11 +492,8 @@ impl Stepper<'_> {
             self.s.yp = yp;
             finite?;
         } else {
-            // closed_form's positions (the same bits).
             let p = v2(&mut yp, l.n);
-            for ((p, &p0), &v) in p.iter_mut().zip(l.p(&self.s.y0)).zip(&self.s.vs) {
-                *p = p0 + b * v;
-            }
+            positions_at(l, &self.s.y0, &self.s.vs, b, p);
             obs.positions(t, p);
             self.s.yp = yp;
         }
