@@ -148,8 +148,9 @@ FIXED_N = {"random_sparse_v0": 4, "random_dense_v0": 4, "corridor_v0": 4, "rando
 
 
 def workload_source(name: str, exact: bool):
-    """The scenario or family `name` with `sim.exact_free_space` set; `free_space_n3_m2` is the
-    layout of `scenario(3, 2)`, whose obstacles are out of the robots' reach."""
+    """The scenario or family `name` with `sim.exact_free_space` set (None: as in the file, for
+    builds that predate the field); `free_space_n3_m2` is the layout of `scenario(3, 2)`, whose
+    obstacles are out of the robots' reach."""
     import formation_gym as fg
 
     if name == "free_space_n3_m2":
@@ -161,7 +162,8 @@ def workload_source(name: str, exact: bool):
         d["agents"] = FIXED_N[name]
         count = d["obstacles"]["count"]
         d["obstacles"]["count"] = max(count) if isinstance(count, list) else count
-    d.setdefault("sim", {})["exact_free_space"] = exact
+    if exact is not None:
+        d.setdefault("sim", {})["exact_free_space"] = exact
     text = json.dumps(d)
     return fg.scenarios.Family.from_json(text) if "family" in d else fg.Scenario.from_json(text)
 
