@@ -22,7 +22,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
+import shutil
 import statistics
 import subprocess
 import sys
@@ -60,29 +62,53 @@ def parse_then(items: list[str]) -> dict[str, float]:
             value = float(fig)
         except ValueError:
             value = float("nan")
-        if not sep or not rev or not value > 0:
+        if not sep or not rev or not (math.isfinite(value) and value > 0):
             raise SystemExit(f"--then: expected REV=FIGURE with FIGURE > 0 (agent-steps/s), got {item!r}")
         out[rev] = value
     return out
 
 
-def build_wheel(rev: str, scratch: str) -> str:
-    """The directory holding REV's unpacked wheel (built once per scratch directory)."""
-    pkg = os.path.join(scratch, f"pkg_{rev}")
+def check_revs(revs: list[str]) -> dict[str, str]:
+    """Each revision's commit hash, or SystemExit naming one git does not know (or a missing
+    maturin), before any build."""
+    out = {}
+    for rev in revs:
+        r = subprocess.run(
+            ["git", "-C", ROOT, "rev-parse", "--verify", "--quiet", f"{rev}^{{commit}}"], capture_output=True
+        )
+        if r.returncode != 0:
+            raise SystemExit(f"revs: {rev!r} is not a commit of {ROOT}")
+        out[rev] = r.stdout.decode().strip()
+    if shutil.which("maturin") is None:
+        raise SystemExit("maturin not found on PATH: pip install maturin (it builds each revision's wheel)")
+    return out
+
+
+def build_wheel(rev: str, commit: str, scratch: str) -> str:
+    """The directory holding REV's unpacked wheel (built once per commit and scratch directory:
+    a branch name that moves gets a new build)."""
+    short = commit[:12]
+    pkg = os.path.join(scratch, f"pkg_{short}")
     if os.path.isdir(os.path.join(pkg, "formation_gym")):
         return pkg
-    tree = os.path.join(scratch, f"tree_{rev}")
-    wheels = os.path.join(scratch, f"wheel_{rev}")
-    subprocess.run(["git", "-C", ROOT, "worktree", "add", "--detach", "-f", tree, rev], check=True)
+    tree = os.path.join(scratch, f"tree_{short}")
+    wheels = os.path.join(scratch, f"wheel_{short}")
+    shutil.rmtree(wheels, ignore_errors=True)
+    subprocess.run(["git", "-C", ROOT, "worktree", "add", "--detach", "-f", tree, commit], check=True)
     try:
         env = {**os.environ, "CARGO_TARGET_DIR": os.path.join(scratch, "target")}
-        print(f"building {rev} (maturin build --release) ...", file=sys.stderr, flush=True)
+        print(f"building {rev} ({short}, maturin build --release) ...", file=sys.stderr, flush=True)
         subprocess.run(["maturin", "build", "--release", "--quiet", "-o", wheels], cwd=tree, env=env, check=True)
     finally:
         subprocess.run(["git", "-C", ROOT, "worktree", "remove", "--force", tree], check=False)
     (wheel,) = [w for w in os.listdir(wheels) if w.endswith(".whl")]
+    # Unpacked beside, then renamed: an interrupted unpack is not taken for a build next time.
+    part = pkg + ".part"
+    shutil.rmtree(part, ignore_errors=True)
     with zipfile.ZipFile(os.path.join(wheels, wheel)) as z:
-        z.extractall(pkg)
+        z.extractall(part)
+    shutil.rmtree(pkg, ignore_errors=True)
+    os.rename(part, pkg)
     return pkg
 
 
@@ -164,13 +190,17 @@ def main(argv=None):
     ap.add_argument("--json", help="write the rounds and the summary here")
     args = ap.parse_args(argv)
     then = parse_then(args.then)
+    for rev in then:
+        if rev not in args.revs:
+            raise SystemExit(f"--then: {rev!r} is not among the revisions compared ({', '.join(args.revs)})")
     if args.rounds < 1:
         raise SystemExit(f"--rounds: must be >= 1, got {args.rounds}")
     if args.threads == 0:
         args.threads = os.cpu_count() or 1
+    commits = check_revs(args.revs)
     scratch = args.keep or tempfile.mkdtemp(prefix="compare_builds_")
     os.makedirs(scratch, exist_ok=True)
-    pkgs = {rev: build_wheel(rev, scratch) for rev in args.revs}
+    pkgs = {rev: build_wheel(rev, commits[rev], scratch) for rev in args.revs}
     builds = {INSTALLED: None, **pkgs}
     runs = {name: [] for name in builds}
     if not args.no_vmas:

@@ -14,7 +14,7 @@ import compare_builds as cb  # noqa: E402
 
 def test_then_pairs_parse_and_malformed_ones_are_named():
     assert cb.parse_then(["ad8243f=1.093e7", "v1=5e6"]) == {"ad8243f": 1.093e7, "v1": 5e6}
-    for bad in ["ad8243f", "ad8243f=", "=1e7", "ad8243f=fast", "ad8243f=-1", "ad8243f=nan"]:
+    for bad in ["ad8243f", "ad8243f=", "=1e7", "ad8243f=fast", "ad8243f=-1", "ad8243f=nan", "ad8243f=inf"]:
         with pytest.raises(SystemExit, match=f"--then: .*got '{bad}'"):
             cb.parse_then([bad])
 
@@ -59,3 +59,14 @@ def test_a_build_that_cannot_be_imported_is_an_error_row_not_a_crash(tmp_path):
 def test_an_unknown_workload_is_an_error_row(tmp_path):
     r = cb.measure("workload", None, _args(workload="no_such_workload_v0"))
     assert isinstance(r, str) and "no_such_workload_v0" in r, r
+
+
+def test_an_unknown_revision_is_refused_before_anything_is_built(tmp_path):
+    with pytest.raises(SystemExit, match="revs: 'no-such-rev-0123' is not a commit"):
+        cb.main(["no-such-rev-0123", "--keep", str(tmp_path / "scratch")])
+    assert not (tmp_path / "scratch").exists()
+
+
+def test_a_projection_for_a_revision_not_compared_is_refused():
+    with pytest.raises(SystemExit, match="--then: 'v2' is not among the revisions compared"):
+        cb.main(["v1", "--then", "v2=1e7"])
