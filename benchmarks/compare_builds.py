@@ -68,17 +68,20 @@ def parse_then(items: list[str]) -> dict[str, float]:
     return out
 
 
+def commit_of(rev: str, what: str = "revs") -> str:
+    """REV's commit hash, or SystemExit naming it (`what`: the argument it came from)."""
+    r = subprocess.run(
+        ["git", "-C", ROOT, "rev-parse", "--verify", "--quiet", f"{rev}^{{commit}}"], capture_output=True
+    )
+    if r.returncode != 0:
+        raise SystemExit(f"{what}: {rev!r} is not a commit of {ROOT}")
+    return r.stdout.decode().strip()
+
+
 def check_revs(revs: list[str]) -> dict[str, str]:
     """Each revision's commit hash, or SystemExit naming one git does not know (or a missing
     maturin), before any build."""
-    out = {}
-    for rev in revs:
-        r = subprocess.run(
-            ["git", "-C", ROOT, "rev-parse", "--verify", "--quiet", f"{rev}^{{commit}}"], capture_output=True
-        )
-        if r.returncode != 0:
-            raise SystemExit(f"revs: {rev!r} is not a commit of {ROOT}")
-        out[rev] = r.stdout.decode().strip()
+    out = {rev: commit_of(rev) for rev in revs}
     if shutil.which("maturin") is None:
         raise SystemExit("maturin not found on PATH: pip install maturin (it builds each revision's wheel)")
     return out
