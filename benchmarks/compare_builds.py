@@ -193,6 +193,9 @@ def main(argv=None):
     ap.add_argument("--json", help="write the rounds and the summary here")
     args = ap.parse_args(argv)
     then = parse_then(args.then)
+    for rev in args.revs:
+        if rev in (INSTALLED, "vmas"):
+            raise SystemExit(f"revs: {rev!r} names a row of the table; pass the commit's hash instead")
     for rev in then:
         if rev not in args.revs:
             raise SystemExit(f"--then: {rev!r} is not among the revisions compared ({', '.join(args.revs)})")
@@ -213,8 +216,10 @@ def main(argv=None):
     except ImportError:  # pragma: no cover
         tqdm = None
     rounds = tqdm(range(args.rounds), desc="rounds") if tqdm else range(args.rounds)
-    for _ in rounds:
-        for name, pkg in builds.items():
+    order = list(builds.items())
+    for k in rounds:
+        # Each round starts one build later: a drift within rounds favours none of them.
+        for name, pkg in order[k % len(order) :] + order[: k % len(order)]:
             runs[name].append(measure("workload", pkg, args))
         if not args.no_vmas:
             runs["vmas"].append(measure("vmas", None, args))

@@ -70,3 +70,9 @@ def test_an_unknown_revision_is_refused_before_anything_is_built(tmp_path):
 def test_a_projection_for_a_revision_not_compared_is_refused():
     with pytest.raises(SystemExit, match="--then: 'v2' is not among the revisions compared"):
         cb.main(["v1", "--then", "v2=1e7"])
+
+
+def test_a_revision_named_like_a_row_is_refused():
+    for name in ("installed", "vmas"):
+        with pytest.raises(SystemExit, match=f"revs: '{name}' names a row"):
+            cb.main([name])
