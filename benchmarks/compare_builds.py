@@ -21,6 +21,7 @@ extension. Building a wheel takes a minute or two per revision; ``--keep DIR`` r
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -87,6 +88,18 @@ def check_revs(revs: list[str]) -> dict[str, str]:
     return out
 
 
+@contextlib.contextmanager
+def worktree(commit: str, path: str):
+    """A detached git worktree of `commit` at `path`, removed afterwards."""
+    subprocess.run(
+        ["git", "-C", ROOT, "worktree", "add", "--detach", "-f", path, commit], check=True, capture_output=True
+    )
+    try:
+        yield path
+    finally:
+        subprocess.run(["git", "-C", ROOT, "worktree", "remove", "--force", path], check=False)
+
+
 def build_wheel(rev: str, commit: str, scratch: str) -> str:
     """The directory holding REV's unpacked wheel (built once per commit and scratch directory:
     a branch name that moves gets a new build)."""
@@ -97,13 +110,10 @@ def build_wheel(rev: str, commit: str, scratch: str) -> str:
     tree = os.path.join(scratch, f"tree_{short}")
     wheels = os.path.join(scratch, f"wheel_{short}")
     shutil.rmtree(wheels, ignore_errors=True)
-    subprocess.run(["git", "-C", ROOT, "worktree", "add", "--detach", "-f", tree, commit], check=True)
-    try:
+    with worktree(commit, tree):
         env = {**os.environ, "CARGO_TARGET_DIR": os.path.join(scratch, "target")}
         print(f"building {rev} ({short}, maturin build --release) ...", file=sys.stderr, flush=True)
         subprocess.run(["maturin", "build", "--release", "--quiet", "-o", wheels], cwd=tree, env=env, check=True)
-    finally:
-        subprocess.run(["git", "-C", ROOT, "worktree", "remove", "--force", tree], check=False)
     (wheel,) = [w for w in os.listdir(wheels) if w.endswith(".whl")]
     # Unpacked beside, then renamed: an interrupted unpack is not taken for a build next time.
     part = pkg + ".part"
@@ -169,9 +179,9 @@ def table(rows: list[dict], args) -> str:
         proj = "-"
         if "installed_projected" in r:
             proj = f"{f(r['installed_projected'])} (where it measured {f(r['then'])})"
-        ratio = "-" if r["build"] in (INSTALLED, "vmas") else f(r["installed_over_this"])
-        if r["build"] == "vmas":
-            ratio = f"{f(r['installed_over_this'])} (x VMAS)"
+        ratio = {INSTALLED: "-", "vmas": f"{f(r['installed_over_this'])} (x VMAS)"}.get(
+            r["build"], f(r["installed_over_this"])
+        )
         lines.append(f"| {r['build']} | {rounds} | {f(r['median'])} | {ratio} | {proj} |")
     errors = {x for r in rows for x in r["rounds"] if isinstance(x, str)}
     lines += [f"error: {e}" for e in sorted(errors)]

@@ -30,7 +30,7 @@ import sys
 import tempfile
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from compare_builds import commit_of  # noqa: E402
+from compare_builds import commit_of, worktree  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
@@ -83,10 +83,10 @@ def same_bits(base: dict, new: dict, scenarios: list[str]) -> list[str]:
             subprocess.run([x["trajhash"], *extra], capture_output=True, text=True, check=True).stdout
             for x in (base, new)
         ]
-        lines = list(zip(t[0].splitlines(), t[1].splitlines()))
-        changed = [a.split()[0] if a.split() else a for a, b in lines if a != b]
-        if changed or len(t[0].splitlines()) != len(t[1].splitlines()):
-            diffs.append(f"trajhash {' '.join(extra) or '(default)'}: {len(changed)} lines differ")
+        a, b = t[0].splitlines(), t[1].splitlines()
+        differ = sum(x != y for x, y in zip(a, b)) + abs(len(a) - len(b))
+        if differ:
+            diffs.append(f"trajhash {' '.join(extra) or '(default)'}: {differ} lines differ")
     return diffs
 
 
@@ -134,27 +134,23 @@ def main(argv=None):
     if args.instructions and shutil.which("valgrind") is None:
         raise SystemExit("--instructions: valgrind not found on PATH")
     scratch = args.keep or tempfile.mkdtemp(prefix="rust_ab_")
-    tree = os.path.join(scratch, f"tree_{commit[:12]}")
-    subprocess.run(
-        ["git", "-C", ROOT, "worktree", "add", "--detach", "-f", tree, commit], check=True, capture_output=True
-    )
-    try:
+    with worktree(commit, os.path.join(scratch, f"tree_{commit[:12]}")) as tree:
         print(f"building {args.base} ({commit[:12]}) and the working tree ...", file=sys.stderr, flush=True)
         base = build(tree, os.path.join(scratch, f"target_{commit[:12]}"), os.path.join(scratch, "base"))
-    finally:
-        subprocess.run(["git", "-C", ROOT, "worktree", "remove", "--force", tree], check=False)
     new = build(ROOT, os.path.join(ROOT, "target"), os.path.join(scratch, "new"))
     if not args.no_bits:
         diffs = same_bits(base, new, SCENARIOS)
         print("bits: the same" if not diffs else "bits: differ\n  " + "\n  ".join(diffs))
+
+    def rate(x):
+        return batchprof(x["batchprof"], args.b, args.steps, args.threads, args.scenario, args.warmup)["agent_steps_s"]
+
     rounds = []
     for k in range(args.rounds):
-        order = (base, new) if k % 2 == 0 else (new, base)
-        got = {
-            id(x): batchprof(x["batchprof"], args.b, args.steps, args.threads, args.scenario, args.warmup)
-            for x in order
-        }
-        rounds.append((got[id(base)]["agent_steps_s"], got[id(new)]["agent_steps_s"]))
+        # The order swapped every round: a drift favours neither.
+        order = [("base", base), ("new", new)][:: 1 if k % 2 == 0 else -1]
+        got = {name: rate(x) for name, x in order}
+        rounds.append((got["base"], got["new"]))
         print(f"round {k + 1}: base {rounds[-1][0]:.4g}  new {rounds[-1][1]:.4g}", flush=True)
     s = summarise(rounds)
     print(
