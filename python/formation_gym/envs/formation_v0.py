@@ -129,6 +129,8 @@ class raw_env(ParallelEnv):
         self.state_space = _spec.box(self.spec["state"])
         # (info key, output name, per agent, column or None): what every agent's info holds.
         self._info_plan = _spec.info_plan(self.spec)
+        self._info_keys = [key for key, *_ in self._info_plan]
+        self._info_cols = _info_reads(self._out, self._info_plan)
         self._stepped = False
         self._renderer = None
         self._fig = None
@@ -188,17 +190,23 @@ class raw_env(ParallelEnv):
         return observations, rewards, terminations, truncations, infos
 
     def _infos(self) -> dict[str, dict]:
-        out = {}
-        for k, a in enumerate(self.possible_agents):
-            info: dict[str, Any] = {}
-            for key, name, per_agent, j in self._info_plan:
-                x = self._out[name][0]
-                if per_agent:
-                    x = x[k] if j is None else x[k, j]
-                # .item(): a bool output is a bool, a count an int, a value a float.
-                info[key] = x.item() if x.ndim == 0 else x.copy()
-            out[a] = info
-        return out
+        # One pass over the core's buffers: each output converted once (tolist gives the Python
+        # bool / int / float that .item() would; a vector output is copied once and handed out
+        # by rows), then transposed into the agents' dicts in the plan's key order.
+        k = len(self.possible_agents)
+        cols: list[Any] = []
+        for x, kind, columns in self._info_cols:
+            if kind == "env":
+                cols.append((x.item(),) * k)
+            elif kind == "terms":
+                rows = x.tolist()
+                cols.extend([r[j] for r in rows] for j in columns)
+            elif kind == "scalar":
+                cols.append(x.tolist())
+            else:
+                cols.append(list(x.copy()))
+        keys = self._info_keys
+        return {a: dict(zip(keys, vals)) for a, vals in zip(self.possible_agents, zip(*cols))}
 
     def state(self) -> np.ndarray:
         return self._out["state"][0].copy()
@@ -262,6 +270,28 @@ class raw_env(ParallelEnv):
     def __setstate__(self, st):
         cls = _core.Family if st.get("kind") == "family" else _core.Scenario
         self.__init__(cls.from_json(st["scenario"]), st["render_mode"], **st["options"])
+
+
+def _info_reads(out: dict[str, np.ndarray], plan: list) -> list[tuple[np.ndarray, str, list[int]]]:
+    """How ``_infos`` reads the plan from the (1, ...) buffers: (view without the batch axis,
+    kind, columns), kind ``env`` (a per-env scalar), ``terms`` (consecutive columns of one
+    per-agent buffer, read in one conversion), ``scalar`` (one value per agent) or ``vector``
+    (an array per agent). The views stay valid: the core overwrites its buffers in place."""
+    reads: list[tuple[np.ndarray, str, list[int]]] = []
+    last = None
+    for _, name, per_agent, j in plan:
+        x = out[name][0]
+        if j is not None:
+            if last == name:
+                reads[-1][2].append(j)
+            else:
+                reads.append((x, "terms", [j]))
+        elif not per_agent:
+            reads.append((out[name][:1], "env", []))  # [0] of a 1-d buffer would be a copy
+        else:
+            reads.append((x, "scalar" if x.ndim == 1 else "vector", []))
+        last = name
+    return reads
 
 
 def _action(name: str, value: Any, shape: tuple[int, ...]) -> np.ndarray:
