@@ -7,7 +7,8 @@ family, the env options the policy was trained with (``mode``, ``shield``, ``res
 ``action_repeat``, ...), the activation, the normaliser's ``clip_obs`` and ``epsilon``, the
 training settings and the run's statistics. ``CheckpointPolicy`` computes the deterministic
 action in NumPy exactly as SB3's ``predict(deterministic=True)`` behind ``VecNormalize`` does
-(normalise, clip, MLP, clip to [-1, 1]), then the residual gate if the run had one
+(normalise, clip, MLP, clip to [-1, 1]; with ``config["policy"]["squash"] == "tanh"``, a
+TanhNormal policy's as TorchRL computes it: tanh of the MLP's output), then the residual gate if the run had one
 (``config["residual_gate"]``: the residual bounded by beta times the paper's command u_i,
 see ``gate``).
 """
@@ -50,6 +51,10 @@ class CheckpointPolicy:
         ]
         self._out = (np.asarray(arrays["action.weight"], np.float64), np.asarray(arrays["action.bias"], np.float64))
         self._act = _ACTIVATIONS[config["policy"]["activation"]]
+        squash = config["policy"].get("squash", "clip")
+        if squash not in ("clip", "tanh"):
+            raise ValueError(f"checkpoint: policy.squash must be 'clip' or 'tanh', got {squash!r}")
+        self._tanh = squash == "tanh"
         self._mean = np.asarray(arrays["obs_mean"], np.float64)
         self._std = np.sqrt(np.asarray(arrays["obs_var"], np.float64) + config["normalizer"]["epsilon"])
         self._clip = float(config["normalizer"]["clip_obs"])
@@ -73,7 +78,8 @@ class CheckpointPolicy:
         for w, b in self._layers:
             x = self._act(x @ w.T + b)
         w, b = self._out
-        a = np.clip(x @ w.T + b, -1.0, 1.0)
+        a = x @ w.T + b
+        a = np.clip(np.tanh(a) if self._tanh else a, -1.0, 1.0)
         if self._gate is not None:
             if reference_action is None:
                 raise ValueError("this residual policy is gated by the paper's command: pass reference_action")

@@ -178,7 +178,8 @@ def _define_batched_env(EnvBase):  # noqa: C901 - one class body
             self.agent_names = list(spec["agents"])
             #: TorchRL's group map (VMAS's layout): every robot in one group.
             self.group_map = {GROUP: self.agent_names}
-            self.max_steps = int(spec["max_cycles"])
+            #: The longest episode in steps of this env (``max_cycles`` env steps over ``action_repeat``).
+            self.max_steps = -(-int(spec["max_cycles"]) // int(options.get("action_repeat", 1)))
             self._seed: int | None = None
             b, n = self._env.num_envs, len(self.agent_names)
             out = self._env.outputs
