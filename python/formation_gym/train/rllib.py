@@ -1,15 +1,21 @@
 """RLlib (new API stack): PPO with one shared module for all robots, env runners as Ray actors.
 
-The env of each runner is RLlib's ``ParallelPettingZooEnv`` over ``parallel_env``; its layout
-stream is seeded from the run's seed and the runner's ``worker_index`` / ``vector_index``
-(``copy_seed``), so the runners of a run never collect the same layouts (RLlib resets its envs
-unseeded). Every agent maps to the module ``"shared"`` (parameter sharing, the local
-observation). ``ray.init(address=...)`` joins a cluster: ``ray start --head --port=6379`` on one
-machine, ``ray start --address=HEAD:6379`` on each other, then ``ray_address="HEAD:6379"``.
+Each env runner steps a ``BatchEnv`` of ``num_envs_per_env_runner`` envs in one call
+(``BatchEnvRunner``, a ``MultiAgentEnvRunner`` whose env is ``BatchMultiAgentEnv``, RLlib's
+``VectorMultiAgentEnv`` over the core's batch with its next-step autoreset), instead of a
+Python list of one-env copies. RLlib's own per-agent bookkeeping (its episodes, connectors)
+still runs in Python per env and robot. The layout stream of runner w is seeded apart from
+the run's seed and w (``copy_seed``; RLlib's own sub-env seeds overlap across runners), env b
+of it at ``base + b``. Every agent maps to the module ``"shared"`` (parameter sharing, the
+local observation). ``ray.init(address=...)`` joins a cluster: ``ray start --head --port=6379``
+on one machine, ``ray start --address=HEAD:6379`` on each other, then ``ray_address="HEAD:6379"``.
+
+``config(..., batched=False)`` is the one-env route instead: RLlib's ``ParallelPettingZooEnv``
+over ``parallel_env`` in each of RLlib's sub-env slots.
 
 Example (needs ``pip install "ray[rllib]" torch``):
     >>> from formation_gym.train import rllib  # doctest: +SKIP
-    >>> algo = rllib.config("random_n4_v0", seed=0, num_env_runners=2).build_algo()  # doctest: +SKIP
+    >>> algo = rllib.config("random_n4_v0", seed=0, num_env_runners=2, num_envs=64).build_algo()  # doctest: +SKIP
     >>> algo.train()["env_runners"]["num_env_steps_sampled"]  # doctest: +SKIP
 """
 
@@ -17,7 +23,8 @@ from __future__ import annotations
 
 from typing import Any
 
-__all__ = ["ENV_NAME", "config", "make_env", "runner_layouts", "train"]
+# BatchMultiAgentEnv and BatchEnvRunner subclass RLlib's classes: built when first used.
+__all__ = ["ENV_NAME", "BatchMultiAgentEnv", "BatchEnvRunner", "config", "make_env", "runner_layouts", "train"]  # noqa: F822
 
 ENV_NAME = "formation_gym_parallel"
 
@@ -37,6 +44,130 @@ def make_env(env_config: Any):
     return ParallelPettingZooEnv(env)
 
 
+def _slot_class():
+    from ray.rllib.env.multi_agent_env import MultiAgentEnv
+
+    class _Slot(MultiAgentEnv):
+        """One env of the batch as RLlib's runner sees it (``envs[i].unwrapped``): the agents
+        and their spaces. It is never stepped on its own."""
+
+        def __init__(self, agents, obs_space, act_space):
+            super().__init__()
+            self.possible_agents = list(agents)
+            self.agents = list(agents)
+            self.observation_spaces = {a: obs_space for a in agents}
+            self.action_spaces = {a: act_space for a in agents}
+
+    return _Slot
+
+
+def _batch_classes():
+    """``BatchMultiAgentEnv`` and ``BatchEnvRunner``, built on first use (they subclass RLlib's)."""
+    if "_CLASSES" in globals():
+        return globals()["_CLASSES"]
+    import gymnasium as gym
+    import numpy as np
+    from ray.rllib.env.multi_agent_env_runner import MultiAgentEnvRunner
+    from ray.rllib.env.vector.vector_multi_agent_env import VectorMultiAgentEnv
+
+    from formation_gym import spec as _spec
+    from formation_gym.batch import BatchEnv
+    from formation_gym.train.torchrl_env import copy_seed
+
+    slot_cls = _slot_class()
+
+    class BatchMultiAgentEnv(VectorMultiAgentEnv):
+        """RLlib's vectorised multi-agent env over one ``BatchEnv`` (next-step autoreset).
+
+        ``reset`` and ``step`` return RLlib's lists of B per-env dicts; the observations of a
+        step are copied once from the core's buffer (RLlib keeps them in its episodes). An env
+        whose episode ended is reset by the next ``step`` (its empty action dict is ignored),
+        which returns its reset observation, as RLlib's runner expects. ``"__all__"`` is in
+        every terminated/truncated dict; every agent gets its final obs and reward."""
+
+        metadata = {"autoreset_mode": "next_step"}
+
+        def __init__(self, scenario: Any, num_envs: int, *, seed: int | None = None, num_threads: int = 1, **options):
+            super().__init__()
+            self.batch = BatchEnv(scenario, num_envs, num_threads=num_threads, autoreset="next_step", **options)
+            self.num_envs = self.batch.num_envs
+            self.agents = list(self.batch.agents)
+            spec = self.batch.spec
+            obs_space, act_space = _spec.box(spec["observation"]), _spec.box(spec["action"])
+            self.single_observation_spaces = {a: obs_space for a in self.agents}
+            self.single_action_spaces = {a: act_space for a in self.agents}
+            self.single_observation_space = gym.spaces.Dict(self.single_observation_spaces)
+            self.single_action_space = gym.spaces.Dict(self.single_action_spaces)
+            self.envs = [slot_cls(self.agents, obs_space, act_space) for _ in range(self.num_envs)]
+            self._seed = seed
+            self._zeros = np.zeros((self.num_envs, len(self.agents), 2))
+            self._live = [True] * self.num_envs
+
+        def reset(self, *, seed: int | None = None, options: dict | None = None):
+            # The first reset takes this env's own layout seed (env b: seed + b); later ones
+            # continue each env's stream. RLlib's seed is not used: it overlaps across runners.
+            first, self._seed = self._seed, None
+            obs, _ = self.batch.reset(seed=first)
+            self._live = [True] * self.num_envs
+            return self._obs(obs.copy()), [{} for _ in range(self.num_envs)]
+
+        def step(self, actions: list[dict]):
+            agents = self.agents
+            a = self._zeros.copy()
+            for b, d in enumerate(actions):
+                if d:  # an env whose episode ended gets {} and is reset by this step
+                    a[b] = [d[ag] for ag in agents]
+            obs, rew, term, trunc, _ = self.batch.step(a)
+            observations = self._obs(obs.copy())
+            rewards = [dict(zip(agents, r)) for r in rew.tolist()]
+            terminateds, truncateds = [], []
+            for t, u in zip(term.tolist(), trunc.tolist()):
+                td = dict.fromkeys(agents, t)
+                td["__all__"] = t
+                tu = dict.fromkeys(agents, u)
+                tu["__all__"] = u
+                terminateds.append(td)
+                truncateds.append(tu)
+            return observations, rewards, terminateds, truncateds, [{} for _ in range(self.num_envs)]
+
+        def _obs(self, obs):
+            agents = self.agents
+            return [dict(zip(agents, o)) for o in obs]
+
+        def layouts(self) -> list[str]:
+            """The current layout of each env (names)."""
+            return [self.batch.scenario_of(b).name for b in range(self.num_envs)]
+
+        def close_extras(self, **kwargs):
+            pass
+
+    class BatchEnvRunner(MultiAgentEnvRunner):
+        """``MultiAgentEnvRunner`` whose env is one ``BatchMultiAgentEnv`` of
+        ``num_envs_per_env_runner`` envs (``env_config``: ``scenario``, ``seed``, ``options``)."""
+
+        def make_env(self):
+            if self.env is not None:
+                self.env.close()
+            cfg = self.config.env_config
+            seed = copy_seed(int(cfg.get("seed", 0)), int(self.worker_index))
+            self.env = BatchMultiAgentEnv(
+                cfg["scenario"], self.config.num_envs_per_env_runner, seed=seed, **cfg.get("options", {})
+            )
+            self.num_envs = self.env.num_envs
+            self._needs_initial_reset = True
+
+    globals()["_CLASSES"] = (BatchMultiAgentEnv, BatchEnvRunner)
+    return BatchMultiAgentEnv, BatchEnvRunner
+
+
+def __getattr__(name: str) -> Any:
+    if name == "BatchMultiAgentEnv":
+        return _batch_classes()[0]
+    if name == "BatchEnvRunner":
+        return _batch_classes()[1]
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
 def config(
     scenario: Any = "random_n4_v0",
     *,
@@ -46,12 +177,16 @@ def config(
     minibatch: int = 500,
     epochs: int = 2,
     options: dict | None = None,
+    num_envs: int = 64,
+    batched: bool = True,
 ):
     """A ``PPOConfig`` (new API stack) for ``scenario`` with one shared module.
 
     ``train_batch`` counts env steps (each holds k agent steps); ``options`` are env options
     (default: residual mode, the cbf shield, a 0.1 s decision period, a 2 m/s residual); given,
-    they replace the default, not amend it.
+    they replace the default, not amend it. ``batched``: each runner steps a ``BatchEnv`` of
+    ``num_envs`` envs (``BatchEnvRunner``); else ``num_envs`` one-env ``ParallelPettingZooEnv``
+    copies in RLlib's list.
     """
     from ray.rllib.algorithms.ppo import PPOConfig
     from ray.rllib.core.rl_module.multi_rl_module import MultiRLModuleSpec
@@ -62,20 +197,31 @@ def config(
     if options is None:
         options = {"mode": "residual", "shield": "cbf", "action_repeat": 10, "residual_scale": 2.0}
     opts = dict(options)
-    return (
+    runners: dict[str, Any] = {}
+    if batched:
+        # The runner builds its own env (no per-slot env to check).
+        runners = {"env_runner_cls": _batch_classes()[1]}
+    cfg = (
         PPOConfig()
-        .environment(ENV_NAME, env_config={"scenario": scenario, "seed": seed, "options": opts})
-        .env_runners(num_env_runners=num_env_runners, num_envs_per_env_runner=1, num_cpus_per_env_runner=1)
+        .environment(
+            ENV_NAME, env_config={"scenario": scenario, "seed": seed, "options": opts}, disable_env_checking=batched
+        )
+        .env_runners(
+            num_env_runners=num_env_runners, num_envs_per_env_runner=num_envs, num_cpus_per_env_runner=1, **runners
+        )
         .learners(num_learners=0)
         .multi_agent(policies={"shared"}, policy_mapping_fn=lambda agent_id, *args, **kwargs: "shared")
         .rl_module(rl_module_spec=MultiRLModuleSpec(rl_module_specs={"shared": RLModuleSpec()}))
         .training(train_batch_size_per_learner=train_batch, minibatch_size=minibatch, num_epochs=epochs)
         .debugging(seed=seed)
     )
+    return cfg
 
 
 def _layouts_of(runner) -> list[str]:
-    # MultiAgentEnvRunner.env: SyncVectorMultiAgentEnv -> envs[i] (OrderEnforcing) -> ParallelPettingZooEnv
+    if hasattr(runner.env, "layouts"):  # BatchMultiAgentEnv
+        return runner.env.layouts()
+    # SyncVectorMultiAgentEnv -> envs[i] (OrderEnforcing) -> ParallelPettingZooEnv
     return [e.unwrapped.par_env.scenario.name for e in runner.env.envs]
 
 
