@@ -98,12 +98,15 @@ def test_a_short_experiment_runs_and_exports_a_checkpoint_the_bench_reads(algori
     exp.run()
     bt.export(exp, str(tmp_path / "again_ckpt"))
     pi = checkpoint.load(str(tmp_path / "again_ckpt"))
-    env = exp.task.get_env_fun(num_envs=3, continuous_actions=True, seed=5, device="cpu")()
+    # The experiment's own test env: its transforms standardise and clip the observations.
+    env = exp.test_env
     td = env.reset()
+    raw = env.base_env.batch_env.obs.reshape(-1, pi.obs_dim).copy()  # what the bench feeds the policy
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         acted = exp.policy(td.clone())
     want = acted["agents", "action"].numpy().reshape(-1, 2)
-    got = pi(td["agents", "observation"].numpy().reshape(-1, pi.obs_dim))
+    np.testing.assert_allclose(pi.normalize(raw), td["agents", "observation"].numpy().reshape(raw.shape), atol=1e-4)
+    got = pi(raw)
     assert np.abs(want).max() > 1e-3  # not a trivial zero policy
     np.testing.assert_allclose(got, want, atol=1e-5)
 

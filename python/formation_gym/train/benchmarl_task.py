@@ -77,6 +77,45 @@ def _source(config: dict[str, Any]) -> Any:
     return (Family if isinstance(src, Family) else type(src)).from_json(json.dumps(spec))
 
 
+#: The clip of standardised observations (the SB3 runs' ``clip_obs``) and the reward scale.
+OBS_CLIP = 10.0
+REWARD_SCALE = 0.01
+_STATS: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+
+
+def torch_tensor(x: np.ndarray):
+    import torch
+
+    return torch.as_tensor(np.asarray(x, np.float32))
+
+
+def observation_stats(config: dict[str, Any], envs: int = 16, seed: int = 2**40) -> tuple[np.ndarray, np.ndarray]:
+    """Per-feature mean and std of the observations over one episode of ``envs`` layouts of the
+    task driven by the paper's law (a zero action in modes residual and steer; in mode replace
+    the robots stay put), from seed ``seed`` (far from the bench's evaluation seeds). Features
+    that do not vary get std 1. Deterministic, and cached per config."""
+    key = json.dumps(config, sort_keys=True)
+    if key not in _STATS:
+        from formation_gym.batch import BatchEnv
+
+        options = {k: v for k, v in config.items() if k not in _TASK_KEYS}
+        env = BatchEnv(_source(config), envs, num_threads=1, autoreset="disabled", **options)
+        obs, _ = env.reset(seed=seed)
+        rows = [obs.copy()]
+        zeros = np.zeros((envs, len(env.agents), 2))
+        live = np.ones(envs, bool)
+        while live.any():
+            obs, _, term, trunc, _ = env.step(zeros)
+            rows.append(obs[live].copy())
+            live &= ~(term | trunc)
+            if live.any() and (~live).any():
+                env.reset(mask=~live)  # an ended env starts a new layout; only live ones count
+        x = np.concatenate([r.reshape(-1, r.shape[-1]) for r in rows]).astype(np.float64)
+        std = x.std(axis=0)
+        _STATS[key] = (x.mean(axis=0), np.where(std > 1e-6, std, 1.0))
+    return _STATS[key]
+
+
 class FormationTaskClass(TaskClass):
     """A formation_v0 task for BenchMARL (its ``TaskClass`` contract)."""
 
@@ -98,6 +137,21 @@ class FormationTaskClass(TaskClass):
             return env
 
         return make
+
+    def get_env_transforms(self, env) -> list:
+        # Observations standardised by fixed statistics (``observation_stats``: the paper's law
+        # on the task's own layouts) and clipped, as the SB3 runs' normaliser does; without it
+        # the wound-up zeta terms (up to hundreds of m/s) drove MAPPO's losses to NaN. Rewards
+        # scaled to O(1) (collision and success weigh 500 and 50 in the family).
+        from torchrl.envs import ClipTransform, ObservationNorm, RewardScaling
+
+        mean, std = observation_stats(self.config)
+        key = (GROUP, "observation")
+        return [
+            ObservationNorm(loc=torch_tensor(mean), scale=torch_tensor(std), in_keys=[key], standard_normal=True),
+            ClipTransform(in_keys=[key], low=-OBS_CLIP, high=OBS_CLIP),
+            RewardScaling(loc=0.0, scale=REWARD_SCALE, in_keys=[(GROUP, "reward")]),
+        ]
 
     def supports_continuous_actions(self) -> bool:
         return True
@@ -256,7 +310,8 @@ def export(experiment, out: str) -> str:
     ``config.json``) and returns the folder. The deterministic action is TanhNormal's: tanh of
     the location head (the first half of the MLP's output), for actions in [-1, 1]; the policy
     must share its parameters across robots (BenchMARL's default), as the bench runs one
-    policy for every robot."""
+    policy for every robot. The observation statistics of the task's transform become the
+    checkpoint's normaliser (mean, variance, clip)."""
     from formation_gym.train import checkpoint
 
     mlp = _actor_mlp(experiment)
@@ -272,18 +327,18 @@ def export(experiment, out: str) -> str:
     w, b = _numpy(params[f"{linear[-1]}.weight"]), _numpy(params[f"{linear[-1]}.bias"])
     act = w.shape[0] // 2  # NormalParamExtractor: location first, then scale
     arrays["action.weight"], arrays["action.bias"] = w[:act], b[:act]
-    d = arrays["pi.0.weight"].shape[1]
-    arrays["obs_mean"], arrays["obs_var"] = np.zeros(d), np.ones(d)
+    task = experiment.task
+    mean, std = observation_stats(task.config)
+    arrays["obs_mean"], arrays["obs_var"] = mean, std**2
     arrays["log_std"] = np.zeros(act)  # not used by the deterministic action
     activation = _activation(mlp)
-    task = experiment.task
     env_options = {k: v for k, v in task.config.items() if k not in _TASK_KEYS}
     config = {
         "format": "formation-gym checkpoint v1",
         "family": task.config["scenario"],
         "env_options": env_options,
         "policy": {"layers": len(linear) - 1, "activation": activation, "squash": "tanh"},
-        "normalizer": {"clip_obs": 1e9, "epsilon": 0.0},
+        "normalizer": {"clip_obs": OBS_CLIP, "epsilon": 0.0},
         "train": {
             "library": "benchmarl",
             "algorithm": experiment.algorithm_name,

@@ -101,17 +101,15 @@ def _batch_classes():
             self.envs = [slot_cls(self.agents, obs_space, act_space) for _ in range(self.num_envs)]
             self._seed = seed
             self._zeros = np.zeros((self.num_envs, len(self.agents), 2))
-            self._live = [True] * self.num_envs
 
         def reset(self, *, seed: int | None = None, options: dict | None = None):
             # The first reset takes this env's own layout seed (env b: seed + b); later ones
             # continue each env's stream. RLlib's seed is not used: it overlaps across runners.
             first, self._seed = self._seed, None
             obs, _ = self.batch.reset(seed=first)
-            self._live = [True] * self.num_envs
             return self._obs(obs.copy()), [{} for _ in range(self.num_envs)]
 
-        def step(self, actions: list[dict]):
+        def step(self, actions: list[dict]):  # type: ignore[override]
             agents = self.agents
             a = self._zeros.copy()
             for b, d in enumerate(actions):
