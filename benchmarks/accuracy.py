@@ -36,7 +36,8 @@ def regular_cases(n_random: int):
     seed, found = 0, 0
     while found < n_random:
         d = reference.random_scenario(seed)
-        # Selected as before issue 13 (see tests/test_reference.py), so the cases stay the same.
+        # Selected with the located-crossing integrators alone (as tests/test_reference.py does),
+        # so that the cases do not depend on the exact free-space step.
         m = fg.simulate(d, sim={"integrator": "dopri5", "exact_free_space": False}).metrics["integrator"]
         if m["fallback_steps"] == 0 and m["crossings"] < 1000:
             cases.append(d)

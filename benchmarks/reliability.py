@@ -8,7 +8,7 @@ Writes benchmarks/results/reliability.json (``reliability_quick.json`` with ``--
 ``--out``) and prints a Markdown table. Outside default CI. Every part runs even when another
 fails; a failed part is reported (``ok: false`` and its error) and the exit code is 1.
 
-Parts (issue 12, "What must be shown"):
+Parts:
 - ``fuzz``: the hypothesis targets of ``tests/test_fuzz.py`` and the proptest targets of
   ``rust/core/tests/proptest.rs`` with ``FG_FUZZ_SCALE`` times their CI examples; cases tried
   per target and failures (must be 0; known bugs with a reproducer are skipped and counted there).

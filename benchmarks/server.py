@@ -51,7 +51,7 @@ SCENARIO = "paper_fig1_v0"
 TRAINING_INFOS = ["success"]
 
 #: A raw TCP peer in another process: answers each 8-byte length with that many bytes (the
-#: floor any transport of a reply of that size pays on this machine's loopback).
+#: floor any transport of a reply of that size pays on the host's loopback).
 RAW_TCP_PEER = textwrap.dedent(
     """
     import socket, struct
@@ -171,10 +171,10 @@ def raw_tcp_transfer_s(sizes: list[int], n: int = 40) -> dict[int, float]:
 
 
 class Awake:
-    """Two idle-priority busy loops, so that no core of this VM halts between messages: an idle
-    vCPU's wake-up costs 40-100 us per hop here (a raw TCP ping-pong between two Python processes
-    is ~80 us p50 when idle, ~7 us when the cores are busy), as it does not on a machine that is
-    training. Against the measured processes they get at most 1.5% of a core (CFS weights of
+    """Two idle-priority busy loops, so that no core halts between messages: on a 2-core virtual
+    machine an idle vCPU's wake-up costs 40-100 us per hop (a raw TCP ping-pong between two Python
+    processes is ~80 us p50 when idle, ~7 us when the cores are busy), as it does not on a machine
+    that is training. Against the measured processes they get at most 1.5% of a core (CFS weights of
     nice 19 and 0: 15 and 1024)."""
 
     def __init__(self, on: bool) -> None:
@@ -287,7 +287,7 @@ def main() -> None:
     ap.add_argument(
         "--awake",
         action="store_true",
-        help="keep every core busy with idle-priority loops (see Awake): the VM's wake-ups left out",
+        help="keep every core busy with idle-priority loops (see Awake): idle cores' wake-ups left out",
     )
     args = ap.parse_args()
 

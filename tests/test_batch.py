@@ -192,7 +192,7 @@ def test_two_threads_sharing_one_env_wait_for_each_other():
         t.start()
     for t in threads:
         t.join()
-    assert errors == []  # was: RuntimeError: Already borrowed
+    assert errors == []  # never RuntimeError: Already borrowed
     assert env.cycles == 400
 
 

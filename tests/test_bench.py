@@ -218,7 +218,7 @@ def test_paper_no_diffusion_needs_the_error_controlled_integrator():
     assert sc.to_dict()["sim"]["integrator"] == "dopri5"
     exact = fg.simulate(sc, controller="paper_no_diffusion")
     assert exact.metrics["collisions"] == [] and exact.metrics["min_clearance_overall"] > 0.4
-    # RK4 everywhere: the exact free-space steps (issue 13) would take over away from the annuli.
+    # RK4 everywhere: the exact free-space steps would take over away from the annuli.
     rk4 = fg.simulate(sc, controller="paper_no_diffusion", sim={"integrator": "rk4", "exact_free_space": False})
     assert len(rk4.metrics["collisions"]) > 0
 
@@ -276,7 +276,7 @@ def test_paper_no_diffusion_with_dopri5_is_the_converged_sliding_solution():
     assert fine[0] > 1.5 * dp
 
 
-# --- streaming, resume, interruption (issue 12, items 5 and 6) -------------------------------
+# --- streaming, resume, interruption ----------------------------------------------------------
 
 
 def journal_rows(out) -> list[dict]:
@@ -448,7 +448,7 @@ def test_bench_settings_are_option_errors_with_their_name():
         bench.run(["corridor_v0"], [bench.PolicyController("p", zero_policy, shield="cbff")], episodes=1)
 
 
-# --- policies trained on a family env (issue 11, item 2) -------------------------------------
+# --- policies trained on a family env ---------------------------------------------------------
 
 
 def test_a_policy_trained_on_a_family_env_is_evaluated_in_that_env():

@@ -44,7 +44,7 @@ def test_bad_scenario_is_a_clean_error(tmp_path, capsys):
     assert "missing field" in capsys.readouterr().err
 
 
-# --- every failure is one line and a non-zero exit (issue 12, item 5) ------------------------
+# --- every failure is one line and a non-zero exit --------------------------------------------
 
 BENCH = ["bench", "corridor_v0", "--episodes", "1", "--controllers", "zero", "--quiet", "--no-plot"]
 
@@ -147,7 +147,7 @@ def test_a_python_policy_in_the_current_directory_is_found(capsys, tmp_path, mon
     assert str(tmp_path) not in sys.path  # the path is as it was
 
 
-# --- Ctrl-C and --resume on the command line (issue 12, item 6) ------------------------------
+# --- Ctrl-C and --resume on the command line --------------------------------------------------
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])

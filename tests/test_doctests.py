@@ -27,8 +27,8 @@ MODULES_WITH_EXAMPLES = [
     "formation_gym.sim",
     "formation_gym.single",
 ]
-# Fewer than this many examples in the whole package means the finder no longer sees them
-# (38 when this test was written), not that the package lost its examples.
+# Fewer than this many examples in the whole package means the finder does not see them, not
+# that the package lost its examples.
 MIN_EXAMPLES = 30
 
 

@@ -1,4 +1,4 @@
-"""Property-based tests of every public face (issue 12, "What must be shown").
+"""Property-based tests of every public face.
 
 Whatever a user passes (scenario dicts, family dicts, env options, seeds, settings) and whatever
 a policy sends (actions of any value, shape, dtype or container), every call returns, or raises
@@ -804,7 +804,7 @@ def test_batch_env_reset_masks_are_accepted_or_name_the_mask(b, kind):
 
 
 def test_two_threads_sharing_one_env_wait_for_each_other():
-    """Issue 12, item 5 ('Already borrowed'): concurrent calls on one env are serialised."""
+    """Concurrent calls on one env are serialised (never 'Already borrowed')."""
     import threading
 
     envs = [fg.BatchEnv("paper_fig1_v0", num_envs=16, max_cycles=50), fg.parallel_env("paper_fig1_v0", max_cycles=50)]
@@ -885,7 +885,7 @@ def cli_argv(draw, out: str):
 @fuzz(40, deadline_ms=15000)
 @given(st.data())
 def test_cli_runs_or_fails_with_one_line_and_an_exit_code(data):
-    """Issue 12: every CLI failure is one line on stderr and a non-zero exit, never a traceback."""
+    """Every CLI failure is one line on stderr and a non-zero exit, never a traceback."""
     import contextlib
     import io
     import tempfile

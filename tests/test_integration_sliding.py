@@ -1,4 +1,4 @@
-"""Sliding on the annulus rims (issue 13): the equivalent control against a converged solution.
+"""Sliding on the annulus rims: the equivalent control against a converged solution.
 
 The rim chatters where the switch of eq. (8), acting on d2s/dt2 through zeta (eqs. (10), (11)),
 holds a robot on s = ||p_i - c_k|| - R_k - R_safe = 0: a second-order sliding mode. The core
@@ -50,14 +50,14 @@ def test_the_default_slides_on_a_deadlocked_rim_instead_of_chattering():
     st = tr.metrics["integrator"]
     assert tr.metrics["time_to_converge"] is None and tr.metrics["collisions"] == []  # the deadlock
     assert st["sliding_entries"] >= 1 and st["sliding_time"] > 5.0
-    # Before the sliding treatment the default located 133,000 crossings here (1.6 s).
+    # Without the sliding treatment (`exact_free_space` off) 133,000 crossings are located here.
     assert st["crossings"] < ref.metrics["integrator"]["crossings"] / 4
 
 
 def test_a_graze_without_sliding_keeps_dopri5_at_reference_quality():
     # Seed 78: 398 crossings, none qualifying as sliding; the scipy reference (tests/reference.py)
-    # follows every one. dopri5 fell back to first order here before its crossing budget was
-    # made RK4's density (max_events per dt / substeps).
+    # follows every one. dopri5 falls back to first order here with a crossing budget per env
+    # step; with RK4's density (max_events per dt / substeps) it does not.
     d = random_scenario(78)
     _, p_ref, n_events = solve_reference(d)
     dp = fg.simulate(d, sim={"integrator": "dopri5"})

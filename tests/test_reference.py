@@ -17,8 +17,9 @@ def _regular_random_cases():
     cases, seed = [], 0
     while len(cases) < N_RANDOM:
         d = random_scenario(seed)
-        # Selected with the integrators as before issue 13 (no exact steps, no sliding treatment,
-        # dopri5's crossing budget per env step), so that the cases stay those of the README.
+        # Selected with the located-crossing integrators alone (no exact steps, no sliding
+        # treatment, dopri5's crossing budget per env step), so that the cases do not depend on
+        # the exact free-space step and stay those of the Accuracy table.
         st = fg.simulate(d, sim={"integrator": "dopri5", "exact_free_space": False}).metrics["integrator"]
         if st["fallback_steps"] == 0 and st["crossings"] < 1000:
             cases.append(d)
@@ -58,7 +59,7 @@ def test_dopri5_matches_reference_to_1e_6(d, references):
 @pytest.mark.parametrize("d", PAPER + CASES, ids=lambda d: d["name"])
 def test_default_settings_match_reference_to_1e_5(d, references):
     # RK4 at 8 substeps with the exact free-space steps and substeps, and the near-rim split
-    # (measured worst 6.8e-6 on random_18; 3.2e-5 before them, issue 13).
+    # (measured worst 6.8e-6 on random_18; 3.2e-5 with `exact_free_space` off).
     _, p_ref, _ = references[d["name"]]
     tr = fg.simulate(d)
     err = np.abs(tr.p - p_ref).max()

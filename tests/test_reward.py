@@ -1,4 +1,4 @@
-"""The default reward pays for reaching the goal in formation, not for crashing (issue 11)."""
+"""The default reward pays for reaching the goal in formation, not for crashing."""
 
 from __future__ import annotations
 

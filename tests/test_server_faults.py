@@ -393,8 +393,8 @@ def test_a_plain_connection_times_out_too():
 
 
 def test_an_unclosed_remote_env_does_not_hold_the_interpreter_at_exit():
-    # Garbage collection at exit used to wait for a Leave reply that gRPC's threads, already
-    # gone, could never deliver: the process hung for ever.
+    # Guards against garbage collection at exit waiting for a Leave reply that gRPC's threads,
+    # already gone, can never deliver (the process would hang for ever).
     code = textwrap.dedent(
         f"""
         import numpy as np

@@ -1,4 +1,4 @@
-"""The server started from Python and from the CLI (issue 10: formation_gym.serve, formation-gym serve)."""
+"""The server started from Python and from the CLI (formation_gym.serve, formation-gym serve)."""
 
 from __future__ import annotations
 
@@ -81,8 +81,8 @@ def test_serve_takes_the_limits_and_names_a_bad_one():
 def test_a_client_process_exits_without_errors_from_its_closed_connections():
     # grpc, imported first and so torn down late, holds a wrapper whose globals (the script's)
     # hold the last, closed connection and the client module: the connection's __del__ runs
-    # after that module's globals are cleared. It raised there (sys was None) before the
-    # connection kept what it needs in its closure; this script reproduced it every time.
+    # after that module's globals are cleared, so the connection keeps what it needs in its
+    # closure (else it raises there: sys is None). This script reproduces that every time.
     code = (
         "import sys, numpy as np, grpc\n"
         "import formation_gym as fg\n"

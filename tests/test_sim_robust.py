@@ -1,4 +1,4 @@
-"""``simulate`` under what users do wrong: stiff gains, oversized runs, Ctrl-C, odd layouts (issue 12)."""
+"""``simulate`` under what users do wrong: stiff gains, oversized runs, Ctrl-C, odd layouts."""
 
 from __future__ import annotations
 

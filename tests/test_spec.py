@@ -1,5 +1,5 @@
 """The core's spec is the only source of every face's spaces, and every face returns the one
-output schema (issue 9)."""
+output schema."""
 
 from __future__ import annotations
 

@@ -133,7 +133,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
         bench.update_readme(
             args.readme,
             f"{c['episodes']} episodes per family and controller, seeds {c['seed']}..{c['seed'] + c['episodes'] - 1}, "
-            f"{len(res.rows)} episodes in {c['elapsed_s']:.0f} s on this machine (`{args.out}/`):\n\n" + res.markdown(),
+            f"{len(res.rows)} episodes in {c['elapsed_s']:.0f} s on {os.cpu_count()} cores"
+            f" (`{args.out}/`):\n\n" + res.markdown(),
         )
         wrote.append(args.readme)
     print(res.markdown())

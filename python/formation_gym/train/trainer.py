@@ -63,7 +63,7 @@ class TrainConfig:
 
     Mode ``steer`` (the policy turns and scales the law's avoidance term zeta_i, where the
     law's deadlocks are), an effort weight of 2e-3 (the family's 1e-4 let turning a wound-up
-    zeta cost little), and the levers from ``shared/research/training.md``: a 0.1 s decision
+    zeta cost little), and the levers that PPO on continuous control is known to need: a 0.1 s decision
     period (``action_repeat`` 10, so gamma 0.995 looks 20 s ahead instead of 2 s), in mode
     ``residual`` a residual of at most ``residual_scale`` m/s (the paper's own command is about
     0.8 m/s, u_max is 10 m/s), exploration noise ``exp(log_std_init)`` action units, running

@@ -13,7 +13,7 @@
 
 use std::sync::OnceLock;
 
-/// The size in bytes of this machine's last-level cache, as Linux reports it for cpu 0
+/// The size in bytes of the host's last-level cache, as Linux reports it for cpu 0
 /// (`/sys/devices/system/cpu/cpu0/cache/index*/`: the highest level's size); 8 MiB where it
 /// cannot be read. Read once.
 pub(crate) fn last_level_cache_bytes() -> usize {

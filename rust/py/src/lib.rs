@@ -30,7 +30,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(server::serve, m)?)?;
     errors::register(m)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
-    // "pgo" from scripts/build_pgo, so that a benchmark can say which build it measured.
+    // "pgo" from dev/build_pgo, so that a benchmark can say which build it measured.
     m.add("__build__", option_env!("FORMATION_GYM_BUILD").unwrap_or("release"))?;
     Ok(())
 }

@@ -132,7 +132,7 @@ fn stream_error(status: Status) -> Status {
 }
 
 /// One connection's replies: each is answered when the transport asks for the next, on the
-/// task that serves the stream, so a request costs no thread hand-off (on this 2-core VM a
+/// task that serves the stream, so a request costs no thread hand-off (on a 2-core VM a
 /// wake-up of an idle thread costs 50-100 us, more than a single-env step). A step that takes
 /// milliseconds (a batched world, creating one) runs in `block_in_place`, which moves this
 /// worker's other tasks to another thread first. The transport only asks for a reply when the

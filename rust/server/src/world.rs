@@ -7,9 +7,9 @@
 //! `seed` (the first reset's), `num_envs`, `num_threads`, `autoreset`, and every env option by
 //! name, deserialised into the core's `EnvOptions` so that the core validates them.
 //!
-//! Observations are the core's output fields under their schema names (`obs`, `costs`,
-//! `reward_terms`, `positions`, ...), except `rewards`, sent as `reward`: the name dm_env_rpc's
-//! adaptor reads the reward from.
+//! Observations are the core's output fields under their schema names (`obs`, `reward`,
+//! `cost`, `reward_terms`, `positions`, ...); `reward` is also the name dm_env_rpc's adaptor
+//! reads the reward from.
 
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::Arc;

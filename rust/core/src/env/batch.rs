@@ -276,7 +276,7 @@ type EnvFn<'f> = dyn Fn(usize, &mut Env, &mut bool, &mut Outputs) -> Result<()> 
 const INLINE_BELOW: usize = 8;
 /// Envs per leaf of the parallel split: small enough to balance envs whose cost differs 100x.
 const LEAF: usize = 16;
-/// A batch whose envs and outputs hold more bytes than this machine's last-level cache asks for
+/// A batch whose envs and outputs hold more bytes than the host's last-level cache asks for
 /// each env's lines before its step (`crate::hint`): measured at paper_fig1_v0, B = 4096 (about
 /// 10 MB), 2 cores, +7.5% env steps/s with an 8 MiB L3 and -7% with a 32 MiB one; in the cache,
 /// -3% to -8% (the requests' instructions).

@@ -43,7 +43,8 @@ macro_rules! for_each_output {
 
 /// Most output bytes one env may need (its observations dominate: k x obs_dim floats).
 pub const MAX_ENV_OUTPUT_BYTES: usize = 1 << 28;
-/// Most output bytes a batch may need: 8 GiB, a third of this machine's memory.
+/// Most output bytes a batch may need: 8 GiB (a larger request is more likely a mistyped size
+/// than a plan, and would exhaust a typical workstation's memory).
 pub const MAX_BATCH_OUTPUT_BYTES: usize = 1 << 33;
 
 /// Clearance reported when the scenario has no obstacle (a finite sentinel, not infinity).

@@ -136,10 +136,10 @@ impl Stepper<'_> {
             let rest = tb - t;
             // The same crossing density as RK4's budget: `max_events` per dt / substeps of
             // time, so max_events x substeps per env step (128 by default). Per env step alone
-            // (16), dopri5 fell back to first order in grazes that RK4 followed (issue 13: 8.4e-4
-            // from scipy on a 398-crossing graze, against 6.3e-9 now). It costs work where a rim
-            // chatters and dopri5 does not slide (the bench families: README, Accuracy). With
-            // `sim.exact_free_space = false`, per env step, as before.
+            // (16), dopri5 falls back to first order in grazes that RK4 follows (8.4e-4 from scipy
+            // on a 398-crossing graze, against 6.3e-9 with this budget). It costs work where a rim
+            // chatters and dopri5 does not slide (the bench families: docs, Accuracy). With
+            // `sim.exact_free_space = false`, the budget is per env step.
             let cap = if self.set.exact_free_space {
                 self.set.max_events.saturating_mul(self.set.substeps).saturating_mul(self.crossing_robots.max(1))
             } else {

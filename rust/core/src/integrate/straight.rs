@@ -996,7 +996,7 @@ mod against_dopri5 {
     fn zeta_stays_accurate_when_a_robot_drives_through_an_obstacle() {
         // Through the obstacles (near their centres): eq. (8)'s alpha peaks at 1.5 /
         // MIN_DISTANCE on each boundary and its normal turns at the centre. RK4 in one step
-        // per substep was 14% off in zeta here after 4 s; the refined pieces follow the
+        // per substep is 14% off in zeta here after 4 s; the refined pieces follow the
         // converged reference.
         let base = builtin::load("paper_fig1_v0").unwrap();
         let (ours, _, st) = run_with(&base, 400, -1.0);

@@ -11,10 +11,10 @@
 //! |d| = d_min with the same slope. So |alpha| <= 1.5 / d_min = 1500, and alpha is continuously
 //! differentiable across the boundary (Lipschitz constant 1 / d_min^2 = 1e6). The paper's 1/d
 //! grows without bound at the boundary, which a robot driven into an obstacle (a policy without
-//! a shield) crosses: with the former floor of 1e-12 m (and its kink) an error-controlled
-//! integrator's step size underflowed there. The saturation changes nothing for a robot that
+//! a shield) crosses: with a floor of 1e-12 m on d instead (and its kink) an error-controlled
+//! integrator's step size underflows there. The saturation changes nothing for a robot that
 //! stays 1 mm or more from every boundary (the law keeps the paper's robots about 0.4 m away):
-//! there alpha is computed exactly as before; for one that reaches the boundary it caps the
+//! there alpha is the paper's, bit for bit; for one that reaches the boundary it caps the
 //! barrier's push on zeta at 1.5 c_alpha / d_min (6e5 m/s^2 at the paper's gains; in the
 //! `paper_no_diffusion` mode, where alpha drives p directly, 6e5 m/s).
 

@@ -99,15 +99,15 @@ pub struct SimSpec {
     pub law_sampling: LawSampling,
     /// Work budget: right-hand-side evaluations allowed in one env step, by either integrator
     /// (default 200,000, over 20x the most any shipped scenario or family layout uses, 8,743,
-    /// `examples/work_per_step.rs`). A step that needs more fails with a `Diverged` error
+    /// `dev/rust/src/bin/work_per_step.rs`). A step that needs more fails with a `Diverged` error
     /// naming this setting: a stiff or ill-posed setting (e.g. `gains.c_f = 1e9` under dopri5)
     /// fails in well under a second instead of running for hours.
     pub max_rhs_evals: u64,
     /// Take an env step in closed form when no robot can reach a safe annulus within it (the
     /// closed loop is linear there; default true), integrate sliding motion on a rim as its
     /// Filippov solution, and give dopri5 RK4's crossing budget per substep. Off, every step is
-    /// integrated by `integrator` with crossings located one by one, as before (the reference
-    /// setting for comparisons with earlier results).
+    /// integrated by `integrator` with crossings located one by one (the setting the accuracy
+    /// cases are selected with).
     pub exact_free_space: bool,
     /// Set on the layouts a family draws (never needed by hand): each episode then integrates
     /// its first free steps (`integrate::exact::threshold`: 10 at N = 3, 270 at N = 10) with
