@@ -1,7 +1,7 @@
-"""Throughput of older revisions against the installed build, interleaved on this machine.
+"""Throughput of older revisions against the installed build, measured in turns on one machine.
 
-A figure measured on another machine says little here: this VM has run on an Intel Xeon and
-on an AMD EPYC host, and the same code's throughput differs by a third between them. What
+A figure measured on another machine says little: the same code's throughput has differed by a
+third between two hosts of the same 2-core virtual machine (an Intel Xeon and an AMD EPYC). What
 carries over is a ratio between builds measured in turns in one run. This script builds each
 REV's wheel (a git worktree, ``maturin build --release``, unpacked into a scratch directory),
 then runs rounds in which every build, the installed one included, measures the same workload
@@ -9,8 +9,8 @@ with this checkout's ``throughput.bench_workload`` (each build at its own defaul
 with VMAS navigation (N = 3, same B and cores) after each round.
 
 Usage:
-    python benchmarks/compare_builds.py ad8243f --then ad8243f=1.093e7 --rounds 4
-    python benchmarks/compare_builds.py 4395f6f ad8243f --workload paper_fig2_v0 --policy law
+    python dev/compare_builds.py REV --then REV=1.093e7 --rounds 4
+    python dev/compare_builds.py REV1 REV2 --workload paper_fig2_v0 --policy law
 
 ``--then REV=FIGURE`` projects the installed build onto the machine where REV measured FIGURE
 (agent-steps/s on the same workload): FIGURE x the median over rounds of installed / REV.
@@ -34,6 +34,8 @@ import zipfile
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
+# benchmarks/throughput.py: the workloads and the VMAS peer every build is measured on.
+BENCHMARKS = os.path.join(ROOT, "benchmarks")
 INSTALLED = "installed"
 
 # One measurement in a child process: prints {"agent_steps_s": ...} or {"error": ...}.
@@ -128,7 +130,7 @@ def build_wheel(rev: str, commit: str, scratch: str) -> str:
 def measure(what: str, pkg: str | None, args) -> float | str:
     """agent-steps/s of one build (pkg None: the installed one) or of VMAS; an error as text."""
     code = CHILD.format(
-        here=HERE,
+        here=BENCHMARKS,
         what=what,
         workload=args.workload,
         b=args.b,
@@ -236,7 +238,7 @@ def main(argv=None):
     rows = summarise(runs, then)
     print(table(rows, args))
     if args.json:
-        sys.path.insert(0, HERE)
+        sys.path.insert(0, BENCHMARKS)
         import throughput
 
         head = subprocess.run(["git", "-C", ROOT, "rev-parse", "--short", "HEAD"], capture_output=True, text=True)

@@ -3,7 +3,7 @@
 //! exact steps.
 //!
 //! ```text
-//! cargo run --release --example exact_check
+//! cargo run --release -q -p formation-dev --bin exact_check
 //! ```
 
 use formation_core::scenario::{builtin, Method};

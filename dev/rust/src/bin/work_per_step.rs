@@ -4,7 +4,7 @@
 //! of each family, under rk4 and dopri5.
 //!
 //! ```text
-//! cargo run --release --example work_per_step
+//! cargo run --release -q -p formation-dev --bin work_per_step
 //! ```
 
 use formation_core::env::{Env, EnvOptions};

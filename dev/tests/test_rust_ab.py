@@ -1,4 +1,4 @@
-"""benchmarks/rust_ab.py: its parsing of batchprof, its summary and its refusals; the whole A/B
+"""dev/rust_ab.py: its parsing of batchprof, its summary and its refusals; the whole A/B
 (two release builds, a minute) is marked slow."""
 
 import os
@@ -7,8 +7,8 @@ import sys
 
 import pytest
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+sys.path.insert(0, os.path.join(ROOT, "dev"))
 import rust_ab  # noqa: E402
 
 
@@ -24,8 +24,8 @@ def test_batchprof_result_line_parses_and_a_missing_one_is_quoted():
 
 
 def test_the_line_batchprof_prints_is_the_one_parsed():
-    # The format the regex reads, from the example's source (a drift would break the A/B).
-    with open(os.path.join(ROOT, "rust", "core", "examples", "batchprof.rs"), encoding="utf-8") as f:
+    # The format the regex reads, from the harness's source (a drift would break the A/B).
+    with open(os.path.join(ROOT, "dev", "rust", "src", "bin", "batchprof.rs"), encoding="utf-8") as f:
         src = f.read()
     assert '"B {b} threads {threads}: {:.3e} agent-steps/s ({:.1} ns/env-step) outputs hash {h:016x}"' in src
 
@@ -48,7 +48,7 @@ def test_head_against_itself_is_the_same_bits(tmp_path):
     if dirty.stdout.strip():
         pytest.skip("the Rust sources differ from HEAD")
     r = subprocess.run(
-        [sys.executable, os.path.join(ROOT, "benchmarks", "rust_ab.py"), "HEAD", "--rounds", "2", "--steps", "50"]
+        [sys.executable, os.path.join(ROOT, "dev", "rust_ab.py"), "HEAD", "--rounds", "2", "--steps", "50"]
         + ["--keep", str(tmp_path)],
         capture_output=True,
         text=True,

@@ -2,12 +2,12 @@
 //! the work counters and the metrics of a few `simulate` runs and env rollouts.
 //!
 //! ```text
-//! cargo run --release --example trajhash > /tmp/before.txt
+//! cargo run --release -q -p formation-dev --bin trajhash > /tmp/before.txt
 //! # ... refactor ...
-//! cargo run --release --example trajhash | diff /tmp/before.txt -
+//! cargo run --release -q -p formation-dev --bin trajhash | diff /tmp/before.txt -
 //! ```
 //! Arguments (optional): `simulate`, `env` or `all` (default); a second argument `no-exact` turns
-//! `sim.exact_free_space` off (the integrators alone, as before the exact step).
+//! `sim.exact_free_space` off (the located-crossing integrators alone).
 
 use formation_core::env::Env;
 use formation_core::env::{EnvOptions, Mode};

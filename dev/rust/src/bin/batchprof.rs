@@ -1,11 +1,11 @@
-//! A Rust-only batch loop for profilers (the README's "where the time goes").
+//! A Rust-only batch loop for profilers (dev/README.md: where the time of a step goes).
 //!
 //! ```text
 //! python -c "import sys, json; sys.path.insert(0, 'benchmarks'); import throughput as t; \
 //!            json.dump(t.scenario(3, 2, 1), open('/tmp/bench_n3_m2.json', 'w'))"
-//! cargo build --release --example batchprof
+//! cargo build --release -p formation-dev --bin batchprof
 //! valgrind --tool=cachegrind --cache-sim=yes --LL=4194304,16,64 \
-//!     target/release/examples/batchprof 4096 12 1 [/tmp/bench_n3_m2.json]
+//!     target/release/batchprof 4096 12 1 [/tmp/bench_n3_m2.json]
 //! ```
 //! Arguments: B, steps, threads, scenario file, warm-up steps (default 0). The actions are
 //! `benchmarks/throughput.py`'s random workload: one of 16 fixed uniform draws per step. Prints

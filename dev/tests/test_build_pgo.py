@@ -1,4 +1,4 @@
-"""``scripts/build_pgo`` (slow: two release builds and a 3-minute training run, about 6 minutes):
+"""``dev/build_pgo`` (slow: two release builds and a 3-minute training run, about 6 minutes):
 the profile-guided build installs into the Python it runs with, says so in ``__build__``, and
 gives the batch outputs of the build under test bit for bit (PGO moves code, not arithmetic)."""
 
@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 # Every output of three scenarios in three modes over 150 steps, episode ends included.
 OUTPUTS_HASH = """
@@ -46,7 +46,7 @@ def test_the_pgo_build_installs_and_gives_the_same_bits(tmp_path):
     env_dir = tmp_path / "venv"
     venv.create(env_dir, system_site_packages=True, with_pip=True)
     path = {**os.environ, "PATH": f"{env_dir / 'bin'}{os.pathsep}{os.environ['PATH']}"}
-    subprocess.run(["bash", "scripts/build_pgo"], cwd=ROOT, env=path, check=True)
+    subprocess.run(["bash", "dev/build_pgo"], cwd=ROOT, env=path, check=True)
     pgo_build, pgo_digest = outputs_hash(env_dir / "bin" / "python")
     assert pgo_build == "pgo"
     assert build != "pgo", "the build under test is the one to compare with"

@@ -1,4 +1,4 @@
-"""benchmarks/compare_builds.py: its arguments, its summary and its per-build child process (the
+"""dev/compare_builds.py: its arguments, its summary and its per-build child process (the
 wheel builds themselves take minutes and are exercised by running the script)."""
 
 import argparse
@@ -8,7 +8,7 @@ import sys
 
 import pytest
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks"))
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import compare_builds as cb  # noqa: E402
 
 

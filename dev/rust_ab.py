@@ -1,20 +1,20 @@
 """A/B of the Rust core: a base revision against the working tree, in Rust alone (no Python).
 
-Builds `rust/core/examples/batchprof` (and `trajhash`) for BASE (a git worktree) and for the
-working tree, then:
+Builds the harnesses `batchprof` and `trajhash` (`dev/rust`; `rust/core/examples` in revisions
+that keep them there) for BASE (a git worktree) and for the working tree, then:
 1. **bits**: batchprof's hash of every output (B = 1024, 300 steps, 2 threads) on each scenario,
    and trajhash's lines (simulate and env rollouts, exact steps on and off), base against new:
    the same bits, or which differ;
 2. **time**: rounds of `batchprof B STEPS THREADS SCENARIO WARMUP`, the two binaries in turns (the
-   order swapped every round, as this shared VM drifts by minutes): per-round figures, median and
+   order swapped every round, as a shared machine drifts by minutes): per-round figures, median and
    best of each, and new / base of both;
 3. **instructions** (`--instructions`, needs valgrind): callgrind's count per env step, the
    difference of a 25-step and a 5-step run at B = 256 after the warm-up, over 20 x 256 env steps
-   (exact, where the timings on this VM are not).
+   (exact, where timings on a shared machine are not).
 
 Usage:
-    python benchmarks/rust_ab.py                      # HEAD against the working tree
-    python benchmarks/rust_ab.py 2da5074 --rounds 8 --instructions
+    python dev/rust_ab.py                      # HEAD against the working tree
+    python dev/rust_ab.py main --rounds 8 --instructions
 Building takes a minute per side (the base's target directory is kept under --keep).
 """
 
@@ -53,13 +53,16 @@ def parse_batchprof(text: str) -> dict:
 def build(src: str, target: str, out: str) -> dict[str, str]:
     """batchprof and trajhash of the tree at `src`, copied into `out`: name -> path."""
     env = {**os.environ, "CARGO_TARGET_DIR": target}
-    cmd = ["cargo", "build", "--release", "-q", "-p", "formation-core", "--example", "batchprof"]
-    subprocess.run([*cmd, "--example", "trajhash"], cwd=src, env=env, check=True)
+    if os.path.isfile(os.path.join(src, "dev", "rust", "Cargo.toml")):
+        cmd, built = ["-p", "formation-dev", "--bin", "batchprof", "--bin", "trajhash"], "release"
+    else:  # a revision with the harnesses as examples of the core
+        cmd, built = ["-p", "formation-core", "--example", "batchprof", "--example", "trajhash"], "release/examples"
+    subprocess.run(["cargo", "build", "--release", "-q", *cmd], cwd=src, env=env, check=True)
     os.makedirs(out, exist_ok=True)
     paths = {}
     for name in ("batchprof", "trajhash"):
         paths[name] = os.path.join(out, name)
-        shutil.copy2(os.path.join(target, "release", "examples", name), paths[name])
+        shutil.copy2(os.path.join(target, built, name), paths[name])
     return paths
 
 
