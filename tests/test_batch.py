@@ -143,7 +143,7 @@ def test_vector_env_from_make_vec_follows_the_vector_api():
     obs2, _ = v.reset(seed=42)
     np.testing.assert_array_equal(obs, obs2)
     v.action_space.seed(0)
-    for t in range(7):
+    for _ in range(7):
         obs, rew, term, trunc, info = v.step(v.action_space.sample())
         assert obs in v.observation_space and rew.shape == (B,) and rew.dtype == np.float64
         assert term.dtype == np.bool_ and trunc.dtype == np.bool_

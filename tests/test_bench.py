@@ -200,7 +200,7 @@ def test_cli_bench_writes_rows_summary_and_plots(tmp_path, capsys):
         "trajectories_random_sparse_v0.png",
     ]:
         assert (out / f).stat().st_size > 0, f
-    rows = list(csv.DictReader(open(out / "rows.csv")))
+    rows = list(csv.DictReader((out / "rows.csv").read_text().splitlines()))
     assert [r["controller"] for r in rows] == ["paper", "zero", "paper", "zero"]
     assert json.loads((out / "config.json").read_text())["episodes"] == 2
     assert "| random_sparse_v0 | zero | 2 |" in capsys.readouterr().out
@@ -241,7 +241,7 @@ def test_cli_runs_a_python_policy_named_as_module_and_function(tmp_path, monkeyp
         ]
     )
     assert rc == 0
-    rows = list(csv.DictReader(open(out / "rows.csv")))
+    rows = list(csv.DictReader((out / "rows.csv").read_text().splitlines()))
     assert [r["controller"] for r in rows] == ["zero", "still+cbf"]
     # Standing still under the CBF shield is standing still.
     assert rows[0]["path_length"] == rows[1]["path_length"] == "0.0"

@@ -307,7 +307,7 @@ def test_shield_none_means_no_shield():
 def test_episode_ends_for_all_agents():
     env = formation_v0.parallel_env("paper_fig1_v0", max_cycles=5)
     env.reset()
-    for k in range(5):
+    for _ in range(5):
         _, _, term, trunc, _ = env.step({a: np.zeros(2) for a in env.agents})
     assert all(trunc.values()) and not any(term.values()) and env.agents == []
 

@@ -16,8 +16,8 @@ import os
 import sys
 import time
 from collections import deque
-from collections.abc import Iterator
-from typing import Any, Callable, NamedTuple, Union
+from collections.abc import Callable, Iterator
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -92,7 +92,7 @@ class PolicyController:
         return {"name": self.name, "shield": self.shield, "mode": self.mode, "options": self.options}
 
 
-ControllerLike = Union[str, PolicyController]
+ControllerLike = str | PolicyController
 
 
 class Job(NamedTuple):
