@@ -31,6 +31,7 @@ import copy
 import json
 import os
 import time
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -40,8 +41,12 @@ import numpy as np
 from formation_gym.train.torchrl_env import GROUP
 
 try:
-    from benchmarl.environments.common import Task, TaskClass
-    from benchmarl.experiment.callback import Callback
+    with warnings.catch_warnings():
+        # torchrl 0.11.1 deprecates its own weight updaters when BenchMARL imports its collectors
+        # (third party; nothing a user of this module can change).
+        warnings.filterwarnings("ignore", "Creating .* which inherits from WeightUpdaterBase", DeprecationWarning)
+        from benchmarl.environments.common import Task, TaskClass
+        from benchmarl.experiment.callback import Callback
 except ImportError as e:  # pragma: no cover - depends on the environment
     raise ImportError("the BenchMARL task needs benchmarl: pip install 'formation-gym[benchmarl]'") from e
 
