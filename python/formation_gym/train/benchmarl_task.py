@@ -380,8 +380,9 @@ def _activation(mlp) -> str:
     )
 
 
-class _TimeUp(Exception):
-    """Raised by ``Progress`` to end an experiment at its wall-time budget."""
+class _TimeUp(KeyboardInterrupt):
+    """Raised by ``Progress`` to end an experiment at its wall-time budget (a KeyboardInterrupt,
+    so that BenchMARL closes it as a user stop, not as a failure)."""
 
 
 class Progress(Callback):
