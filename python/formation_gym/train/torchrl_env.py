@@ -183,7 +183,7 @@ def _define_batched_env(EnvBase):  # noqa: C901 - one class body
             self._seed: int | None = None
             b, n = self._env.num_envs, len(self.agent_names)
             out = self._env.outputs
-            # (key, torch view of the core's buffer, column, dtype, per-env shape), in schema order.
+            # (key, the core's NumPy buffer, column, dtype in the tensordict, shape), in schema order.
             self._reads = []
             leaves: dict[tuple[str, ...], Any] = {}
             for key, name, column, o in layout(spec):
@@ -213,7 +213,10 @@ def _define_batched_env(EnvBase):  # noqa: C901 - one class body
             self.full_observation_spec = _composite(obs_leaves, b, n)
             self._obs_keys = [r for r in self._reads if r[0] in obs_leaves]
             self._done_reads = [r for r in self._reads if r[0][-1] in ("terminated", "truncated")]
-            self._reward_read = next(r for r in self._reads if r[0] == (GROUP, "reward"))
+            reward = [r for r in self._reads if r[0] == (GROUP, "reward")]
+            # What a reset returns (no reward) and what a step returns.
+            self._reset_reads = self._obs_keys + self._done_reads
+            self._step_reads = self._reset_reads + reward
 
         # -- TorchRL's contract ------------------------------------------------------------
         def _set_seed(self, seed: int | None) -> None:
@@ -250,10 +253,7 @@ def _define_batched_env(EnvBase):  # noqa: C901 - one class body
             # slower), split into columns or given a trailing axis by views of that copy.
             leaves: dict[tuple[str, ...], Any] = {}
             copies: dict[int, Any] = {}
-            reads = list(self._obs_keys) + list(self._done_reads)
-            if with_reward:
-                reads.append(self._reward_read)
-            for key, buf, column, dtype, shape in reads:
+            for key, buf, column, dtype, shape in self._step_reads if with_reward else self._reset_reads:
                 t = copies.get(id(buf))
                 if t is None:
                     t = copies[id(buf)] = torch.from_numpy(buf.astype(dtype))
