@@ -24,6 +24,15 @@ pytestmark = [
 OPTS = {"mode": "residual", "shield": "cbf", "max_cycles": 40}
 
 
+@pytest.fixture(autouse=True)
+def one_torch_thread():
+    # Small networks: one intra-op thread is faster, and much faster when other work shares the cores.
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def test_batched_env_specs_check_and_layout():
     from torchrl.envs.utils import check_env_specs
 
