@@ -463,6 +463,8 @@ def run(
         "experiment_folder": str(exp.folder_name),
         "checkpoint": path,
         "task_config": exp.task.config,
+        "experiment_overrides": kwargs.get("overrides") or {},
+        "max_minutes": max_minutes,
     }
     with open(os.path.join(out, "run.json"), "w", encoding="utf-8") as f:
         json.dump(summary, f, indent=1, default=str)
