@@ -129,8 +129,6 @@ class raw_env(ParallelEnv):
         self.state_space = _spec.box(self.spec["state"])
         # (info key, output name, per agent, column or None): what every agent's info holds.
         self._info_plan = _spec.info_plan(self.spec)
-        self._info_keys = [key for key, *_ in self._info_plan]
-        self._info_cols = _info_reads(self._out, self._info_plan)
         self._stepped = False
         self._renderer = None
         self._fig = None
@@ -193,6 +191,12 @@ class raw_env(ParallelEnv):
         # One pass over the core's buffers: each output converted once (tolist gives the Python
         # bool / int / float that .item() would; a vector output is copied once and handed out
         # by rows), then transposed into the agents' dicts in the plan's key order.
+        plan = self._info_plan
+        if getattr(self, "_reads_of", None) is not plan:
+            # How to read the plan, derived once per plan (a subclass may set its own plan).
+            self._info_keys = [key for key, *_ in plan]
+            self._info_cols = _info_reads(self._out, plan)
+            self._reads_of = plan
         k = len(self.possible_agents)
         cols: list[Any] = []
         for x, kind, columns in self._info_cols:
