@@ -18,6 +18,11 @@ then the next round), with the load average at the start and the end:
 - End-to-end MAPPO frames/s (collection and training; TorchRL's multi-agent PPO recipe:
   MultiAgentMLP actor and centralised critic, TanhNormal, a collector, GAE, ClipPPOLoss, the same
   sizes, batch and epochs) on ``BatchedEnv`` against ``VmasEnv``, both at B = ``--mappo-envs``.
+- RLlib env-runner sampling, decisions/s of one runner (RLlib's PPO module, its connectors and
+  episodes included; the runner in this process, torch at ``--threads``): ``BatchEnvRunner``
+  over a ``BatchEnv`` of 64 envs against RLlib's list of one-env ``ParallelPettingZooEnv``
+  copies (8 and 1), the ``rllib.config`` default env options (residual, CBF shield, 10 env steps
+  per decision). Skipped without ray[rllib] (``--no-rllib`` skips it too).
 - PettingZoo ``parallel_env.step`` p50 with random actions: ours on ``paper_fig1_v0`` against
   MPE2's simple_spread (N = 3, continuous actions; PettingZoo's ``simple_spread_v3``, in MPE2
   as ``simple_spread_v4``). Target: ours <= 30 us.
@@ -168,6 +173,21 @@ def mappo_fps(make: Callable[[], Any], steps: int, iterations: int, epochs: int 
     return frames / (time.perf_counter() - t0)
 
 
+def rllib_decisions_per_s(num_envs: int, batched: bool, seconds: float) -> float:
+    """Decisions (env steps of RLlib's count) per second sampled by one local env runner."""
+    from formation_gym.train import rllib
+
+    algo = rllib.config(SCENARIO, seed=0, num_env_runners=0, num_envs=num_envs, batched=batched).build_algo()
+    runner = algo.env_runner
+    runner.sample(num_timesteps=256, random_actions=False)
+    t0, n = time.perf_counter(), 0
+    while time.perf_counter() - t0 < seconds:
+        n += sum(e.env_steps() for e in runner.sample(num_timesteps=2048, random_actions=False))
+    rate = n / (time.perf_counter() - t0)
+    algo.stop()
+    return rate
+
+
 def pz_step_p50(make: Callable[[], Any], steps: int, seed: int = 0) -> float:
     """The median ``step`` time (us) of a PettingZoo parallel env with random actions."""
     env = make()
@@ -225,6 +245,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=2, help="torch intra-op threads = the core's rayon threads")
     p.add_argument("--envs", type=int, default=1024, help="B of the collector comparison")
     p.add_argument("--mappo-envs", type=int, default=256)
+    p.add_argument("--no-rllib", action="store_true", help="skip the RLlib runner comparison")
     p.add_argument("--out", default=os.path.join(HERE, "results", "marl.json"))
     a = p.parse_args(argv)
     _quiet()
@@ -256,6 +277,25 @@ def main(argv: list[str] | None = None) -> int:
         },
         n_rounds,
     )
+    rl: dict[str, Any] = {}
+    if not a.no_rllib:
+        try:
+            import ray
+            import ray.rllib  # noqa: F401
+        except ImportError:
+            print("ray[rllib] missing: the RLlib comparison is skipped", file=sys.stderr)
+        else:
+            ray.init(num_cpus=a.threads, include_dashboard=False, log_to_driver=False)
+            secs = 5.0 if quick else 20.0
+            rl = rounds(
+                {
+                    "batched_64": lambda: rllib_decisions_per_s(64, True, secs),
+                    "one_env_x8": lambda: rllib_decisions_per_s(8, False, secs),
+                    "one_env_x1": lambda: rllib_decisions_per_s(1, False, secs),
+                },
+                n_rounds,
+            )
+            ray.shutdown()
     steps = 2000 if quick else 20000
     pz = rounds(
         {"ours": lambda: pz_step_p50(_ours_pz, steps), "mpe2": lambda: pz_step_p50(_mpe2, steps)},
@@ -288,12 +328,14 @@ def main(argv: list[str] | None = None) -> int:
         "collector_frames_per_s": collect,
         "mappo_frames_per_s": mappo,
         "pettingzoo_step_p50_us": pz,
+        "rllib_runner_decisions_per_s": rl,
         "ratios": {
             "collector_ours_vs_vmas": ratio(collect, "ours", "vmas"),
             "collector_ours_training_options_vs_vmas": ratio(collect, "ours_training_options", "vmas"),
             "collector_ours_vs_one_env_wrapper": ratio(collect, "ours", "one_env_wrapper"),
             "mappo_ours_vs_vmas": ratio(mappo, "ours", "vmas"),
             "pettingzoo_step_mpe2_over_ours": ratio(pz, "mpe2", "ours"),
+            **({"rllib_batched_64_vs_one_env_x8": ratio(rl, "batched_64", "one_env_x8")} if rl else {}),
         },
     }
     os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
@@ -339,6 +381,20 @@ def table(r: dict[str, Any]) -> str:
         "|---|---|",
         f"| formation_v0 paper_fig1_v0 | {f(z, 'ours')} |",
         f"| MPE2 simple_spread_v4 N=3 | {f(z, 'mpe2')} |",
+        *(
+            [
+                "",
+                "RLlib env runner (one, local), decisions/s",
+                "",
+                "| runner | decisions/s |",
+                "|---|---|",
+                f"| BatchEnvRunner, BatchEnv of 64 | {f(r['rllib_runner_decisions_per_s'], 'batched_64')} |",
+                f"| one-env copies x 8 | {f(r['rllib_runner_decisions_per_s'], 'one_env_x8')} |",
+                f"| one-env copy x 1 | {f(r['rllib_runner_decisions_per_s'], 'one_env_x1')} |",
+            ]
+            if r.get("rllib_runner_decisions_per_s")
+            else []
+        ),
         "",
         f"load average: start {la['start'][0]:.2f}, end {la['end'][0]:.2f}; {r['elapsed_s']} s",
     ]
