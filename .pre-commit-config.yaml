@@ -10,13 +10,13 @@ repos:
         entry: ruff check
         language: system
         types_or: [python, pyi]
-        files: ^(python|tests|benchmarks|dev)/  # the folders scripts/test checks
+        files: ^(python|tests|benchmarks|dev|docs)/  # the folders scripts/test checks
       - id: ruff-format
         name: ruff format --check
         entry: ruff format --check
         language: system
         types_or: [python, pyi]
-        files: ^(python|tests|benchmarks|dev)/  # the folders scripts/test checks
+        files: ^(python|tests|benchmarks|dev|docs)/  # the folders scripts/test checks
       - id: mypy
         name: mypy python/formation_gym
         entry: mypy python/formation_gym

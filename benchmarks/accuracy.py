@@ -1,12 +1,15 @@
 """Accuracy of the core against an independent scipy solution, and error against step size.
 
-Usage: python benchmarks/accuracy.py [--random 20] [--json out.json] [--free-space-only] [--sliding-only]
+Usage: python benchmarks/accuracy.py [--random 20] [--readme] [--free-space-only] [--sliding-only]
+       python benchmarks/accuracy.py --from-json benchmarks/results/accuracy.json [--readme]
 
 For the two paper scenarios and seeded random scenarios (tests/reference.py) in the regular
 regime (the core reports no sliding-mode fallback and fewer than 1,000 crossings; the
 reference cannot follow a sliding mode), prints the max position error over the dt grid of
 dopri5 and of RK4 at several steps h = dt / substeps, each with the exact free-space step on
 (the default) and, for dopri5 and the default RK4, off (`sim.exact_free_space = false`).
+The rows go to benchmarks/results/accuracy.json; ``--readme`` writes the table into the README
+and the docs' Accuracy page (between their ``accuracy`` markers).
 
 Then the exact free-space step alone: the same random scenarios with every obstacle moved
 1,000 m away (no annulus is ever reachable, so every step is exact), against dopri5 at
@@ -19,6 +22,7 @@ solution that follows every crossing, and a graze without sliding against scipy.
 from __future__ import annotations
 
 import argparse
+import datetime
 import json
 import os
 import sys
@@ -29,6 +33,45 @@ import numpy as np
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))
 import formation_gym as fg  # noqa: E402
 import reference  # noqa: E402
+from markers import docs_page, readme, replace_between  # noqa: E402
+
+RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "accuracy.json")
+
+# The rows of the table, in order: the key of a row's error and what it ran.
+LABELS = {
+    "dopri5": "dopri5, rtol 1e-10, atol 1e-12",
+    "rk4_h0.01": "rk4, 1 substep (h = 10 ms)",
+    "rk4_h0.005": "rk4, 2 substeps (h = 5 ms)",
+    "rk4_h0.0025": "rk4, 4 substeps (h = 2.5 ms)",
+    "rk4_h0.00125": "**rk4, 8 substeps (h = 1.25 ms), the default**",
+    "dopri5_no_exact": "dopri5, `exact_free_space = false`",
+    "rk4_h0.00125_no_exact": "rk4, 8 substeps, `exact_free_space = false`",
+}
+
+
+def table(res: dict) -> str:
+    """The worst and median error over the cases, per integrator setting, with its caption."""
+    rows = res["rows"]
+    n = len(rows)
+    lines = [
+        f"Max position error over the dt = 0.01 grid against scipy's DOP853 at rtol = atol = 1e-12, "
+        f"{n} scenarios (the two paper scenarios and {n - 2} seeded random ones); "
+        f"`python benchmarks/accuracy.py`, {res['date']}:",
+        "",
+        f"| integrator (`sim`) | worst of {n} | median of {n} |",
+        "|---|---|---|",
+    ]
+    for key, label in LABELS.items():
+        v = np.array([r[key] for r in rows if key in r])
+        if len(v):
+            lines.append(f"| {label} | {v.max():.2e} | {np.median(v):.2e} |")
+    return "\n".join(lines)
+
+
+def write_tables(res: dict) -> None:
+    md = table(res)
+    replace_between(readme(), "accuracy", md)
+    replace_between(docs_page("accuracy.md"), "accuracy", md)
 
 
 def regular_cases(n_random: int):
@@ -112,10 +155,19 @@ def sliding() -> None:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--random", type=int, default=20)
-    ap.add_argument("--json", default=None)
+    ap.add_argument("--json", default=RESULTS, help=f"where the rows go (default {os.path.relpath(RESULTS)})")
+    ap.add_argument("--from-json", help="print (and with --readme write) the table of a saved run")
+    ap.add_argument("--readme", action="store_true", help="write the table into README.md and docs/accuracy.md")
     ap.add_argument("--free-space-only", action="store_true")
     ap.add_argument("--sliding-only", action="store_true")
     args = ap.parse_args()
+    if args.from_json:
+        with open(args.from_json, encoding="utf-8") as f:
+            res = json.load(f)
+        print(table(res))
+        if args.readme:
+            write_tables(res)
+        return
     if args.free_space_only:
         free_space(args.random)
         return
@@ -139,18 +191,22 @@ def main() -> None:
         row[f"rk4_h{d['sim']['dt'] / 8:g}_no_exact"] = float(np.abs(tr.p - pref).max())
         rows.append(row)
         print(json.dumps(row), flush=True)
-    keys = [k for k in rows[0] if k.startswith(("dopri", "rk4"))]
     print(
         f"\n{len(rows)} scenarios ({args.random} random, regular among seeds 0..{seeds - 1}), {time.time() - t0:.0f} s"
     )
-    print("| integrator | max error (worst scenario) | median error |")
-    print("|---|---|---|")
-    for k in keys:
-        v = np.array([r[k] for r in rows])
-        print(f"| {k.replace('_h', ', h = ')} | {v.max():.2e} | {np.median(v):.2e} |")
+    res = {
+        "date": datetime.date.today().isoformat(),
+        "version": fg.__version__,
+        "seconds": round(time.time() - t0, 1),
+        "random_seeds_tried": seeds,
+        "rows": rows,
+    }
+    print(table(res))
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(rows, f, indent=1)
+        with open(args.json, "w", encoding="utf-8") as f:
+            json.dump(res, f, indent=1)
+    if args.readme:
+        write_tables(res)
     free_space(args.random)
     sliding()
 

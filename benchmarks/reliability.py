@@ -5,8 +5,10 @@ Usage:
     python benchmarks/reliability.py --quick    # a short run, about 2 min (the slow test calls it)
     python benchmarks/reliability.py --parts soak,cycles --soak-agent-steps 2e7
 Writes benchmarks/results/reliability.json (``reliability_quick.json`` with ``--quick``, or
-``--out``) and prints a Markdown table. Outside default CI. Every part runs even when another
-fails; a failed part is reported (``ok: false`` and its error) and the exit code is 1.
+``--out``) and prints a Markdown table; ``--readme`` writes it into docs/reliability.md (between
+its ``reliability`` markers), ``--from-json FILE --readme`` from a saved run. Outside default CI.
+Every part runs even when another fails; a failed part is reported (``ok: false`` and its
+error) and the exit code is 1.
 
 Parts:
 - ``fuzz``: the hypothesis targets of ``tests/test_fuzz.py`` and the proptest targets of
@@ -429,6 +431,18 @@ def table(res: dict) -> str:
     return "\n".join(lines)
 
 
+def write_docs(res: dict) -> None:
+    from markers import docs_page, replace_between
+
+    started = str(res.get("started", ""))[:10] or "date not recorded"
+    m = res.get("machine", {})
+    caption = (
+        f"`python benchmarks/reliability.py`, started {started}, {m.get('cpus', '?')} cores, "
+        f"Python {m.get('python', '?')}; figures in `benchmarks/results/reliability.json`:"
+    )
+    replace_between(docs_page("reliability.md"), "reliability", caption + "\n\n" + table(res))
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="a short run of every part (about 2 min)")
@@ -437,7 +451,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cycles", type=int, default=None, help="default 20000 (1000 with --quick)")
     ap.add_argument("--out", default=None, help="JSON path (default benchmarks/results/reliability[_quick].json)")
     ap.add_argument("--merge", action="store_true", help="update these parts in an existing JSON, keep the others")
+    ap.add_argument("--from-json", help="print (and with --readme write) the table of a saved run")
+    ap.add_argument("--readme", action="store_true", help="write the table into docs/reliability.md")
     args = ap.parse_args(argv)
+    if args.from_json:
+        with open(args.from_json, encoding="utf-8") as f:
+            saved = json.load(f)
+        print(table(saved))
+        if args.readme:
+            write_docs(saved)
+        return 0
     parts = [p.strip() for p in args.parts.split(",") if p.strip()]
     unknown = [p for p in parts if p not in PARTS]
     if unknown:
@@ -485,6 +508,8 @@ def main(argv: list[str] | None = None) -> int:
         json.dump(res, f, indent=1, default=str)
         f.write("\n")
     print(table(res))
+    if args.readme:
+        write_docs(res)
     print(f"wrote {os.path.relpath(out)}; {'all parts ok' if res['ok'] else 'SOME PARTS FAILED'}")
     return 0 if res["ok"] else 1
 

@@ -5,8 +5,9 @@ Usage:
     python benchmarks/throughput.py          # full grid (long: about 10 min on 2 cores)
     python benchmarks/throughput.py --quick  # a small grid, a minute
     python benchmarks/throughput.py --workloads-only  # the honest workloads alone, a few minutes
-Writes benchmarks/results/throughput.json and the Markdown table that the README's
-"Performance" section shows (between its markers, with --readme).
+Writes benchmarks/results/throughput.json and its Markdown tables; with --readme, the headline
+table into the README and the full tables into docs/performance.md (between their ``perf``
+markers; ``--from-json FILE --readme`` rewrites both from a saved run).
 
 Measured, all with random actions and time per step only (action generation excluded):
 - the headline, honest workloads: `BatchEnv` B = 4096 on the paper scenarios (obstacles in the
@@ -31,15 +32,17 @@ Measured, all with random actions and time per step only (action generation excl
 from __future__ import annotations
 
 import argparse
+import datetime
 import json
 import os
 import platform
-import re
 import subprocess
 import sys
 import time
 
 import numpy as np
+
+from markers import docs_page, readme, replace_between
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 
@@ -459,10 +462,9 @@ def main():
     if args.from_json:
         with open(args.from_json) as f:
             res = json.load(f)
-        md = table(res)
-        print(md)
+        print(table(res))
         if args.readme:
-            write_readme(md)
+            write_readme(res)
         return
     quick = args.quick
     min_time = args.min_time or (0.05 if quick else 0.3)
@@ -470,7 +472,8 @@ def main():
     Bs = [1, 32, 1024] if quick else [1, 32, 1024, 4096, 65536]
     Ns = [3, 10] if quick else [3, 10, 50]
     Ms = [2] if quick else [2, 16]
-    res = {"cpu": cpu_model(), "cores": cores, "versions": versions(), "batch": [], "peers": {}}
+    res = {"cpu": cpu_model(), "cores": cores, "date": datetime.date.today().isoformat(), "versions": versions()}
+    res.update({"batch": [], "peers": {}})
     t_start = time.time()
     wb = 1024 if quick else 4096
     res["workloads"], res["vmas_workloads"] = bench_vmas_around(
@@ -522,24 +525,62 @@ def main():
     os.makedirs(os.path.join(HERE, "results"), exist_ok=True)
     with open(os.path.join(HERE, "results", "throughput.json" if not quick else "throughput_quick.json"), "w") as f:
         json.dump(res, f, indent=1)
-    md = table(res)
-    print(md)
+    print(table(res))
     if args.readme:
-        write_readme(md)
+        write_readme(res)
 
 
-def write_readme(md):
-    readme = os.path.join(HERE, "..", "README.md")
-    with open(readme, encoding="utf-8") as f:
-        text = f.read()
-    text = re.sub(
-        r"<!-- perf:start -->.*<!-- perf:end -->",
-        lambda _: "<!-- perf:start -->\n" + md + "\n<!-- perf:end -->",
-        text,
-        flags=re.S,
-    )
-    with open(readme, "w", encoding="utf-8") as f:
-        f.write(text)
+def write_readme(res):
+    """The headline table into the README, every table into docs/performance.md."""
+    replace_between(readme(), "perf", headline(res))
+    replace_between(docs_page("performance.md"), "perf", table(res))
+
+
+def caption(res):
+    build = res["versions"].get("formation_gym build", "release")
+    return f"{res['cpu']}, {res['cores']} cores, {res.get('date', 'date not recorded')}, {build} build"
+
+
+def headline(res):
+    """formation-gym against each peer on the workloads users run, one row each."""
+
+    def get(lst, **kw):
+        return next((r for r in lst or [] if all(r.get(k) == v for k, v in kw.items())), None)
+
+    cores, vmas = res["cores"], res.get("vmas_workloads")
+    b = res["workloads"][0]["b"] if res.get("workloads") else None
+    lines = [
+        f"Agent-steps/s measured side by side in one run ({caption(res)}; `python benchmarks/throughput.py"
+        f" --readme`), random actions, B = {b}, all cores:",
+        "",
+        "| workload | formation-gym | peer | ratio |",
+        "|---|---|---|---|",
+    ]
+    for name, what in (
+        ("paper_fig1_v0", "paper_fig1_v0, obstacles in the path"),
+        ("paper_fig2_v0", "paper_fig2_v0, obstacles in the path"),
+        ("random_n4_v0", "random_n4_v0, a new layout every reset"),
+    ):
+        r = get(res.get("workloads"), workload=name, policy="random", threads=cores, exact=True)
+        if r and vmas:
+            lines.append(
+                f"| {what} | {fmt(r['agent_steps_s'])} | VMAS `navigation` (CPU, N = 3) {fmt(vmas['agent_steps_s'])}"
+                f" | {r['agent_steps_s'] / vmas['agent_steps_s']:.1f}x |"
+            )
+    f8 = get(res.get("batch"), layout="free", n=3, m=2, b=b, threads=cores, substeps=8)
+    n8 = get(res.get("peers", {}).get("numpy_same_law"), n=3, b=b, substeps=8)
+    if f8 and n8:
+        lines.append(
+            f"| free space, N = 3, 8 RK4 substeps | {fmt(f8['agent_steps_s'])} | the same law in batched NumPy"
+            f" {fmt(n8['agent_steps_s'])} | {f8['agent_steps_s'] / n8['agent_steps_s']:.0f}x |"
+        )
+    pe, mp = res.get("parallel_env"), res.get("peers", {}).get("mpe2_simple_spread")
+    if pe and mp:
+        lines.append(
+            f"| one env through Python (`parallel_env`, env steps/s) | {fmt(pe['steps_s'])} | MPE2"
+            f" `{mp['env']}` {fmt(mp['steps_s'])} | {pe['steps_s'] / mp['steps_s']:.1f}x |"
+        )
+    return "\n".join(lines)
 
 
 def table(res):
@@ -551,7 +592,7 @@ def table(res):
 
     cores = res["cores"]
     lines = [
-        f"Machine: {res['cpu']}, {cores} cores. Versions: "
+        f"Measured on {caption(res)}. Versions: "
         + ", ".join(f"{k} {v}" for k, v in res["versions"].items() if v)
         + f". Run: {res['seconds']:.0f} s.",
         "",

@@ -160,7 +160,7 @@ def test_the_papers_two_claims_on_a_ci_sized_run():
     On random_sparse_v0 (seeds 0-7) the paper's law ends with a smaller centroid error than
     paper_no_integral, and a smaller peak formation error than paper_no_diffusion, as the paper
     claims. It is not always successful: in about half of the layouts it deadlocks in front of
-    an obstacle that lies dead ahead (README, "Benchmarks"), which this test also pins.
+    an obstacle that lies dead ahead (the docs' Controllers and the bench page), which this test also pins.
     """
     res = bench.run(
         ["random_sparse_v0"], ["paper", "paper_no_integral", "paper_no_diffusion"], episodes=8, progress=False

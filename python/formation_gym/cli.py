@@ -129,13 +129,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     )
     wrote = res.write(args.out, plots=not args.no_plot, trajectories=0 if args.no_plot else args.trajectories)
     if args.readme:
-        c = res.config
-        bench.update_readme(
-            args.readme,
-            f"{c['episodes']} episodes per family and controller, seeds {c['seed']}..{c['seed'] + c['episodes'] - 1}, "
-            f"{len(res.rows)} episodes in {c['elapsed_s']:.0f} s on {os.cpu_count()} cores"
-            f" (`{args.out}/`):\n\n" + res.markdown(),
-        )
+        bench.update_readme(args.readme, readme_text(res.config, res.summary(), args.out))
         wrote.append(args.readme)
     print(res.markdown())
     resumed = f" ({res.config['resumed_episodes']} from the journal)" if res.config["resumed_episodes"] else ""
@@ -143,6 +137,35 @@ def cmd_bench(args: argparse.Namespace) -> int:
         f"\n{len(res.rows)} episodes{resumed} in {res.config['elapsed_s']} s; wrote {', '.join(wrote)} to {args.out}/"
     )
     return 0
+
+
+def readme_text(config: dict, summary: list[dict], out: str) -> str:
+    """What ``bench --readme`` writes between the README's markers: the run's caption and the
+    success rates (``summary.md`` in ``out`` has every metric)."""
+    c = config
+    episodes = c["episodes"] * len(c["families"]) * len(c["controllers"])
+    return (
+        f"{c['episodes']} episodes per family and controller, seeds {c['seed']}..{c['seed'] + c['episodes'] - 1}, "
+        f"{episodes} episodes in {c['elapsed_s']:.0f} s on {os.cpu_count()} cores; success rate with its 95%"
+        f" interval (every metric: `{out}/summary.md`):\n\n" + _success_table(summary)
+    )
+
+
+def _success_table(summary: list[dict]) -> str:
+    """Success rate [95% interval] per controller (rows) and family (columns): the README's
+    summary of a bench run, whose every metric is in summary.md."""
+    families = list(dict.fromkeys(r["family"] for r in summary))
+    controllers = list(dict.fromkeys(r["controller"] for r in summary))
+    cell = {(r["family"], r["controller"]): r["success_rate"] for r in summary}
+    lines = ["| controller | " + " | ".join(families) + " |", "|---|" + "---|" * len(families)]
+    for ctrl in controllers:
+        rates = [cell.get((f, ctrl)) for f in families]
+        lines.append(
+            f"| {ctrl} | "
+            + " | ".join("-" if r is None else f"{r[0]:.2f} [{r[1]:.2f}, {r[2]:.2f}]" for r in rates)
+            + " |"
+        )
+    return "\n".join(lines)
 
 
 def _weights(text: str) -> dict[str, float]:

@@ -1,13 +1,14 @@
 """Exceptions raised by formation-gym, one per kind of failure.
 
-| exception | base | raised when |
-|---|---|---|
-| ``ScenarioError`` | ``ValueError`` | a scenario or family does not parse or breaks a rule |
-| ``OptionsError`` | ``ValueError`` | an env option or a batch/bench setting is unknown, mistyped or out of range |
-| ``ActionError`` | ``ValueError`` | an action has the wrong shape or a non-finite value |
-| ``LimitError`` | ``ValueError`` | a size is over a documented limit (envs, recorded samples, threads) |
-| ``PreconditionError`` | ``RuntimeError`` | a call in the wrong state, e.g. stepping an ended episode |
-| ``SimulationError`` | ``RuntimeError`` | the integration diverged or used up its work budget |
+- ``ScenarioError`` (a ``ValueError``): a scenario or family does not parse or breaks a rule.
+- ``OptionsError`` (``ValueError``): an env option or a batch/bench setting is unknown,
+  mistyped or out of range.
+- ``ActionError`` (``ValueError``): an action has the wrong shape or a non-finite value.
+- ``LimitError`` (``ValueError``): a size is over a documented limit (envs, recorded samples,
+  threads).
+- ``PreconditionError`` (``RuntimeError``): a call in the wrong state, e.g. stepping an ended
+  episode.
+- ``SimulationError`` (``RuntimeError``): the integration diverged or used up its work budget.
 
 Every message names the field (for a file, the file) and the value.
 

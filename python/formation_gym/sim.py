@@ -29,7 +29,7 @@ class Trajectory:
         gamma: (T, 2) integral state of eq. (6).
         formation_error: (T,) max over edges of ||(p_j - p_i) - (p*_j - p*_i)||.
         centroid_distance: (T,) ||p_cen - goal||.
-        metrics: dict of run metrics (see README, "Metrics").
+        metrics: dict of run metrics (the docs' Controllers and the bench page, "Metrics").
     """
 
     scenario: _core.Scenario

@@ -1,6 +1,5 @@
 """formation_v0: robots in formation among circular obstacles (PettingZoo parallel API).
 
-## Description
 N single-integrator robots in the plane (eq. (1) of Chan, Jayawardhana & Scherpen, MTNS 2018)
 must reach a formation with its centroid at the goal without entering the obstacles. The robots
 named in ``controlled`` (default: all) are the PettingZoo agents, whose velocity u_i comes from
@@ -8,66 +7,31 @@ the policy; every other robot follows the paper's law u = u_f + u_g + zeta (eq. 
 Rust core. The controller states zeta (eq. (10)) and gamma (eq. (6)) evolve every step in every
 mode, so the paper's action is always defined and reported as ``infos[agent]["reference_action"]``.
 
-## Action Space
-``Box(-1, 1, (2,), float32)`` per agent. Actions outside the box are **clipped** to it. NaN or
-infinite values raise ``ActionError``, naming the agent. ``mode`` says how an action becomes u_i:
+The spec is the core's (``env.spec``): the docs' Environments page lists what it holds, each
+table generated from the core, so this docstring keeps no copy of them:
 
-| mode | u_i |
-|---|---|
-| ``replace`` (default) | ``u_max * action`` |
-| ``residual`` | the paper's u_i + ``u_max * action`` (a zero action reproduces the paper) |
-| ``steer`` | the paper's u_i, its zeta_i turned ``action[0]`` quarter turns, times ``1 + action[1]`` |
+- **Action space**: ``Box(-1, 1, (2,), float32)`` per agent; actions outside the box are
+  clipped, NaN or infinite ones raise ``ActionError`` naming the agent. The ``mode`` option
+  (``replace``, ``residual``, ``steer``) says how an action becomes u_i, the ``shield`` option
+  (``paper``, ``cbf``) what filters it.
+- **Observation space**: ``Box(-1e4, 1e4, (obs_dim,), float32)``, the same layout for every
+  agent, in the named blocks of ``env.spec["obs_blocks"]``; ``state()`` / ``state_space`` give
+  the global state for centralised critics.
+- **Rewards**: per agent, the sum of the weighted terms of the scenario's ``reward`` section,
+  each also in ``infos[agent]["reward/<term>"]``; every other output of the step (cost,
+  clearance, the reference action, shield corrections, flags, episode statistics) is in the
+  agent's info.
+- **Episode end**: termination on a collision (``terminate_on_collision``) or on success
+  (``success_tol``), truncation after ``max_cycles`` steps (default t_final / dt); every agent
+  then leaves ``env.agents``. The start is the scenario's, jittered by ``reset_noise``.
+- **Arguments**: ``parallel_env(scenario="paper_fig1_v0", render_mode=None, **options)``; the
+  options, their defaults and accepted values are the core's ``EnvOptions`` (unknown options
+  are errors). ``scenario`` may be a family with a fixed number of robots and obstacles (such
+  as ``"random_n4_v0"``): each reset then draws a new layout, ``reset(seed=s)`` the layout
+  ``family.sample(s)``, and ``env.scenario`` is the current one.
 
-``shield`` adds a safety layer on top: ``"paper"`` adds the paper's avoidance term zeta_i to
-the policy's u_i (``replace`` only). ``"cbf"`` passes u_i through a CBF-QP filter that keeps
-h_k = ||p_i - c_k|| - R_k - cbf_margin >= 0, with dh/dt >= -cbf_kappa h per obstacle, and holds
-the filtered u_i over the step.
+Example:
 
-## Observation Space
-``Box(-1e4, 1e4, (obs_dim,), float32)``, the same for every agent, clipped to the bounds.
-D is the graph's maximum degree and K is ``k_obstacles``.
-
-| slice | content |
-|---|---|
-| 0:2 | own zeta_i |
-| 2:4 | broadcast group command u_g (eq. (6)) |
-| 4 : 4+7D | per neighbour slot: p_j - p_i (2), p*_j - p*_i (2), zeta_j (2), mask (1); zero-padded |
-| next 3K | per obstacle slot, nearest first within ``sensing_radius``: p*_{i,k} - p_i (eq. (9)) (2), mask (1) |
-| ``global`` only: next 2N + 3m | absolute positions of all robots; obstacle centres and radii |
-
-``state()`` / ``state_space``: p (2N), zeta (2N), gamma (2), goal (2), obstacles (3m).
-
-## Rewards
-Per agent, the sum of the weighted terms of the scenario's ``reward`` section, each reported as
-``infos[agent]["reward/<term>"]``: ``formation`` (-sum over the agent's edges of the formation
-error), ``centroid`` (-||p_cen - goal||, shared), ``progress`` (the decrease of that distance,
-shared), ``effort`` (-||u_i||^2), ``collision`` (-1 when inside an obstacle during the step).
-``infos[agent]["cost"]`` is 1.0 when the agent's clearance dropped below ``cost_margin`` (or it
-was inside an obstacle) during the step, else 0.0. ``"clearance"`` is that minimum distance.
-
-## Starting State
-The scenario's initial positions, jittered by ``reset_noise`` (Gaussian, seeded by ``reset``).
-
-## Episode End
-Termination on a collision of any robot (``terminate_on_collision``) or on success (formation
-error and centroid distance below ``success_tol``). Truncation after ``max_cycles`` steps
-(default t_final / dt). When the episode ends, every agent leaves ``env.agents``.
-
-## Arguments
-``parallel_env(scenario="paper_fig1_v0", render_mode=None, **options)``, where the options are
-``controlled``, ``mode``, ``shield``, ``u_max`` (10), ``observation`` ("local" / "global"),
-``k_obstacles`` (2), ``sensing_radius`` (3), ``max_cycles``, ``terminate_on_collision`` (True),
-``success_tol`` (1e-2), ``cost_margin`` (0.05), ``cbf_margin`` (0.1), ``cbf_kappa`` (20) and
-``reset_noise`` (0), ``residual_scale`` (mode residual: m/s of a unit residual; default u_max) and
-``action_repeat`` (1: env steps each action is held for; rewards summed). Unknown options are errors.
-
-``scenario`` may also be a scenario family with a fixed number of robots and obstacles (a
-built-in name such as ``"random_n4_v0"``, a family file or a ``Family``): each reset then draws a
-new layout, ``reset(seed=s)`` the layout ``family.sample(s)`` and an unseeded reset the next one
-of the env's seeded stream. The observation then has as many neighbour slots as the family's
-graphs can need, and ``env.scenario`` is the current layout.
-
-## Example
 >>> import numpy as np
 >>> from formation_gym.envs import formation_v0
 >>> env = formation_v0.parallel_env("paper_fig2_v0", controlled=[0], shield="cbf")

@@ -184,8 +184,8 @@ class BatchEnv:
 
     Args:
         address: the server, ``"host:port"``.
-        scenario, num_envs, num_threads, autoreset, **options: as for the in-process ``BatchEnv``
-            (``num_threads`` are the server's).
+        scenario, num_envs, num_threads, autoreset: as for the in-process ``BatchEnv``
+            (``num_threads`` are the server's); so are the keyword options.
         infos: the outputs to fetch into ``infos`` (names of ``spec["outputs"]``), or None (the
             default) for all of them, as in process. ``obs``, ``reward``, ``terminated`` and
             ``truncated`` always come. A trainer that reads only ``success`` passes

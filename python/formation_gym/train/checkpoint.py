@@ -85,14 +85,14 @@ class CheckpointPolicy:
 def gate(actions: np.ndarray, reference_action: np.ndarray, u_max: float, residual_scale: float, beta: float):
     """Residual actions bounded by ``beta`` times the paper's command, per robot.
 
-    Each action is clipped to the unit disc and scaled by min(1, beta |u_i| / residual_scale),
+    Each action is clipped to the unit disc and scaled by ``min(1, beta |u_i| / residual_scale)``,
     u_i the paper's command (``reference_action`` times ``u_max``, m/s), so the residual's speed
-    is at most min(residual_scale, beta |u_i|). With beta < 1 the law plus the residual moves
-    wherever the law moves (|u_i + r_i| >= (1 - beta) |u_i|), so the closed loop has no
+    is at most ``min(residual_scale, beta |u_i|)``. With beta < 1 the law plus the residual moves
+    wherever the law moves (``|u_i + r_i| >= (1 - beta) |u_i|``), so the closed loop has no
     equilibrium but the law's own: an unbounded residual learns to hold the robots off the goal
     by cancelling the law (a fixed point r_i = -u_i, formation error about 0.02 m, which the
     env's reward barely sees), and the bench's convergence to 1e-3 m never happens. In a
-    deadlock the robots oscillate with |u_i| of 0.3-1.7 m/s, so the residual keeps its say there.
+    deadlock the robots oscillate with ``|u_i|`` of 0.3-1.7 m/s, so the residual keeps its say there.
     """
     a = np.asarray(actions, np.float64)
     norm = np.hypot(a[..., 0], a[..., 1])

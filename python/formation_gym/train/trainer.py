@@ -59,7 +59,7 @@ CURVE_COLUMNS = [
 
 @dataclasses.dataclass
 class TrainConfig:
-    """What a run does. Defaults: the settings of the committed runs (README, Training).
+    """What a run does. Defaults: the settings of the committed runs (the docs' Training page).
 
     Mode ``steer`` (the policy turns and scales the law's avoidance term zeta_i, where the
     law's deadlocks are), an effort weight of 2e-3 (the family's 1e-4 let turning a wound-up

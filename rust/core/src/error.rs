@@ -52,7 +52,7 @@ pub enum Kind {
     Limit,
     /// The integration failed (`SimulationError`).
     Diverged,
-    /// Cancelled (`KeyboardInterrupt`).
+    /// A long call was cancelled (Ctrl-C, or another episode's error) (`KeyboardInterrupt`).
     Cancelled,
 }
 

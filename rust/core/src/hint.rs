@@ -3,8 +3,8 @@
 //! A batch of thousands of envs does not fit in the cache, so each env's step begins with
 //! misses on its fields, then on the vectors they point to, one after another (its slices of
 //! the outputs follow each other in memory, which the hardware prefetcher streams). Asking for
-//! the next envs' lines while this one steps lets them arrive together (measured in the
-//! README's section on batched stepping). A no-op off x86-64.
+//! the next envs' lines while this one steps lets them arrive together (measured below). A
+//! no-op off x86-64.
 //!
 //! Only worth it when the batch outgrows the last-level cache: a batch that stays in it is
 //! slower with the requests (their instructions, and the hardware prefetcher does the rest).

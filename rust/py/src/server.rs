@@ -79,7 +79,7 @@ impl PyServer {
     fn port(&self) -> u16 {
         self.port
     }
-    /// `host:port` to connect to.
+    /// The address clients connect to (host and port).
     #[getter]
     fn address(&self) -> String {
         format!("{}:{}", self.host, self.port)

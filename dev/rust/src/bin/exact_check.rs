@@ -6,17 +6,13 @@
 //! cargo run --release -q -p formation-dev --bin exact_check
 //! ```
 
+#[allow(dead_code)] // the golden runs themselves are trajhash's
+#[path = "../../../../rust/core/tests/golden/runs.rs"]
+mod runs;
+
 use formation_core::scenario::{builtin, Method};
 use formation_core::{simulate, Scenario};
-
-fn with(sc: &Scenario, m: Method, exact: bool, rtol: f64) -> Scenario {
-    let mut spec = sc.spec().clone();
-    spec.sim.integrator = m;
-    spec.sim.exact_free_space = exact;
-    spec.sim.rtol = rtol;
-    spec.sim.atol = rtol * 1e-2;
-    Scenario::new(spec).unwrap()
-}
+use runs::with;
 
 fn main() {
     let mut layouts: Vec<(String, Scenario)> =

@@ -4,9 +4,9 @@
 //! vectors): the scenario and the spec are shared (`Arc`), the integrator's work vectors are
 //! the stepping thread's, and every output is written straight into the caller's contiguous
 //! (B, ...) buffers ([`Outputs`], the one output schema). That keeps the memory a step touches
-//! per env small, which is what bounds a large batch on a CPU (see README). The batch step
-//! splits the envs and their slices of the outputs in halves down to small leaves
-//! (`rayon::join`; no allocation, no unsafe), on a rayon pool of a settable size that is
+//! per env small, which is what bounds a large batch on a CPU. The batch step splits the envs
+//! and their slices of the outputs in halves down to small leaves (`rayon::join`; no
+//! allocation, no unsafe), on a rayon pool of a settable size that is
 //! started on first use. Envs are independent, so results do not depend on the number of
 //! threads.
 

@@ -176,6 +176,7 @@ pub enum FieldKind {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ObstacleFamily {
+    /// How the obstacles are placed: `scatter` or `corridor`.
     pub kind: FieldKind,
     /// Number of obstacles (scatter) or of circles per wall (corridor).
     pub count: Count,
@@ -206,7 +207,9 @@ fn default_along() -> Range {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct StartFamily {
+    /// Centre of the disc the start centroid is drawn in, metres.
     pub center: [Real; 2],
+    /// Radius of that disc, metres (0: the centroid starts at `center`).
     #[serde(default)]
     pub radius: Real,
     /// Each robot's start is displaced uniformly in a disc of this radius, metres.
@@ -218,10 +221,15 @@ pub struct StartFamily {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct GainsFamily {
+    /// Formation gain c_f of eq. (3).
     pub c_f: Range,
+    /// Proportional group gain c_P of eq. (6).
     pub c_p: Range,
+    /// Integral group gain c_I of eq. (6).
     pub c_i: Range,
+    /// Barrier gain c_alpha of eq. (8).
     pub c_alpha: Range,
+    /// Diffusion gain c_zeta of eq. (10).
     pub c_zeta: Range,
 }
 
@@ -231,6 +239,7 @@ pub struct GainsFamily {
 pub struct FamilySpec {
     /// Versioned family name, e.g. `random_sparse_v0`.
     pub family: String,
+    /// Free text: what the family tests.
     #[serde(default, skip_serializing_if = "String::is_empty")]
     pub description: String,
     /// Number of robots N.
@@ -239,14 +248,19 @@ pub struct FamilySpec {
     pub graph: GraphFamily,
     pub obstacles: ObstacleFamily,
     pub start: StartFamily,
+    /// Where the centroid is driven; default [0, 0].
     #[serde(default)]
     pub goal: [Real; 2],
     pub gains: GainsFamily,
+    /// Safe distance R_safe to any obstacle boundary, metres.
     pub r_safe: Range,
+    /// A scenario's `sim` section, copied into each drawn layout.
     #[serde(default)]
     pub sim: SimSpec,
+    /// A scenario's `metrics` section, copied into each drawn layout.
     #[serde(default)]
     pub metrics: MetricsSpec,
+    /// A scenario's `reward` section, copied into each drawn layout.
     #[serde(default)]
     pub reward: RewardSpec,
     /// Rejected draws allowed before the spec is reported as impossible.

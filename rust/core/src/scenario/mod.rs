@@ -27,6 +27,7 @@ pub struct AgentSpec {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct FormationSpec {
+    /// Desired position p*_i of each agent, one per agent; only the differences p*_j - p*_i matter.
     pub offsets: Vec<[Real; 2]>,
 }
 
@@ -34,7 +35,9 @@ pub struct FormationSpec {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct GraphSpec {
+    /// Undirected edges [i, j] between agent indices: connected, no self-loops or duplicates.
     pub edges: Vec<[usize; 2]>,
+    /// Weight w_ij of each edge in eq. (3), in the order of `edges`; default 1 each.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub weights: Option<Vec<Real>>,
 }
@@ -43,7 +46,9 @@ pub struct GraphSpec {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ObstacleSpec {
+    /// Centre c_k, metres.
     pub center: [Real; 2],
+    /// Radius R_k, metres.
     pub radius: Real,
 }
 
@@ -74,7 +79,8 @@ pub enum Method {
     Dopri5,
 }
 
-/// Time stepping. Defaults: dt 0.01 s, t_final 30 s, rk4 with 8 substeps (h = 1.25 ms: error < 1e-4, README).
+/// Time stepping. Defaults: dt 0.01 s, t_final 30 s, rk4 with 8 substeps (h = 1.25 ms: error
+/// < 1e-5, the docs' Accuracy page).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SimSpec {
@@ -147,7 +153,7 @@ impl Default for SimSpec {
 /// Default of [`SimSpec::max_rhs_evals`].
 pub const DEFAULT_MAX_RHS_EVALS: u64 = 200_000;
 
-/// Default RK4 substeps per env step (see the accuracy table in the README).
+/// Default RK4 substeps per env step (see the docs' Accuracy page).
 pub const DEFAULT_SUBSTEPS: u32 = 8;
 
 /// Metric settings.
