@@ -48,22 +48,31 @@ class Model:
         return np.linalg.norm(r, axis=2) - self.R[None, :] - self.r_safe
 
     def rhs(self, t, y, active):
+        # Called a few hundred thousand times per solution: plain array arithmetic, no
+        # np.linalg.norm / mean / concatenate (their per-call overhead was most of the time).
         n = self.n
         p = y[: 2 * n].reshape(n, 2)
         z = y[2 * n : 4 * n].reshape(n, 2)
         gamma = y[4 * n : 4 * n + 2]
-        pcen = p.mean(axis=0)
-        uf = self.c_f * (self.L @ (self.off - p))  # eq. (4)
-        ug = -self.c_p * (pcen - self.goal) + self.c_i * gamma  # eq. (6)
-        u = uf + ug + z  # eq. (2), (11)
-        r = p[:, None, :] - self.c[None, :, :]
-        dist = np.linalg.norm(r, axis=2)
-        d = dist - self.R[None, :]
-        # eq. (8): (p - p*)/||p - p*||^2 = n / d in the annulus
-        alpha = r / (dist * np.abs(d))[:, :, None]
-        ua = self.c_alpha * (alpha * active[:, :, None]).sum(axis=1)
-        dz = -self.c_zeta * (self.L @ z) + ua  # eq. (10)
-        return np.concatenate([u.ravel(), dz.ravel(), self.goal - pcen])
+        pcen = p.sum(axis=0) / n
+        out = np.empty(4 * n + 2)
+        u = out[: 2 * n].reshape(n, 2)
+        np.matmul(self.L, self.off - p, out=u)
+        u *= self.c_f  # eq. (4)
+        u += -self.c_p * (pcen - self.goal) + self.c_i * gamma  # eq. (6)
+        u += z  # eq. (2), (11)
+        dz = out[2 * n : 4 * n].reshape(n, 2)
+        np.matmul(self.L, z, out=dz)
+        dz *= -self.c_zeta  # eq. (10)
+        if active.any():
+            r = p[:, None, :] - self.c[None, :, :]
+            dist = np.sqrt((r * r).sum(axis=2))
+            d = dist - self.R[None, :]
+            # eq. (8): (p - p*)/||p - p*||^2 = n / d in the annulus
+            w = np.where(active, self.c_alpha / (dist * np.abs(d)), 0.0)
+            dz += (r * w[:, :, None]).sum(axis=1)
+        out[4 * n :] = self.goal - pcen
+        return out
 
 
 def solve_reference(d: dict, rtol: float = 1e-12, atol: float = 1e-12, max_events: int = 20000, max_step: float = 2e-3):

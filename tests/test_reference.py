@@ -1,6 +1,8 @@
 """The core against an independent scipy solution of the same equations (tests/reference.py)."""
 
 import json
+import multiprocessing
+import os
 
 import numpy as np
 import pytest
@@ -33,7 +35,15 @@ PAPER = [json.loads(fg.load_scenario(n).to_json()) for n in ("paper_fig1_v0", "p
 
 @pytest.fixture(scope="module")
 def references():
-    return {d["name"]: solve_reference(d) for d in PAPER + CASES}
+    # The 22 scipy solutions are independent: solved in parallel on every core (spawned
+    # processes, so that none inherits this one's threads), the same results as one by one.
+    cases = PAPER + CASES
+    workers = min(len(cases), os.cpu_count() or 1)
+    if workers < 2:
+        return {d["name"]: solve_reference(d) for d in cases}
+    with multiprocessing.get_context("spawn").Pool(workers) as pool:
+        solved = pool.map(solve_reference, cases, chunksize=1)
+    return {d["name"]: s for d, s in zip(cases, solved)}
 
 
 def test_random_cases_cover_the_requested_ranges():

@@ -110,7 +110,7 @@ def _compare(batch_val, par_val, what):
         ("random_n4_v0", dict(shield="none", max_cycles=60, terminate_on_collision=True)),
     ],
 )
-def test_batch_env_equals_parallel_envs_over_1000_steps_with_autoresets(source, opts):
+def test_batch_env_equals_parallel_envs_over_400_steps_with_autoresets(source, opts):
     B = 3
     batch = fg.BatchEnv(source, B, **opts)
     pars = [fg.parallel_env(source, **opts) for _ in range(B)]
@@ -123,7 +123,9 @@ def test_batch_env_equals_parallel_envs_over_1000_steps_with_autoresets(source, 
             _compare(bobs[j, kk], obs[a], "reset obs")
     rng = np.random.default_rng(1)
     ends = 0
-    for step in range(1000):
+    # 400 steps: at least 4 episode ends per env at these max_cycles (the 1,000-step run of
+    # every output against single envs is tests/test_batch.py's).
+    for step in range(400):
         act = rng.uniform(-1.2, 1.2, (B, k, 2))
         bobs, brew, bterm, btrunc, binfos = batch.step(act)
         for j, p in enumerate(pars):
@@ -150,7 +152,7 @@ def test_batch_env_equals_parallel_envs_over_1000_steps_with_autoresets(source, 
                     _compare(np.asarray(bv, dtype=float), np.asarray(infos[a][key], dtype=float), f"{where} {key}")
             _compare(binfos["state"][j], p.state(), f"step {step} env {j} state")
             _compare(binfos["positions"][j], p.positions(), f"step {step} env {j} positions")
-    assert ends >= 3 * B, f"only {ends} episode ends"
+    assert ends >= 4 * B, f"only {ends} episode ends"
 
 
 def test_the_ending_step_reports_the_episode():

@@ -144,9 +144,10 @@ def test_unseeded_processes_draw_different_layouts():
         "v = BatchVecEnv('random_n4_v0', 2); v.reset()\n"
         "print(v.batch.scenario_of(0).name, v.batch.scenario_of(1).name)\n"
     )
-    outs = [
-        subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout for _ in "ab"
-    ]
+    # Both at once: each process spends most of its time importing SB3 and torch.
+    procs = [subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True) for _ in "ab"]
+    outs = [p.communicate()[0] for p in procs]
+    assert [p.returncode for p in procs] == [0, 0]
     assert outs[0] != outs[1]
     assert len(set(outs[0].split())) == 2
 
