@@ -332,6 +332,20 @@ def page_rewards() -> str:
     return HEADER + table(["term", "default weight", "value per agent and step (before the weight)"], rows)
 
 
+def page_modes() -> str:
+    """The ``mode`` and ``shield`` options' values, from their enums' doc comments."""
+    items = core_items()
+    fields = {f["name"]: f for f in items["EnvOptions"]["members"]}
+    rows = []
+    for option in ("mode", "shield"):
+        enum = items[re.sub(r"Option<(.*)>", r"\1", fields[option]["type"])]
+        for v in enum["members"]:
+            value = serde_name(v["name"], enum["attrs"])
+            default = " (default)" if "#[default]" in v["attrs"] else ""
+            rows.append([f'`{option}="{value}"`{default}', v["doc"] or "(undocumented)"])
+    return HEADER + table(["option", "u_i"], rows)
+
+
 def page_options() -> str:
     core = _core()
     items = core_items()
@@ -344,10 +358,8 @@ def page_options() -> str:
         doc = f["doc"] or "(undocumented)"
         enum = items.get(re.sub(r"Option<(.*)>", r"\1", f["type"]))
         if enum and enum["kind"] == "enum":
-            doc = (f["doc"] + " " if f["doc"] else enum["doc"] + " ").strip()
-            doc += "".join(
-                f" `{serde_name(v['name'], enum['attrs'])}`: {v['doc'] or '(undocumented)'}" for v in enum["members"]
-            )
+            values = ", ".join(f"`{serde_name(v['name'], enum['attrs'])}`" for v in enum["members"])
+            doc = f"{f['doc'] or enum['doc']} One of {values}."
         ok = accepted(lambda v, name=name: core.Env(sc, {name: v}), f"options.{name}", default)
         rows.append([code(name), num(default), ok, doc.strip()])
     return (
@@ -579,6 +591,7 @@ PAGES = {
     "outputs.md": page_outputs,
     "rewards.md": page_rewards,
     "options.md": page_options,
+    "modes.md": page_modes,
     "scenario_fields.md": page_scenario_fields,
     "family_fields.md": page_family_fields,
     "builtins.md": page_builtins,

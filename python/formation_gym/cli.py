@@ -143,11 +143,9 @@ def readme_text(config: dict, summary: list[dict], out: str) -> str:
     """What ``bench --readme`` writes between the README's markers: the run's caption and the
     success rates (``summary.md`` in ``out`` has every metric)."""
     c = config
-    episodes = c["episodes"] * len(c["families"]) * len(c["controllers"])
     return (
-        f"{c['episodes']} episodes per family and controller, seeds {c['seed']}..{c['seed'] + c['episodes'] - 1}, "
-        f"{episodes} episodes in {c['elapsed_s']:.0f} s on {os.cpu_count()} cores; success rate with its 95%"
-        f" interval (every metric: `{out}/summary.md`):\n\n" + _success_table(summary)
+        f"{c['episodes']} episodes per family and controller, seeds {c['seed']}..{c['seed'] + c['episodes'] - 1};"
+        f" success rate with its 95% interval (every metric: `{out}/summary.md`):\n\n" + _success_table(summary)
     )
 
 

@@ -13,7 +13,8 @@ pub enum Mode {
     /// u_i = u_max * action.
     #[default]
     Replace,
-    /// u_i = the paper's u_i (eq. (2)) + u_max * action.
+    /// u_i = the paper's u_i (eq. (2)) + residual_scale * action (`residual_scale` defaults to
+    /// u_max).
     Residual,
     /// The paper's u_i (eq. (2)) with its avoidance term zeta_i (eq. (11)) turned by
     /// action[0] * 90 degrees and scaled by 1 + action[1]:
@@ -32,7 +33,9 @@ pub enum Shield {
     None,
     /// Adds the paper's avoidance term zeta_i (eqs. (10), (11)) to the policy's u_i (replace only).
     Paper,
-    /// CBF-QP filter of u_i ([`crate::model::shield`]); u_i is then held over the env step.
+    /// CBF-QP filter of u_i (`model::shield`): the u closest to the mode's u_i with
+    /// dh_k/dt >= -cbf_kappa h_k for every obstacle k, h_k = ||p_i - c_k|| - R_k - cbf_margin;
+    /// u_i is then held over the env step, which keeps h_k >= 0 for cbf_kappa dt <= 1.
     Cbf,
 }
 
