@@ -240,8 +240,10 @@ def accepted(make, path: str, default: Any) -> str:
         a = _answer(make, p, path)
         if a and a not in said:
             said.append(a)
-    specific = [s for s in said if not s.startswith("expected ")]
-    return "; ".join(specific or said) or "-"
+    # Type errors ("expected a number", "..., expected a non-negative integer") say nothing of
+    # the range; the rest does.
+    specific = [s for s in said if "expected " not in s]
+    return "; ".join(specific) or "-"
 
 
 # --- the pages ---------------------------------------------------------------------------------
@@ -425,13 +427,26 @@ def _leaf_type(typ: str, items: dict) -> str:
     return f"list of {word}" if many else word
 
 
-def scenario_fields() -> list[dict]:
-    """Every field of a scenario file, depth first, with its doc, default and what the
-    validator accepts there."""
-    core = _core()
+def minimal_family() -> dict:
+    """The fewest fields a family needs."""
+    return {
+        "family": "minimal",
+        "agents": 3,
+        "formation": {"shapes": ["polygon"], "spacing": 2.0},
+        "graph": {"kinds": ["ring"]},
+        "obstacles": {"kind": "scatter", "count": 1, "radius": 0.5},
+        "start": {"center": [0.0, 10.0]},
+        "gains": {"c_f": 10.0, "c_p": 1.0, "c_i": 0.9, "c_alpha": 400.0, "c_zeta": 10.0},
+        "r_safe": 0.5,
+    }
+
+
+def fields(root: str, resolved: dict, make, descend) -> list[dict]:
+    """Every field under the struct ``root``, depth first, with its doc, its default (from
+    ``resolved``, the core's reading of a document without the optional fields) and what the
+    validator (``make(document)``) accepts there. ``descend(type)`` says which struct fields
+    are walked into (the others are rows of their own)."""
     items = core_items()
-    base = minimal_scenario()
-    resolved = core.Scenario.from_dict(base).to_dict()
     rows: list[dict] = []
 
     def walk(struct: str, path: list, shown: str, value: Any) -> None:
@@ -441,7 +456,7 @@ def scenario_fields() -> list[dict]:
             inner, many = _struct_of(f["type"])
             p, s = [*path, f["name"]], f"{shown}.{f['name']}" if shown else f["name"]
             v = value.get(f["name"]) if isinstance(value, dict) else None
-            if inner in items and items[inner]["kind"] == "struct":
+            if inner in items and items[inner]["kind"] == "struct" and descend(inner):
                 if many:
                     walk(inner, [*p, 0], s + "[i]", v[0] if v else None)
                 else:
@@ -451,65 +466,62 @@ def scenario_fields() -> list[dict]:
             if v is None and inner == "bool":
                 v = False  # written to JSON only when true
             default = "required" if required else num(v)
+            typ = _leaf_type(f["type"], items)
+            if inner in items and items[inner]["kind"] == "struct":
+                typ, default = f"a scenario's `{f['name']}` section", "as in a scenario"
             path_text = re.sub(r"\.(\d+)", r"[\1]", ".".join(str(x) for x in p))
             ok = "-"
             # A number is probed as it is, a pair or a list of numbers through its first element.
             probe, at = None, path_text
-            if isinstance(v, (int, float)):
+            if isinstance(v, (int, float)) and not isinstance(v, bool):
                 probe = lambda val: val  # noqa: E731
             elif inner == "[Real; 2]" and not many:
                 probe, at = (lambda val: [val, val]), path_text + "[0]"
             elif inner == "Real" and many and v:
                 probe, at = (lambda val, n=len(v): [val] * n), path_text + "[0]"  # noqa: B008
             if probe is not None:
-                ok = accepted(lambda val, p=p, f=probe: core.Scenario.from_dict(_set(resolved, p, f(val))), at, v)
+                ok = accepted(lambda val, p=p, f=probe: make(_set(resolved, p, f(val))), at, v)
             rows.append(
-                {
-                    "field": s,
-                    "type": _leaf_type(f["type"], items),
-                    "default": default,
-                    "accepted": ok,
-                    "doc": f["doc"] or "(undocumented)",
-                }
+                {"field": s, "type": typ, "default": default, "accepted": ok, "doc": f["doc"] or "(undocumented)"}
             )
 
-    walk("ScenarioSpec", [], "", resolved)
+    walk(root, [], "", resolved)
     return rows
 
 
+def scenario_fields() -> list[dict]:
+    core = _core()
+    resolved = core.Scenario.from_dict(minimal_scenario()).to_dict()
+    return fields("ScenarioSpec", resolved, core.Scenario.from_dict, lambda struct: True)
+
+
+def family_fields() -> list[dict]:
+    core = _core()
+    resolved = json.loads(core.Family.from_json(json.dumps(minimal_family())).to_json())
+    return fields(
+        "FamilySpec", resolved, lambda d: core.Family.from_json(json.dumps(d)), lambda struct: struct.endswith("Family")
+    )
+
+
+def _fields_page(rows: list[dict], intro: str) -> str:
+    cells = [[code(r["field"]), r["type"], r["default"], r["accepted"], r["doc"]] for r in rows]
+    return HEADER + intro + "\n\n" + table(["field", "type", "default", "accepted", "meaning"], cells)
+
+
 def page_scenario_fields() -> str:
-    rows = [[code(r["field"]), r["type"], r["default"], r["accepted"], r["doc"]] for r in scenario_fields()]
-    return (
-        HEADER
-        + "Defaults are what the core fills in (`Scenario.to_dict()` of a scenario without the field); "
-        + "the accepted values are the validator's own words.\n\n"
-        + table(["field", "type", "default", "accepted", "meaning"], rows)
+    return _fields_page(
+        scenario_fields(),
+        "Defaults are what the core fills in (`Scenario.to_dict()` of a scenario without the field); "
+        "the accepted values are the validator's own words.",
     )
 
 
 def page_family_fields() -> str:
-    items = core_items()
-    rows: list[list[str]] = []
-
-    def walk(struct: str, shown: str) -> None:
-        for f in items[struct]["members"]:
-            inner, many = _struct_of(f["type"])
-            s = f"{shown}.{f['name']}" if shown else f["name"]
-            if inner in items and items[inner]["kind"] == "struct" and inner.endswith("Family"):
-                walk(inner, s)
-                continue
-            optional = "default" in f["attrs"] or f["type"].startswith("Option<")
-            typ = _leaf_type(f["type"], items)
-            if inner in items and items[inner]["kind"] == "struct":
-                typ = f"a scenario's `{f['name']}` section"
-            rows.append([code(s), typ, "optional" if optional else "required", f["doc"] or "(undocumented)"])
-
-    walk("FamilySpec", "")
-    return (
-        HEADER
-        + "A number is fixed; `[lo, hi]` is drawn uniformly (integers inclusive). `sim`, `metrics` and "
-        + "`reward` are a scenario's sections, copied into each drawn layout.\n\n"
-        + table(["field", "type", "", "meaning"], rows)
+    return _fields_page(
+        family_fields(),
+        "A number is fixed; `[lo, hi]` is drawn uniformly (integers inclusive). `sim`, `metrics` and "
+        "`reward` are a scenario's sections, copied into each drawn layout. Defaults and accepted values "
+        "as for a scenario (the validator reads a family's ranges when the file is loaded).",
     )
 
 
