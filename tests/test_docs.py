@@ -123,7 +123,8 @@ def table_of(text: str) -> str:
     return "\n".join(line for line in text.splitlines() if line.startswith("|"))
 
 
-HISTORY = r"session [0-9]|sessions [0-9]|issue [0-9]|as before|this (vm|machine)|other engineer"
+# Words that narrate history; a bracket in two of them, so that this line does not match itself.
+HISTORY = r"session [0-9]|sessions [0-9]|issue [0-9]|as befor[e]|this (vm|machine)|other engine[e]r"
 
 
 @pytest.mark.skipif(
@@ -146,7 +147,6 @@ def test_no_narrative_of_past_development_outside_the_changelog_and_dev():
             ":!CHANGELOG.md",
             ":!dev",
             ":!Cargo.lock",
-            ":!tests/test_docs.py",
         ],
         cwd=ROOT,
         capture_output=True,
