@@ -56,15 +56,60 @@ pub enum Kind {
     Cancelled,
 }
 
+/// The gRPC status codes an error kind is answered with (google.rpc.Code's numbers), so that
+/// the server and its clients map kinds by type, never by parsing text.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[repr(i32)]
+pub enum GrpcCode {
+    Cancelled = 1,
+    InvalidArgument = 3,
+    ResourceExhausted = 8,
+    FailedPrecondition = 9,
+    Internal = 13,
+}
+
 impl Kind {
-    /// The gRPC status name the server answers with.
-    pub fn grpc_code(self) -> &'static str {
+    /// Every kind.
+    pub const ALL: [Kind; 7] =
+        [Kind::Scenario, Kind::Options, Kind::Action, Kind::Precondition, Kind::Limit, Kind::Diverged, Kind::Cancelled];
+
+    /// The gRPC status the server answers with.
+    pub fn grpc_code(self) -> GrpcCode {
         match self {
-            Kind::Scenario | Kind::Options | Kind::Action => "INVALID_ARGUMENT",
-            Kind::Precondition => "FAILED_PRECONDITION",
-            Kind::Limit => "RESOURCE_EXHAUSTED",
-            Kind::Diverged => "INTERNAL",
-            Kind::Cancelled => "CANCELLED",
+            Kind::Scenario | Kind::Options | Kind::Action => GrpcCode::InvalidArgument,
+            Kind::Precondition => GrpcCode::FailedPrecondition,
+            Kind::Limit => GrpcCode::ResourceExhausted,
+            Kind::Diverged => GrpcCode::Internal,
+            Kind::Cancelled => GrpcCode::Cancelled,
+        }
+    }
+
+    /// The kind's name on the wire (the server's error detail), which [`Kind::from_name`] reads back.
+    pub fn name(self) -> &'static str {
+        match self {
+            Kind::Scenario => "Scenario",
+            Kind::Options => "Options",
+            Kind::Action => "Action",
+            Kind::Precondition => "Precondition",
+            Kind::Limit => "Limit",
+            Kind::Diverged => "Diverged",
+            Kind::Cancelled => "Cancelled",
+        }
+    }
+
+    /// The kind of a [`Kind::name`].
+    pub fn from_name(name: &str) -> Option<Kind> {
+        Kind::ALL.into_iter().find(|k| k.name() == name)
+    }
+
+    /// The kind a client raises for a status code that names no kind (another server's error).
+    pub fn of_code(code: i32) -> Option<Kind> {
+        match code {
+            3 => Some(Kind::Options),
+            8 => Some(Kind::Limit),
+            9 => Some(Kind::Precondition),
+            13 => Some(Kind::Diverged),
+            _ => None,
         }
     }
 }
@@ -199,18 +244,18 @@ mod tests {
             Error::Diverged { time: 0.0, message: "x".into() },
             Error::Cancelled,
         ];
-        let codes: Vec<_> = all.iter().map(|e| e.kind().grpc_code()).collect();
-        assert_eq!(
-            codes,
-            [
-                "INVALID_ARGUMENT",
-                "INVALID_ARGUMENT",
-                "INVALID_ARGUMENT",
-                "FAILED_PRECONDITION",
-                "RESOURCE_EXHAUSTED",
-                "INTERNAL",
-                "CANCELLED"
-            ]
-        );
+        let codes: Vec<_> = all.iter().map(|e| e.kind().grpc_code() as i32).collect();
+        assert_eq!(codes, [3, 3, 3, 9, 8, 13, 1]);
+        let kinds: Vec<_> = all.iter().map(|e| e.kind()).collect();
+        assert_eq!(kinds, Kind::ALL, "ALL lists every kind once, in order");
+        for k in Kind::ALL {
+            assert_eq!(Kind::from_name(k.name()), Some(k));
+        }
+        assert_eq!(Kind::from_name("scenario"), None);
+        // A code that names no kind maps back to the kind that answers with it.
+        for code in [3, 8, 9, 13] {
+            assert_eq!(Kind::of_code(code).map(|k| k.grpc_code() as i32), Some(code));
+        }
+        assert_eq!(Kind::of_code(5), None);
     }
 }

@@ -24,7 +24,7 @@ pub mod scenario;
 
 pub use env::batch::{Autoreset, BatchEnv};
 pub use env::{Env, EnvOptions, EnvSpec, Mode, ObsPreset, OutputBuffers, Outputs, Shield, Term};
-pub use error::{Error, Kind};
+pub use error::{Error, GrpcCode, Kind};
 pub use run::sim::{simulate, simulate_with, Simulator, Trajectory};
 pub use scenario::family::{Family, FamilySpec};
 pub use scenario::{Scenario, ScenarioSpec};

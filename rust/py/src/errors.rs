@@ -46,8 +46,12 @@ create_exception!(
 
 /// The Python exception of a core error.
 pub(crate) fn to_py(e: Error) -> PyErr {
-    let msg = e.to_string();
-    match e.kind() {
+    kind_error(e.kind(), e.to_string())
+}
+
+/// The Python exception of an error kind, with `msg` (a core error's, or a server's).
+pub(crate) fn kind_error(kind: Kind, msg: String) -> PyErr {
+    match kind {
         Kind::Scenario => ScenarioError::new_err(msg),
         Kind::Options => OptionsError::new_err(msg),
         Kind::Action => ActionError::new_err(msg),

@@ -1,6 +1,7 @@
 //! A request's failure: a gRPC code and a message that names the field and the value, sent
 //! in-band as the `google.rpc.Status` of an `EnvironmentResponse` (the stream stays open).
 
+use formation_core::Kind;
 use tonic::Code;
 
 use crate::gen::google::rpc::Status;
@@ -13,9 +14,9 @@ pub const KIND_TYPE_URL: &str = "type.googleapis.com/google.protobuf.StringValue
 pub struct Failure {
     pub code: Code,
     pub message: String,
-    /// The core's error kind (`Scenario`, `Options`, `Action`, ...), sent as a detail so that
-    /// clients re-raise the in-process exception type.
-    pub kind: Option<String>,
+    /// The core's error kind, sent as a detail ([`Kind::name`]) so that clients re-raise the
+    /// in-process exception type.
+    pub kind: Option<Kind>,
 }
 
 /// A request's result.
@@ -25,10 +26,12 @@ impl Failure {
     pub fn new(code: Code, message: impl Into<String>) -> Self {
         Failure { code, message: message.into(), kind: None }
     }
-    /// With the core's error kind.
-    pub fn with_kind(mut self, kind: &str) -> Self {
-        self.kind = Some(kind.to_string());
-        self
+    /// The core's error: its kind gives the code and the detail, its text the message (the
+    /// same as in process).
+    pub fn core(e: &formation_core::Error) -> Self {
+        let kind = e.kind();
+        let code = Code::from_i32(kind.grpc_code() as i32);
+        Failure { code, message: e.to_string(), kind: Some(kind) }
     }
     /// A malformed request: a bad setting, tensor, action or observation id.
     pub fn invalid(message: impl Into<String>) -> Self {
@@ -61,6 +64,7 @@ impl Failure {
             .kind
             .iter()
             .map(|k| {
+                let k = k.name();
                 // StringValue: field 1, length-delimited.
                 let mut value = vec![0x0a];
                 prost::encoding::encode_varint(k.len() as u64, &mut value);
@@ -84,3 +88,23 @@ impl std::fmt::Display for Failure {
 }
 
 impl std::error::Error for Failure {}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_core_error_keeps_its_kind_code_and_text() {
+        let e = formation_core::Error::limit("num_envs", "too many");
+        let f = Failure::core(&e);
+        assert_eq!(
+            (f.code, f.kind, f.message.as_str()),
+            (Code::ResourceExhausted, Some(Kind::Limit), "num_envs: too many")
+        );
+        let s = f.to_status();
+        assert_eq!(s.code, Code::ResourceExhausted as i32);
+        assert_eq!(s.details.len(), 1);
+        assert_eq!(s.details[0].type_url, KIND_TYPE_URL);
+        assert_eq!(s.details[0].value, b"\x0a\x05Limit");
+    }
+}

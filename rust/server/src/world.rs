@@ -1,7 +1,8 @@
 //! The server's only door to formation-core: a world built from CreateWorld settings, its
 //! specs (from the core's `EnvSpec` and its one output schema), its steps and resets, and its
-//! outputs as tensors. A world is one env (`Env`) or a batch of B (`BatchEnv`: a leading B
-//! axis on every tensor, NEXT_STEP autoreset).
+//! outputs as tensors. Every world is a core `BatchEnv`: a batch of B (a leading B axis on every
+//! tensor, NEXT_STEP autoreset), or a single env, a batch of one without the B axis on the wire
+//! and without autoreset (its episodes end with TERMINATED / INTERRUPTED), as the binding's `Env`.
 //!
 //! Settings: `scenario` (a built-in scenario or family name, or JSON text; never a path),
 //! `seed` (the first reset's), `num_envs`, `num_threads`, `autoreset`, and every env option by
@@ -15,12 +16,11 @@ use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::Arc;
 
 use formation_core::env::batch::{Autoreset, BatchEnv};
-use formation_core::env::{Env, EnvOptions, EnvSpec, OutputBuffers};
+use formation_core::env::{EnvOptions, EnvSpec, OutputBuffers};
 use formation_core::error::{plain_message, plain_path};
 use formation_core::scenario::builtin;
 use formation_core::{Error, Family, Scenario};
 use serde_json::Value as Json;
-use tonic::Code;
 
 use crate::error::{Failure, Reply};
 use crate::gen::dm_env_rpc::v1::Tensor;
@@ -33,20 +33,6 @@ pub struct Limits {
     pub max_env_agents: usize,
     /// Largest step response (all observations), bytes.
     pub max_response_bytes: usize,
-}
-
-/// The core's error as a failure: its kind gives the gRPC code and the client's exception,
-/// its text the message (the same as in process).
-fn failure(e: &Error) -> Failure {
-    let kind = e.kind();
-    let code = match kind.grpc_code() {
-        "INVALID_ARGUMENT" => Code::InvalidArgument,
-        "FAILED_PRECONDITION" => Code::FailedPrecondition,
-        "RESOURCE_EXHAUSTED" => Code::ResourceExhausted,
-        "CANCELLED" => Code::Cancelled,
-        _ => Code::Internal,
-    };
-    Failure::new(code, e.to_string()).with_kind(&format!("{kind:?}"))
 }
 
 /// What an env runs on.
@@ -71,14 +57,14 @@ fn source(text: &str) -> Reply<Source> {
     } else {
         builtin::load(text).map(Source::Scenario)
     };
-    r.map_err(|e| failure(&e))
+    r.map_err(|e| Failure::core(&e))
 }
 
 /// Settings of CreateWorld that are not env options.
 const WORLD_KEYS: [&str; 5] = ["scenario", "seed", "num_envs", "num_threads", "autoreset"];
 
 fn setting_error(path: &str, message: String) -> Failure {
-    failure(&Error::setting(path, message))
+    Failure::core(&Error::setting(path, message))
 }
 
 fn as_u64(name: &str, v: &Json) -> Reply<u64> {
@@ -113,7 +99,7 @@ fn check_reply_size(spec: &EnvSpec, b: usize, limits: &Limits) -> Reply<()> {
         .fold(0usize, usize::saturating_add);
     let bytes = per_env.saturating_mul(b);
     if bytes > limits.max_response_bytes {
-        return Err(failure(&Error::limit(
+        return Err(Failure::core(&Error::limit(
             "num_envs",
             format!(
                 "a step reply of {b} envs would hold {bytes} bytes, over this server's limit of {} bytes",
@@ -124,15 +110,11 @@ fn check_reply_size(spec: &EnvSpec, b: usize, limits: &Limits) -> Reply<()> {
     Ok(())
 }
 
-enum Inner {
-    Single(Box<Env>),
-    Batch { env: BatchEnv, out: Box<OutputBuffers> },
-}
-
-/// A world: the env or batch, its specs and its scratch.
+/// A world: the core batch, its outputs, its specs and its scratch.
 pub struct World {
-    inner: Inner,
-    /// B for a batched world.
+    env: BatchEnv,
+    out: Box<OutputBuffers>,
+    /// B for a batched world; None for a single env (a batch of one, no B axis on the wire).
     num_envs: Option<usize>,
     spec: Arc<EnvSpec>,
     scenario_json: String,
@@ -240,73 +222,50 @@ impl World {
             // The binding's wording (`options.<name>: ...`), so remote errors read as local ones.
             let path = plain_path(&e.path().to_string(), "");
             let path = if path.is_empty() { "options".to_string() } else { format!("options.{path}") };
-            failure(&Error::Options { path, message: plain_message(&e.into_inner().to_string()) })
+            Failure::core(&Error::Options { path, message: plain_message(&e.into_inner().to_string()) })
         })?;
         let src = source(&scenario)?;
-        let resolved = match &src {
-            Source::Scenario(sc) => sc.to_json(),
-            Source::Family(f) => f.to_json(),
+        let (resolved, spec) = match &src {
+            Source::Scenario(sc) => (sc.to_json(), EnvSpec::of_scenario(sc, &opts)),
+            Source::Family(f) => (f.to_json(), EnvSpec::of_family(f, &opts)),
         };
-        let inner = match num_envs {
-            None => {
-                let mut env = match src {
-                    Source::Scenario(sc) => Env::new(sc, opts),
-                    Source::Family(f) => Env::from_family(Arc::new(f), opts),
-                }
-                .map_err(|e| failure(&e))?;
-                if let Some(s) = seed {
-                    env.reset(Some(s)).map_err(|e| failure(&e))?;
-                }
-                Inner::Single(Box::new(env))
-            }
-            Some(b) => {
-                let b = usize::try_from(b).unwrap_or(usize::MAX);
-                if b == 0 {
-                    return Err(setting_error("num_envs", "must be >= 1, got 0".into()));
-                }
-                let n = match &src {
-                    Source::Scenario(sc) => sc.num_agents(),
-                    Source::Family(f) => f.sample(0).map_err(|e| failure(&e))?.scenario.num_agents(),
-                };
-                if b.checked_mul(n).is_none_or(|x| x > limits.max_env_agents) {
-                    return Err(failure(&Error::limit(
-                        "num_envs",
-                        format!(
-                            "{b} envs x {n} robots is over this server's limit of {} robots per world",
-                            limits.max_env_agents
-                        ),
-                    )));
-                }
-                // The reply size from one env's spec, before B envs are allocated.
-                let probe = match &src {
-                    Source::Scenario(sc) => Env::new(sc.clone(), opts.clone()),
-                    Source::Family(f) => Env::from_family(Arc::new(f.clone()), opts.clone()),
-                }
-                .map_err(|e| failure(&e))?;
-                check_reply_size(probe.spec(), b, limits)?;
-                let robots = b.saturating_mul(probe.spec().agents.len());
-                drop(probe);
+        // Sizes checked from the spec, before any env is allocated.
+        let spec = Arc::new(spec.map_err(|e| Failure::core(&e))?);
+        let b = match num_envs {
+            None => 1,
+            Some(0) => return Err(setting_error("num_envs", "must be >= 1, got 0".into())),
+            Some(b) => usize::try_from(b).unwrap_or(usize::MAX),
+        };
+        let n = spec.num_robots;
+        if b.checked_mul(n).is_none_or(|x| x > limits.max_env_agents) {
+            return Err(Failure::core(&Error::limit(
+                "num_envs",
+                format!(
+                    "{b} envs x {n} robots is over this server's limit of {} robots per world",
+                    limits.max_env_agents
+                ),
+            )));
+        }
+        check_reply_size(&spec, b, limits)?;
+        let (threads, autoreset) = match num_envs {
+            None => (1, Autoreset::Disabled),
+            Some(_) => {
                 let mut threads = usize::try_from(num_threads).unwrap_or(usize::MAX);
                 // A small batch steps on the thread that answers it (see `LIGHT_ROBOTS`): between
                 // a client's steps the pool's threads fall asleep, and waking them costs more
                 // than they save. Results do not depend on the thread count.
-                if get("num_threads").is_none() && robots <= crate::session::LIGHT_ROBOTS {
+                if get("num_threads").is_none() && b.saturating_mul(spec.agents.len()) <= crate::session::LIGHT_ROBOTS {
                     threads = 1;
                 }
-                let env = match src {
-                    Source::Scenario(sc) => BatchEnv::new(sc, opts, b, threads, autoreset),
-                    Source::Family(f) => BatchEnv::from_family(f, opts, b, threads, autoreset),
-                }
-                .map_err(|e| failure(&e))?;
-                let out = Box::new(env.buffers());
-                Inner::Batch { env, out }
+                (threads, autoreset)
             }
         };
-        let spec = match &inner {
-            Inner::Single(e) => e.spec_arc(),
-            Inner::Batch { env, .. } => env.env(0).spec_arc(),
-        };
-        let num_envs = num_envs.map(|b| b as usize);
+        let env = match src {
+            Source::Scenario(sc) => BatchEnv::new(sc, opts, b, threads, autoreset),
+            Source::Family(f) => BatchEnv::from_family(f, opts, b, threads, autoreset),
+        }
+        .map_err(|e| Failure::core(&e))?;
+        let num_envs = num_envs.map(|_| b);
         let lead = |rest: &[usize]| -> Vec<usize> { num_envs.into_iter().chain(rest.iter().copied()).collect() };
         let mut outputs = Vec::with_capacity(spec.outputs.len());
         for a in &spec.outputs {
@@ -317,27 +276,27 @@ impl World {
             }
             outputs.push((field, s));
         }
-        check_reply_size(&spec, num_envs.unwrap_or(1), limits)?;
         let k = spec.agents.len();
         let (lo, hi) = (spec.action.low.unwrap_or(-1.0), spec.action.high.unwrap_or(1.0));
         let action = Spec::new("action", DType::Float, &lead(&[k, 2])).bounded(lo, hi);
+        let out = Box::new(env.buffers());
         let mut world = World {
             actions: vec![0.0; action.count()],
             action,
-            inner,
+            env,
+            out,
             num_envs,
             spec,
             scenario_json: resolved,
             outputs,
             scratch: vec![],
         };
-        if let Inner::Batch { env, out } = &mut world.inner {
-            let seeds: Vec<u64> = match seed {
-                Some(s) => (0..env.num_envs() as u64).map(|b| s.wrapping_add(b)).collect(),
-                None => vec![],
-            };
-            env.reset(&seeds, &[], out.outputs()).map_err(|e| failure(&e))?;
-        }
+        // As the binding's envs: a reset right away (env b seeded seed + b, or streams continue).
+        let seeds: Vec<u64> = match seed {
+            Some(s) => (0..b as u64).map(|i| s.wrapping_add(i)).collect(),
+            None => vec![],
+        };
+        world.reset(&seeds, &[])?;
         Ok(world)
     }
 
@@ -390,7 +349,7 @@ impl World {
                 };
                 let what = if x.is_finite() { format!("must be in [{lo}, {hi}]") } else { "must be finite".into() };
                 let e = Error::Action { path: who, message: format!("action {what}, got [{}, {}]", pair[0], pair[1]) };
-                return Err(failure(&e));
+                return Err(Failure::core(&e));
             }
         }
         for (d, &x) in self.actions.iter_mut().zip(vals) {
@@ -402,36 +361,26 @@ impl World {
     /// Steps with the last set action. A panic inside the core is caught and reported as
     /// INTERNAL (the caller marks the world broken).
     pub fn step(&mut self) -> Reply<Ended> {
-        let actions = &self.actions;
-        let inner = &mut self.inner;
-        let r = catch_unwind(AssertUnwindSafe(|| match inner {
-            Inner::Single(env) => env.step(actions).map(|()| {
-                if env.terminated {
-                    Ended::Terminated
-                } else if env.truncated {
-                    Ended::Truncated
-                } else {
-                    Ended::No
-                }
-            }),
-            Inner::Batch { env, out } => env.step(actions, out.outputs()).map(|()| Ended::No),
-        }));
+        let (env, out, actions) = (&mut self.env, &mut self.out, &self.actions);
+        let r = catch_unwind(AssertUnwindSafe(|| env.step(actions, out.outputs())));
         match r {
-            Ok(r) => r.map_err(|e| failure(&e)),
-            Err(_) => Err(Failure::internal("the step panicked inside the simulation")),
+            Ok(r) => r.map_err(|e| Failure::core(&e))?,
+            Err(_) => return Err(Failure::internal("the step panicked inside the simulation")),
         }
+        Ok(match self.num_envs {
+            Some(_) => Ended::No,
+            None if self.out.terminated[0] => Ended::Terminated,
+            None if self.out.truncated[0] => Ended::Truncated,
+            None => Ended::No,
+        })
     }
 
-    /// Resets: a single env with `seeds[0]` (none: its stream continues); a batch with env b
-    /// seeded `seeds[b]` (empty: streams continue), where `mask` is true (empty: all).
+    /// Resets env b with `seeds[b]` (empty: streams continue), where `mask` is true (empty: all).
     pub fn reset(&mut self, seeds: &[u64], mask: &[bool]) -> Reply<()> {
-        let inner = &mut self.inner;
-        let r = catch_unwind(AssertUnwindSafe(|| match inner {
-            Inner::Single(env) => env.reset(seeds.first().copied()),
-            Inner::Batch { env, out } => env.reset(seeds, mask, out.outputs()),
-        }));
+        let (env, out) = (&mut self.env, &mut self.out);
+        let r = catch_unwind(AssertUnwindSafe(|| env.reset(seeds, mask, out.outputs())));
         match r {
-            Ok(r) => r.map_err(|e| failure(&e)),
+            Ok(r) => r.map_err(|e| Failure::core(&e)),
             Err(_) => Err(Failure::internal("the reset panicked inside the simulation")),
         }
     }
@@ -468,29 +417,23 @@ impl World {
         else {
             return false;
         };
-        let buf = match &self.inner {
-            Inner::Single(env) => env.outputs(),
-            Inner::Batch { out, .. } => out,
-        };
-        encode_wire(buf, field, uid, &spec.shape, out)
+        encode_wire(&self.out, field, uid, &spec.shape, out)
     }
 
     /// Observation `uid` (1-based) as a tensor, or None for an unknown uid.
     pub fn observe(&self, uid: u64) -> Option<Tensor> {
         let idx = usize::try_from(uid).ok()?.checked_sub(1)?;
         let (field, spec) = self.outputs.get(idx)?;
-        let buf = match &self.inner {
-            Inner::Single(env) => env.outputs(),
-            Inner::Batch { out, .. } => out,
-        };
-        encode(buf, field, &spec.shape)
+        encode(&self.out, field, &spec.shape)
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use formation_core::env::Env;
     use std::collections::HashMap;
+    use tonic::Code;
 
     const LIMITS: Limits = Limits { max_env_agents: 1 << 22, max_response_bytes: 64 << 20 };
 

@@ -193,21 +193,7 @@ impl Env {
 
     fn build(sc: Arc<Scenario>, opts: EnvOptions, max_degree: usize) -> Result<Self> {
         let r = opts.resolve(&sc)?;
-        let (n, m) = (sc.num_agents(), sc.num_obstacles());
-        let blocks = spec::obs_blocks(max_degree, r.k_obstacles, opts.observation, n, m);
-        let spec = Arc::new(EnvSpec::new(&r.controlled, n, m, sc.sim().dt, r.max_cycles, blocks, opts.mode));
-        let bytes = spec.dims().bytes();
-        if bytes > outputs::MAX_ENV_OUTPUT_BYTES {
-            return Err(Error::limit(
-                "scenario",
-                format!(
-                    "one env's outputs need {bytes} bytes (observation {} x {} floats), over the limit of {}",
-                    r.controlled.len(),
-                    spec.obs_dim(),
-                    outputs::MAX_ENV_OUTPUT_BYTES
-                ),
-            ));
-        }
+        let spec = Arc::new(EnvSpec::build(&sc, &opts, &r, max_degree)?);
         let k = r.controlled.len();
         let state = WorldState::initial(&sc);
         let mut env = Env {
@@ -252,10 +238,8 @@ impl Env {
     /// as many neighbour slots as the family's graphs can need. A reset allocates the new
     /// layout's few vectors; steps stay allocation-free.
     pub fn from_family(family: Arc<Family>, opts: EnvOptions) -> Result<Self> {
-        let (_, _, deg) = family.fixed_shape()?;
-        let first = family.sample(0)?;
-        let max_degree = first.scenario.graph.max_degree().max(deg);
-        let mut env = Env::build(Arc::new(first.scenario), opts, max_degree)?;
+        let (first, max_degree) = spec::family_layout(&family)?;
+        let mut env = Env::build(Arc::new(first), opts, max_degree)?;
         env.family = Some(family);
         env.reset(Some(0))?;
         Ok(env)

@@ -5,8 +5,11 @@
 
 use serde::Serialize;
 
-use crate::env::options::{Mode, ObsPreset};
-use crate::env::outputs::{DType, Dims, FIELDS};
+use crate::env::options::{EnvOptions, Mode, ObsPreset, Resolved};
+use crate::env::outputs::{DType, Dims, FIELDS, MAX_ENV_OUTPUT_BYTES};
+use crate::error::{Error, Result};
+use crate::scenario::family::Family;
+use crate::scenario::Scenario;
 
 /// Observations are clipped to [-OBS_BOUND, OBS_BOUND] (the Box bounds).
 pub const OBS_BOUND: f32 = 1e4;
@@ -204,7 +207,48 @@ pub struct EnvSpec {
     pub outputs: Vec<ArraySpec>,
 }
 
+/// A family's first layout (`sample(0)`, what an env starts on) and the neighbour slots its
+/// observation has: as many as any of the family's graphs can need.
+pub(crate) fn family_layout(family: &Family) -> Result<(Scenario, usize)> {
+    let (_, _, deg) = family.fixed_shape()?;
+    let first = family.sample(0)?.scenario;
+    let max_degree = first.graph.max_degree().max(deg);
+    Ok((first, max_degree))
+}
+
 impl EnvSpec {
+    /// The spec of an env of `sc` with `opts`, without building the env: the same value and
+    /// the same errors (options, output size) as `Env::new(sc, opts)?.spec()`.
+    pub fn of_scenario(sc: &Scenario, opts: &EnvOptions) -> Result<Self> {
+        EnvSpec::build(sc, opts, &opts.resolve(sc)?, sc.graph.max_degree())
+    }
+
+    /// The spec of the envs of a family (every layout has it), as `Env::from_family` gives.
+    pub fn of_family(family: &Family, opts: &EnvOptions) -> Result<Self> {
+        let (first, max_degree) = family_layout(family)?;
+        EnvSpec::build(&first, opts, &opts.resolve(&first)?, max_degree)
+    }
+
+    /// The spec from resolved options; an env whose outputs are over the size limit is refused.
+    pub(crate) fn build(sc: &Scenario, opts: &EnvOptions, r: &Resolved, max_degree: usize) -> Result<Self> {
+        let (n, m) = (sc.num_agents(), sc.num_obstacles());
+        let blocks = obs_blocks(max_degree, r.k_obstacles, opts.observation, n, m);
+        let spec = EnvSpec::new(&r.controlled, n, m, sc.sim().dt, r.max_cycles, blocks, opts.mode);
+        let bytes = spec.dims().bytes();
+        if bytes > MAX_ENV_OUTPUT_BYTES {
+            return Err(Error::limit(
+                "scenario",
+                format!(
+                    "one env's outputs need {bytes} bytes (observation {} x {} floats), over the limit of {}",
+                    r.controlled.len(),
+                    spec.obs_dim(),
+                    MAX_ENV_OUTPUT_BYTES
+                ),
+            ));
+        }
+        Ok(spec)
+    }
+
     /// The spec of an env with `controlled` robots, the given observation blocks and sizes.
     pub(crate) fn new(
         controlled: &[usize],
@@ -338,5 +382,36 @@ mod tests {
         assert_eq!(spec.agents, ["agent_0", "agent_2"]);
         let obs = spec.outputs.iter().find(|o| o.name == "obs").unwrap();
         assert_eq!(obs.shape, [2, 36]);
+    }
+
+    #[test]
+    fn the_public_constructors_give_the_env_spec() {
+        use crate::env::Env;
+        use crate::scenario::builtin;
+        let opts: EnvOptions = serde_json::from_str(r#"{"controlled": [0, 2], "observation": "global"}"#).unwrap();
+        for name in ["paper_fig1_v0", "paper_fig2_v0"] {
+            let sc = builtin::load(name).unwrap();
+            let env = Env::new(sc.clone(), opts.clone()).unwrap();
+            assert_eq!(&EnvSpec::of_scenario(&sc, &opts).unwrap(), env.spec(), "{name}");
+        }
+        let mut fixed = 0;
+        for name in builtin::family_names() {
+            let family = builtin::family(name).unwrap();
+            match Env::from_family(std::sync::Arc::new(family.clone()), EnvOptions::default()) {
+                Ok(env) => {
+                    assert_eq!(&EnvSpec::of_family(&family, &EnvOptions::default()).unwrap(), env.spec(), "{name}");
+                    fixed += 1;
+                }
+                Err(e) => assert_eq!(EnvSpec::of_family(&family, &EnvOptions::default()).unwrap_err(), e, "{name}"),
+            }
+        }
+        assert!(fixed > 0, "no family of a fixed shape among the built-ins");
+        let bad: EnvOptions = serde_json::from_str(r#"{"controlled": [7]}"#).unwrap();
+        let sc = builtin::load("paper_fig1_v0").unwrap();
+        assert_eq!(
+            EnvSpec::of_scenario(&sc, &bad).unwrap_err(),
+            Env::new(sc, bad).err().unwrap(),
+            "the same error as building the env"
+        );
     }
 }
