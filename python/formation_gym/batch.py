@@ -19,7 +19,7 @@ from gymnasium.vector.utils import batch_space
 
 from formation_gym import _core
 from formation_gym import spec as _spec
-from formation_gym.errors import ActionError, OptionsError
+from formation_gym.errors import ActionError, OptionsError, PreconditionError
 from formation_gym.scenarios import ScenarioLike, load_source, plain
 
 __all__ = ["BatchEnv", "FormationVectorEnv"]
@@ -134,15 +134,24 @@ class BatchEnv:
         if not isinstance(autoreset, str):
             raise OptionsError(f"autoreset: must be 'next_step' or 'disabled', got {autoreset!r}")
         self.scenario = load_source(scenario)  # a Scenario, or a Family (a layout per env and reset)
-        self._core = _core.BatchEnv(self.scenario, num_envs, plain(options), num_threads, autoreset)
+        self._attach(_core.BatchEnv(self.scenario, num_envs, plain(options), num_threads, autoreset), num_envs)
+
+    #: Whether ``step`` checks actions for non-finite values itself (a remote core, whose
+    #: server would name them in its own words), rather than leaving it to the core.
+    _check_finite = False
+
+    def _attach(self, core: Any, num_envs: int) -> None:
+        """Takes ``core`` (``_core.BatchEnv``, or a remote core with the same methods) as this
+        env's: its spec, its output buffers."""
+        self._core = core
         #: The core's spec of one env (agents, observation blocks, array specs, outputs).
-        self.spec = self._core.spec()
+        self.spec = core.spec()
         self.num_envs = int(num_envs)
         self.agents = list(self.spec["agents"])
         self.obs_dim = self.spec["observation"]["shape"][0]
         self.state_dim = self.spec["state"]["shape"][0]
-        self.num_threads = self._core.num_threads
-        self._out = self._core.outputs()
+        self.num_threads = core.num_threads
+        self._out = core.outputs()
         self._infos = {k: v for k, v in self._out.items() if k not in _spec.OUTPUT_OF_STEP}
 
     def reset(self, seed: int | Sequence[int] | None = None, mask: Sequence[bool] | np.ndarray | None = None):
@@ -151,13 +160,37 @@ class BatchEnv:
         self._core.reset(_seeds(seed, self.num_envs), mask_flags(mask, self.num_envs))
         return self._out["obs"], self._infos
 
+    def _actions(self, actions: Any) -> np.ndarray:
+        a = check_actions(actions, self.num_envs, self.agents, finite=self._check_finite)
+        return np.ascontiguousarray(a, dtype=np.float64)
+
+    def _result(self):
+        o = self._out
+        return o["obs"], o["reward"], o["terminated"], o["truncated"], self._infos
+
     def step(self, actions: np.ndarray):
         """``actions`` (B, k, 2) in [-1, 1] (clipped); returns obs, rewards, terminated,
         truncated, infos."""
-        a = check_actions(actions, self.num_envs, self.agents)
-        self._core.step(np.ascontiguousarray(a, dtype=np.float64))
-        o = self._out
-        return o["obs"], o["reward"], o["terminated"], o["truncated"], self._infos
+        self._core.step(self._actions(actions))
+        return self._result()
+
+    def step_async(self, actions: np.ndarray) -> None:
+        """Starts ``step(actions)`` and returns at once: the step runs on the core's threads (or,
+        for a remote env, on the servers) while Python goes on, e.g. with the policy's next
+        forward pass. ``step_wait()`` then returns what ``step`` would have, bit for bit.
+
+        Between the two calls the output arrays (``obs``, ``infos``, ...) still hold the previous
+        call's outputs, untouched; ``step_wait`` overwrites them in place, as ``step`` does. A
+        second ``step_async``, a ``step`` or a ``reset`` before ``step_wait`` is a
+        ``PreconditionError``, and so is ``step_wait`` with no step in flight. Bad actions are
+        refused here, before anything starts."""
+        self._core.step_async(self._actions(actions))
+
+    def step_wait(self):
+        """Waits for the step started by ``step_async``; returns obs, rewards, terminated,
+        truncated, infos, as ``step``."""
+        self._core.step_wait()
+        return self._result()
 
     @property
     def obs(self) -> np.ndarray:
@@ -178,7 +211,10 @@ class BatchEnv:
 
     def positions(self, b: int) -> np.ndarray:
         """Positions of env b's robots, (N, 2) float64, a copy."""
-        return self._out["positions"][self._env_index(b)].copy()
+        b = self._env_index(b)
+        if "positions" not in self._out:
+            raise PreconditionError("positions: not fetched (pass infos=None, or a list with 'positions')")
+        return self._out["positions"][b].copy()
 
     def scenario_of(self, b: int) -> _core.Scenario:
         """Env b's scenario (for a family, the layout drawn at its last reset)."""

@@ -141,6 +141,7 @@ def connect(
             self.address = address
             self.timeout = float(timeout)
             self._deadline: float | None = None
+            self._unread = 0
             self._expired = False
             _WATCHDOG.watch(self)
 
@@ -160,21 +161,39 @@ def connect(
                 RemoteError: no reply within ``timeout`` (``DEADLINE_EXCEEDED``); the stream is
                     then cancelled, and so is every later request on it.
             """
+            self.write(request, what)
+            return self.read(what)
+
+        def write(self, request: Any, what: str) -> None:
+            """Writes one ``EnvironmentRequest``; its reply is due within ``timeout`` from now
+            (``read`` takes it; replies come in order)."""
             stream = self._stream
             if stream is None:
                 raise ValueError("Cannot send request after stream is closed.")
             if self._expired:
                 raise self._deadline_error(what)
-            self._deadline = time.monotonic() + self.timeout
+            if self._deadline is None:
+                self._deadline = time.monotonic() + self.timeout
+            self._unread += 1
+            stream.write(request)
+
+        def read(self, what: str) -> Any:
+            """The next reply (see ``exchange``)."""
+            stream = self._stream
+            if stream is None:
+                raise ValueError("Cannot send request after stream is closed.")
+            if self._expired:
+                raise self._deadline_error(what)
             try:
-                stream.write(request)
                 return stream.read()
             except grpc.RpcError:
                 if self._expired:
                     raise self._deadline_error(what) from None
                 raise
             finally:
-                self._deadline = None
+                self._unread -= 1
+                # The next reply's deadline runs from now on (pipelined requests wait their turn).
+                self._deadline = time.monotonic() + self.timeout if self._unread > 0 else None
 
         def _deadline_error(self, what: str) -> RemoteError:
             return RemoteError(

@@ -1,58 +1,110 @@
 """The remote faces: ``parallel_env`` (a PettingZoo ParallelEnv) and ``BatchEnv``, each the
-in-process face over a world on a formation-server."""
+in-process face over a core whose worlds are on formation-servers: ``_core.RemoteCore``, the
+Rust dm_env_rpc client compiled into the extension (``client="rust"``, the default), or
+:class:`~formation_gym.remote._world.GrpcioCore`, dm_env_rpc's own grpcio client
+(``client="grpcio"``). Both give the same bits."""
 
 from __future__ import annotations
 
+import json
+import os
 from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 
 from formation_gym import _core
+from formation_gym import batch as _batch
 from formation_gym import spec as _spec
-from formation_gym.batch import _seeds, check_actions, env_index, mask_flags
 from formation_gym.envs.formation_v0 import raw_env
-from formation_gym.errors import ActionError, PreconditionError
+from formation_gym.errors import ActionError, OptionsError, PreconditionError
 from formation_gym.remote._connection import DEFAULT_TIMEOUT
-from formation_gym.remote._world import RemoteWorld
+from formation_gym.remote._world import GrpcioCore, scenario_text
+from formation_gym.scenarios import plain
+
+#: The clients: the Rust one in the extension, and dm_env_rpc's grpcio one.
+CLIENTS = ("rust", "grpcio")
+
+
+def _addresses(address: str | Sequence[str]) -> list[str]:
+    if isinstance(address, str):
+        out = [a.strip() for a in address.split(",") if a.strip()]
+    else:
+        out = [str(a) for a in address]
+    if not out:
+        raise OptionsError(f"address: expected 'host:port' or a list of them, got {address!r}")
+    return out
+
+
+def remote_core(
+    address: str | Sequence[str],
+    scenario: Any,
+    options: dict[str, Any],
+    *,
+    num_envs: int | None = None,
+    num_threads: int = 0,
+    autoreset: str | None = None,
+    outputs: Sequence[str] | None = None,
+    timeout: float = DEFAULT_TIMEOUT,
+    token: str | None = None,
+    tls_ca: Any = None,
+    client: str = "rust",
+) -> Any:
+    """A core whose worlds are on the servers at ``address`` (one, or a list or a comma-separated
+    string of several, which share the ``num_envs`` envs in contiguous slices)."""
+    if client not in CLIENTS:
+        raise OptionsError(f"client: must be one of {CLIENTS}, got {client!r}")
+    if not (isinstance(timeout, (int, float)) and timeout > 0):
+        raise ValueError(f"timeout: must be a number of seconds > 0, got {timeout!r}")
+    addresses = _addresses(address)
+    settings: dict[str, Any] = {"scenario": scenario_text(scenario), **plain(options)}
+    if num_envs is not None:
+        settings.update(num_envs=int(num_envs), num_threads=int(num_threads), autoreset=autoreset)
+    settings = {k: v for k, v in settings.items() if v is not None}
+    wanted = None if outputs is None else list(outputs)
+    if client == "grpcio":
+        return GrpcioCore(addresses, settings, num_envs, wanted, num_threads, timeout, token, tls_ca)
+    if tls_ca is not None and not isinstance(tls_ca, bytes):
+        with open(os.fspath(tls_ca), "rb") as f:
+            tls_ca = f.read()
+    return _core.RemoteCore(addresses, settings, num_envs, wanted, int(num_threads), float(timeout), token, tls_ca)
 
 
 class _RemoteCore:
-    """What ``formation_v0.raw_env`` asks of ``_core.Env``, answered by a server world."""
+    """What ``formation_v0.raw_env`` asks of ``_core.Env``, answered by a remote core of one env."""
 
-    def __init__(self, world: RemoteWorld):
-        self.world = world
-        self.max_cycles = int(world.spec["max_cycles"])
+    def __init__(self, core: Any):
+        self.core = core
+        self.spec_ = core.spec()
+        self.max_cycles = int(self.spec_["max_cycles"])
         self.cycles = 0
-        self._family = _is_family(world.scenario_json)
+        self._family = _is_family(core.scenario_json)
 
     def spec(self) -> dict[str, Any]:
-        return self.world.spec
+        return self.spec_
 
     def outputs(self) -> dict[str, np.ndarray]:
-        return self.world.outputs
+        return self.core.outputs()
 
     def reset(self, seed: int | None) -> None:
-        self.world.reset(seed)
+        self.core.reset(None if seed is None else [int(seed)], None)
         self.cycles = 0
 
     def step(self, actions: np.ndarray) -> None:
         if not np.all(np.isfinite(actions)):
             k, j = np.argwhere(~np.isfinite(actions))[0]
-            raise ActionError(f"{self.world.spec['agents'][k]}: action must be finite, got {list(actions[k])}")
-        self.world.step(actions)
+            raise ActionError(f"{self.spec_['agents'][k]}: action must be finite, got {list(actions[k])}")
+        self.core.step(np.ascontiguousarray(actions, dtype=np.float64).reshape(1, *np.shape(actions)))
         self.cycles += 1
 
     @property
     def scenario(self) -> _core.Scenario:
         if self._family:
             raise PreconditionError("the layouts of a family world stay on the server")
-        return _core.Scenario.from_json(self.world.scenario_json)
+        return _core.Scenario.from_json(self.core.scenario_json)
 
 
 def _is_family(text: str) -> bool:
-    import json
-
     try:
         return "family" in json.loads(text)
     except ValueError:
@@ -74,24 +126,27 @@ class RemoteParallelEnv(raw_env):
         token: str | None = None,
         tls_ca: Any = None,
         infos: Sequence[str] | None = None,
+        client: str = "rust",
         **options: Any,
     ):
         modes: Any = self.metadata["render_modes"]
         if render_mode is not None and render_mode not in modes:
             raise ValueError(f"render_mode: must be one of {modes} or None, got {render_mode!r}")
         self._address, self._timeout, self._token, self._tls_ca = address, timeout, token, tls_ca
+        self._client = client
         self._remote_args = (scenario, dict(options))
         self._infos_wanted = None if infos is None else list(infos)
         outputs = None if infos is None else [*_spec.OUTPUT_OF_STEP, *infos]
-        world = RemoteWorld(
-            address, scenario, dict(options), {}, timeout=timeout, token=token, tls_ca=tls_ca, outputs=outputs
+        core = remote_core(
+            address, scenario, dict(options), outputs=outputs, timeout=timeout, token=token, tls_ca=tls_ca,
+            client=client,
         )
-        self._world = world
-        self._core = _RemoteCore(world)  # type: ignore[assignment]
+        self._world = core
+        self._core = _RemoteCore(core)  # type: ignore[assignment]
         self._scenario = None  # type: ignore[assignment]
         self._options = dict(options)
-        self.spec = world.spec
-        self._out = world.outputs
+        self.spec = self._core.spec()
+        self._out = core.outputs()
         self.render_mode = render_mode
         self.possible_agents = list(self.spec["agents"])
         self.agents = []
@@ -100,7 +155,7 @@ class RemoteParallelEnv(raw_env):
         self._act_space = _spec.box(self.spec["action"])
         self.state_space = _spec.box(self.spec["state"])
         # Only the fetched outputs' keys (all of them by default, as in process).
-        self._info_plan = [p for p in _spec.info_plan(self.spec) if p[1] in world.outputs]
+        self._info_plan = [p for p in _spec.info_plan(self.spec) if p[1] in self._out]
         self._stepped = False
         self._renderer = None
         self._fig = None
@@ -133,6 +188,7 @@ class RemoteParallelEnv(raw_env):
             "token": self._token,
             "tls_ca": self._tls_ca,
             "infos": self._infos_wanted,
+            "client": self._client,
         }
 
     def __setstate__(self, st):
@@ -146,6 +202,7 @@ class RemoteParallelEnv(raw_env):
             token=st["token"],
             tls_ca=st.get("tls_ca"),
             infos=st.get("infos"),
+            client=st.get("client", "rust"),
             **st["options"],
         )
 
@@ -159,6 +216,7 @@ def parallel_env(
     token: str | None = None,
     tls_ca: Any = None,
     infos: Sequence[str] | None = None,
+    client: str = "rust",
     **options: Any,
 ) -> RemoteParallelEnv:
     """formation_v0 on the server at ``address`` (``"127.0.0.1:50051"``), with the options of the
@@ -170,31 +228,40 @@ def parallel_env(
     ``tls_ca``: for a TLS server, the PEM certificate(s) to trust (a file or its bytes).
     ``infos``: the outputs whose keys the info dicts hold (names of ``spec["outputs"]``, e.g.
     ``["success", "reward_terms"]``), or None (the default) for all of them, as in process;
-    the others are not sent. ``state()`` needs ``state``, ``render()`` needs ``positions``."""
+    the others are not sent. ``state()`` needs ``state``, ``render()`` needs ``positions``.
+    ``client``: ``"rust"`` (default: the extension's client) or ``"grpcio"`` (dm_env_rpc's)."""
     return RemoteParallelEnv(
-        address, scenario, render_mode, timeout=timeout, token=token, tls_ca=tls_ca, infos=infos, **options
+        address, scenario, render_mode, timeout=timeout, token=token, tls_ca=tls_ca, infos=infos, client=client,
+        **options,
     )
 
 
-class BatchEnv:
-    """The in-process ``formation_gym.BatchEnv`` on a formation-server: the same arrays, autoreset
-    and ``reset(seed, mask)`` (actions are sent as float32).
+class BatchEnv(_batch.BatchEnv):
+    """The in-process ``formation_gym.BatchEnv`` over worlds on one or more formation-servers:
+    the same class (``reset``, ``step``, ``step_async`` / ``step_wait``, the arrays, autoreset,
+    ``reset(seed, mask)``), with a remote core. Actions are sent as float32.
 
-    ``reset`` and ``step`` return views of buffers that the next call overwrites, as in process.
+    With several servers the B envs are split into contiguous slices, one world per server
+    (env b keeps the seed it has in process), and every step goes to all of them before any
+    reply is awaited, so they step at once: the outputs are bit for bit a local ``BatchEnv``'s
+    of the same B and seeds.
 
     Args:
-        address: the server, ``"host:port"``.
+        address: the server, ``"host:port"``, or several (a list, or one comma-separated string).
         scenario, num_envs, num_threads, autoreset, **options: as for the in-process ``BatchEnv``
-            (``num_threads`` are the server's).
+            (``num_threads`` are each server's).
         infos: the outputs to fetch into ``infos`` (names of ``spec["outputs"]``), or None (the
             default) for all of them, as in process. ``obs``, ``reward``, ``terminated`` and
             ``truncated`` always come. A trainer that reads only ``success`` passes
             ``infos=["success"]``: each reply then carries 5 outputs instead of 19 (at N = 3,
             about 310 bytes per env instead of 770).
-        timeout: seconds to wait for the server to answer, when connecting and for each reply
-            (default 30); past it the call raises ``RemoteError("DEADLINE_EXCEEDED")``.
-        token: the server's token, if it has one.
-        tls_ca: for a TLS server, the PEM certificate(s) to trust (a file or its bytes).
+        timeout: seconds to wait for each server to answer, when connecting and for each reply
+            (default 30); past it the call raises ``RemoteError("DEADLINE_EXCEEDED")`` naming
+            the server, and a server that goes away ``RemoteError("UNAVAILABLE")`` at once.
+        token: the servers' token, if they have one.
+        tls_ca: for TLS servers, the PEM certificate(s) to trust (a file or its bytes).
+        client: ``"rust"`` (default: the extension's client, replies decoded straight into the
+            arrays) or ``"grpcio"`` (dm_env_rpc's own client).
 
     Example:
         >>> import numpy as np, formation_gym as fg
@@ -208,9 +275,11 @@ class BatchEnv:
         >>> env.close(); server.stop(1.0)
     """
 
+    _check_finite = True
+
     def __init__(
         self,
-        address: str,
+        address: str | Sequence[str],
         scenario: Any = "paper_fig1_v0",
         num_envs: int = 1,
         *,
@@ -220,51 +289,41 @@ class BatchEnv:
         timeout: float = DEFAULT_TIMEOUT,
         token: str | None = None,
         tls_ca: Any = None,
+        client: str = "rust",
         **options: Any,
     ):
-        world = {"num_envs": int(num_envs), "num_threads": int(num_threads), "autoreset": autoreset}
+        if not isinstance(autoreset, str):
+            raise OptionsError(f"autoreset: must be 'next_step' or 'disabled', got {autoreset!r}")
         outputs = None if infos is None else [*_spec.OUTPUT_OF_STEP, *infos]
-        self._world = RemoteWorld(
-            address, scenario, dict(options), world, timeout=timeout, token=token, tls_ca=tls_ca, outputs=outputs
+        core = remote_core(
+            address, scenario, dict(options), num_envs=int(num_envs), num_threads=num_threads, autoreset=autoreset,
+            outputs=outputs, timeout=timeout, token=token, tls_ca=tls_ca, client=client,
         )
-        self.spec = self._world.spec
-        self.num_envs = int(num_envs)
-        self.agents = list(self.spec["agents"])
-        self.obs_dim = self.spec["observation"]["shape"][0]
-        self.state_dim = self.spec["state"]["shape"][0]
-        self._out = self._world.outputs
-        self._infos = {k: v for k, v in self._out.items() if k not in _spec.OUTPUT_OF_STEP}
-
-    def reset(self, seed: int | Sequence[int] | None = None, mask: Sequence[bool] | np.ndarray | None = None):
-        """As the in-process ``BatchEnv.reset``: an int seed gives env b seed + b."""
-        self._world.reset(_seeds(seed, self.num_envs), mask_flags(mask, self.num_envs))
-        return self._out["obs"], self._infos
-
-    def step(self, actions: np.ndarray):
-        """As the in-process ``BatchEnv.step``: ``actions`` (B, k, 2), clipped to [-1, 1]."""
-        self._world.step(check_actions(actions, self.num_envs, self.agents, finite=True))
-        o = self._out
-        return o["obs"], o["reward"], o["terminated"], o["truncated"], self._infos
+        self.addresses = list(core.addresses)
+        self.client = client
+        self._attach(core, num_envs)
+        self.scenario_json: str = core.scenario_json
 
     @property
-    def obs(self) -> np.ndarray:
-        return self._out["obs"]
+    def shards(self) -> list[tuple[str, int, int]]:
+        """(address, first env, end) of each server's slice of the batch."""
+        return list(self._core.shards)
 
     @property
-    def outputs(self) -> dict[str, np.ndarray]:
-        return self._out
+    def bytes_per_env(self) -> int:
+        raise PreconditionError("bytes_per_env: the envs' memory is on the servers")
 
-    def positions(self, b: int) -> np.ndarray:
-        """Positions of env b's robots, (N, 2) float64, a copy (needs ``positions`` in ``infos``)."""
-        b = env_index(b, self.num_envs)
-        if "positions" not in self._out:
-            raise PreconditionError("positions: not fetched (pass infos=None, or a list with 'positions')")
-        return self._out["positions"][b].copy()
+    def scenario_of(self, b: int) -> _core.Scenario:
+        """Env b's scenario (a scenario world; a family's layouts stay on the servers)."""
+        _batch.env_index(b, self.num_envs)
+        if _is_family(self.scenario_json):
+            raise PreconditionError("the layouts of a family world stay on the server")
+        return _core.Scenario.from_json(self.scenario_json)
 
     def close(self) -> None:
-        self._world.close()
+        self._core.close()
 
     def __del__(self) -> None:
-        world = getattr(self, "_world", None)
-        if world is not None:
-            world.close(leave=False)
+        core = getattr(self, "_core", None)
+        if core is not None:
+            core.close(leave=False)

@@ -124,8 +124,9 @@ def payload_of(dtype: str) -> str:
 
 
 class RemoteWorld:
-    """A joined world: ``spec`` (the core's EnvSpec, as the in-process ``spec()``), ``outputs``
-    (name -> array of shape (B, ...), B = 1 for a single env, overwritten by each reset/step).
+    """A joined world over dm_env_rpc's grpcio client: ``spec`` (the core's EnvSpec, as the
+    in-process ``spec()``), ``outputs`` (name -> array of shape (B, ...), B = 1 for a single
+    env, overwritten by each reset/step).
 
     ``outputs`` names the outputs each step fetches (None: all of them); the server sends only
     those (dm_env_rpc's ``requested_observations``), so a trainer that needs five outputs does
@@ -169,32 +170,59 @@ class RemoteWorld:
             if name not in known:
                 self.close()
                 raise OptionsError(f"outputs: unknown output {name!r} (outputs: {', '.join(known)})")
+        self._wanted = wanted
+        self.bind(None)
+        self.state = pb.RUNNING
+
+    def bind(self, buffers: dict[str, np.ndarray] | None) -> None:
+        """Writes the fetched outputs into ``buffers`` (name -> array of this world's shape,
+        e.g. its slice of a larger batch's buffers) from now on; None: arrays of its own."""
         self.outputs: dict[str, np.ndarray] = {}
         self._plan = []
         for o in self.spec["outputs"]:
             name = o["name"]
-            if name not in wanted:
+            if name not in self._wanted:
                 continue
-            buf = np.zeros((self.num_envs, *o["shape"]), np.dtype(o["dtype"]))
+            if buffers is not None:
+                buf = buffers[name]
+            else:
+                buf = np.zeros((self.num_envs, *o["shape"]), np.dtype(o["dtype"]))
             self.outputs[name] = buf
             self._plan.append((self._uid[name], payload_of(o["dtype"]), buf.reshape(-1), buf.size <= 32))
         self._requested = [uid for uid, *_ in self._plan]
-        self.state = pb.RUNNING
 
-    def _send(self, field: str, request: Any) -> Any:
+    def _raise(self, e: Exception) -> None:
         grpc = importlib.import_module("grpc")
+        if isinstance(e, grpc.RpcError):
+            raise RemoteError(e.code().name, f"formation-server at {self.address}: {e.details()}") from None
+        if isinstance(e, StopIteration):
+            raise RemoteError("UNAVAILABLE", f"formation-server at {self.address} closed the stream") from None
+        raise e
+
+    def _write(self, field: str, request: Any) -> None:
         conn = self._conn
         if conn is None:
             raise PreconditionError("this remote env is closed")
         try:
-            reply = conn.exchange(self._pb.EnvironmentRequest(**{field: request}), field)
-        except grpc.RpcError as e:
-            raise RemoteError(e.code().name, f"formation-server at {self.address}: {e.details()}") from None
-        except StopIteration:
-            raise RemoteError("UNAVAILABLE", f"formation-server at {self.address} closed the stream") from None
+            conn.write(self._pb.EnvironmentRequest(**{field: request}), field)
+        except Exception as e:
+            self._raise(e)
+
+    def _take(self, field: str) -> Any:
+        conn = self._conn
+        if conn is None:
+            raise PreconditionError("this remote env is closed")
+        try:
+            reply = conn.read(field)
+        except Exception as e:
+            self._raise(e)
         if reply.WhichOneof("payload") == "error":
             raise _error(reply.error)
         return getattr(reply, field)
+
+    def _send(self, field: str, request: Any) -> Any:
+        self._write(field, request)
+        return self._take(field)
 
     def _read(self, reply: Any) -> None:
         obs = reply.observations
@@ -205,7 +233,8 @@ class RemoteWorld:
             flat[:] = list(values) if small else values
         self.state = reply.state
 
-    def reset(self, seed: Any = None, mask: Any = None) -> None:
+    def send_reset(self, seed: Any = None, mask: Any = None) -> None:
+        """Writes a reset and the step that returns its observations (``recv_reset`` reads both)."""
         pb = self._pb
         settings = {}
         if seed is not None:
@@ -215,17 +244,33 @@ class RemoteWorld:
                 settings["seed"] = pb.Tensor(uint64s=pb.Tensor.Uint64Array(array=[int(seed)]))
         if mask is not None:
             settings["mask"] = pb.Tensor(bools=pb.Tensor.BoolArray(array=mask), shape=[len(mask)])
-        self._send("reset", pb.ResetRequest(settings=settings))
+        self._write("reset", pb.ResetRequest(settings=settings))
         # The first step of a sequence ignores actions and returns the reset's outputs.
-        self._read(self._send("step", pb.StepRequest(requested_observations=self._requested)))
+        self._write("step", pb.StepRequest(requested_observations=self._requested))
 
-    def step(self, actions: np.ndarray) -> None:
-        """``actions`` of the action shape, finite (checked by the caller); clipped to the action
-        box, as the in-process env clips, and sent as the action spec's FLOAT."""
+    def recv_reset(self) -> None:
+        self._take("reset")
+        self._read(self._take("step"))
+
+    def reset(self, seed: Any = None, mask: Any = None) -> None:
+        self.send_reset(seed, mask)
+        self.recv_reset()
+
+    def send_step(self, actions: np.ndarray) -> None:
+        """Writes a step with ``actions`` of the action shape, finite (checked by the caller);
+        clipped to the action box, as the in-process env clips, and sent as the action spec's
+        FLOAT."""
         pb = self._pb
         lo, hi = self._action_bounds
         tensor = pb.Tensor.FromString(_float_tensor_bytes(np.clip(actions, lo, hi), self._action_shape))
-        self._read(self._send("step", pb.StepRequest(actions={1: tensor}, requested_observations=self._requested)))
+        self._write("step", pb.StepRequest(actions={1: tensor}, requested_observations=self._requested))
+
+    def recv_step(self) -> None:
+        self._read(self._take("step"))
+
+    def step(self, actions: np.ndarray) -> None:
+        self.send_step(actions)
+        self.recv_step()
 
     def close(self, leave: bool = True) -> None:
         """Leaves and destroys the world (``leave``), and closes the connection. Errors are
@@ -236,7 +281,7 @@ class RemoteWorld:
         if conn is None:
             return
         try:
-            if leave:
+            if leave and conn._unread == 0:
                 pb = self._pb
                 conn.exchange(pb.EnvironmentRequest(leave_world=pb.LeaveWorldRequest()), "leave_world")
                 conn.exchange(
@@ -248,3 +293,117 @@ class RemoteWorld:
         finally:
             self._conn = None
             conn.close()
+
+
+def shard_sizes(num_envs: int, n: int) -> list[tuple[int, int]]:
+    """Contiguous slices [lo, hi) of ``num_envs`` envs over ``n`` servers, the first
+    ``num_envs % n`` one env larger (the Rust client splits alike)."""
+    if num_envs < n:
+        raise OptionsError(f"num_envs: {num_envs} envs cannot be split over {n} servers (each needs at least one env)")
+    out, lo = [], 0
+    for j in range(n):
+        size = num_envs // n + (j < num_envs % n)
+        out.append((lo, lo + size))
+        lo += size
+    return out
+
+
+class GrpcioCore:
+    """The remote core over dm_env_rpc's grpcio client (``client="grpcio"``): the methods of
+    ``_core.RemoteCore``, one ``RemoteWorld`` per server, each writing its slice of the
+    batch's buffers. Requests go to every server before any reply is read."""
+
+    def __init__(
+        self,
+        addresses: Sequence[str],
+        settings: dict[str, Any],
+        num_envs: int | None = None,
+        outputs: Sequence[str] | None = None,
+        num_threads: int = 0,
+        timeout: float = 30.0,
+        token: str | None = None,
+        tls_ca: Any = None,
+    ):
+        addresses = list(addresses)
+        if not addresses:
+            raise OptionsError("address: no server address given")
+        if num_envs is None and len(addresses) > 1:
+            raise OptionsError(f"address: a single env runs on one server, got {len(addresses)} addresses")
+        b = 1 if num_envs is None else int(num_envs)
+        slices = shard_sizes(b, len(addresses))
+        scenario = settings["scenario"]
+        options = {k: v for k, v in settings.items() if k != "scenario"}
+        self.addresses = addresses
+        self.num_envs = b
+        self.num_threads = num_threads
+        self.shards = [(a, lo, hi) for a, (lo, hi) in zip(addresses, slices)]
+        self._single = num_envs is None
+        self._worlds: list[RemoteWorld] = []
+        self._buffers: dict[str, np.ndarray] = {}
+        self._pending: str | None = None
+        try:
+            for a, lo, hi in self.shards:
+                world = dict(options)
+                if not self._single:
+                    world["num_envs"] = hi - lo
+                w = RemoteWorld(a, scenario, {}, world, timeout=timeout, token=token, tls_ca=tls_ca, outputs=outputs)
+                self._worlds.append(w)
+                if len(self._worlds) == 1:
+                    # The batch's buffers, shaped by the first server's spec.
+                    self._buffers = {k: np.zeros((b, *v.shape[1:]), v.dtype) for k, v in w.outputs.items()}
+                elif w.spec != self._worlds[0].spec:
+                    raise RuntimeError(f"the server at {a} gives another spec than the one at {addresses[0]}")
+                w.bind({k: v[lo:hi] for k, v in self._buffers.items()})
+        except BaseException:
+            self.close(leave=False)
+            raise
+        self.scenario_json = self._worlds[0].scenario_json
+        self._spec = self._worlds[0].spec
+
+    def spec(self) -> dict[str, Any]:
+        return json.loads(json.dumps(self._spec))
+
+    def outputs(self) -> dict[str, np.ndarray]:
+        return self._buffers
+
+    @property
+    def in_flight(self) -> bool:
+        return self._pending is not None
+
+    def _idle(self, what: str) -> None:
+        if self._pending is not None:
+            raise PreconditionError(f"{what}: a step is in flight (call step_wait first)")
+
+    def reset(self, seeds: Sequence[int] | None = None, mask: Sequence[bool] | None = None) -> None:
+        self._idle("reset")
+        if mask is not None and self._single:
+            raise OptionsError("mask: only a batch takes a mask")
+        for w, (_, lo, hi) in zip(self._worlds, self.shards):
+            s = None if seeds is None else (int(seeds[0]) if self._single else list(seeds[lo:hi]))
+            w.send_reset(s, None if mask is None else list(mask[lo:hi]))
+        for w in self._worlds:
+            w.recv_reset()
+
+    def step_async(self, actions: np.ndarray) -> None:
+        self._idle("step_async")
+        a = np.asarray(actions)
+        for w, (_, lo, hi) in zip(self._worlds, self.shards):
+            w.send_step(a[0] if self._single else a[lo:hi])
+        self._pending = "step"
+
+    def step_wait(self) -> None:
+        if self._pending is None:
+            raise PreconditionError("step_wait: no step in flight (call step_async first)")
+        self._pending = None
+        for w in self._worlds:
+            w.recv_step()
+
+    def step(self, actions: np.ndarray) -> None:
+        self._idle("step")
+        self.step_async(actions)
+        self.step_wait()
+
+    def close(self, leave: bool = True) -> None:
+        worlds, self._worlds = self._worlds, []
+        for w in worlds:
+            w.close(leave=leave and self._pending is None)

@@ -1,11 +1,14 @@
 //! B envs: `BatchEnv`, with its outputs in NumPy buffers it owns.
 
+use std::sync::Mutex;
+use std::thread::JoinHandle;
+
 use formation_core::{Autoreset, Error};
 use numpy::PyReadonlyArrayDyn;
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
-use crate::errors::to_py;
+use crate::errors::{to_py, PreconditionError};
 use crate::outputs::{count_arg, u64_arg};
 use crate::scenario::PyScenario;
 use crate::shared::{Core, Shared};
@@ -17,6 +20,18 @@ pub struct PyBatchEnv {
     core: Shared,
     /// Set once at construction.
     outputs: Py<PyDict>,
+    /// The thread of a step started by `step_async`, until `step_wait`.
+    pending: Mutex<Option<JoinHandle<formation_core::error::Result<()>>>>,
+}
+
+impl PyBatchEnv {
+    /// A PreconditionError while a step is in flight (`what` names the call).
+    fn idle(&self, what: &str) -> PyResult<()> {
+        if self.pending.lock().unwrap_or_else(|e| e.into_inner()).is_some() {
+            return Err(PreconditionError::new_err(format!("{what}: a step is in flight (call step_wait first)")));
+        }
+        Ok(())
+    }
 }
 
 #[pymethods]
@@ -60,13 +75,14 @@ impl PyBatchEnv {
         };
         let core = Core::new(py, scenario, options, b, threads, mode)?;
         let outputs = core.out.dict(py)?.unbind();
-        Ok(PyBatchEnv { core: Shared::new(core), outputs })
+        Ok(PyBatchEnv { core: Shared::new(core), outputs, pending: Mutex::new(None) })
     }
 
     /// Resets envs (all, or where `mask` is true), seeding env b with seeds[b] if given (each
     /// an integer in [0, 2**64)).
     #[pyo3(signature = (seeds=None, mask=None))]
     fn reset(&self, py: Python<'_>, seeds: Option<Vec<Bound<'_, PyAny>>>, mask: Option<Vec<bool>>) -> PyResult<()> {
+        self.idle("reset")?;
         let seeds = seeds.unwrap_or_default().iter().map(|s| u64_arg("seed", s)).collect::<PyResult<Vec<u64>>>()?;
         let mask = mask.unwrap_or_default();
         self.core.lock(py)?.reset(py, &seeds, &mask)
@@ -74,9 +90,52 @@ impl PyBatchEnv {
 
     /// Steps all envs with actions (B, k, 2) float64, without the GIL.
     fn step(&self, py: Python<'_>, actions: PyReadonlyArrayDyn<'_, f64>) -> PyResult<()> {
+        self.idle("step")?;
         let mut c = self.core.lock(py)?;
         let shape = [c.batch.num_envs(), c.batch.num_agents(), 2];
         c.step(py, actions, &shape)
+    }
+
+    /// Starts a step with actions (B, k, 2) float64 on a thread of its own (and the batch's
+    /// pool) and returns at once; `step_wait` writes its outputs into the buffers, which until
+    /// then hold the previous call's outputs, untouched.
+    fn step_async(&self, py: Python<'_>, actions: PyReadonlyArrayDyn<'_, f64>) -> PyResult<()> {
+        let mut pending = self.pending.lock().unwrap_or_else(|e| e.into_inner());
+        if pending.is_some() {
+            return Err(PreconditionError::new_err("step_async: a step is in flight (call step_wait first)"));
+        }
+        {
+            let mut c = self.core.lock(py)?;
+            let shape = [c.batch.num_envs(), c.batch.num_agents(), 2];
+            c.set_actions(actions, &shape)?;
+        }
+        let core = self.core.arc();
+        let worker = std::thread::Builder::new()
+            .name("formation-gym-step".into())
+            .spawn(move || core.lock().unwrap_or_else(|e| e.into_inner()).step_staged())
+            .map_err(|e| pyo3::exceptions::PyRuntimeError::new_err(format!("cannot start a step thread: {e}")))?;
+        *pending = Some(worker);
+        Ok(())
+    }
+
+    /// Waits for the step started by `step_async` and writes its outputs into the buffers.
+    fn step_wait(&self, py: Python<'_>) -> PyResult<()> {
+        let worker = self.pending.lock().unwrap_or_else(|e| e.into_inner()).take();
+        let Some(worker) = worker else {
+            return Err(PreconditionError::new_err("step_wait: no step in flight (call step_async first)"));
+        };
+        let r = py.detach(|| worker.join());
+        let r = r.map_err(|_| {
+            pyo3::exceptions::PyRuntimeError::new_err("a step panicked inside the core (a bug: please report it)")
+        })?;
+        r.map_err(to_py)?;
+        self.core.lock(py)?.load_stage(py)
+    }
+
+    /// Whether a step is in flight.
+    #[getter]
+    fn in_flight(&self) -> bool {
+        self.pending.lock().unwrap_or_else(|e| e.into_inner()).is_some()
     }
 
     /// The spec of one env (agents, observation blocks, array specs, reward terms, outputs).

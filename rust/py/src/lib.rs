@@ -6,6 +6,7 @@ mod bench;
 mod env;
 mod errors;
 mod outputs;
+mod remote;
 mod scenario;
 mod server;
 mod shared;
@@ -27,6 +28,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(scenario::builtin_names, m)?)?;
     m.add_function(wrap_pyfunction!(scenario::builtin_text, m)?)?;
     m.add_class::<server::PyServer>()?;
+    m.add_class::<remote::PyRemoteCore>()?;
     m.add_function(wrap_pyfunction!(server::serve, m)?)?;
     errors::register(m)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;

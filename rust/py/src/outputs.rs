@@ -4,7 +4,7 @@
 
 use formation_core::env::outputs::{Dim, Dims};
 use formation_core::error::Error;
-use formation_core::Outputs;
+use formation_core::{OutputBuffers, Outputs};
 use numpy::{PyArrayDyn, PyArrayMethods};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
@@ -36,6 +36,14 @@ macro_rules! py_outputs {
                 let d = PyDict::new(py);
                 $(d.set_item(stringify!($name), self.$name.bind(py))?;)*
                 Ok(d)
+            }
+
+            /// Copies `src` (buffers of the same sizes, written off the GIL) into the NumPy buffers.
+            pub(crate) fn load(&self, py: Python<'_>, src: &OutputBuffers) -> PyResult<()> {
+                self.with(py, |out| {
+                    $(out.$name.copy_from_slice(&src.$name);)*
+                    Ok(())
+                })
             }
 
             /// Lends the buffers to `f` as the core's [`Outputs`].

@@ -2,9 +2,9 @@
 //! lock, so that two Python threads calling one env wait for each other instead of failing.
 
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Mutex, MutexGuard, TryLockError};
+use std::sync::{Arc, Mutex, MutexGuard, TryLockError};
 
-use formation_core::{Autoreset, BatchEnv, EnvOptions, Error, Family, Scenario};
+use formation_core::{Autoreset, BatchEnv, EnvOptions, Error, Family, OutputBuffers, Scenario};
 use numpy::{PyReadonlyArrayDyn, PyUntypedArrayMethods};
 use pyo3::exceptions::PyRuntimeError;
 use pyo3::prelude::*;
@@ -41,6 +41,9 @@ pub(crate) struct Core {
     pub batch: BatchEnv,
     actions: Vec<f64>,
     pub out: PyOutputs,
+    /// What a step started by `step_async` writes, off the GIL, until `step_wait` copies it
+    /// into `out` (allocated on the first `step_async`).
+    stage: Option<Box<OutputBuffers>>,
     /// Steps that may take long (dopri5, or a large batch) run on a worker thread while this
     /// thread watches for Ctrl-C; short ones run here (a thread costs tens of microseconds).
     watched: bool,
@@ -70,7 +73,7 @@ impl Core {
         let sc = batch.env(0).scenario();
         let watched = sc.sim().integrator == formation_core::scenario::Method::Dopri5
             || num_envs * sc.num_agents() >= WATCH_FROM_ROBOTS;
-        let mut core = Core { actions: vec![0.0; num_envs * batch.num_agents() * 2], out, batch, watched };
+        let mut core = Core { actions: vec![0.0; num_envs * batch.num_agents() * 2], out, stage: None, batch, watched };
         core.reset(py, &[], &[])?;
         Ok(core)
     }
@@ -88,6 +91,14 @@ impl Core {
         actions: PyReadonlyArrayDyn<'_, f64>,
         shape: &[usize],
     ) -> PyResult<()> {
+        self.set_actions(actions, shape)?;
+        let (batch, acts, watched) = (&mut self.batch, &self.actions, self.watched);
+        let cancel = batch.cancel_flag();
+        self.out.with(py, |out| run(py, watched, &cancel, || batch.step(acts, out)))
+    }
+
+    /// Copies actions of shape `shape` (float64; any layout) in, for the next step.
+    pub(crate) fn set_actions(&mut self, actions: PyReadonlyArrayDyn<'_, f64>, shape: &[usize]) -> PyResult<()> {
         if actions.shape() != shape {
             return Err(ActionError::new_err(format!("actions: expected shape {shape:?}, got {:?}", actions.shape())));
         }
@@ -95,9 +106,22 @@ impl Core {
             Ok(s) => self.actions.copy_from_slice(s),
             Err(_) => self.actions.iter_mut().zip(actions.as_array().iter()).for_each(|(d, s)| *d = *s),
         }
-        let (batch, acts, watched) = (&mut self.batch, &self.actions, self.watched);
-        let cancel = batch.cancel_flag();
-        self.out.with(py, |out| run(py, watched, &cancel, || batch.step(acts, out)))
+        Ok(())
+    }
+
+    /// Steps with the actions set into the stage buffers (no GIL, no NumPy: for a worker thread).
+    pub(crate) fn step_staged(&mut self) -> formation_core::error::Result<()> {
+        let (n, dims) = (self.batch.num_envs(), self.batch.dims());
+        let stage = self.stage.get_or_insert_with(|| Box::new(OutputBuffers::new(n, dims)));
+        self.batch.step(&self.actions, stage.outputs())
+    }
+
+    /// Copies the stage buffers (the last staged step's outputs) into the NumPy buffers.
+    pub(crate) fn load_stage(&self, py: Python<'_>) -> PyResult<()> {
+        match &self.stage {
+            Some(s) => self.out.load(py, s),
+            None => Ok(()),
+        }
     }
 }
 
@@ -148,12 +172,17 @@ fn run(
     })
 }
 
-/// A [`Core`] behind a lock.
-pub(crate) struct Shared(Mutex<Core>);
+/// A [`Core`] behind a lock (shared with the thread of a step in flight).
+pub(crate) struct Shared(Arc<Mutex<Core>>);
 
 impl Shared {
     pub(crate) fn new(core: Core) -> Self {
-        Shared(Mutex::new(core))
+        Shared(Arc::new(Mutex::new(core)))
+    }
+
+    /// The lock itself, for a worker thread.
+    pub(crate) fn arc(&self) -> Arc<Mutex<Core>> {
+        self.0.clone()
     }
 
     /// The core, waiting (without the GIL) while another thread uses it.

@@ -1,0 +1,809 @@
+//! A dm_env_rpc client (feature `client`): one `Process` stream per connection over tonic,
+//! requests and replies as wire bytes, and a step's observations decoded from the reply's bytes
+//! straight into the caller's buffers (no `Tensor` built per observation). It speaks the
+//! protocol only, so it works against any compliant server for the requests it sends.
+//!
+//! A reply later than the connection's timeout, or a stream that breaks, closes the connection
+//! for good: every later call fails with the same error, which names the server's address.
+
+use std::collections::HashMap;
+use std::time::Duration;
+
+use prost::bytes::{Buf, BufMut, Bytes};
+use prost::Message;
+use tokio::sync::mpsc;
+use tokio::time::Instant;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::codec::{Codec, DecodeBuf, Decoder, EncodeBuf, Encoder};
+use tonic::transport::{Certificate, ClientTlsConfig, Endpoint};
+pub use tonic::Code;
+use tonic::{Status, Streaming};
+
+use crate::error::{Failure, KIND_TYPE_URL};
+use crate::gen::dm_env_rpc::v1 as pb;
+use crate::gen::dm_env_rpc::v1::environment_request::Payload as Req;
+use crate::gen::dm_env_rpc::v1::extensions::properties as props;
+
+const PROCESS_PATH: &str = "/dm_env_rpc.v1.Environment/Process";
+const PROPERTY_REQUEST: &str = "type.googleapis.com/dm_env_rpc.v1.extensions.properties.PropertyRequest";
+
+/// Why a call failed.
+#[derive(Clone, Debug, PartialEq)]
+pub enum ClientError {
+    /// No channel to the server within the timeout (down, wrong address, TLS mismatch).
+    Unreachable(String),
+    /// The server answered the request with an in-band error (the stream stays usable).
+    Answered(Failure),
+    /// The stream ended, broke or timed out: the connection is closed.
+    Lost(Failure),
+}
+
+impl std::fmt::Display for ClientError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            ClientError::Unreachable(m) => f.write_str(m),
+            ClientError::Answered(e) | ClientError::Lost(e) => write!(f, "{e}"),
+        }
+    }
+}
+
+/// A call's result.
+pub type Result<T> = std::result::Result<T, ClientError>;
+
+/// How to connect.
+#[derive(Clone, Debug)]
+pub struct ConnectOptions {
+    /// The wait for the channel, and for each reply.
+    pub timeout: Duration,
+    /// Sent as `authorization: Bearer <token>`.
+    pub token: Option<String>,
+    /// PEM certificate(s) to trust: the server speaks TLS.
+    pub tls_ca: Option<Vec<u8>>,
+    /// Largest reply, bytes.
+    pub max_message_bytes: usize,
+}
+
+impl Default for ConnectOptions {
+    fn default() -> Self {
+        ConnectOptions { timeout: Duration::from_secs(30), token: None, tls_ca: None, max_message_bytes: 1 << 30 }
+    }
+}
+
+/// Messages as their bytes, both ways.
+#[derive(Clone, Copy, Default)]
+struct RawCodec;
+struct RawEncoder;
+struct RawDecoder;
+
+impl Encoder for RawEncoder {
+    type Item = Bytes;
+    type Error = Status;
+    fn encode(&mut self, item: Bytes, dst: &mut EncodeBuf<'_>) -> std::result::Result<(), Status> {
+        dst.put_slice(&item);
+        Ok(())
+    }
+}
+
+impl Decoder for RawDecoder {
+    type Item = Bytes;
+    type Error = Status;
+    fn decode(&mut self, src: &mut DecodeBuf<'_>) -> std::result::Result<Option<Bytes>, Status> {
+        // The whole message is buffered by now: this splits it off without a copy.
+        let n = src.remaining();
+        Ok(Some(src.copy_to_bytes(n)))
+    }
+}
+
+impl Codec for RawCodec {
+    type Encode = Bytes;
+    type Decode = Bytes;
+    type Encoder = RawEncoder;
+    type Decoder = RawDecoder;
+    fn encoder(&mut self) -> RawEncoder {
+        RawEncoder
+    }
+    fn decoder(&mut self) -> RawDecoder {
+        RawDecoder
+    }
+}
+
+/// An error and its sources, one line.
+fn chain(e: &dyn std::error::Error) -> String {
+    let mut out = e.to_string();
+    let mut src = e.source();
+    while let Some(s) = src {
+        out.push_str(": ");
+        out.push_str(&s.to_string());
+        src = s.source();
+    }
+    out
+}
+
+/// One `Process` stream.
+pub struct Connection {
+    address: String,
+    tx: mpsc::Sender<Bytes>,
+    rx: Streaming<Bytes>,
+    timeout: Duration,
+    /// Set once the stream failed: every later call returns it.
+    lost: Option<Failure>,
+}
+
+impl Connection {
+    /// Opens a stream to `address` (`host:port`) within `opts.timeout`.
+    pub async fn open(address: &str, opts: &ConnectOptions) -> Result<Connection> {
+        let unreachable = |why: String| {
+            let hint = if opts.tls_ca.is_none() {
+                "is it running, and a plaintext server?"
+            } else {
+                "is it running, and a TLS server?"
+            };
+            ClientError::Unreachable(format!(
+                "cannot reach formation-server at {address} within {} s ({why}; {hint} A TLS server needs tls_ca=its \
+                 certificate; TLS to a plaintext server, or plaintext to a TLS one, never connects)",
+                opts.timeout.as_secs_f64()
+            ))
+        };
+        let scheme = if opts.tls_ca.is_some() { "https" } else { "http" };
+        let mut ep = Endpoint::from_shared(format!("{scheme}://{address}"))
+            .map_err(|e| ClientError::Unreachable(format!("address: {address:?} is not host:port ({})", chain(&e))))?
+            .connect_timeout(opts.timeout)
+            .tcp_nodelay(true)
+            // Batched replies are megabytes: the server never waits on the client's window.
+            .initial_stream_window_size(Some(64 << 20))
+            .initial_connection_window_size(Some(64 << 20))
+            .http2_keep_alive_interval(Duration::from_secs(10))
+            .keep_alive_timeout(opts.timeout)
+            .keep_alive_while_idle(true);
+        if let Some(pem) = &opts.tls_ca {
+            let host = address.rsplit_once(':').map_or(address, |(h, _)| h).trim_matches(['[', ']']);
+            let tls = ClientTlsConfig::new().ca_certificate(Certificate::from_pem(pem)).domain_name(host);
+            ep = ep.tls_config(tls).map_err(|e| unreachable(chain(&e)))?;
+        }
+        let channel = match tokio::time::timeout(opts.timeout, ep.connect()).await {
+            Err(_) => return Err(unreachable("no channel".into())),
+            Ok(Err(e)) => return Err(unreachable(chain(&e))),
+            Ok(Ok(c)) => c,
+        };
+        let (tx, rx) = mpsc::channel::<Bytes>(16);
+        let mut grpc = tonic::client::Grpc::new(channel)
+            .max_decoding_message_size(opts.max_message_bytes)
+            .max_encoding_message_size(opts.max_message_bytes);
+        let mut request = tonic::Request::new(ReceiverStream::new(rx));
+        if let Some(t) = &opts.token {
+            let value = format!("Bearer {t}")
+                .parse()
+                .map_err(|_| ClientError::Unreachable("token: not valid in an HTTP header".into()))?;
+            request.metadata_mut().insert("authorization", value);
+        }
+        let lost = |s: Status| ClientError::Lost(stream_failure(address, &s));
+        let start = async {
+            grpc.ready().await.map_err(|e| ClientError::Unreachable(chain(&e)))?;
+            grpc.streaming(request, tonic::codegen::http::uri::PathAndQuery::from_static(PROCESS_PATH), RawCodec).await.map_err(lost)
+        };
+        let response = match tokio::time::timeout(opts.timeout, start).await {
+            Err(_) => return Err(unreachable("no answer to the stream's start".into())),
+            Ok(r) => r?,
+        };
+        Ok(Connection {
+            address: address.to_string(),
+            tx,
+            rx: response.into_inner(),
+            timeout: opts.timeout,
+            lost: None,
+        })
+    }
+
+    /// The server's address.
+    pub fn address(&self) -> &str {
+        &self.address
+    }
+
+    /// The deadline of a reply to a request sent now.
+    pub fn deadline(&self) -> Instant {
+        Instant::now() + self.timeout
+    }
+
+    /// Queues one request's bytes (its reply comes in order, from [`Connection::recv`]).
+    pub fn send(&mut self, request: Bytes) -> Result<()> {
+        if let Some(f) = &self.lost {
+            return Err(ClientError::Lost(f.clone()));
+        }
+        if self.tx.try_send(request).is_err() {
+            // The queue holds more requests than a client keeps in flight, or the stream ended.
+            let f = Failure::new(Code::Unavailable, format!("formation-server at {}: the stream is closed", self.address));
+            self.lost = Some(f.clone());
+            return Err(ClientError::Lost(f));
+        }
+        Ok(())
+    }
+
+    /// The next reply's bytes, by `deadline`.
+    pub async fn recv(&mut self, deadline: Instant) -> Result<Bytes> {
+        if let Some(f) = &self.lost {
+            return Err(ClientError::Lost(f.clone()));
+        }
+        let f = match tokio::time::timeout_at(deadline, self.rx.message()).await {
+            Ok(Ok(Some(b))) => return Ok(b),
+            Err(_) => Failure::new(
+                Code::DeadlineExceeded,
+                format!(
+                    "formation-server at {} sent no reply within timeout = {} s (the server is stopped, overloaded or \
+                     unreachable); this connection is closed",
+                    self.address,
+                    self.timeout.as_secs_f64()
+                ),
+            ),
+            Ok(Ok(None)) => {
+                Failure::new(Code::Unavailable, format!("formation-server at {} closed the stream", self.address))
+            }
+            Ok(Err(s)) => stream_failure(&self.address, &s),
+        };
+        self.lost = Some(f.clone());
+        Err(ClientError::Lost(f))
+    }
+
+    /// One request and its reply's payload (`field` of `EnvironmentResponse`).
+    pub async fn exchange(&mut self, request: Req, field: u32) -> Result<Bytes> {
+        let bytes = pb::EnvironmentRequest { payload: Some(request) }.encode_to_vec();
+        self.send(bytes.into())?;
+        let reply = self.recv(self.deadline()).await?;
+        payload(&reply, field)
+    }
+}
+
+/// The gRPC status name of a code (`UNAVAILABLE`, ...).
+pub fn code_name(code: Code) -> &'static str {
+    match code {
+        Code::Ok => "OK",
+        Code::Cancelled => "CANCELLED",
+        Code::Unknown => "UNKNOWN",
+        Code::InvalidArgument => "INVALID_ARGUMENT",
+        Code::DeadlineExceeded => "DEADLINE_EXCEEDED",
+        Code::NotFound => "NOT_FOUND",
+        Code::AlreadyExists => "ALREADY_EXISTS",
+        Code::PermissionDenied => "PERMISSION_DENIED",
+        Code::ResourceExhausted => "RESOURCE_EXHAUSTED",
+        Code::FailedPrecondition => "FAILED_PRECONDITION",
+        Code::Aborted => "ABORTED",
+        Code::OutOfRange => "OUT_OF_RANGE",
+        Code::Unimplemented => "UNIMPLEMENTED",
+        Code::Internal => "INTERNAL",
+        Code::Unavailable => "UNAVAILABLE",
+        Code::DataLoss => "DATA_LOSS",
+        Code::Unauthenticated => "UNAUTHENTICATED",
+    }
+}
+
+
+fn stream_failure(address: &str, s: &Status) -> Failure {
+    let why = if s.message().is_empty() { format!("{:?}", s.code()) } else { s.message().to_string() };
+    Failure::new(s.code(), format!("formation-server at {address}: {why}"))
+}
+
+/// A protobuf wire reader over one message.
+struct Wire<'a> {
+    buf: &'a [u8],
+}
+
+fn malformed(what: &str) -> ClientError {
+    ClientError::Lost(Failure::new(Code::DataLoss, format!("a malformed reply from the server ({what})")))
+}
+
+impl<'a> Wire<'a> {
+    fn done(&self) -> bool {
+        self.buf.is_empty()
+    }
+    fn varint(&mut self) -> Result<u64> {
+        let mut x = 0u64;
+        for i in 0..10 {
+            let (&b, rest) = self.buf.split_first().ok_or_else(|| malformed("a truncated varint"))?;
+            self.buf = rest;
+            x |= u64::from(b & 0x7f) << (7 * i);
+            if b < 0x80 {
+                return Ok(x);
+            }
+        }
+        Err(malformed("a varint over 10 bytes"))
+    }
+    /// (field number, wire type).
+    fn key(&mut self) -> Result<(u64, u8)> {
+        let k = self.varint()?;
+        Ok((k >> 3, (k & 7) as u8))
+    }
+    fn take(&mut self, n: usize) -> Result<&'a [u8]> {
+        if n > self.buf.len() {
+            return Err(malformed("a field longer than its message"));
+        }
+        let (a, b) = self.buf.split_at(n);
+        self.buf = b;
+        Ok(a)
+    }
+    fn bytes(&mut self) -> Result<&'a [u8]> {
+        let n = usize::try_from(self.varint()?).map_err(|_| malformed("a huge length"))?;
+        self.take(n)
+    }
+    fn skip(&mut self, wire: u8) -> Result<()> {
+        match wire {
+            0 => self.varint().map(|_| ()),
+            1 => self.take(8).map(|_| ()),
+            2 => self.bytes().map(|_| ()),
+            5 => self.take(4).map(|_| ()),
+            _ => Err(malformed("an unknown wire type")),
+        }
+    }
+}
+
+/// The payload `field` of an `EnvironmentResponse`, or its in-band error.
+pub fn payload(reply: &[u8], field: u32) -> Result<Bytes> {
+    let mut w = Wire { buf: reply };
+    let mut found = None;
+    while !w.done() {
+        let (f, wt) = w.key()?;
+        if wt != 2 {
+            w.skip(wt)?;
+            continue;
+        }
+        let body = w.bytes()?;
+        if f == 16 {
+            let s = crate::gen::google::rpc::Status::decode(body).map_err(|_| malformed("an undecodable error"))?;
+            return Err(ClientError::Answered(status_failure(&s)));
+        }
+        if f == u64::from(field) {
+            found = Some(body);
+        }
+    }
+    found
+        .map(Bytes::copy_from_slice)
+        .ok_or_else(|| malformed(&format!("no field {field} in the EnvironmentResponse")))
+}
+
+/// An in-band `google.rpc.Status`, with the core's error kind when a detail names one.
+pub fn status_failure(s: &crate::gen::google::rpc::Status) -> Failure {
+    let kind = s.details.iter().filter(|d| d.type_url == KIND_TYPE_URL).find_map(|d| {
+        let mut w = Wire { buf: &d.value };
+        while !w.done() {
+            let (f, wt) = w.key().ok()?;
+            if f == 1 && wt == 2 {
+                return std::str::from_utf8(w.bytes().ok()?).ok().and_then(formation_core::Kind::from_name);
+            }
+            w.skip(wt).ok()?;
+        }
+        None
+    });
+    Failure { code: Code::from_i32(s.code), message: s.message.clone(), kind }
+}
+
+/// Where an observation goes: a slice of the caller's buffer of its dtype.
+pub enum Dest<'a> {
+    F32(&'a mut [f32]),
+    F64(&'a mut [f64]),
+    Bool(&'a mut [bool]),
+    U32(&'a mut [u32]),
+}
+
+impl Dest<'_> {
+    fn len(&self) -> usize {
+        match self {
+            Dest::F32(d) => d.len(),
+            Dest::F64(d) => d.len(),
+            Dest::Bool(d) => d.len(),
+            Dest::U32(d) => d.len(),
+        }
+    }
+    /// The `Tensor` payload field of this dtype.
+    fn field(&self) -> u64 {
+        match self {
+            Dest::F32(_) => 1,
+            Dest::F64(_) => 2,
+            Dest::U32(_) => 7,
+            Dest::Bool(_) => 9,
+        }
+    }
+
+    /// Copies an `XArray` message's values (packed, in one or more runs, or one by one).
+    fn fill(&mut self, name: &str, array: &[u8]) -> Result<()> {
+        let want = self.len();
+        let mut at = 0usize;
+        let mut w = Wire { buf: array };
+        let short = || malformed(&format!("observation {name}: more values than its {want}"));
+        while !w.done() {
+            let (f, wt) = w.key()?;
+            if f != 1 {
+                w.skip(wt)?;
+                continue;
+            }
+            match (&mut *self, wt) {
+                (Dest::F32(d), 2) => at = copy_fixed(d, at, w.bytes()?).ok_or_else(short)?,
+                (Dest::F64(d), 2) => at = copy_fixed(d, at, w.bytes()?).ok_or_else(short)?,
+                (Dest::F32(d), 5) => {
+                    *d.get_mut(at).ok_or_else(short)? = f32::from_le_bytes(w.take(4)?.try_into().unwrap_or_default());
+                    at += 1;
+                }
+                (Dest::F64(d), 1) => {
+                    *d.get_mut(at).ok_or_else(short)? = f64::from_le_bytes(w.take(8)?.try_into().unwrap_or_default());
+                    at += 1;
+                }
+                (Dest::Bool(d), 2) => {
+                    let mut p = Wire { buf: w.bytes()? };
+                    while !p.done() {
+                        *d.get_mut(at).ok_or_else(short)? = p.varint()? != 0;
+                        at += 1;
+                    }
+                }
+                (Dest::U32(d), 2) => {
+                    let mut p = Wire { buf: w.bytes()? };
+                    while !p.done() {
+                        *d.get_mut(at).ok_or_else(short)? = p.varint()? as u32;
+                        at += 1;
+                    }
+                }
+                (Dest::Bool(d), 0) => {
+                    *d.get_mut(at).ok_or_else(short)? = w.varint()? != 0;
+                    at += 1;
+                }
+                (Dest::U32(d), 0) => {
+                    *d.get_mut(at).ok_or_else(short)? = w.varint()? as u32;
+                    at += 1;
+                }
+                _ => return Err(malformed(&format!("observation {name}: a value of the wrong wire type"))),
+            }
+        }
+        if at != want {
+            return Err(malformed(&format!("observation {name}: {at} values, expected {want}")));
+        }
+        Ok(())
+    }
+}
+
+/// Copies packed little-endian values into `d` from `at`; the new position, or None if they
+/// do not fit (or are not whole values).
+fn copy_fixed<T: bytemuck::Pod>(d: &mut [T], at: usize, raw: &[u8]) -> Option<usize> {
+    let size = std::mem::size_of::<T>();
+    if raw.len() % size != 0 {
+        return None;
+    }
+    let n = raw.len() / size;
+    let dst = d.get_mut(at..at.checked_add(n)?)?;
+    if cfg!(target_endian = "little") {
+        bytemuck::cast_slice_mut::<T, u8>(dst).copy_from_slice(raw);
+    } else {
+        for (x, c) in dst.iter_mut().zip(raw.chunks_exact(size)) {
+            let mut b: Vec<u8> = c.to_vec();
+            b.reverse();
+            *x = bytemuck::pod_read_unaligned(&b);
+        }
+    }
+    Some(at + n)
+}
+
+/// One observation a step reply must carry, and where it goes.
+pub struct Target<'a> {
+    pub uid: u64,
+    pub name: &'a str,
+    pub dest: Dest<'a>,
+}
+
+/// Decodes a `StepResponse` (the payload bytes) into `targets`; returns its state. Every
+/// target must be in the reply, with its dtype and its number of values.
+pub fn decode_step(step: &[u8], targets: &mut [Target<'_>]) -> Result<i32> {
+    let mut state = 0i32;
+    let mut filled = 0usize;
+    let mut w = Wire { buf: step };
+    while !w.done() {
+        let (f, wt) = w.key()?;
+        match (f, wt) {
+            (1, 0) => state = w.varint()? as i32,
+            (2, 2) => {
+                let mut e = Wire { buf: w.bytes()? };
+                let (mut uid, mut tensor) = (0u64, &[][..]);
+                while !e.done() {
+                    match e.key()? {
+                        (1, 0) => uid = e.varint()?,
+                        (2, 2) => tensor = e.bytes()?,
+                        (_, wt) => e.skip(wt)?,
+                    }
+                }
+                let Some(t) = targets.iter_mut().find(|t| t.uid == uid) else { continue };
+                decode_tensor(t, tensor)?;
+                filled += 1;
+            }
+            (_, wt) => w.skip(wt)?,
+        }
+    }
+    if filled < targets.len() {
+        return Err(malformed(&format!("{} of {} requested observations", filled, targets.len())));
+    }
+    Ok(state)
+}
+
+fn decode_tensor(t: &mut Target<'_>, tensor: &[u8]) -> Result<()> {
+    let mut w = Wire { buf: tensor };
+    let mut seen = false;
+    while !w.done() {
+        let (f, wt) = w.key()?;
+        if (1..=11).contains(&f) {
+            if f != t.dest.field() || wt != 2 {
+                return Err(malformed(&format!("observation {}: another dtype than its spec's", t.name)));
+            }
+            let name = t.name;
+            t.dest.fill(name, w.bytes()?)?;
+            seen = true;
+        } else {
+            w.skip(wt)?;
+        }
+    }
+    if !seen && t.dest.len() > 0 {
+        return Err(malformed(&format!("observation {}: no values", t.name)));
+    }
+    Ok(())
+}
+
+/// A setting or reset value as a `Tensor`.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Value {
+    Int(i64),
+    Float(f64),
+    Bool(bool),
+    Str(String),
+    Ints(Vec<i64>),
+    Floats(Vec<f64>),
+    Uints(Vec<u64>),
+    Bools(Vec<bool>),
+}
+
+impl Value {
+    pub fn tensor(&self) -> pb::Tensor {
+        use pb::tensor::{BoolArray, DoubleArray, Int64Array, Payload as P, StringArray, Uint64Array};
+        let (payload, shape) = match self {
+            Value::Int(v) => (P::Int64s(Int64Array { array: vec![*v] }), vec![]),
+            Value::Float(v) => (P::Doubles(DoubleArray { array: vec![*v] }), vec![]),
+            Value::Bool(v) => (P::Bools(BoolArray { array: vec![*v] }), vec![]),
+            Value::Str(v) => (P::Strings(StringArray { array: vec![v.clone()] }), vec![]),
+            Value::Ints(v) => (P::Int64s(Int64Array { array: v.clone() }), vec![v.len() as i32]),
+            Value::Floats(v) => (P::Doubles(DoubleArray { array: v.clone() }), vec![v.len() as i32]),
+            Value::Uints(v) => (P::Uint64s(Uint64Array { array: v.clone() }), vec![v.len() as i32]),
+            Value::Bools(v) => (P::Bools(BoolArray { array: v.clone() }), vec![v.len() as i32]),
+        };
+        pb::Tensor { payload: Some(payload), shape }
+    }
+}
+
+/// A world this connection created and joined.
+pub struct RemoteWorld {
+    conn: Connection,
+    pub world_name: String,
+    /// The core's EnvSpec (JSON), the resolved scenario or family (JSON).
+    pub spec_json: String,
+    pub scenario_json: String,
+    /// B of a batched world, None for a single env.
+    pub num_envs: Option<usize>,
+    /// Observation uid by name.
+    pub uids: HashMap<String, u64>,
+    action_shape: Vec<i32>,
+    bounds: (f32, f32),
+    closed: bool,
+}
+
+impl RemoteWorld {
+    /// Connects, creates a world with `settings` and joins it.
+    pub async fn create(address: &str, opts: &ConnectOptions, settings: &[(String, Value)]) -> Result<RemoteWorld> {
+        let mut conn = Connection::open(address, opts).await?;
+        let settings = settings.iter().map(|(k, v)| (k.clone(), v.tensor())).collect();
+        let body = conn.exchange(Req::CreateWorld(pb::CreateWorldRequest { settings }), 1).await?;
+        let world_name = pb::CreateWorldResponse::decode(body).map_err(|_| malformed("CreateWorld"))?.world_name;
+        let body = conn
+            .exchange(Req::JoinWorld(pb::JoinWorldRequest { world_name: world_name.clone(), settings: HashMap::new() }), 2)
+            .await?;
+        let specs = pb::JoinWorldResponse::decode(body).map_err(|_| malformed("JoinWorld"))?.specs.unwrap_or_default();
+        let uids = specs.observations.iter().map(|(&uid, s)| (s.name.clone(), uid)).collect();
+        let action = specs.actions.get(&1).ok_or_else(|| malformed("no action uid 1 in the specs"))?;
+        let action_shape = action.shape.clone();
+        let mut world = RemoteWorld {
+            conn,
+            world_name,
+            spec_json: String::new(),
+            scenario_json: String::new(),
+            num_envs: None,
+            uids,
+            action_shape,
+            bounds: (-1.0, 1.0),
+            closed: false,
+        };
+        world.spec_json = world.read_string("spec").await?;
+        world.scenario_json = world.read_string("scenario").await?;
+        let b = world.read_int("num_envs").await?;
+        world.num_envs = (b > 0).then_some(b as usize);
+        let spec: serde_json::Value =
+            serde_json::from_str(&world.spec_json).map_err(|_| malformed("the spec property is not JSON"))?;
+        let bound = |k: &str, d: f32| spec["action"][k].as_f64().map_or(d, |x| x as f32);
+        world.bounds = (bound("low", -1.0), bound("high", 1.0));
+        Ok(world)
+    }
+
+    /// The server's address.
+    pub fn address(&self) -> &str {
+        self.conn.address()
+    }
+
+    async fn read(&mut self, key: &str) -> Result<pb::Tensor> {
+        let req = props::PropertyRequest {
+            payload: Some(props::property_request::Payload::ReadProperty(props::ReadPropertyRequest {
+                key: key.to_string(),
+            })),
+        };
+        let any = prost_types::Any { type_url: PROPERTY_REQUEST.into(), value: req.encode_to_vec() };
+        let body = self.conn.exchange(Req::Extension(any), 15).await?;
+        let any = prost_types::Any::decode(body).map_err(|_| malformed("a property reply"))?;
+        let resp = props::PropertyResponse::decode(any.value.as_slice()).map_err(|_| malformed("a property reply"))?;
+        match resp.payload {
+            Some(props::property_response::Payload::ReadProperty(r)) => Ok(r.value.unwrap_or_default()),
+            _ => Err(malformed("a property reply without a value")),
+        }
+    }
+
+    async fn read_string(&mut self, key: &str) -> Result<String> {
+        match self.read(key).await?.payload {
+            Some(pb::tensor::Payload::Strings(s)) if s.array.len() == 1 => Ok(s.array[0].clone()),
+            _ => Err(malformed(&format!("property {key} is not a string"))),
+        }
+    }
+
+    async fn read_int(&mut self, key: &str) -> Result<i64> {
+        match self.read(key).await?.payload {
+            Some(pb::tensor::Payload::Int64s(s)) if s.array.len() == 1 => Ok(s.array[0]),
+            _ => Err(malformed(&format!("property {key} is not an integer"))),
+        }
+    }
+
+    fn step_request(actions: Option<pb::Tensor>, requested: &[u64]) -> Bytes {
+        let actions = actions.into_iter().map(|t| (1, t)).collect();
+        let step = pb::StepRequest { actions, requested_observations: requested.to_vec() };
+        pb::EnvironmentRequest { payload: Some(Req::Step(step)) }.encode_to_vec().into()
+    }
+
+    /// Sends a reset (env b seeded `seeds[b]`, where `mask`) and the step that returns its
+    /// observations; [`RemoteWorld::recv_reset`] takes both replies.
+    pub fn send_reset(&mut self, seeds: Option<&[u64]>, mask: Option<&[bool]>, requested: &[u64]) -> Result<()> {
+        let mut settings = HashMap::new();
+        if let Some(s) = seeds {
+            let v = match self.num_envs {
+                None => pb::Tensor {
+                    payload: Some(pb::tensor::Payload::Uint64s(pb::tensor::Uint64Array { array: s.to_vec() })),
+                    shape: vec![],
+                },
+                Some(_) => Value::Uints(s.to_vec()).tensor(),
+            };
+            settings.insert("seed".to_string(), v);
+        }
+        if let Some(m) = mask {
+            settings.insert("mask".to_string(), Value::Bools(m.to_vec()).tensor());
+        }
+        let reset = pb::EnvironmentRequest { payload: Some(Req::Reset(pb::ResetRequest { settings })) };
+        self.conn.send(reset.encode_to_vec().into())?;
+        self.conn.send(Self::step_request(None, requested))
+    }
+
+    /// The replies to [`RemoteWorld::send_reset`]: the observations' step, as payload bytes.
+    pub async fn recv_reset(&mut self, deadline: Instant) -> Result<Bytes> {
+        let reset = self.conn.recv(deadline).await?;
+        let step = self.conn.recv(deadline).await?;
+        payload(&reset, 4)?;
+        payload(&step, 3)
+    }
+
+    /// Sends a step with `actions` (this world's envs x k x 2), clipped to the action box and
+    /// sent as the action spec's FLOAT, as the in-process env clips.
+    pub fn send_step(&mut self, actions: &[f64], requested: &[u64], scratch: &mut Vec<f32>) -> Result<()> {
+        let (lo, hi) = self.bounds;
+        scratch.clear();
+        scratch.extend(actions.iter().map(|&a| (a as f32).clamp(lo, hi)));
+        let tensor = pb::Tensor {
+            payload: Some(pb::tensor::Payload::Floats(pb::tensor::FloatArray { array: std::mem::take(scratch) })),
+            shape: self.action_shape.clone(),
+        };
+        let bytes = Self::step_request(Some(tensor), requested);
+        self.conn.send(bytes)
+    }
+
+    /// The reply to a step, as the `StepResponse`'s bytes.
+    pub async fn recv_step(&mut self, deadline: Instant) -> Result<Bytes> {
+        let reply = self.conn.recv(deadline).await?;
+        payload(&reply, 3)
+    }
+
+    /// The deadline of replies to requests sent now.
+    pub fn deadline(&self) -> Instant {
+        self.conn.deadline()
+    }
+
+    /// Leaves and destroys the world; errors are the caller's to ignore (the server frees a
+    /// gone client's worlds anyway).
+    pub async fn close(&mut self) -> Result<()> {
+        if std::mem::replace(&mut self.closed, true) {
+            return Ok(());
+        }
+        self.conn.exchange(Req::LeaveWorld(pb::LeaveWorldRequest {}), 6).await?;
+        let name = self.world_name.clone();
+        self.conn.exchange(Req::DestroyWorld(pb::DestroyWorldRequest { world_name: name }), 7).await.map(|_| ())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::tensor::wire;
+
+    #[test]
+    fn step_replies_decode_into_buffers_packed_or_not() {
+        // What the server writes.
+        let mut raw = vec![];
+        wire::observation::<f32>(1, &[2, 2], &[1.0, -2.5, 3.0, f32::MIN_POSITIVE], &mut raw);
+        wire::observation::<bool>(4, &[3], &[true, false, true], &mut raw);
+        wire::observation::<u32>(7, &[], &[300], &mut raw);
+        wire::observation::<f64>(9, &[2], &[0.1, -1e300], &mut raw);
+        let reply = wire::step_response(2, &raw);
+        let step = payload(&reply, 3).unwrap();
+        let (mut a, mut b, mut c, mut d) = ([0f32; 4], [false; 3], [0u32; 1], [0f64; 2]);
+        let mut targets = [
+            Target { uid: 9, name: "d", dest: Dest::F64(&mut d) },
+            Target { uid: 1, name: "a", dest: Dest::F32(&mut a) },
+            Target { uid: 4, name: "b", dest: Dest::Bool(&mut b) },
+            Target { uid: 7, name: "c", dest: Dest::U32(&mut c) },
+        ];
+        assert_eq!(decode_step(&step, &mut targets).unwrap(), 2);
+        assert_eq!((a, b, c, d), ([1.0, -2.5, 3.0, f32::MIN_POSITIVE], [true, false, true], [300], [0.1, -1e300]));
+
+        // Unpacked values, as another encoder may write them, in a prost-built reply.
+        let mut arr = vec![];
+        for x in [0.5f32, 7.0] {
+            arr.push(0x0d); // field 1, fixed32
+            arr.extend_from_slice(&x.to_le_bytes());
+        }
+        let mut tensor = vec![0x0a];
+        wire::varint(arr.len() as u64, &mut tensor);
+        tensor.extend_from_slice(&arr);
+        let mut entry = vec![0x08, 5, 0x12];
+        wire::varint(tensor.len() as u64, &mut entry);
+        entry.extend_from_slice(&tensor);
+        let mut step = vec![0x12];
+        wire::varint(entry.len() as u64, &mut step);
+        step.extend_from_slice(&entry);
+        let mut e = [0f32; 2];
+        decode_step(&step, &mut [Target { uid: 5, name: "e", dest: Dest::F32(&mut e) }]).unwrap();
+        assert_eq!(e, [0.5, 7.0]);
+    }
+
+    #[test]
+    fn wrong_replies_are_errors_not_panics() {
+        let mut raw = vec![];
+        wire::observation::<f32>(1, &[3], &[1.0, 2.0, 3.0], &mut raw);
+        let step = payload(&wire::step_response(1, &raw), 3).unwrap();
+        // Too few slots, a different dtype, a missing observation, truncated bytes.
+        let mut two = [0f32; 2];
+        assert!(decode_step(&step, &mut [Target { uid: 1, name: "a", dest: Dest::F32(&mut two) }]).is_err());
+        let mut four = [0f32; 4];
+        assert!(decode_step(&step, &mut [Target { uid: 1, name: "a", dest: Dest::F32(&mut four) }]).is_err());
+        let mut f64s = [0f64; 3];
+        assert!(decode_step(&step, &mut [Target { uid: 1, name: "a", dest: Dest::F64(&mut f64s) }]).is_err());
+        let mut other = [0f32; 3];
+        assert!(decode_step(&step, &mut [Target { uid: 2, name: "b", dest: Dest::F32(&mut other) }]).is_err());
+        for cut in 1..step.len() {
+            let mut three = [0f32; 3];
+            let r = decode_step(&step[..cut], &mut [Target { uid: 1, name: "a", dest: Dest::F32(&mut three) }]);
+            assert!(r.is_err(), "cut at {cut}");
+        }
+    }
+
+    #[test]
+    fn in_band_errors_keep_code_message_and_kind() {
+        let f = Failure::core(&formation_core::Error::Action { path: "agent_0".into(), message: "bad".into() });
+        let reply = pb::EnvironmentResponse { payload: Some(pb::environment_response::Payload::Error(f.to_status())) }
+            .encode_to_vec();
+        assert_eq!(payload(&reply, 3), Err(ClientError::Answered(f)));
+        let plain = Failure::not_found("world \"x\" does not exist");
+        let reply = pb::EnvironmentResponse { payload: Some(pb::environment_response::Payload::Error(plain.to_status())) }
+            .encode_to_vec();
+        assert_eq!(payload(&reply, 3), Err(ClientError::Answered(plain)));
+    }
+}
