@@ -200,7 +200,7 @@ def test_cli_bench_writes_rows_summary_and_plots(tmp_path, capsys):
         "trajectories_random_sparse_v0.png",
     ]:
         assert (out / f).stat().st_size > 0, f
-    rows = list(csv.DictReader(open(out / "rows.csv")))
+    rows = list(csv.DictReader((out / "rows.csv").read_text().splitlines()))
     assert [r["controller"] for r in rows] == ["paper", "zero", "paper", "zero"]
     assert json.loads((out / "config.json").read_text())["episodes"] == 2
     assert "| random_sparse_v0 | zero | 2 |" in capsys.readouterr().out
@@ -218,7 +218,7 @@ def test_paper_no_diffusion_needs_the_error_controlled_integrator():
     assert sc.to_dict()["sim"]["integrator"] == "dopri5"
     exact = fg.simulate(sc, controller="paper_no_diffusion")
     assert exact.metrics["collisions"] == [] and exact.metrics["min_clearance_overall"] > 0.4
-    # RK4 everywhere: the exact free-space steps (issue 13) would take over away from the annuli.
+    # RK4 everywhere: the exact free-space steps would take over away from the annuli.
     rk4 = fg.simulate(sc, controller="paper_no_diffusion", sim={"integrator": "rk4", "exact_free_space": False})
     assert len(rk4.metrics["collisions"]) > 0
 
@@ -241,7 +241,7 @@ def test_cli_runs_a_python_policy_named_as_module_and_function(tmp_path, monkeyp
         ]
     )
     assert rc == 0
-    rows = list(csv.DictReader(open(out / "rows.csv")))
+    rows = list(csv.DictReader((out / "rows.csv").read_text().splitlines()))
     assert [r["controller"] for r in rows] == ["zero", "still+cbf"]
     # Standing still under the CBF shield is standing still.
     assert rows[0]["path_length"] == rows[1]["path_length"] == "0.0"
@@ -276,7 +276,7 @@ def test_paper_no_diffusion_with_dopri5_is_the_converged_sliding_solution():
     assert fine[0] > 1.5 * dp
 
 
-# --- streaming, resume, interruption (issue 12, items 5 and 6) -------------------------------
+# --- streaming, resume, interruption ----------------------------------------------------------
 
 
 def journal_rows(out) -> list[dict]:
@@ -448,7 +448,7 @@ def test_bench_settings_are_option_errors_with_their_name():
         bench.run(["corridor_v0"], [bench.PolicyController("p", zero_policy, shield="cbff")], episodes=1)
 
 
-# --- policies trained on a family env (issue 11, item 2) -------------------------------------
+# --- policies trained on a family env ---------------------------------------------------------
 
 
 def test_a_policy_trained_on_a_family_env_is_evaluated_in_that_env():
