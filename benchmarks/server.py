@@ -1,33 +1,41 @@
-"""formation-server over loopback: step round trips, the remote faces' cost and throughput,
-fairness between clients, and the memory of idle worlds, each with a same-run baseline.
+"""formation-server over loopback: step round trips through the Rust client and dm_env_rpc's
+grpcio client, the remote faces' cost and throughput, pipelined steps, two servers behind one
+client, fairness between clients and the memory of idle worlds, each beside same-run baselines.
 
 Usage:
     pip install ".[remote]"
-    python benchmarks/server.py            # about 2 minutes on 2 cores
+    python benchmarks/server.py            # about 3 minutes on 2 cores
     python benchmarks/server.py --quick    # shorter runs
     python benchmarks/server.py --awake    # every core kept busy by idle-priority loops (class Awake)
     python benchmarks/server.py --binary target/release/formation-server   # the standalone binary
 Writes benchmarks/results/server.json (``--out``) and prints the Markdown table.
 
-The server runs in a separate process: by default ``formation_gym.serve`` of this extension
+The servers run in separate processes: by default ``formation_gym.serve`` of this extension
 module, so that the remote and the in-process figures come from one build of the core (the
 standalone binary may have been built from other sources); ``--binary`` runs that instead.
 
-Measured (server in a separate process, 127.0.0.1, paper_fig1_v0, N = 3, default integrator;
-best of 3 runs for the latencies; the machine's other load is not controlled, its load average
-is recorded at the start and the end):
-- raw step round trip: dm_env_rpc's ``Connection.send(StepRequest)``, every observation
-  requested, p50 / p99; baseline: a do-nothing grpcio Python server in another process that
-  answers every request with the same (canned) StepResponse;
-- ``formation_gym.remote.parallel_env`` step (dicts and infos included) vs the in-process one;
+Measured (127.0.0.1, paper_fig1_v0, N = 3, default settings; best of 3 runs for the latencies;
+the machine's other load is not controlled, its load average is recorded at the start and the
+end):
+- raw step round trip of a single-env world, every observation: the Rust client
+  (``_core.RemoteCore.step``, the reply decoded into its arrays) and dm_env_rpc's
+  ``Connection.send(StepRequest)`` (grpcio), p50 / p99; the floor: a raw TCP round trip of the
+  same bytes between two processes;
+- ``formation_gym.remote.parallel_env`` step (dicts and infos included), both clients, vs the
+  in-process one;
 - ``formation_gym.remote.BatchEnv`` agent-steps/s vs the in-process ``BatchEnv`` at B = 64,
   1024, 4096 (all cores on both sides), fetching every output (the drop-in default, bit for bit
-  the local infos) and a training subset (``infos=["success"]``: obs, reward, terminated,
-  truncated, success); the three are run in alternating slices so that load changes hit all;
+  the local infos) and the training outputs (``infos=["success"]``: obs, reward, terminated,
+  truncated, success), through both clients, run in alternating slices so that load changes
+  hit all; the floor: the in-process step plus a raw TCP round trip carrying the reply's bytes;
+- a pipelined loop at B = 1024 (``step_async``, 0.5 ms of waiting as for a policy on an
+  accelerator, ``step_wait``) against the synchronous loop with the same wait, in process and
+  remote (training outputs);
+- the training outputs' throughput of one client over two servers (B split in halves) against
+  one server; a 2-core machine runs both servers and the client on the same two cores, so it
+  cannot show scaling: the figure says what sharding costs, not what it gains;
 - fairness: a single-env client's step p99 while another client steps B = 4096 back to back;
 - RSS of the server with 100 idle joined single-env worlds (one connection each).
-- the floor of the batched ratio over this loopback: the in-process step plus a raw TCP round
-  trip between two Python processes that carries the reply's bytes.
 """
 
 from __future__ import annotations
@@ -70,26 +78,6 @@ RAW_TCP_PEER = textwrap.dedent(
     """
 )
 
-CANNED_SERVER = textwrap.dedent(
-    """
-    import sys, time
-    from concurrent import futures
-    import grpc
-    from dm_env_rpc.v1 import dm_env_rpc_pb2 as pb, dm_env_rpc_pb2_grpc as pbg
-    reply = pb.EnvironmentResponse.FromString(bytes.fromhex(sys.argv[1]))
-    class Canned(pbg.EnvironmentServicer):
-        def Process(self, requests, context):
-            for _ in requests:
-                yield reply
-    server = grpc.server(futures.ThreadPoolExecutor(max_workers=4))
-    pbg.add_EnvironmentServicer_to_server(Canned(), server)
-    port = server.add_insecure_port("127.0.0.1:0")
-    server.start()
-    print(port, flush=True)
-    server.wait_for_termination()
-    """
-)
-
 
 def percentiles(ts: list[float]) -> tuple[float, float]:
     a = np.asarray(ts) * 1e6
@@ -116,31 +104,9 @@ def raw_round_trips(conn, n: int, pb, tu) -> tuple[float, float]:
     return percentiles(ts)
 
 
-def canned_round_trips(reply_bytes: bytes, n: int, pb, tu) -> tuple[float, float]:
-    from formation_gym.remote import connect
-
-    proc = subprocess.Popen([sys.executable, "-c", CANNED_SERVER, reply_bytes.hex()], stdout=subprocess.PIPE, text=True)
-    try:
-        assert proc.stdout is not None
-        port = int(proc.stdout.readline())
-        conn = connect(f"127.0.0.1:{port}")
-        req = pb.StepRequest(actions={1: tu.pack_tensor(np.zeros((3, 2), np.float32))})
-        ts = []
-        for _ in range(n):
-            t0 = time.perf_counter()
-            conn.send(req)
-            ts.append(time.perf_counter() - t0)
-        conn.close()
-        return percentiles(ts)
-    finally:
-        proc.kill()
-        proc.wait()
-        if proc.stdout is not None:
-            proc.stdout.close()
-
-
-def raw_tcp_transfer_s(sizes: list[int], n: int = 40) -> dict[int, float]:
-    """Median seconds for a raw TCP request of 8 bytes and a reply of each size, two processes."""
+def raw_tcp_transfer_s(sizes: list[int], n: int = 40, p99: bool = False) -> dict[int, Any]:
+    """Median seconds (``p99``: p50 and p99, us) for a raw TCP request of 8 bytes and a reply of
+    each size, two processes."""
     import socket
     import struct
 
@@ -160,7 +126,7 @@ def raw_tcp_transfer_s(sizes: list[int], n: int = 40) -> dict[int, float]:
                 while got < size:
                     got += s.recv_into(buf[got:], size - got)
                 ts.append(time.perf_counter() - t0)
-            out[size] = float(np.median(ts))
+            out[size] = percentiles(ts) if p99 else float(np.median(ts))
         s.close()
         return out
     finally:
@@ -195,24 +161,39 @@ class Awake:
             p.wait()
 
 
-def step_reply(conn, pb, tu) -> bytes:
-    """A real StepResponse (every observation) of the server, for the canned baseline."""
+def rust_round_trips(addr: str, n: int) -> tuple[float, float]:
+    """The Rust client's step of a single-env world, every observation decoded into its arrays."""
+    from formation_gym import _core
+
+    core = _core.RemoteCore([addr], {"scenario": SCENARIO})
+    core.reset(None, None)
+    a = np.zeros((1, 3, 2))
+    ts = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        core.step(a)
+        ts.append(time.perf_counter() - t0)
+    core.close()
+    return percentiles(ts)
+
+
+def step_reply_bytes(conn, pb, tu) -> int:
+    """The size of a single-env world's StepResponse with every observation."""
     world = conn.send(pb.CreateWorldRequest(settings={"scenario": tu.pack_tensor(SCENARIO)})).world_name
     specs = conn.send(pb.JoinWorldRequest(world_name=world)).specs
     conn.send(pb.StepRequest())
-    stream = conn._stream
-    stream.write(
+    reply = conn.exchange(
         pb.EnvironmentRequest(
             step=pb.StepRequest(
                 actions={1: tu.pack_tensor(np.zeros((3, 2), np.float32))},
                 requested_observations=list(specs.observations),
             )
-        )
+        ),
+        "step",
     )
-    reply = stream.read()
     conn.send(pb.LeaveWorldRequest())
     conn.send(pb.DestroyWorldRequest(world_name=world))
-    return reply.SerializeToString()
+    return len(reply.SerializeToString())
 
 
 def parallel_env_steps(env, n: int) -> tuple[float, float]:
@@ -229,9 +210,21 @@ def parallel_env_steps(env, n: int) -> tuple[float, float]:
     return percentiles(ts)
 
 
-def batch_rates(envs: dict, b: int, seconds: float, slices: int = 6) -> dict[str, float]:
+def wait_for(seconds: float) -> None:
+    """Sleeps until ``seconds`` from now (the CPU free, as for a policy on an accelerator)."""
+    end = time.perf_counter() + seconds
+    while True:
+        left = end - time.perf_counter()
+        if left <= 0:
+            return
+        time.sleep(left)
+
+
+def batch_rates(envs: dict, b: int, seconds: float, slices: int = 6, wait: float | None = None) -> dict[str, float]:
     """Agent-steps/s of back-to-back steps of each env, run in alternating slices (random
-    actions made before the clock)."""
+    actions made before the clock). ``wait``: each step is followed by that many seconds of
+    waiting, and an env whose name ends in ``_pipelined`` waits between ``step_async`` and
+    ``step_wait`` instead."""
     acts = np.random.default_rng(0).uniform(-1, 1, (4, b, 3, 2)).astype(np.float32)
     steps = dict.fromkeys(envs, 0)
     spent = dict.fromkeys(envs, 0.0)
@@ -241,8 +234,16 @@ def batch_rates(envs: dict, b: int, seconds: float, slices: int = 6) -> dict[str
     for _ in range(slices):
         for name, env in envs.items():
             n, t0 = 0, time.perf_counter()
+            piped = name.endswith("_pipelined")
             while time.perf_counter() - t0 < seconds / slices:
-                env.step(acts[n % 4])
+                if piped:
+                    env.step_async(acts[n % 4])
+                    wait_for(wait or 0.0)
+                    env.step_wait()
+                else:
+                    env.step(acts[n % 4])
+                    if wait:
+                        wait_for(wait)
                 n += 1
             spent[name] += time.perf_counter() - t0
             steps[name] += n
@@ -308,6 +309,7 @@ def main() -> None:
     }
     # The Python server's world limit is the default 64: the idle-world check uses 100 worlds.
     server_cm = remote.LocalServer("--max-worlds", "200", binary=args.binary) if args.binary else None
+    server_cm2 = remote.LocalServer(binary=args.binary) if args.binary else None
     with Awake(args.awake), server_cm or PythonServer() as server:
         addr = server.address
         # 100 idle joined worlds, one connection each, first: a server that has held big worlds
@@ -323,46 +325,101 @@ def main() -> None:
             e.close()
         res["idle_100_worlds_rss_mb"] = (after - before) / 1024
         conn = remote.connect(addr)
-        reply = step_reply(conn, pb, tu)
-        rust = best_of([raw_round_trips(conn, n, pb, tu) for _ in range(3)])
+        reply_bytes = step_reply_bytes(conn, pb, tu)
+        grpcio = best_of([raw_round_trips(conn, n, pb, tu) for _ in range(3)])
         conn.close()
-        canned = best_of([canned_round_trips(reply, n, pb, tu) for _ in range(3)])
-        res["raw_step_us"] = {"p50": rust[0], "p99": rust[1], "reply_bytes": len(reply)}
-        res["canned_grpcio_python_us"] = {"p50": canned[0], "p99": canned[1]}
+        rust = best_of([rust_round_trips(addr, n) for _ in range(3)])
+        tcp = best_of([raw_tcp_transfer_s([reply_bytes], n, p99=True)[reply_bytes] for _ in range(3)])
+        res["raw_step_us"] = {
+            "rust_p50": rust[0],
+            "rust_p99": rust[1],
+            "grpcio_p50": grpcio[0],
+            "grpcio_p99": grpcio[1],
+            "raw_tcp_p50": tcp[0],
+            "raw_tcp_p99": tcp[1],
+            "reply_bytes": reply_bytes,
+        }
 
-        env = remote.parallel_env(addr, SCENARIO)
-        rp = best_of([parallel_env_steps(env, n) for _ in range(3)])
-        env.close()
+        steps: dict[str, tuple[float, float]] = {}
+        for client in ("rust", "grpcio"):
+            env = remote.parallel_env(addr, SCENARIO, client=client)
+            steps[client] = best_of([parallel_env_steps(env, n) for _ in range(3)])
+            env.close()
         lp = best_of([parallel_env_steps(fg.parallel_env(SCENARIO), n) for _ in range(3)])
-        res["parallel_env_step_us"] = {"remote_p50": rp[0], "remote_p99": rp[1], "local_p50": lp[0], "local_p99": lp[1]}
+        res["parallel_env_step_us"] = {
+            "rust_p50": steps["rust"][0],
+            "rust_p99": steps["rust"][1],
+            "grpcio_p50": steps["grpcio"][0],
+            "grpcio_p99": steps["grpcio"][1],
+            "local_p50": lp[0],
+            "local_p99": lp[1],
+        }
 
         res["batch_agent_steps_per_s"] = {}
         for b in (64, 1024, 4096):
             envs: dict[str, Any] = {
                 "local": fg.BatchEnv(SCENARIO, b),
-                "remote": remote.BatchEnv(addr, SCENARIO, b),
-                "remote_subset": remote.BatchEnv(addr, SCENARIO, b, infos=TRAINING_INFOS),
+                "rust": remote.BatchEnv(addr, SCENARIO, b),
+                "rust_training": remote.BatchEnv(addr, SCENARIO, b, infos=TRAINING_INFOS),
+                "grpcio": remote.BatchEnv(addr, SCENARIO, b, client="grpcio"),
+                "grpcio_training": remote.BatchEnv(addr, SCENARIO, b, infos=TRAINING_INFOS, client="grpcio"),
             }
-            rates = batch_rates(envs, b, 3 * secs)
-            sizes = {k: sum(a.nbytes for a in envs[k].outputs.values()) for k in ("remote", "remote_subset")}
-            envs["remote"].close()
-            envs["remote_subset"].close()
+            rates = batch_rates(envs, b, 2 * secs)
+            sizes = {k: sum(a.nbytes for a in envs[k].outputs.values()) for k in ("rust", "rust_training")}
+            for k, e in envs.items():
+                if k != "local":
+                    e.close()
             loc = rates["local"]
-            # The best ratio any transport could reach here: the in-process step plus a raw TCP
+            # The best rate any transport could reach here: the in-process step plus a raw TCP
             # round trip that carries the reply's bytes.
-            tcp = raw_tcp_transfer_s(list(sizes.values()))
+            tcp_s = raw_tcp_transfer_s(list(sizes.values()))
             t_local = b * 3 / loc
-            res["batch_agent_steps_per_s"][str(b)] = {
-                **rates,
-                "ratio": rates["remote"] / loc,
-                "ratio_subset": rates["remote_subset"] / loc,
-                "reply_bytes": sizes["remote"],
-                "reply_bytes_subset": sizes["remote_subset"],
-                "raw_tcp_s": tcp[sizes["remote"]],
-                "raw_tcp_s_subset": tcp[sizes["remote_subset"]],
-                "tcp_floor_ratio": t_local / (t_local + tcp[sizes["remote"]]),
-                "tcp_floor_ratio_subset": t_local / (t_local + tcp[sizes["remote_subset"]]),
-            }
+            floor = {k: b * 3 / (t_local + tcp_s[sizes[k]]) for k in sizes}
+            row: dict[str, Any] = {**rates, "reply_bytes": sizes["rust"]}
+            row["reply_bytes_training"] = sizes["rust_training"]
+            row["raw_tcp_s"] = tcp_s[sizes["rust"]]
+            row["raw_tcp_s_training"] = tcp_s[sizes["rust_training"]]
+            row["floor"] = floor["rust"]
+            row["floor_training"] = floor["rust_training"]
+            for k in ("rust", "grpcio"):
+                row[f"{k}_vs_local"] = rates[k] / loc
+                row[f"{k}_training_vs_local"] = rates[f"{k}_training"] / loc
+                row[f"{k}_vs_floor"] = rates[k] / floor["rust"]
+                row[f"{k}_training_vs_floor"] = rates[f"{k}_training"] / floor["rust_training"]
+            res["batch_agent_steps_per_s"][str(b)] = row
+
+        # Pipelining at B = 1024: 0.5 ms of waiting per step, after the step or while it runs.
+        b = 1024
+        local = fg.BatchEnv(SCENARIO, b)
+        far = remote.BatchEnv(addr, SCENARIO, b, infos=TRAINING_INFOS)
+        envs = {"local": local, "local_pipelined": local, "remote": far, "remote_pipelined": far}
+        rates = batch_rates(envs, b, 2 * secs, wait=0.5e-3)
+        far.close()
+        res["pipelined_b1024_wait_0.5ms_agent_steps_per_s"] = {
+            **rates,
+            "local_speedup": rates["local_pipelined"] / rates["local"],
+            "remote_speedup": rates["remote_pipelined"] / rates["remote"],
+        }
+
+        # Two servers behind one client (training outputs), against one server.
+        with server_cm2 or PythonServer() as server2:
+            addr2 = server2.address
+            res["sharded_training_agent_steps_per_s"] = {}
+            for b in (1024, 4096):
+                envs = {
+                    "one_server": remote.BatchEnv(addr, SCENARIO, b, infos=TRAINING_INFOS),
+                    "two_servers": remote.BatchEnv([addr, addr2], SCENARIO, b, infos=TRAINING_INFOS),
+                    "two_servers_grpcio": remote.BatchEnv(
+                        [addr, addr2], SCENARIO, b, infos=TRAINING_INFOS, client="grpcio"
+                    ),
+                }
+                rates = batch_rates(envs, b, 2 * secs)
+                for e in envs.values():
+                    e.close()
+                res["sharded_training_agent_steps_per_s"][str(b)] = {
+                    **rates,
+                    "ratio": rates["two_servers"] / rates["one_server"],
+                }
 
         # Fairness: a B = 4096 client steps back to back while a single-env client is timed.
         stop = threading.Event()
@@ -395,27 +452,43 @@ def main() -> None:
 def table(r: dict) -> str:
     b = r["batch_agent_steps_per_s"]
     p = r["parallel_env_step_us"]
+    w = r["raw_step_us"]
     rows = [
-        "| measure | formation-server | same-run baseline | target |",
-        "|---|---|---|---|",
-        f"| raw step round trip p50 / p99 | {r['raw_step_us']['p50']:.0f} / {r['raw_step_us']['p99']:.0f} us | "
-        f"grpcio Python do-nothing server {r['canned_grpcio_python_us']['p50']:.0f} / "
-        f"{r['canned_grpcio_python_us']['p99']:.0f} us | <= 150 us / 1 ms, p50 <= 0.8x baseline |",
-        f"| remote parallel_env.step p50 / p99 | {p['remote_p50']:.0f} / {p['remote_p99']:.0f} us | "
-        f"in process {p['local_p50']:.0f} / {p['local_p99']:.0f} us | p50 <= 250 us |",
+        "| measure | Rust client | grpcio client | same-run baseline | target |",
+        "|---|---|---|---|---|",
+        f"| raw step round trip p50 / p99 ({w['reply_bytes']} B reply) | {w['rust_p50']:.0f} / {w['rust_p99']:.0f} us"
+        f" ({w['rust_p50'] / w['grpcio_p50']:.2f}x grpcio) | {w['grpcio_p50']:.0f} / {w['grpcio_p99']:.0f} us | "
+        f"raw TCP {w['raw_tcp_p50']:.0f} / {w['raw_tcp_p99']:.0f} us | p50 <= 120 us and <= 0.5x grpcio, p99 <= 1 ms |",
+        f"| remote parallel_env.step p50 / p99 | {p['rust_p50']:.0f} / {p['rust_p99']:.0f} us "
+        f"(local + {p['rust_p50'] - p['local_p50']:.0f}) | {p['grpcio_p50']:.0f} / {p['grpcio_p99']:.0f} us | "
+        f"in process {p['local_p50']:.0f} / {p['local_p99']:.0f} us | p50 <= local + 120 us |",
     ]
-    for key, target in (("64", 0.2), ("1024", 0.6), ("4096", 0.7)):
+    for key in ("64", "1024", "4096"):
         x = b[key]
+        target = {"64": "", "1024": "; training >= 0.5x local", "4096": "; training >= 0.7x local"}[key]
         rows.append(
-            f"| BatchEnv B={key} agent-steps/s, every output / training subset | {x['remote']:.3g} "
-            f"({x['ratio']:.2f}x) / {x['remote_subset']:.3g} ({x['ratio_subset']:.2f}x) | in process "
-            f"{x['local']:.3g}; raw TCP floor {x['tcp_floor_ratio']:.2f}x / {x['tcp_floor_ratio_subset']:.2f}x "
-            f"({x['reply_bytes'] / 1e6:.2g} / {x['reply_bytes_subset'] / 1e6:.2g} MB in "
-            f"{x['raw_tcp_s'] * 1e3:.2g} / {x['raw_tcp_s_subset'] * 1e3:.2g} ms) | >= {target}x |"
+            f"| BatchEnv B={key} agent-steps/s, every output / training outputs | {x['rust']:.3g} "
+            f"({x['rust_vs_floor']:.2f}x floor, {x['rust_vs_local']:.2f}x local) / {x['rust_training']:.3g} "
+            f"({x['rust_training_vs_floor']:.2f}x floor, {x['rust_training_vs_local']:.2f}x local) | "
+            f"{x['grpcio']:.3g} ({x['grpcio_vs_floor']:.2f}x) / {x['grpcio_training']:.3g} "
+            f"({x['grpcio_training_vs_floor']:.2f}x) | in process {x['local']:.3g}; raw TCP floor {x['floor']:.3g} / "
+            f"{x['floor_training']:.3g} ({x['reply_bytes'] / 1e6:.2g} / {x['reply_bytes_training'] / 1e6:.2g} MB in "
+            f"{x['raw_tcp_s'] * 1e3:.2g} / {x['raw_tcp_s_training'] * 1e3:.2g} ms) | >= 0.85x floor{target} |"
+        )
+    q = r["pipelined_b1024_wait_0.5ms_agent_steps_per_s"]
+    rows.append(
+        f"| pipelined B=1024, 0.5 ms wait: step_async/step_wait vs step | remote {q['remote_pipelined']:.3g} vs "
+        f"{q['remote']:.3g} ({q['remote_speedup']:.2f}x) | - | in process {q['local_pipelined']:.3g} vs "
+        f"{q['local']:.3g} ({q['local_speedup']:.2f}x) | >= 1.3x both |"
+    )
+    for key, x in r["sharded_training_agent_steps_per_s"].items():
+        rows.append(
+            f"| two servers, B={key} training outputs | {x['two_servers']:.3g} ({x['ratio']:.2f}x one server) | "
+            f"{x['two_servers_grpcio']:.3g} | one server {x['one_server']:.3g} | reported (2 cores: no scaling) |"
         )
     f = r["fairness_single_env_under_b4096_us"]
-    rows.append(f"| single-env step p99 while B=4096 steps | {f['p99']:.0f} us | - | <= 10 ms |")
-    rows.append(f"| 100 idle joined worlds | +{r['idle_100_worlds_rss_mb']:.1f} MB RSS | - | <= 100 MB |")
+    rows.append(f"| single-env step p99 while B=4096 steps | {f['p99']:.0f} us | - | - | <= 10 ms |")
+    rows.append(f"| 100 idle joined worlds | +{r['idle_100_worlds_rss_mb']:.1f} MB RSS | - | - | <= 100 MB |")
     la0, la1 = r["load_average_start"][0], r["load_average_end"][0]
     awake = "every core kept busy by idle-priority loops" if r.get("cores_kept_awake") else "idle cores"
     rows.append(f"\nLoad average (1 min) {la0:.1f} at the start, {la1:.1f} at the end; {awake}; server: {r['server']}.")

@@ -219,3 +219,56 @@ def test_ctrl_c_stops_a_long_batch_step_within_a_bounded_time():
     env.reset(seed=0, mask=np.arange(4096) < 10)  # a partial reset does not clear it
     with pytest.raises(fg.PreconditionError):
         env.step(np.zeros((4096, 3, 2)))
+
+
+def test_pipelined_steps_equal_synchronous_steps_bit_for_bit():
+    B = 9
+    sync = fg.BatchEnv("paper_fig2_v0", B, num_threads=2, **OPTS)
+    piped = fg.BatchEnv("paper_fig2_v0", B, num_threads=2, **OPTS)
+    sync.reset(seed=4)
+    piped.reset(seed=4)
+    rng = np.random.default_rng(2)
+    for t in range(200):
+        a = rng.uniform(-1.5, 1.5, (B, 3, 2))
+        want = sync.step(a)
+        if t % 3:
+            piped.step_async(a)
+            got = piped.step_wait()
+        else:
+            got = piped.step(a)
+        for x, y in zip(got[:4], want[:4]):
+            assert x.tobytes() == y.tobytes(), t
+        for k, v in sync.outputs.items():
+            assert piped.outputs[k].tobytes() == v.tobytes(), (t, k)
+        if t == 100:
+            m = rng.random(B) < 0.5
+            sync.reset(seed=list(range(B)), mask=m)
+            piped.reset(seed=list(range(B)), mask=m)
+
+
+def test_outputs_hold_the_previous_step_until_step_wait_and_misuse_is_a_precondition_error():
+    env = fg.BatchEnv("paper_fig1_v0", 64, **OPTS)
+    env.reset(seed=0)
+    env.step(np.full((64, 3, 2), 0.3))
+    before = {k: v.copy() for k, v in env.outputs.items()}
+    with pytest.raises(fg.PreconditionError, match="no step in flight"):
+        env.step_wait()
+    env.step_async(np.full((64, 3, 2), -0.3))
+    for k, v in env.outputs.items():
+        assert np.array_equal(v, before[k]), k  # untouched while the step runs (and after it ends)
+    for call in (lambda: env.step(np.zeros((64, 3, 2))), lambda: env.step_async(np.zeros((64, 3, 2))), env.reset):
+        with pytest.raises(fg.PreconditionError, match="a step is in flight"):
+            call()
+    obs, *_ = env.step_wait()
+    assert obs is env.outputs["obs"] and not np.array_equal(obs, before["obs"])
+    with pytest.raises(fg.PreconditionError, match="no step in flight"):
+        env.step_wait()
+    # Bad actions are refused before anything starts.
+    with pytest.raises(ActionError):
+        env.step_async(np.zeros((64, 3, 3)))
+    bad = np.zeros((64, 3, 2))
+    bad[5, 1, 1] = np.inf
+    with pytest.raises(ActionError, match="env 5, agent_1"):
+        env.step_async(bad)
+        env.step_wait()
+    env.step(np.zeros((64, 3, 2)))

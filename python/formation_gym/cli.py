@@ -180,6 +180,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         "residual_gate",
         "learning_rate",
         "n_steps",
+        "env_address",
     ):
         v = getattr(args, name)
         if v is not None:
@@ -187,6 +188,10 @@ def cmd_train(args: argparse.Namespace) -> int:
     if args.reward:
         cfg.reward = {**cfg.reward, **args.reward}
     if args.backend == "rllib":
+        if args.env_address:
+            raise SystemExit(
+                "formation-gym train: --env-address works with --backend sb3 (rllib's env runners step their own envs)"
+            )
         from formation_gym.train import rllib
 
         run = rllib.train(cfg, args.out, ray_address=args.ray_address, progress=not args.quiet)
@@ -357,6 +362,12 @@ def parser() -> argparse.ArgumentParser:
         help="sb3 (default: the bench checkpoint) or rllib (PPO with env runners as Ray actors; the rllib extra)",
     )
     t.add_argument("--ray-address", default=None, help="ray.init(address=...) for --backend rllib (default: local)")
+    t.add_argument(
+        "--env-address",
+        default=None,
+        metavar="A[,B,...]",
+        help="run the training envs on formation-server(s) at host:port (several share the envs; --backend sb3)",
+    )
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     sv = sub.add_parser(
         "serve",

@@ -138,7 +138,13 @@ class RemoteParallelEnv(raw_env):
         self._infos_wanted = None if infos is None else list(infos)
         outputs = None if infos is None else [*_spec.OUTPUT_OF_STEP, *infos]
         core = remote_core(
-            address, scenario, dict(options), outputs=outputs, timeout=timeout, token=token, tls_ca=tls_ca,
+            address,
+            scenario,
+            dict(options),
+            outputs=outputs,
+            timeout=timeout,
+            token=token,
+            tls_ca=tls_ca,
             client=client,
         )
         self._world = core
@@ -231,7 +237,14 @@ def parallel_env(
     the others are not sent. ``state()`` needs ``state``, ``render()`` needs ``positions``.
     ``client``: ``"rust"`` (default: the extension's client) or ``"grpcio"`` (dm_env_rpc's)."""
     return RemoteParallelEnv(
-        address, scenario, render_mode, timeout=timeout, token=token, tls_ca=tls_ca, infos=infos, client=client,
+        address,
+        scenario,
+        render_mode,
+        timeout=timeout,
+        token=token,
+        tls_ca=tls_ca,
+        infos=infos,
+        client=client,
         **options,
     )
 
@@ -296,8 +309,17 @@ class BatchEnv(_batch.BatchEnv):
             raise OptionsError(f"autoreset: must be 'next_step' or 'disabled', got {autoreset!r}")
         outputs = None if infos is None else [*_spec.OUTPUT_OF_STEP, *infos]
         core = remote_core(
-            address, scenario, dict(options), num_envs=int(num_envs), num_threads=num_threads, autoreset=autoreset,
-            outputs=outputs, timeout=timeout, token=token, tls_ca=tls_ca, client=client,
+            address,
+            scenario,
+            dict(options),
+            num_envs=int(num_envs),
+            num_threads=num_threads,
+            autoreset=autoreset,
+            outputs=outputs,
+            timeout=timeout,
+            token=token,
+            tls_ca=tls_ca,
+            client=client,
         )
         self.addresses = list(core.addresses)
         self.client = client

@@ -97,6 +97,9 @@ class TrainConfig:
     eval_episodes: int = 50
     max_minutes: float = 0.0
     threads: int = 1
+    #: formation-server(s) to run the training envs on (``"host:port"``, or comma-separated
+    #: several); None: in process. Evaluations run in process.
+    env_address: str | None = None
     #: Overrides of the family's reward weights while training (``{"effort": 1e-3}``); the
     #: evaluations use the bench's metrics, not rewards.
     reward: dict[str, float] = dataclasses.field(default_factory=lambda: {"effort": 2e-3})
@@ -206,7 +209,13 @@ def train(cfg: TrainConfig, out: str, *, progress: bool = True) -> dict[str, Any
 
     gate = cfg.residual_gate if cfg.mode == "residual" else 0.0
     raw = BatchVecEnv(
-        cfg.training_source(), cfg.num_envs, num_threads=1, copy=False, residual_gate=gate, **cfg.env_options()
+        cfg.training_source(),
+        cfg.num_envs,
+        num_threads=1,
+        copy=False,
+        residual_gate=gate,
+        env_address=cfg.env_address,
+        **cfg.env_options(),
     )
     k = raw.k
     venv = VecNormalize(raw, norm_obs=True, norm_reward=True, clip_obs=cfg.clip_obs, gamma=cfg.gamma)

@@ -18,12 +18,20 @@ Seeding: ``seed(s)`` gives env b the layout seed ``SeedSequence([s, b])``'s 64-b
 different training seeds never share a stream); an unseeded first reset draws the seed from
 OS entropy, so two processes never repeat each other's layouts. Each later reset continues the
 env's own stream. ``layout_seeds`` keeps the seed of every layout trained on (parsed from the
-core's layout name), so evaluation can prove its layouts were never seen.
+core's layout name), so evaluation can prove its layouts were never seen (for envs of a
+scenario, or on servers, where a family's layouts stay, it stays empty).
+
+``env_address`` runs the B envs on formation-servers (``"host:port"``, or several, which share
+them in contiguous slices; ``formation_gym.remote.BatchEnv``, fetching the outputs this class
+reads): the same trajectories as in process. ``step_async`` starts the step (in process on the
+core's threads, remote on the wire) and ``step_wait`` collects it, so whatever SB3 does between
+the two overlaps with the step.
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -45,6 +53,9 @@ except ImportError:  # pragma: no cover - depends on the environment
 
 
 __all__ = ["BatchVecEnv", "gate", "layout_seed", "env_seeds"]
+
+#: The outputs ``step_wait`` and the gate read besides obs, reward and the flags.
+_INFOS = ["reference_action", "cbf_feasible", "success", "collision", "episode_length", "episode_return"]
 
 
 def env_seeds(seed: int, num_envs: int) -> list[int]:
@@ -71,6 +82,8 @@ class BatchVecEnv(VecEnv):
             zero-copy view, overwritten by the next step: safe only when a wrapper that makes
             new arrays (``VecNormalize``) sits between this env and the algorithm, because
             SB3 stores ``_last_obs`` after stepping.
+        env_address: formation-server(s) to run the envs on (``"host:port"``, a list, or a
+            comma-separated string); None (default): in process.
         **options: env options (``mode``, ``shield``, ``residual_scale``, ``action_repeat``, ...).
 
     Example (with the train extra):
@@ -91,9 +104,19 @@ class BatchVecEnv(VecEnv):
         num_threads: int = 1,
         copy: bool = True,
         residual_gate: float = 0.0,
+        env_address: str | Sequence[str] | None = None,
         **options: Any,
     ) -> None:
-        self.batch = BatchEnv(scenario, num_envs, num_threads=num_threads, autoreset="disabled", **options)
+        self.batch: BatchEnv
+        if env_address is None:
+            self.batch = BatchEnv(scenario, num_envs, num_threads=num_threads, autoreset="disabled", **options)
+        else:
+            from formation_gym import remote
+
+            self.batch = remote.BatchEnv(
+                env_address, scenario, num_envs, num_threads=num_threads, autoreset="disabled", infos=_INFOS, **options
+            )
+        self._remote = env_address is not None
         self.B = int(num_envs)
         self.k = len(self.batch.agents)
         self.copy = copy
@@ -144,9 +167,10 @@ class BatchVecEnv(VecEnv):
             ref = self.batch.outputs["reference_action"]
             a = gate(np.clip(a, -1.0, 1.0), ref, self.u_max, self.residual_scale, self.residual_gate)
         self._actions = a
+        self.batch.step_async(a)
 
     def step_wait(self):
-        obs, rew, term, trunc, infos = self.batch.step(self._actions)
+        obs, rew, term, trunc, infos = self.batch.step_wait()
         rewards = rew.reshape(-1).astype(np.float32)
         done = term | trunc
         self.stats["decisions"] += self.B
@@ -181,7 +205,8 @@ class BatchVecEnv(VecEnv):
         return self._obs(), rewards, dones, out_infos
 
     def close(self) -> None:
-        pass
+        if self._remote:
+            self.batch.close()  # type: ignore[attr-defined]
 
     def get_attr(self, attr_name: str, indices=None) -> list[Any]:
         return [getattr(self, attr_name)] * len(self._indices(indices))
@@ -207,6 +232,8 @@ class BatchVecEnv(VecEnv):
         return o.copy() if self.copy else o
 
     def _note_layouts(self, which: np.ndarray) -> None:
+        if self._remote:
+            return
         for b in np.flatnonzero(which):
             s = layout_seed(self.batch.scenario_of(int(b)).name)
             if s is not None:

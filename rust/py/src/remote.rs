@@ -94,7 +94,12 @@ fn setting(name: &str, v: &Bound<'_, PyAny>) -> PyResult<Value> {
         let items: Vec<Bound<'_, PyAny>> = list.iter().collect();
         let num = |x: &Bound<'_, PyAny>| !x.is_instance_of::<PyBool>();
         if items.iter().all(|x| x.is_instance_of::<PyInt>() && num(x)) {
-            return items.iter().map(|x| x.extract()).collect::<PyResult<Vec<i64>>>().map(Value::Ints).map_err(|_| bad());
+            return items
+                .iter()
+                .map(|x| x.extract())
+                .collect::<PyResult<Vec<i64>>>()
+                .map(Value::Ints)
+                .map_err(|_| bad());
         }
         if items.iter().all(|x| (x.is_instance_of::<PyInt>() || x.is_instance_of::<PyFloat>()) && num(x)) {
             return items.iter().map(|x| x.extract()).collect::<PyResult<Vec<f64>>>().map(Value::Floats);
@@ -295,7 +300,9 @@ impl PyRemoteCore {
         let State { shards, scratch, .. } = st;
         let mut deadline = None;
         for sh in shards.iter_mut() {
-            sh.world.send_step(&flat[sh.lo * per..sh.hi * per], &sh.requested, scratch).map_err(|e| to_py_err(py, e))?;
+            sh.world
+                .send_step(&flat[sh.lo * per..sh.hi * per], &sh.requested, scratch)
+                .map_err(|e| to_py_err(py, e))?;
             deadline.get_or_insert(sh.world.deadline());
         }
         st.pending = deadline.map(|d| (Pending::Step, d));
@@ -331,7 +338,10 @@ impl PyRemoteCore {
         }
         let b = num_envs.unwrap_or(1);
         if num_envs.is_none() && n > 1 {
-            return Err(to_py(Error::setting("address", format!("a single env runs on one server, got {n} addresses"))));
+            return Err(to_py(Error::setting(
+                "address",
+                format!("a single env runs on one server, got {n} addresses"),
+            )));
         }
         if b < n {
             return Err(to_py(Error::setting(
@@ -367,24 +377,25 @@ impl PyRemoteCore {
             ..ConnectOptions::default()
         };
         let rt = runtime()?;
-        let made: Vec<Result<(RemoteWorld, usize, usize), ClientError>> = py.detach(|| {
-            rt.block_on(async {
-                let tasks: Vec<_> = plans
-                    .into_iter()
-                    .map(|(a, s, lo, hi)| {
-                        let opts = opts.clone();
-                        tokio::spawn(async move { RemoteWorld::create(&a, &opts, &s).await.map(|w| (w, lo, hi)) })
-                    })
-                    .collect();
-                let mut out = vec![];
-                for t in tasks {
-                    out.push(t.await.unwrap_or_else(|e| {
-                        Err(ClientError::Unreachable(format!("the connection task failed: {e}")))
-                    }));
-                }
-                out
-            })
-        });
+        let made: Vec<Result<(RemoteWorld, usize, usize), ClientError>> =
+            py.detach(|| {
+                rt.block_on(async {
+                    let tasks: Vec<_> = plans
+                        .into_iter()
+                        .map(|(a, s, lo, hi)| {
+                            let opts = opts.clone();
+                            tokio::spawn(async move { RemoteWorld::create(&a, &opts, &s).await.map(|w| (w, lo, hi)) })
+                        })
+                        .collect();
+                    let mut out = vec![];
+                    for t in tasks {
+                        out.push(t.await.unwrap_or_else(|e| {
+                            Err(ClientError::Unreachable(format!("the connection task failed: {e}")))
+                        }));
+                    }
+                    out
+                })
+            });
         let mut worlds = vec![];
         let mut first_err = None;
         for m in made {
@@ -417,7 +428,7 @@ impl PyRemoteCore {
                 if !known.contains(&name.as_str()) {
                     return Err(to_py(Error::setting(
                         "outputs",
-                        format!("unknown output {name:?} (outputs: {})", known.join(", ")),
+                        format!("unknown output '{name}' (outputs: {})", known.join(", ")),
                     )));
                 }
             }

@@ -15,7 +15,7 @@ use tokio::sync::mpsc;
 use tokio::time::Instant;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::codec::{Codec, DecodeBuf, Decoder, EncodeBuf, Encoder};
-use tonic::transport::{Certificate, ClientTlsConfig, Endpoint};
+use tonic::transport::{ClientTlsConfig, Endpoint};
 pub use tonic::Code;
 use tonic::{Status, Streaming};
 
@@ -66,6 +66,89 @@ pub struct ConnectOptions {
 impl Default for ConnectOptions {
     fn default() -> Self {
         ConnectOptions { timeout: Duration::from_secs(30), token: None, tls_ca: None, max_message_bytes: 1 << 30 }
+    }
+}
+
+/// The server certificate check: a certificate given in `tls_ca` is trusted as it is (a
+/// self-signed server's own certificate, which `openssl req -x509` marks as a CA: webpki
+/// refuses a CA as a server's certificate, grpcio's BoringSSL takes it); any other must chain
+/// to one of them and name the host, as webpki checks. The handshake's signatures are always
+/// checked, so the server must hold the certificate's key.
+mod pinned {
+    use std::sync::Arc;
+
+    use rustls::client::danger::{HandshakeSignatureValid, ServerCertVerified, ServerCertVerifier};
+    use rustls::client::WebPkiServerVerifier;
+    use rustls::crypto::{verify_tls12_signature, verify_tls13_signature, WebPkiSupportedAlgorithms};
+    use rustls::pki_types::pem::PemObject;
+    use rustls::pki_types::{CertificateDer, ServerName, UnixTime};
+    use rustls::{DigitallySignedStruct, RootCertStore, SignatureScheme};
+
+    #[derive(Debug)]
+    pub struct Verifier {
+        pinned: Vec<CertificateDer<'static>>,
+        chained: Arc<WebPkiServerVerifier>,
+        algorithms: WebPkiSupportedAlgorithms,
+    }
+
+    impl Verifier {
+        pub fn new(pem: &[u8]) -> Result<Verifier, String> {
+            let pinned = CertificateDer::pem_slice_iter(pem)
+                .collect::<Result<Vec<_>, _>>()
+                .map_err(|e| format!("not PEM certificates ({e})"))?;
+            if pinned.is_empty() {
+                return Err("no certificate in the PEM text".into());
+            }
+            let mut roots = RootCertStore::empty();
+            let (added, _) = roots.add_parsable_certificates(pinned.iter().cloned());
+            if added == 0 {
+                return Err("no certificate in it parses as X.509".into());
+            }
+            // Only its signature algorithms are used here (tonic's connection has its own provider);
+            // deprecated for its key exchanges, which this check never touches.
+            #[allow(deprecated)]
+            let provider = Arc::new(rustls::crypto::ring::default_provider());
+            let algorithms = provider.signature_verification_algorithms;
+            let chained = WebPkiServerVerifier::builder_with_provider(Arc::new(roots), provider)
+                .build()
+                .map_err(|e| format!("cannot check certificates with it ({e})"))?;
+            Ok(Verifier { pinned, chained, algorithms })
+        }
+    }
+
+    impl ServerCertVerifier for Verifier {
+        fn verify_server_cert(
+            &self,
+            end_entity: &CertificateDer<'_>,
+            intermediates: &[CertificateDer<'_>],
+            server_name: &ServerName<'_>,
+            ocsp_response: &[u8],
+            now: UnixTime,
+        ) -> Result<ServerCertVerified, rustls::Error> {
+            if self.pinned.iter().any(|c| c.as_ref() == end_entity.as_ref()) {
+                return Ok(ServerCertVerified::assertion());
+            }
+            self.chained.verify_server_cert(end_entity, intermediates, server_name, ocsp_response, now)
+        }
+        fn verify_tls12_signature(
+            &self,
+            message: &[u8],
+            cert: &CertificateDer<'_>,
+            dss: &DigitallySignedStruct,
+        ) -> Result<HandshakeSignatureValid, rustls::Error> {
+            verify_tls12_signature(message, cert, dss, &self.algorithms)
+        }
+        fn verify_tls13_signature(
+            &self,
+            message: &[u8],
+            cert: &CertificateDer<'_>,
+            dss: &DigitallySignedStruct,
+        ) -> Result<HandshakeSignatureValid, rustls::Error> {
+            verify_tls13_signature(message, cert, dss, &self.algorithms)
+        }
+        fn supported_verify_schemes(&self) -> Vec<SignatureScheme> {
+            self.algorithms.supported_schemes()
+        }
     }
 }
 
@@ -125,8 +208,35 @@ pub struct Connection {
     tx: mpsc::Sender<Bytes>,
     rx: Streaming<Bytes>,
     timeout: Duration,
+    /// The requests whose replies are due, oldest first (their names, for errors).
+    due: std::collections::VecDeque<&'static str>,
     /// Set once the stream failed: every later call returns it.
     lost: Option<Failure>,
+}
+
+/// Seconds as Python prints a float (`1.0`, `0.25`), so both clients' messages read alike.
+fn seconds(d: Duration) -> String {
+    let s = d.as_secs_f64();
+    if s.fract() == 0.0 {
+        format!("{s:.1}")
+    } else {
+        format!("{s}")
+    }
+}
+
+/// The name of a request's payload (dm_env_rpc's field names).
+fn request_name(bytes: &[u8]) -> &'static str {
+    match bytes.first().map(|b| b >> 3) {
+        Some(1) => "create_world",
+        Some(2) => "join_world",
+        Some(3) => "step",
+        Some(4) => "reset",
+        Some(5) => "reset_world",
+        Some(6) => "leave_world",
+        Some(7) => "destroy_world",
+        Some(15) => "extension",
+        _ => "a request",
+    }
 }
 
 impl Connection {
@@ -141,7 +251,7 @@ impl Connection {
             ClientError::Unreachable(format!(
                 "cannot reach formation-server at {address} within {} s ({why}; {hint} A TLS server needs tls_ca=its \
                  certificate; TLS to a plaintext server, or plaintext to a TLS one, never connects)",
-                opts.timeout.as_secs_f64()
+                seconds(opts.timeout)
             ))
         };
         let scheme = if opts.tls_ca.is_some() { "https" } else { "http" };
@@ -157,8 +267,9 @@ impl Connection {
             .keep_alive_while_idle(true);
         if let Some(pem) = &opts.tls_ca {
             let host = address.rsplit_once(':').map_or(address, |(h, _)| h).trim_matches(['[', ']']);
-            let tls = ClientTlsConfig::new().ca_certificate(Certificate::from_pem(pem)).domain_name(host);
-            ep = ep.tls_config(tls).map_err(|e| unreachable(chain(&e)))?;
+            let tls = ClientTlsConfig::new().domain_name(host);
+            let verifier = pinned::Verifier::new(pem).map_err(|e| ClientError::Unreachable(format!("tls_ca: {e}")))?;
+            ep = ep.tls_config_with_verifier(tls, std::sync::Arc::new(verifier)).map_err(|e| unreachable(chain(&e)))?;
         }
         let channel = match tokio::time::timeout(opts.timeout, ep.connect()).await {
             Err(_) => return Err(unreachable("no channel".into())),
@@ -179,7 +290,9 @@ impl Connection {
         let lost = |s: Status| ClientError::Lost(stream_failure(address, &s));
         let start = async {
             grpc.ready().await.map_err(|e| ClientError::Unreachable(chain(&e)))?;
-            grpc.streaming(request, tonic::codegen::http::uri::PathAndQuery::from_static(PROCESS_PATH), RawCodec).await.map_err(lost)
+            grpc.streaming(request, tonic::codegen::http::uri::PathAndQuery::from_static(PROCESS_PATH), RawCodec)
+                .await
+                .map_err(lost)
         };
         let response = match tokio::time::timeout(opts.timeout, start).await {
             Err(_) => return Err(unreachable("no answer to the stream's start".into())),
@@ -190,6 +303,7 @@ impl Connection {
             tx,
             rx: response.into_inner(),
             timeout: opts.timeout,
+            due: Default::default(),
             lost: None,
         })
     }
@@ -209,9 +323,11 @@ impl Connection {
         if let Some(f) = &self.lost {
             return Err(ClientError::Lost(f.clone()));
         }
+        self.due.push_back(request_name(&request));
         if self.tx.try_send(request).is_err() {
             // The queue holds more requests than a client keeps in flight, or the stream ended.
-            let f = Failure::new(Code::Unavailable, format!("formation-server at {}: the stream is closed", self.address));
+            let f =
+                Failure::new(Code::Unavailable, format!("formation-server at {}: the stream is closed", self.address));
             self.lost = Some(f.clone());
             return Err(ClientError::Lost(f));
         }
@@ -223,15 +339,16 @@ impl Connection {
         if let Some(f) = &self.lost {
             return Err(ClientError::Lost(f.clone()));
         }
+        let what = self.due.pop_front().unwrap_or("a request");
         let f = match tokio::time::timeout_at(deadline, self.rx.message()).await {
             Ok(Ok(Some(b))) => return Ok(b),
             Err(_) => Failure::new(
                 Code::DeadlineExceeded,
                 format!(
-                    "formation-server at {} sent no reply within timeout = {} s (the server is stopped, overloaded or \
-                     unreachable); this connection is closed",
+                    "formation-server at {} sent no reply to {what} within timeout = {} s (the server is stopped, \
+                     overloaded or unreachable); this connection is cancelled",
                     self.address,
-                    self.timeout.as_secs_f64()
+                    seconds(self.timeout)
                 ),
             ),
             Ok(Ok(None)) => {
@@ -275,9 +392,16 @@ pub fn code_name(code: Code) -> &'static str {
     }
 }
 
-
 fn stream_failure(address: &str, s: &Status) -> Failure {
     let why = if s.message().is_empty() { format!("{:?}", s.code()) } else { s.message().to_string() };
+    // A status made from a transport error (the connection reset, the peer gone) carries that
+    // error as its source; a server's own status does not.
+    if s.code() == Code::Unknown && std::error::Error::source(s).is_some() {
+        return Failure::new(
+            Code::Unavailable,
+            format!("formation-server at {address}: the connection was lost ({why})"),
+        );
+    }
     Failure::new(s.code(), format!("formation-server at {address}: {why}"))
 }
 
@@ -353,9 +477,7 @@ pub fn payload(reply: &[u8], field: u32) -> Result<Bytes> {
             found = Some(body);
         }
     }
-    found
-        .map(Bytes::copy_from_slice)
-        .ok_or_else(|| malformed(&format!("no field {field} in the EnvironmentResponse")))
+    found.map(Bytes::copy_from_slice).ok_or_else(|| malformed(&format!("no field {field} in the EnvironmentResponse")))
 }
 
 /// An in-band `google.rpc.Status`, with the core's error kind when a detail names one.
@@ -593,7 +715,10 @@ impl RemoteWorld {
         let body = conn.exchange(Req::CreateWorld(pb::CreateWorldRequest { settings }), 1).await?;
         let world_name = pb::CreateWorldResponse::decode(body).map_err(|_| malformed("CreateWorld"))?.world_name;
         let body = conn
-            .exchange(Req::JoinWorld(pb::JoinWorldRequest { world_name: world_name.clone(), settings: HashMap::new() }), 2)
+            .exchange(
+                Req::JoinWorld(pb::JoinWorldRequest { world_name: world_name.clone(), settings: HashMap::new() }),
+                2,
+            )
             .await?;
         let specs = pb::JoinWorldResponse::decode(body).map_err(|_| malformed("JoinWorld"))?.specs.unwrap_or_default();
         let uids = specs.observations.iter().map(|(&uid, s)| (s.name.clone(), uid)).collect();
@@ -802,8 +927,9 @@ mod tests {
             .encode_to_vec();
         assert_eq!(payload(&reply, 3), Err(ClientError::Answered(f)));
         let plain = Failure::not_found("world \"x\" does not exist");
-        let reply = pb::EnvironmentResponse { payload: Some(pb::environment_response::Payload::Error(plain.to_status())) }
-            .encode_to_vec();
+        let reply =
+            pb::EnvironmentResponse { payload: Some(pb::environment_response::Payload::Error(plain.to_status())) }
+                .encode_to_vec();
         assert_eq!(payload(&reply, 3), Err(ClientError::Answered(plain)));
     }
 }
