@@ -1,7 +1,7 @@
 //! B envs: `BatchEnv`, with its outputs in NumPy buffers it owns.
 
-use std::sync::Mutex;
-use std::thread::JoinHandle;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{mpsc, Mutex, OnceLock};
 
 use formation_core::{Autoreset, Error};
 use numpy::PyReadonlyArrayDyn;
@@ -20,17 +20,47 @@ pub struct PyBatchEnv {
     core: Shared,
     /// Set once at construction.
     outputs: Py<PyDict>,
-    /// The thread of a step started by `step_async`, until `step_wait`.
-    pending: Mutex<Option<JoinHandle<formation_core::error::Result<()>>>>,
+    /// The thread that runs `step_async`'s steps, started on the first: one thread for the
+    /// env's life, so that the integrator's per-thread work vectors are made once.
+    worker: OnceLock<Worker>,
+    /// A step started by `step_async` and not yet waited for.
+    in_flight: AtomicBool,
+}
+
+struct Worker {
+    jobs: mpsc::Sender<()>,
+    done: Mutex<mpsc::Receiver<formation_core::error::Result<()>>>,
 }
 
 impl PyBatchEnv {
     /// A PreconditionError while a step is in flight (`what` names the call).
     fn idle(&self, what: &str) -> PyResult<()> {
-        if self.pending.lock().unwrap_or_else(|e| e.into_inner()).is_some() {
+        if self.in_flight.load(Ordering::SeqCst) {
             return Err(PreconditionError::new_err(format!("{what}: a step is in flight (call step_wait first)")));
         }
         Ok(())
+    }
+
+    fn worker(&self) -> PyResult<&Worker> {
+        if let Some(w) = self.worker.get() {
+            return Ok(w);
+        }
+        let core = self.core.arc();
+        let (jobs, todo) = mpsc::channel::<()>();
+        let (tell, done) = mpsc::channel();
+        std::thread::Builder::new()
+            .name("formation-gym-step".into())
+            .spawn(move || {
+                // Ends when the env (and with it the job queue) is dropped.
+                for () in todo {
+                    let r = core.lock().unwrap_or_else(|e| e.into_inner()).step_staged();
+                    if tell.send(r).is_err() {
+                        break;
+                    }
+                }
+            })
+            .map_err(|e| pyo3::exceptions::PyRuntimeError::new_err(format!("cannot start a step thread: {e}")))?;
+        Ok(self.worker.get_or_init(|| Worker { jobs, done: Mutex::new(done) }))
     }
 }
 
@@ -75,7 +105,7 @@ impl PyBatchEnv {
         };
         let core = Core::new(py, scenario, options, b, threads, mode)?;
         let outputs = core.out.dict(py)?.unbind();
-        Ok(PyBatchEnv { core: Shared::new(core), outputs, pending: Mutex::new(None) })
+        Ok(PyBatchEnv { core: Shared::new(core), outputs, worker: OnceLock::new(), in_flight: AtomicBool::new(false) })
     }
 
     /// Resets envs (all, or where `mask` is true), seeding env b with seeds[b] if given (each
@@ -96,35 +126,39 @@ impl PyBatchEnv {
         c.step(py, actions, &shape)
     }
 
-    /// Starts a step with actions (B, k, 2) float64 on a thread of its own (and the batch's
+    /// Starts a step with actions (B, k, 2) float64 on the env's step thread (and the batch's
     /// pool) and returns at once; `step_wait` writes its outputs into the buffers, which until
     /// then hold the previous call's outputs, untouched.
     fn step_async(&self, py: Python<'_>, actions: PyReadonlyArrayDyn<'_, f64>) -> PyResult<()> {
-        let mut pending = self.pending.lock().unwrap_or_else(|e| e.into_inner());
-        if pending.is_some() {
-            return Err(PreconditionError::new_err("step_async: a step is in flight (call step_wait first)"));
-        }
+        self.idle("step_async")?;
+        let worker = self.worker()?;
         {
             let mut c = self.core.lock(py)?;
             let shape = [c.batch.num_envs(), c.batch.num_agents(), 2];
             c.set_actions(actions, &shape)?;
         }
-        let core = self.core.arc();
-        let worker = std::thread::Builder::new()
-            .name("formation-gym-step".into())
-            .spawn(move || core.lock().unwrap_or_else(|e| e.into_inner()).step_staged())
-            .map_err(|e| pyo3::exceptions::PyRuntimeError::new_err(format!("cannot start a step thread: {e}")))?;
-        *pending = Some(worker);
+        if self.in_flight.swap(true, Ordering::SeqCst) {
+            return Err(PreconditionError::new_err("step_async: a step is in flight (call step_wait first)"));
+        }
+        if worker.jobs.send(()).is_err() {
+            self.in_flight.store(false, Ordering::SeqCst);
+            return Err(pyo3::exceptions::PyRuntimeError::new_err(
+                "this env's step thread is gone (a step panicked inside the core: a bug, please report it)",
+            ));
+        }
         Ok(())
     }
 
     /// Waits for the step started by `step_async` and writes its outputs into the buffers.
     fn step_wait(&self, py: Python<'_>) -> PyResult<()> {
-        let worker = self.pending.lock().unwrap_or_else(|e| e.into_inner()).take();
-        let Some(worker) = worker else {
+        if !self.in_flight.swap(false, Ordering::SeqCst) {
+            return Err(PreconditionError::new_err("step_wait: no step in flight (call step_async first)"));
+        }
+        let Some(worker) = self.worker.get() else {
             return Err(PreconditionError::new_err("step_wait: no step in flight (call step_async first)"));
         };
-        let r = py.detach(|| worker.join());
+        // Only the one step_wait that cleared the flag gets here.
+        let r = py.detach(|| worker.done.lock().unwrap_or_else(|e| e.into_inner()).recv());
         let r = r.map_err(|_| {
             pyo3::exceptions::PyRuntimeError::new_err("a step panicked inside the core (a bug: please report it)")
         })?;
@@ -135,7 +169,7 @@ impl PyBatchEnv {
     /// Whether a step is in flight.
     #[getter]
     fn in_flight(&self) -> bool {
-        self.pending.lock().unwrap_or_else(|e| e.into_inner()).is_some()
+        self.in_flight.load(Ordering::SeqCst)
     }
 
     /// The spec of one env (agents, observation blocks, array specs, reward terms, outputs).

@@ -262,6 +262,8 @@ impl Connection {
             // Batched replies are megabytes: the server never waits on the client's window.
             .initial_stream_window_size(Some(64 << 20))
             .initial_connection_window_size(Some(64 << 20))
+            // And in frames as large as HTTP/2 allows: 16 KiB frames cost a header and a wake-up each.
+            .max_frame_size(Some((1 << 24) - 1))
             .http2_keep_alive_interval(Duration::from_secs(10))
             .keep_alive_timeout(opts.timeout)
             .keep_alive_while_idle(true);
