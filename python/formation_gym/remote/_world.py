@@ -183,8 +183,8 @@ class RemoteWorld:
             name = o["name"]
             if name not in self._wanted:
                 continue
-            own = buffers is None
-            buf = np.zeros((self.num_envs, *o["shape"]), np.dtype(o["dtype"])) if own else buffers[name]
+            shape = (self.num_envs, *o["shape"])
+            buf = np.zeros(shape, np.dtype(o["dtype"])) if buffers is None else buffers[name]
             self.outputs[name] = buf
             self._plan.append((self._uid[name], payload_of(o["dtype"]), buf.reshape(-1), buf.size <= 32))
         self._requested = [uid for uid, *_ in self._plan]

@@ -460,8 +460,9 @@ impl<'a> Wire<'a> {
     }
 }
 
-/// The payload `field` of an `EnvironmentResponse`, or its in-band error.
-pub fn payload(reply: &[u8], field: u32) -> Result<Bytes> {
+/// The payload `field` of an `EnvironmentResponse` (a slice of `reply`, not a copy), or its
+/// in-band error.
+pub fn payload(reply: &Bytes, field: u32) -> Result<Bytes> {
     let mut w = Wire { buf: reply };
     let mut found = None;
     while !w.done() {
@@ -584,7 +585,7 @@ impl Dest<'_> {
 /// do not fit (or are not whole values).
 fn copy_fixed<T: bytemuck::Pod>(d: &mut [T], at: usize, raw: &[u8]) -> Option<usize> {
     let size = std::mem::size_of::<T>();
-    if raw.len() % size != 0 {
+    if !raw.len().is_multiple_of(size) {
         return None;
     }
     let n = raw.len() / size;
@@ -870,7 +871,7 @@ mod tests {
         wire::observation::<u32>(7, &[], &[300], &mut raw);
         wire::observation::<f64>(9, &[2], &[0.1, -1e300], &mut raw);
         let reply = wire::step_response(2, &raw);
-        let step = payload(&reply, 3).unwrap();
+        let step = payload(&Bytes::from(reply), 3).unwrap();
         let (mut a, mut b, mut c, mut d) = ([0f32; 4], [false; 3], [0u32; 1], [0f64; 2]);
         let mut targets = [
             Target { uid: 9, name: "d", dest: Dest::F64(&mut d) },
@@ -905,7 +906,7 @@ mod tests {
     fn wrong_replies_are_errors_not_panics() {
         let mut raw = vec![];
         wire::observation::<f32>(1, &[3], &[1.0, 2.0, 3.0], &mut raw);
-        let step = payload(&wire::step_response(1, &raw), 3).unwrap();
+        let step = payload(&Bytes::from(wire::step_response(1, &raw)), 3).unwrap();
         // Too few slots, a different dtype, a missing observation, truncated bytes.
         let mut two = [0f32; 2];
         assert!(decode_step(&step, &mut [Target { uid: 1, name: "a", dest: Dest::F32(&mut two) }]).is_err());
@@ -927,11 +928,11 @@ mod tests {
         let f = Failure::core(&formation_core::Error::Action { path: "agent_0".into(), message: "bad".into() });
         let reply = pb::EnvironmentResponse { payload: Some(pb::environment_response::Payload::Error(f.to_status())) }
             .encode_to_vec();
-        assert_eq!(payload(&reply, 3), Err(ClientError::Answered(f)));
+        assert_eq!(payload(&Bytes::from(reply), 3), Err(ClientError::Answered(f)));
         let plain = Failure::not_found("world \"x\" does not exist");
         let reply =
             pb::EnvironmentResponse { payload: Some(pb::environment_response::Payload::Error(plain.to_status())) }
                 .encode_to_vec();
-        assert_eq!(payload(&reply, 3), Err(ClientError::Answered(plain)));
+        assert_eq!(payload(&Bytes::from(reply), 3), Err(ClientError::Answered(plain)));
     }
 }
