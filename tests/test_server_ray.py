@@ -1,5 +1,5 @@
 """Servers started by a cluster manager: two formation-servers as Ray actors on a 2-node
-``ray.cluster_utils.Cluster`` (both nodes on this machine), one Stable-Baselines3 PPO iteration
+``ray.cluster_utils.Cluster`` (both nodes on one host), one Stable-Baselines3 PPO iteration
 through ``BatchVecEnv`` sharded over both, and the same first observations as in process."""
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ class EnvServer:
     def __init__(self) -> None:
         import formation_gym
 
-        # Loopback: both nodes are on this machine (across hosts: host="0.0.0.0" and a token).
+        # Loopback: both nodes are on one host (across hosts: host="0.0.0.0" and a token).
         self.server = formation_gym.serve(host="127.0.0.1", port=0, threads=1)
 
     def address(self) -> str:
