@@ -23,9 +23,11 @@ use crate::gen::dm_env_rpc::v1::EnvironmentRequest;
 use crate::session::{Registry, Session};
 
 /// An `EnvironmentResponse` already in wire bytes (`bytes[start..]`); "encoding" it copies them.
+/// Shared with the session, which writes the next step's reply into the same buffer once the
+/// codec has let go of it (a fresh megabyte buffer per step costs a page fault per 4 KiB).
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct Encoded {
-    pub bytes: Vec<u8>,
+    pub bytes: Arc<Vec<u8>>,
     pub start: usize,
 }
 
@@ -47,7 +49,7 @@ impl prost::Message for Encoded {
         self.bytes.len() - self.start
     }
     fn clear(&mut self) {
-        self.bytes.clear();
+        self.bytes = Arc::default();
         self.start = 0;
     }
 }

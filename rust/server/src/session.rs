@@ -163,6 +163,8 @@ pub struct Session {
     reg: Arc<Registry>,
     joined: Option<(String, Arc<Mutex<Slot>>)>,
     created: Vec<String>,
+    /// The last step reply's buffer, reused for the next once the transport let go of it.
+    reply: Arc<Vec<u8>>,
     _guard: ConnectionGuard,
 }
 
@@ -209,7 +211,7 @@ fn reset_args(what: &str, world: &World, settings: &HashMap<String, Tensor>) -> 
 
 impl Session {
     pub fn new(reg: Arc<Registry>, guard: ConnectionGuard) -> Self {
-        Session { reg, joined: None, created: vec![], _guard: guard }
+        Session { reg, joined: None, created: vec![], reply: Arc::default(), _guard: guard }
     }
 
     /// Answers one request; failures are in-band.
@@ -321,22 +323,30 @@ impl Session {
     /// Answers one request as the wire bytes of its `EnvironmentResponse`: a step's
     /// observations are written straight from the env's buffers (see [`tensor::wire`]).
     /// Returns the bytes and where the message starts in them.
-    pub fn handle_encoded(&mut self, req: EnvironmentRequest) -> (Vec<u8>, usize) {
+    pub fn handle_encoded(&mut self, req: EnvironmentRequest) -> (Arc<Vec<u8>>, usize) {
         if let Some(Req::Step(r)) = &req.payload {
-            // One allocation of the reply's size: growing it step by step re-copies megabytes.
+            // One buffer of the reply's size, the last reply's when the codec is done with it:
+            // growing one step by step re-copies megabytes, a fresh one faults in every page.
             let bound =
                 self.joined.as_ref().map_or(0, |(_, slot)| lock(slot).world.wire_bound(&r.requested_observations));
-            let mut buf = Vec::with_capacity(tensor::wire::HEADROOM + bound);
+            let mut buf = Arc::try_unwrap(std::mem::take(&mut self.reply)).unwrap_or_default();
+            buf.clear();
+            buf.reserve(tensor::wire::HEADROOM + bound);
             buf.resize(tensor::wire::HEADROOM, 0);
             return match self.step_into(r, Some(&mut buf)) {
                 Ok(resp) => {
                     let start = tensor::wire::finish_step_response(resp.state, &mut buf);
-                    (buf, start)
+                    self.reply = Arc::new(buf);
+                    (self.reply.clone(), start)
                 }
-                Err(f) => (EnvironmentResponse { payload: Some(Resp::Error(f.to_status())) }.encode_to_vec(), 0),
+                Err(f) => {
+                    self.reply = Arc::new(buf);
+                    let bytes = EnvironmentResponse { payload: Some(Resp::Error(f.to_status())) }.encode_to_vec();
+                    (Arc::new(bytes), 0)
+                }
             };
         }
-        (self.handle(req).encode_to_vec(), 0)
+        (Arc::new(self.handle(req).encode_to_vec()), 0)
     }
 
     fn step(&mut self, r: &StepRequest) -> Reply<StepResponse> {
