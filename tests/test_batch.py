@@ -253,13 +253,16 @@ def test_outputs_hold_the_previous_step_until_step_wait_and_misuse_is_a_precondi
     before = {k: v.copy() for k, v in env.outputs.items()}
     with pytest.raises(fg.PreconditionError, match="no step in flight"):
         env.step_wait()
+    assert not env.in_flight
     env.step_async(np.full((64, 3, 2), -0.3))
+    assert env.in_flight
     for k, v in env.outputs.items():
         assert np.array_equal(v, before[k]), k  # untouched while the step runs (and after it ends)
     for call in (lambda: env.step(np.zeros((64, 3, 2))), lambda: env.step_async(np.zeros((64, 3, 2))), env.reset):
         with pytest.raises(fg.PreconditionError, match="a step is in flight"):
             call()
     obs, *_ = env.step_wait()
+    assert not env.in_flight
     assert obs is env.outputs["obs"] and not np.array_equal(obs, before["obs"])
     with pytest.raises(fg.PreconditionError, match="no step in flight"):
         env.step_wait()

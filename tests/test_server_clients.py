@@ -132,10 +132,12 @@ def test_errors_are_the_local_kinds_with_the_local_text(client):
         with pytest.raises(PreconditionError, match="no step in flight"):
             env.step_wait()
         env.step_async(np.zeros((b, 3, 2)))
+        assert env.in_flight
         for call in (lambda: env.step(np.zeros((b, 3, 2))), lambda: env.step_async(np.zeros((b, 3, 2))), env.reset):
             with pytest.raises(PreconditionError, match="a step is in flight"):
                 call()
         env.step_wait()
+        assert not env.in_flight
         env.step(np.zeros((b, 3, 2)))
     finally:
         env.close()

@@ -193,6 +193,11 @@ class BatchEnv:
         return self._result()
 
     @property
+    def in_flight(self) -> bool:
+        """Whether a step started by ``step_async`` awaits its ``step_wait``."""
+        return bool(self._core.in_flight)
+
+    @property
     def obs(self) -> np.ndarray:
         """The current observations (B, k, obs_dim), a view."""
         return self._out["obs"]
