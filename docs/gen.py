@@ -161,9 +161,12 @@ def grpc_codes() -> dict[str, str]:
     body = src[src.index("fn grpc_code") :]
     body = body[: body.index("\n    }\n")]
     out = {}
-    for m in re.finditer(r"((?:Kind::\w+\s*\|?\s*)+)=> \"(\w+)\"", body):
+    for m in re.finditer(r"((?:Kind::\w+\s*\|?\s*)+)=> GrpcCode::(\w+)", body):
+        code = re.sub(r"(?<!^)(?=[A-Z])", "_", m[2]).upper()  # InvalidArgument -> INVALID_ARGUMENT
         for k in re.findall(r"Kind::(\w+)", m[1]):
-            out[k] = m[2]
+            out[k] = code
+    if not out:
+        raise ValueError("rust/core/src/error.rs: Kind::grpc_code maps no kind to a GrpcCode")
     return out
 
 
