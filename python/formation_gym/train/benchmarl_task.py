@@ -15,7 +15,7 @@ BenchMARL's models have a fixed number of agents and a fixed observation size. `
 ``run(algorithm, task, ...)`` runs MAPPO, IPPO or MASAC through ``Experiment`` with BenchMARL's
 own YAML defaults, offline (csv logger, no rendering); ``export(experiment, out)`` writes the
 actor as the checkpoint the bench runs in NumPy (``formation_gym.train.checkpoint``), so a
-BenchMARL policy is evaluated exactly as the SB3 ones:
+BenchMARL policy is evaluated exactly as the SB3 ones::
 
     python -m formation_gym.train.benchmarl_task mappo --task random_n4_v0 --frames 5e6 --out runs/mappo
     formation-gym bench random_n4_v0 --episodes 200 --seed 1000000 --controllers policy:runs/mappo/checkpoint

@@ -5,18 +5,17 @@ the Rust core in one call (no Python loop over envs or robots), with the robots 
 ``"agents"`` (VMAS's layout in TorchRL, what MultiAgentMLP, MAPPO/IPPO/MASAC and BenchMARL
 consume). Its keys, shapes and specs come from the core's spec (``BatchEnv.spec``):
 
-| key | shape | content |
-|---|---|---|
-| ``("agents", "observation")`` | (B, N, D) float32 | each robot's observation |
-| ``("agents", "action")`` | (B, N, 2) float32 | Bounded in [-1, 1] |
-| ``("agents", "reward")`` | (B, N, 1) float32 | each robot's reward |
-| ``("agents", "info", "reward_<term>")`` | (B, N, 1) float32 | the weighted reward terms |
-| ``("agents", "info", name)`` | (B, N, ...) | every other per-robot output: ``cost``, ``clearance``, |
-| | | ``reference_action``, ``cbf_feasible``, ``shield_correction``, ``episode_return`` |
-| ``"state"`` | (B, S) float32 | the global state (MAPPO's critic input) |
-| ``("info", name)`` | (B, ...) | every per-env output: ``success``, ``collision``, ``positions``, |
-| | | ``episode_length`` and the other ``episode_*`` statistics |
-| ``"done"``, ``"terminated"``, ``"truncated"`` | (B, 1) bool | per env |
+- ``("agents", "observation")`` (B, N, D) float32: each robot's observation;
+- ``("agents", "action")`` (B, N, 2) float32: Bounded in [-1, 1];
+- ``("agents", "reward")`` (B, N, 1) float32: each robot's reward;
+- ``("agents", "info", "reward_<term>")`` (B, N, 1) float32: the weighted reward terms;
+- ``("agents", "info", name)`` (B, N, ...): every other per-robot output (``cost``,
+  ``clearance``, ``reference_action``, ``cbf_feasible``, ``shield_correction``,
+  ``episode_return``);
+- ``"state"`` (B, S) float32: the global state (a centralised critic's input);
+- ``("info", name)`` (B, ...): every per-env output (``success``, ``collision``,
+  ``positions``, ``episode_length`` and the other ``episode_*`` statistics);
+- ``"done"``, ``"terminated"``, ``"truncated"`` (B, 1) bool: per env.
 
 Float64 outputs become float32, ``episode_length`` int64, per-robot and per-env scalars get a
 trailing axis of 1. Each step copies every output once into fresh tensors: TorchRL keeps the
