@@ -374,6 +374,10 @@ impl Family {
         gs.c_alpha.check("gains.c_alpha", 0.0, false)?;
         gs.c_zeta.check("gains.c_zeta", 0.0, false)?;
         spec.r_safe.check("r_safe", 0.0, false)?;
+        // The sections every drawn scenario copies as they are: refused here, not at a draw.
+        spec.sim.validate()?;
+        spec.metrics.validate()?;
+        spec.reward.validate()?;
         if spec.max_draws == 0 || spec.max_draws > MAX_DRAWS {
             return Err(Error::invalid("max_draws", format!("must be in 1..={MAX_DRAWS}, got {}", spec.max_draws)));
         }

@@ -302,6 +302,94 @@ fn positive(path: &str, x: Real) -> Result<Real> {
     }
 }
 
+/// Most RK4 substeps per env step: far above any accuracy need (h = dt / 10^4), and one step
+/// still costs at most 40,000 evaluations.
+pub const MAX_SUBSTEPS: u32 = 10_000;
+
+/// Right-hand-side evaluations of one RK4 step.
+const RK4_STAGES: u64 = 4;
+
+impl SimSpec {
+    /// Checks the time stepping settings (shared by scenarios and families); returns the number
+    /// of env steps, t_final / dt. A count that must be positive is refused here, where it is
+    /// read, rather than at the first step that would use it.
+    pub fn validate(&self) -> Result<usize> {
+        let dt = positive("sim.dt", self.dt)?;
+        let t_final = positive("sim.t_final", self.t_final)?;
+        let ratio = t_final / dt;
+        if ratio > MAX_STEPS as Real {
+            return Err(Error::invalid(
+                "sim.t_final",
+                format!("t_final / dt = {ratio:.0} steps, more than the limit of {MAX_STEPS}"),
+            ));
+        }
+        let steps = ratio.round() as usize;
+        if steps == 0 || (steps as Real * dt - t_final).abs() > 1e-9 * t_final.max(1.0) {
+            return Err(Error::invalid(
+                "sim.t_final",
+                format!("must be a positive multiple of sim.dt = {dt}, got {t_final}"),
+            ));
+        }
+        if self.substeps == 0 || self.substeps > MAX_SUBSTEPS {
+            return Err(Error::invalid(
+                "sim.substeps",
+                format!("must be in 1..={MAX_SUBSTEPS}, got {}", self.substeps),
+            ));
+        }
+        positive("sim.rtol", self.rtol)?;
+        positive("sim.atol", self.atol)?;
+        if self.max_events == 0 {
+            return Err(Error::invalid("sim.max_events", "must be >= 1, got 0"));
+        }
+        if self.max_rhs_evals == 0 {
+            return Err(Error::invalid("sim.max_rhs_evals", "must be >= 1, got 0"));
+        }
+        // A budget below one RK4 env step fails at the first step that is not exact.
+        let rk4_step = RK4_STAGES * self.substeps as u64;
+        if self.integrator == Method::Rk4 && self.max_rhs_evals < rk4_step {
+            return Err(Error::invalid(
+                "sim.max_rhs_evals",
+                format!(
+                    "must be >= {rk4_step} (one env step of rk4 at sim.substeps = {}: {RK4_STAGES} evaluations \
+                     per substep), got {}",
+                    self.substeps, self.max_rhs_evals
+                ),
+            ));
+        }
+        Ok(steps)
+    }
+}
+
+impl MetricsSpec {
+    /// Checks the metric settings.
+    pub fn validate(&self) -> Result<()> {
+        positive("metrics.converge_tol", self.converge_tol).map(|_| ())
+    }
+}
+
+impl RewardSpec {
+    /// Checks the reward weights: finite and within [`MAX_REWARD_WEIGHT`].
+    pub fn validate(&self) -> Result<()> {
+        for (name, w) in [
+            ("formation", self.formation),
+            ("centroid", self.centroid),
+            ("progress", self.progress),
+            ("effort", self.effort),
+            ("collision", self.collision),
+            ("success", self.success),
+        ] {
+            finite(&format!("reward.{name}"), w)?;
+            if w.abs() > MAX_REWARD_WEIGHT {
+                return Err(Error::invalid(
+                    format!("reward.{name}"),
+                    format!("must be within +-{MAX_REWARD_WEIGHT:e}, got {w:e}"),
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
 impl ScenarioSpec {
     /// Parses JSON text; errors name the JSON path of the field.
     pub fn from_json(text: &str) -> Result<Self> {
@@ -405,49 +493,9 @@ impl Scenario {
             }
         }
 
-        let s = &spec.sim;
-        let dt = positive("sim.dt", s.dt)?;
-        let t_final = positive("sim.t_final", s.t_final)?;
-        let ratio = t_final / dt;
-        if ratio > MAX_STEPS as Real {
-            return Err(Error::invalid(
-                "sim.t_final",
-                format!("t_final / dt = {ratio:.0} steps, more than the limit of {MAX_STEPS}"),
-            ));
-        }
-        let steps = ratio.round() as usize;
-        if steps == 0 || (steps as Real * dt - t_final).abs() > 1e-9 * t_final.max(1.0) {
-            return Err(Error::invalid(
-                "sim.t_final",
-                format!("must be a positive multiple of sim.dt = {dt}, got {t_final}"),
-            ));
-        }
-        if s.substeps == 0 {
-            return Err(Error::invalid("sim.substeps", "must be >= 1, got 0"));
-        }
-        positive("sim.rtol", s.rtol)?;
-        positive("sim.atol", s.atol)?;
-        if s.max_events == 0 {
-            return Err(Error::invalid("sim.max_events", "must be >= 1, got 0"));
-        }
-        positive("metrics.converge_tol", spec.metrics.converge_tol)?;
-        let r = &spec.reward;
-        for (name, w) in [
-            ("formation", r.formation),
-            ("centroid", r.centroid),
-            ("progress", r.progress),
-            ("effort", r.effort),
-            ("collision", r.collision),
-            ("success", r.success),
-        ] {
-            finite(&format!("reward.{name}"), w)?;
-            if w.abs() > MAX_REWARD_WEIGHT {
-                return Err(Error::invalid(
-                    format!("reward.{name}"),
-                    format!("must be within +-{MAX_REWARD_WEIGHT:e}, got {w:e}"),
-                ));
-            }
-        }
+        let steps = spec.sim.validate()?;
+        spec.metrics.validate()?;
+        spec.reward.validate()?;
 
         Ok(Scenario { graph, offsets, obstacles, gains: g, r_safe, goal, steps, spec })
     }
