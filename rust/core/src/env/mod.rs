@@ -454,6 +454,7 @@ impl Env {
             crate::model::dynamics::active_from_positions(&self.sc, &self.state.y, &mut self.state.active);
         }
         self.integ.reset();
+        self.integ.set_horizon(self.max_cycles);
         self.cycles = 0;
         self.terminated = false;
         self.truncated = false;

@@ -148,6 +148,17 @@ pub(crate) struct ExactStep {
     sub: Option<(u32, Real, Arc<Map>)>,
 }
 
+/// What [`ExactStep::substep`] did.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum Sub {
+    /// Taken in closed form.
+    Taken,
+    /// Refused by the certificate: a robot may reach a safe annulus within the substep.
+    NearRim,
+    /// Certified (or never usable), but the exponential may not be used yet.
+    Waiting,
+}
+
 /// One step map: the dynamic rows of e^{A tau} and the effort form W over [0, tau]
 /// (symmetrised; its upper triangle, off-diagonal doubled: z' W z = sum_{r <= c} w_rc z_r z_c),
 /// both sparse: only the entries that can be non-zero (see [`Pattern`]) and are, each row's in
@@ -699,9 +710,9 @@ impl ExactStep {
         vs: &[Vec2],
         z: &mut [Real],
         out: &mut [Real],
-    ) -> bool {
+    ) -> Sub {
         if self.sys.threshold == u32::MAX {
-            return false;
+            return Sub::Waiting;
         }
         let d = Dims { n: self.sys.n };
         let dim = d.dim();
@@ -713,21 +724,34 @@ impl ExactStep {
         let (z, zd) = z.split_at_mut(2 * dim);
         fill(sc, d, y, vs, z);
         if !sc.obstacles.is_empty() && !self.sys.certify(sc, y, z, zd, hs, tube) {
-            return false;
+            return Sub::NearRim;
         }
         if !self.after_certified(sc) {
-            return false;
+            return Sub::Waiting;
         }
         if !matches!(self.sub, Some((kk, _, _)) if kk == k) {
             // Set by `after_certified` returning true.
-            let Some(e) = self.exp.as_deref() else { return false };
+            let Some(e) = self.exp.as_deref() else { return Sub::Waiting };
             let m = e.substep(sc, &self.sys.kinds, self.sys.h, k);
             self.sub = Some((k, tube, m));
         }
         // Set just above.
-        let Some((_, _, map)) = self.sub.as_ref() else { return false };
+        let Some((_, _, map)) = self.sub.as_ref() else { return Sub::Waiting };
         apply(map, z, y, out);
-        true
+        Sub::Taken
+    }
+
+    /// Whether the exponential may still be used in this episode, with `steps_left` env steps
+    /// to go in it, each counting at most `per_step` certified steps: false once a family
+    /// layout that is still waiting cannot reach its threshold before the episode ends (its
+    /// certificate would be paid at every step and never used). Always true for a fixed
+    /// scenario, which does not wait.
+    pub(crate) fn may_pay(&self, steps_left: u64, per_step: u64) -> bool {
+        self.exp.is_some()
+            || (self.sys.threshold != u32::MAX
+                && (!self.wait
+                    || u64::from(self.certified).saturating_add(steps_left.saturating_mul(per_step))
+                        >= u64::from(self.sys.threshold)))
     }
 
     /// Eq. (10) with alpha = 0 over the whole step, for a step whose robots all move straight
@@ -927,6 +951,31 @@ mod tests {
         // The first threshold(3) - 1 = 9 certified steps of each episode by RK4, then exact.
         assert_eq!(family, vec![50 - (threshold(3) as u64 - 1); 2]);
         assert_ne!(y_fixed, y_family);
+    }
+
+    #[test]
+    fn a_family_layout_whose_threshold_is_out_of_reach_in_its_episode_never_certifies() {
+        // threshold(3) = 10 certified steps; an episode of 9 steps can never reach it (dopri5:
+        // at most one certificate per step), one of 10 can.
+        let run = |exact: bool, horizon: usize| {
+            let mut spec = free_space(exact).spec().clone();
+            spec.sim.exact_amortize = true;
+            spec.sim.t_final = 0.2;
+            let sc = Scenario::new(spec).unwrap();
+            let mut integ = Integrator::new(&sc);
+            integ.set_horizon(horizon);
+            let mut st = WorldState::initial(&sc);
+            for _ in 0..horizon {
+                integ.advance(&sc, &mut st, &[], &mut NoObserver).unwrap();
+            }
+            (integ.exact.as_ref().map(|e| e.certified), integ.stats.exact_steps, st.y)
+        };
+        let (certified, exact_steps, y) = run(true, 9);
+        assert_eq!((certified, exact_steps), (Some(0), 0));
+        // Stepped as with the exact step off, bit for bit.
+        assert_eq!(y, run(false, 9).2);
+        let (certified, exact_steps, _) = run(true, 10);
+        assert_eq!((certified, exact_steps), (Some(10), 1));
     }
 
     #[test]

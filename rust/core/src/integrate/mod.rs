@@ -39,7 +39,7 @@ pub(crate) use scratch::Scratch;
 
 use std::sync::Arc;
 
-use exact::ExactStep;
+use exact::{ExactStep, Sub};
 
 use crate::error::{Error, Result};
 use crate::model::dynamics::{active_from_positions, rhs_sliding, AgentInput, Layout, Rims, NO_RIMS};
@@ -260,6 +260,9 @@ pub(crate) struct Integrator {
     /// Set by `reset`: compare the exact step's system with the scenario's graph and gains at
     /// the next step (a family env draws a new layout at each reset).
     exact_recheck: bool,
+    /// Env steps in an episode (`Integrator::set_horizon`): a family layout's exact step
+    /// stops certifying once its threshold is out of reach within them.
+    horizon: u64,
     /// Work done so far.
     pub stats: Stats,
 }
@@ -305,8 +308,18 @@ impl Integrator {
             mem: Memory::new(s.dt, layout.n, layout.n * sc.num_obstacles()),
             exact: None,
             exact_recheck: false,
+            horizon: sc.steps as u64,
             stats: Stats::default(),
         }
+    }
+
+    /// The episode's length in env steps (default: the scenario's t_final / dt; an env sets its
+    /// `max_cycles`). Only the exact step's certificate policy reads it: a family layout whose
+    /// threshold is out of reach in the steps left stops certifying (its RK4 substeps near a
+    /// rim are then not split, there being no certificate to refuse them). A fixed scenario's
+    /// steps never depend on it.
+    pub fn set_horizon(&mut self, steps: usize) {
+        self.horizon = steps as u64;
     }
 
     /// [`crate::env::Env`]'s prefetch of its fields, for the integrator's.
@@ -453,9 +466,13 @@ impl Integrator {
             return Ok(());
         }
         let free = !state.active.iter().any(|&a| a);
-        // The exact step's system, when it may serve: the whole step, or RK4's substeps.
+        // The exact step's system, when it may serve: the whole step, or RK4's substeps; not
+        // for a layout whose exponential cannot pay back before the episode ends (a certificate
+        // counts the whole step and each RK4 substep).
+        let per_step = if set.method == Method::Rk4 { 1 + u64::from(set.substeps) } else { 1 };
+        let steps_left = self.horizon.saturating_sub(state.step);
         let mut exact = if set.exact_free_space && (free || set.method == Method::Rk4) {
-            Some(st.fit_exact(&mut self.exact, &mut self.exact_recheck))
+            Some(st.fit_exact(&mut self.exact, &mut self.exact_recheck)).filter(|e| e.may_pay(steps_left, per_step))
         } else {
             None
         };
@@ -479,12 +496,14 @@ impl Integrator {
                     let mut halves = 1;
                     if let Some(e) = exact.as_deref_mut() {
                         if !state.active.iter().any(|&a| a) {
-                            if st.exact_substep(e, state, tb, obs)? {
-                                continue;
+                            match st.exact_substep(e, state, tb, obs)? {
+                                Sub::Taken => continue,
+                                // Refused: a robot may reach a rim within the substep. RK4 takes
+                                // it in NEAR_RIM_SPLIT pieces (module docs).
+                                Sub::NearRim => halves = NEAR_RIM_SPLIT,
+                                // Certified free, the exponential not yet at hand: no rim near.
+                                Sub::Waiting => {}
                             }
-                            // Refused: a robot may reach a rim within the substep. RK4 takes it
-                            // in NEAR_RIM_SPLIT pieces (module docs).
-                            halves = NEAR_RIM_SPLIT;
                         }
                     }
                     for r in 0..halves {
@@ -556,10 +575,11 @@ impl Stepper<'_> {
         state: &mut WorldState,
         tb: Real,
         obs: &mut O,
-    ) -> Result<bool> {
+    ) -> Result<Sub> {
         let s = &mut *self.s;
-        if !e.substep(self.sc, self.set.substeps, &state.y, &s.vs, &mut s.ez, &mut s.y1) {
-            return Ok(false);
+        let sub = e.substep(self.sc, self.set.substeps, &state.y, &s.vs, &mut s.ez, &mut s.y1);
+        if sub != Sub::Taken {
+            return Ok(sub);
         }
         std::mem::swap(&mut state.y, &mut s.y1);
         self.stats.exact_substeps += 1;
@@ -567,7 +587,7 @@ impl Stepper<'_> {
         self.mem.just_toggled = None;
         Self::check_finite(&state.y, tb)?;
         obs.point(tb, &state.y, &state.active);
-        Ok(true)
+        Ok(Sub::Taken)
     }
 
     /// The whole env step in closed form, if no robot can reach a safe annulus within it
