@@ -1,6 +1,7 @@
 """Accuracy of the core against an independent scipy solution, and error against step size.
 
 Usage: python benchmarks/accuracy.py [--random 20] [--json out.json] [--free-space-only] [--sliding-only]
+       [--grazing-only]
 
 For the two paper scenarios and seeded random scenarios (tests/reference.py) in the regular
 regime (the core reports no sliding-mode fallback and fewer than 1,000 crossings; the
@@ -14,6 +15,10 @@ rtol 1e-12 with the exact step off: positions, zeta, gamma and the control effor
 
 Then the rims' sliding modes (`sliding()`): three chattering layouts against a converged
 solution that follows every crossing, and a graze without sliding against scipy.
+
+Then the grazing layouts (`grazing()`, tests/data/grazing.json): paths tangent to a rim within
+1e-3 m, three robots grazing at once, one robot grazing two rims in turn, and three layouts
+with hundreds of crossings where a robot rides a rim; default settings and dopri5 against scipy.
 """
 
 from __future__ import annotations
@@ -36,7 +41,7 @@ def regular_cases(n_random: int):
     seed, found = 0, 0
     while found < n_random:
         d = reference.random_scenario(seed)
-        # Selected as before issue 13 (see tests/test_reference.py), so the cases stay the same.
+        # Selected with the located-crossing integrators alone (see tests/test_reference.py).
         m = fg.simulate(d, sim={"integrator": "dopri5", "exact_free_space": False}).metrics["integrator"]
         if m["fallback_steps"] == 0 and m["crossings"] < 1000:
             cases.append(d)
@@ -108,13 +113,39 @@ def sliding() -> None:
         )
 
 
+def grazing() -> list[dict]:
+    """The grazing layouts against scipy: max position error of the default settings and of
+    dopri5, with the core's crossings and sliding entries."""
+    print("\n| layout | N | m | crossings (scipy) | default | crossings, sliding | dopri5 | crossings, sliding |")
+    print("|---|---|---|---|---|---|---|---|")
+    rows = []
+    for d in reference.grazing_scenarios():
+        _, pref, nev = reference.solve_reference(d, max_events=100_000)
+        row = {"name": d["name"], "n": len(d["agents"]), "m": len(d["obstacles"]), "crossings": nev}
+        cells = []
+        for name, sim in (("default", {}), ("dopri5", {"integrator": "dopri5"})):
+            tr = fg.simulate(d, sim=sim)
+            st = tr.metrics["integrator"]
+            row[name] = float(np.abs(tr.p - pref).max())
+            cells.append(f"{row[name]:.1e} | {st['crossings']}, {st['sliding_entries']}")
+        rows.append(row)
+        print(f"| {d['name']} | {row['n']} | {row['m']} | {nev} | " + " | ".join(cells) + " |", flush=True)
+    worst = {k: max(r[k] for r in rows) for k in ("default", "dopri5")}
+    print(f"\nworst over the grazing layouts: default {worst['default']:.1e}, dopri5 {worst['dopri5']:.1e}")
+    return rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--random", type=int, default=20)
     ap.add_argument("--json", default=None)
     ap.add_argument("--free-space-only", action="store_true")
     ap.add_argument("--sliding-only", action="store_true")
+    ap.add_argument("--grazing-only", action="store_true")
     args = ap.parse_args()
+    if args.grazing_only:
+        grazing()
+        return
     if args.free_space_only:
         free_space(args.random)
         return
@@ -152,6 +183,7 @@ def main() -> None:
             json.dump(rows, f, indent=1)
     free_space(args.random)
     sliding()
+    grazing()
 
 
 if __name__ == "__main__":

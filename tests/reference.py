@@ -7,6 +7,9 @@ scipy's ``solve_ivp`` (DOP853) with terminal events on every safe-annulus bounda
 
 from __future__ import annotations
 
+import json
+import os
+
 import numpy as np
 from scipy.integrate import solve_ivp
 
@@ -176,3 +179,17 @@ def random_scenario(seed: int, t_final: float = 20.0) -> dict:
         "r_safe": 0.5,
         "sim": {"dt": 0.01, "t_final": t_final},
     }
+
+
+GRAZING = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data", "grazing.json")
+
+
+def grazing_scenarios() -> list[dict]:
+    """Layouts whose paths graze safe-annulus rims (``tests/data/grazing.json``, each with a
+    description of how it was made): a path tangent to a rim 5e-4 m outside and 5e-4 m inside,
+    three robots grazing three rims at once, one robot grazing two rims in turn, and three
+    layouts where a robot rides a rim for a few hundred ms (hundreds of crossings). The
+    obstacles were placed on the law's obstacle-free paths (``random_scenario``'s robots, goals
+    and gains), so that the tangency is set to the stated distance."""
+    with open(GRAZING, encoding="utf-8") as f:
+        return json.load(f)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import formation_gym as fg
-from reference import random_scenario, solve_reference
+from reference import grazing_scenarios, random_scenario, solve_reference
 
 N_RANDOM = 20
 
@@ -17,8 +17,8 @@ def _regular_random_cases():
     cases, seed = [], 0
     while len(cases) < N_RANDOM:
         d = random_scenario(seed)
-        # Selected with the integrators as before issue 13 (no exact steps, no sliding treatment,
-        # dopri5's crossing budget per env step), so that the cases stay those of the README.
+        # Selected with the located-crossing integrators alone (no exact steps, no sliding
+        # treatment, dopri5's crossing budget per env step), so that the cases stay fixed.
         st = fg.simulate(d, sim={"integrator": "dopri5", "exact_free_space": False}).metrics["integrator"]
         if st["fallback_steps"] == 0 and st["crossings"] < 1000:
             cases.append(d)
@@ -28,11 +28,12 @@ def _regular_random_cases():
 
 CASES, SEEDS_DRAWN = _regular_random_cases()
 PAPER = [json.loads(fg.load_scenario(n).to_json()) for n in ("paper_fig1_v0", "paper_fig2_v0")]
+GRAZING = grazing_scenarios()
 
 
 @pytest.fixture(scope="module")
 def references():
-    return {d["name"]: solve_reference(d) for d in PAPER + CASES}
+    return {d["name"]: solve_reference(d, max_events=100_000) for d in PAPER + CASES + GRAZING}
 
 
 def test_random_cases_cover_the_requested_ranges():
@@ -43,22 +44,36 @@ def test_random_cases_cover_the_requested_ranges():
     print(f"\n{N_RANDOM} regular cases among seeds 0..{SEEDS_DRAWN - 1}")
 
 
-@pytest.mark.parametrize("d", PAPER + CASES, ids=lambda d: d["name"])
+@pytest.mark.parametrize("d", PAPER + CASES + GRAZING, ids=lambda d: d["name"])
 def test_dopri5_matches_reference_to_1e_6(d, references):
     t, p_ref, n_events = references[d["name"]]
     tr = fg.simulate(d, sim={"integrator": "dopri5"})
     err = np.abs(tr.p - p_ref).max()
-    crossings = tr.metrics["integrator"]["crossings"]
+    st = tr.metrics["integrator"]
+    crossings = st["crossings"]
     print(f"\n{d['name']}: max |p - p_ref| = {err:.2e} (dopri5), crossings core {crossings} / scipy {n_events}")
     np.testing.assert_array_equal(tr.t, t)
-    assert crossings == n_events
+    if st["sliding_entries"] == 0:
+        assert crossings == n_events
+    else:
+        # A robot that rode a rim: the core followed the Filippov motion instead of the chatter.
+        assert crossings < n_events
     assert err <= 1e-6
 
 
-@pytest.mark.parametrize("d", PAPER + CASES, ids=lambda d: d["name"])
+def test_the_grazing_cases_graze_as_described(references):
+    # Hundreds of crossings where a robot rides a rim; a path tangent to a rim from outside
+    # meets none; every case but that one crosses.
+    n = {d["name"]: references[d["name"]][2] for d in GRAZING}
+    print(f"\ncrossings in scipy's solutions: {n}")
+    assert n["graze_tangent_outside"] == 0 and n["graze_tangent_inside"] >= 2 and n["graze_two_in_turn"] >= 4
+    assert all(n[f"graze_hundreds_{x}"] >= 300 for x in "abc") and n["graze_three_at_once"] >= 300
+
+
+@pytest.mark.parametrize("d", PAPER + CASES + GRAZING, ids=lambda d: d["name"])
 def test_default_settings_match_reference_to_1e_5(d, references):
     # RK4 at 8 substeps with the exact free-space steps and substeps, and the near-rim split
-    # (measured worst 6.8e-6 on random_18; 3.2e-5 before them, issue 13).
+    # (measured worst 6.8e-6 on random_18 of the random cases; 3.2e-5 without them).
     _, p_ref, _ = references[d["name"]]
     tr = fg.simulate(d)
     err = np.abs(tr.p - p_ref).max()

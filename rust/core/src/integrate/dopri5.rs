@@ -78,6 +78,9 @@ pub(crate) fn dopri_error(
     (sum / len as Real).sqrt()
 }
 
+/// dopri5's crossing budget per env step, in units of RK4's (see `dopri_segment`).
+const DOPRI5_DENSITY: u32 = 2;
+
 impl Stepper<'_> {
     /// One Dormand-Prince trial step of size h from the state with the switch held: writes
     /// `y1` and `f1`, returns the scaled error norm.
@@ -134,14 +137,19 @@ impl Stepper<'_> {
                 self.eval_f0(state);
             }
             let rest = tb - t;
-            // The same crossing density as RK4's budget: `max_events` per dt / substeps of
-            // time, so max_events x substeps per env step (128 by default). Per env step alone
-            // (16), dopri5 fell back to first order in grazes that RK4 followed (issue 13: 8.4e-4
-            // from scipy on a 398-crossing graze, against 6.3e-9 now). It costs work where a rim
-            // chatters and dopri5 does not slide (the bench families: README, Accuracy). With
-            // `sim.exact_free_space = false`, per env step, as before.
+            // Twice RK4's crossing density: `max_events` per dt / substeps of time is
+            // max_events x substeps per env step (128 by default), and dopri5 gets 2x that, since
+            // its long steps meet a graze's crossings in bursts that RK4's substeps spread: at
+            // 128, seed 8 of the reference tests' random layouts fell back to first order (6.8e-5
+            // from the converged solution), at 192 it followed every crossing (1.7e-6). Per env
+            // step alone (16), dopri5 fell back in grazes that RK4 followed (8.4e-4 from scipy
+            // on a 398-crossing graze, against 6.3e-9). It costs work where a rim chatters and
+            // dopri5 does not slide. With `sim.exact_free_space = false`, max_events per env step.
             let cap = if self.set.exact_free_space {
-                self.set.max_events.saturating_mul(self.set.substeps).saturating_mul(self.crossing_robots.max(1))
+                DOPRI5_DENSITY
+                    .saturating_mul(self.set.max_events)
+                    .saturating_mul(self.set.substeps)
+                    .saturating_mul(self.crossing_robots.max(1))
             } else {
                 self.set.max_events
             };

@@ -50,8 +50,13 @@ pub(crate) const HYSTERESIS: Real = 2e-14;
 /// the orbit's size. The chatter does not die out (the orbit is neutral to first order: measured
 /// on `random_dense_v0`, bounces every 0.5 to 3 ms with 0.5 to 4 cm/s for the whole run), so
 /// the core slides once the orbit predicted at an entry is smaller than SLIDE_AMPLITUDE and
-/// shorter than CHATTER_PERIOD, over which a0 and b barely change.
-pub(crate) const SLIDE_AMPLITUDE: Real = 5e-6;
+/// shorter than CHATTER_PERIOD, over which a0 and b barely change. The Filippov motion leaves
+/// the rim at rest where the chatter leaves with its bounce speed, sqrt(2 |a0| SLIDE_AMPLITUDE)
+/// at most, so the bound sets the error a slide leaves behind: at 5e-6, robots riding a rim
+/// for a few hundred ms (tests/data/grazing.json, hundreds of crossings) slid and ended up to
+/// 9.6e-5 from scipy's solution; at 1e-6 those rides are followed crossing by crossing (5e-7),
+/// and the lasting rims of the sliding tests still slide.
+pub(crate) const SLIDE_AMPLITUDE: Real = 1e-6;
 /// See [`SLIDE_AMPLITUDE`], seconds.
 pub(crate) const CHATTER_PERIOD: Real = 5e-3;
 /// How long, seconds, lambda_eq extrapolated linearly over the pair's streak of bounces must
@@ -183,8 +188,12 @@ impl Stepper<'_> {
         let mut side = 0i8;
         for _ in 0..60 {
             // 1e-12 s: the jump in zeta's rate is c_alpha / R_safe, so a crossing-time error
-            // dt moves zeta by about 1e-9 at most, far below either method's local error.
-            if b - a <= EVENT_TIME_TOL || gb > -1e-13 {
+            // dt moves zeta by about 1e-9 at most, far below either method's local error. The
+            // bracket, or the time to the root that the residual g(b) stands for at the secant's
+            // slope: a residual in metres (a fixed 1e-13 m) is worth 1e-13 / |ds/dt| seconds,
+            // which on a near-tangential graze is many times EVENT_TIME_TOL (measured: such a
+            // bias over a thousand crossings moved positions by 2e-6 against scipy's solution).
+            if b - a <= EVENT_TIME_TOL || -gb <= EVENT_TIME_TOL * (ga - gb) / (b - a) {
                 break;
             }
             let mut c = b - gb * (b - a) / (gb - ga);
