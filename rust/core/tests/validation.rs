@@ -176,11 +176,11 @@ fn env_options_and_batch_sizes_that_must_be_positive_are_refused_when_read() {
         (opts(|o| o.max_cycles = Some(0)), "options.max_cycles: must be >= 1, got 0"),
         (opts(|o| o.controlled = Some(vec![])), "options.controlled: must name at least one agent"),
     ] {
-        let e = Env::new(sc(), o).err().expect("accepted");
+        let Err(e) = Env::new(sc(), o) else { panic!("accepted: {want}") };
         assert!(matches!(e, Error::Options { .. }), "{e:?}");
         assert_eq!(e.to_string(), want);
     }
-    let e = BatchEnv::new(sc(), EnvOptions::default(), 0, 1, Autoreset::NextStep).err().expect("accepted");
+    let Err(e) = BatchEnv::new(sc(), EnvOptions::default(), 0, 1, Autoreset::NextStep) else { panic!("accepted") };
     assert!(matches!(e, Error::Options { .. }), "{e:?}");
     assert_eq!(e.to_string(), "num_envs: must be >= 1, got 0");
     // 0 threads means all cores.
