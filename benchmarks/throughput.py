@@ -13,7 +13,7 @@ Measured, all with random actions and time per step only (action generation excl
   robots' path) and on the families (a new layout at every reset), random actions (a fresh draw
   each step from a pool) and the paper's law (mode residual, zero actions), autoreset on, with
   the exact free-space step on (the default) and off (`sim.exact_free_space = false`: the
-  integrators alone, as before), 1 thread and all cores; the free-space layout as a labelled row;
+  located-crossing integrators alone), 1 thread and all cores; the free-space layout as a labelled row;
 - formation-gym BatchEnv: B x N x obstacles on layouts with the obstacles in the path (drawn
   once from random_dense_v0 with N robots and m obstacles, then a fixed scenario), default
   integrator settings (RK4, 8 substeps), random actions, 1 thread and all cores; the cost per
@@ -231,7 +231,7 @@ def workloads_table(rows, cores, vmas=None):
     b = rows[0]["b"]
     lines = [
         f"Agent-steps/s of `BatchEnv`, B = {b}, default integrator settings, autoreset on; exact "
-        "free-space steps on (the default) / off (the integrators alone, as before), 1 thread and "
+        "free-space steps on (the default) / off (the located-crossing integrators alone), 1 thread and "
         f"{cores} cores; the last column against VMAS `navigation` on CPU, N = 3, the same B and"
         f" cores, same run ({vmas_figure(vmas)}):",
         "",
@@ -373,7 +373,7 @@ class NumpyBatch:
 def bench_vmas_around(run, n, b, threads, min_time):
     """`run()` with VMAS measured just before and just after it: its result and the faster of
     the two VMAS figures (both kept under "runs"), so that a ratio against VMAS is not inflated
-    by a slow minute of this machine's. None for VMAS where it is not installed."""
+    by a slow minute of the machine's. None for VMAS where it is not installed."""
     before = bench_vmas(n, b, threads, min_time)
     out = run()
     after = bench_vmas(n, b, threads, min_time)

@@ -1,4 +1,4 @@
-"""Sliding on the annulus rims (issue 13): the equivalent control against a converged solution.
+"""Sliding on the annulus rims: the equivalent control against a converged solution.
 
 The rim chatters where the switch of eq. (8), acting on d2s/dt2 through zeta (eqs. (10), (11)),
 holds a robot on s = ||p_i - c_k|| - R_k - R_safe = 0: a second-order sliding mode. The core

@@ -1,4 +1,4 @@
-"""simulate's metrics with the exact free-space steps (issue 13) at the resolution of RK4's substeps."""
+"""simulate's metrics with the exact free-space steps at the resolution of RK4's substeps."""
 
 import numpy as np
 import pytest

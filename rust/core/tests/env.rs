@@ -82,7 +82,7 @@ fn a_batch_too_large_for_the_caches_prefetches_and_each_env_is_its_single_run() 
     // step every env with its own actions and outputs.
     let sc = builtin::load("paper_fig1_v0").unwrap();
     let o = EnvOptions { reset_noise: 0.2, max_cycles: Some(20), ..EnvOptions::default() };
-    // Just over this machine's threshold (its last-level cache), a multiple of the leaf.
+    // Just over the machine's threshold (its last-level cache), a multiple of the leaf.
     let probe = BatchEnv::new(sc.clone(), o.clone(), 16, 1, Autoreset::NextStep).unwrap();
     assert!(!probe.prefetches());
     let per_env = probe.footprint_per_env();

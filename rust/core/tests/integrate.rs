@@ -1,5 +1,5 @@
 //! The integrators under what policies and users do wrong: robots driven into obstacles, stiff
-//! gains, oversized runs (issue 12).
+//! gains, oversized runs.
 
 use std::time::Instant;
 

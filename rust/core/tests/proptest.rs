@@ -1,4 +1,4 @@
-//! Property-based tests (issue 12, "What must be shown"): whatever a user writes in a scenario,
+//! Property-based tests: whatever a user writes in a scenario,
 //! a family or the env options, and whatever a policy sends as actions, every call returns Ok
 //! or an [`Error`] whose message names the field, in plain words (no serde or Rust internals);
 //! nothing panics, every output is finite, and every call ends in bounded time.

@@ -289,7 +289,7 @@ impl Stepper<'_> {
     ) -> Result<Real> {
         let m = self.set.m;
         let i = pair / m;
-        // `sim.exact_free_space = false`: the located-crossing integrators alone, as before.
+        // `sim.exact_free_space = false`: the located-crossing integrators alone.
         if !self.set.exact_free_space || self.mem.sliding[i][1].is_some() {
             return Ok(t);
         }

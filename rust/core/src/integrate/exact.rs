@@ -22,7 +22,7 @@
 //! block method: exp([[-A', C'C], [0, A]] h) = [[., F12], [0, e^{Ah}]], W = e^{Ah}' F12.
 //!
 //! The step is taken only when a bound proves that no robot reaches any safe annulus within
-//! it (else the event-locating integrator takes it, as before). With z_d the dynamic part
+//! it (else the event-locating integrator takes it). With z_d the dynamic part
 //! (p, zeta, gamma) and A_d its block, z_d'' = e^{A_d t} z_d''(0) (the constant states drop out
 //! of the second derivative), so |p_i''(t)| <= e^{|A_d| h} |z_d''(0)| in the max norm, and by
 //! Taylor's theorem p_i stays within rho = h^2 / 2 e^{|A_d| h} |(z_x'', z_y'')(0)| of the

@@ -105,8 +105,8 @@ pub struct SimSpec {
     pub max_rhs_evals: u64,
     /// Take an env step in closed form when no robot can reach a safe annulus within it (the
     /// closed loop is linear there; default true), integrate sliding motion on a rim as its
-    /// Filippov solution, and give dopri5 RK4's crossing budget per substep. Off, every step is
-    /// integrated by `integrator` with crossings located one by one, as before (the reference
+    /// Filippov solution, and give dopri5 twice RK4's crossing budget per substep. Off, every step is
+    /// integrated by `integrator` with crossings located one by one (the reference
     /// setting for comparisons with earlier results).
     pub exact_free_space: bool,
     /// Set on the layouts a family draws (never needed by hand): each episode then integrates
