@@ -1,8 +1,8 @@
 //! Golden trajectories of the core, and the exact free-space step against a converged solution.
 //!
 //! `golden/trajectories.txt` holds one line per run: a hash (FNV-1a over the bits) of the
-//! states of a `simulate` run (p, zeta, gamma, and the metrics without the work counters) and of
-//! an env rollout (the state after each step, the episode flags), on the paper scenarios and
+//! states of a `simulate` run (p, zeta, gamma at every sample) and of an env rollout (the state
+//! after each step, the episode flags), on the paper scenarios and
 //! two family layouts, under rk4 and dopri5, with the exact free-space step on and off. A change
 //! of any bit of a trajectory fails `golden_trajectories_are_unchanged`, which names the runs.
 //! If the change is meant (and the shipped files' versions are bumped, see
@@ -60,13 +60,11 @@ fn lines() -> Vec<String> {
                 let mut h = 0xcbf29ce484222325u64;
                 match simulate(&sc) {
                     Ok(tr) => {
+                        // The states alone: a metric added to the run's report is not a new
+                        // trajectory (the outputs are pinned by tests/test_golden.py).
                         for x in tr.p.iter().chain(&tr.zeta).chain(&tr.gamma) {
                             fnv(&mut h, &x.to_bits().to_le_bytes());
                         }
-                        // The metrics without the work counters (a new counter is not a new result).
-                        let mut mj = serde_json::to_value(&tr.metrics).unwrap();
-                        mj.as_object_mut().unwrap().remove("integrator");
-                        fnv(&mut h, mj.to_string().as_bytes());
                         let st = tr.metrics.integrator;
                         out.push(format!(
                             "simulate {tag}: {h:016x} crossings {} sliding {}",
