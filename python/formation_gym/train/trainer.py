@@ -59,11 +59,11 @@ CURVE_COLUMNS = [
 
 @dataclasses.dataclass
 class TrainConfig:
-    """What a run does. Defaults: the settings of the committed runs (README, Training).
+    """What a run does. Defaults: the settings of the committed runs (the docs' Training page).
 
     Mode ``steer`` (the policy turns and scales the law's avoidance term zeta_i, where the
     law's deadlocks are), an effort weight of 2e-3 (the family's 1e-4 let turning a wound-up
-    zeta cost little), and the levers from ``shared/research/training.md``: a 0.1 s decision
+    zeta cost little), and the levers that PPO on continuous control is known to need: a 0.1 s decision
     period (``action_repeat`` 10, so gamma 0.995 looks 20 s ahead instead of 2 s), in mode
     ``residual`` a residual of at most ``residual_scale`` m/s (the paper's own command is about
     0.8 m/s, u_max is 10 m/s), exploration noise ``exp(log_std_init)`` action units, running
@@ -97,6 +97,9 @@ class TrainConfig:
     eval_episodes: int = 50
     max_minutes: float = 0.0
     threads: int = 1
+    #: formation-server(s) to run the training envs on (``"host:port"``, or comma-separated
+    #: several); None: in process. Evaluations run in process.
+    env_address: str | None = None
     #: Overrides of the family's reward weights while training (``{"effort": 1e-3}``); the
     #: evaluations use the bench's metrics, not rewards.
     reward: dict[str, float] = dataclasses.field(default_factory=lambda: {"effort": 2e-3})
@@ -206,7 +209,13 @@ def train(cfg: TrainConfig, out: str, *, progress: bool = True) -> dict[str, Any
 
     gate = cfg.residual_gate if cfg.mode == "residual" else 0.0
     raw = BatchVecEnv(
-        cfg.training_source(), cfg.num_envs, num_threads=1, copy=False, residual_gate=gate, **cfg.env_options()
+        cfg.training_source(),
+        cfg.num_envs,
+        num_threads=1,
+        copy=False,
+        residual_gate=gate,
+        env_address=cfg.env_address,
+        **cfg.env_options(),
     )
     k = raw.k
     venv = VecNormalize(raw, norm_obs=True, norm_reward=True, clip_obs=cfg.clip_obs, gamma=cfg.gamma)

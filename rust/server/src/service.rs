@@ -23,9 +23,11 @@ use crate::gen::dm_env_rpc::v1::EnvironmentRequest;
 use crate::session::{Registry, Session};
 
 /// An `EnvironmentResponse` already in wire bytes (`bytes[start..]`); "encoding" it copies them.
+/// Shared with the session, which writes the next step's reply into the same buffer once the
+/// codec has let go of it (a fresh megabyte buffer per step costs a page fault per 4 KiB).
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct Encoded {
-    pub bytes: Vec<u8>,
+    pub bytes: Arc<Vec<u8>>,
     pub start: usize,
 }
 
@@ -47,7 +49,7 @@ impl prost::Message for Encoded {
         self.bytes.len() - self.start
     }
     fn clear(&mut self) {
-        self.bytes.clear();
+        self.bytes = Arc::default();
         self.start = 0;
     }
 }
@@ -132,7 +134,7 @@ fn stream_error(status: Status) -> Status {
 }
 
 /// One connection's replies: each is answered when the transport asks for the next, on the
-/// task that serves the stream, so a request costs no thread hand-off (on this 2-core VM a
+/// task that serves the stream, so a request costs no thread hand-off (on a 2-core VM a
 /// wake-up of an idle thread costs 50-100 us, more than a single-env step). A step that takes
 /// milliseconds (a batched world, creating one) runs in `block_in_place`, which moves this
 /// worker's other tasks to another thread first. The transport only asks for a reply when the
