@@ -1,5 +1,6 @@
 """The core against an independent scipy solution of the same equations (tests/reference.py)."""
 
+import functools
 import json
 import multiprocessing
 import os
@@ -8,7 +9,7 @@ import numpy as np
 import pytest
 
 import formation_gym as fg
-from reference import random_scenario, solve_reference
+from reference import grazing_scenarios, random_scenario, solve_reference
 
 N_RANDOM = 20
 
@@ -31,18 +32,20 @@ def _regular_random_cases():
 
 CASES, SEEDS_DRAWN = _regular_random_cases()
 PAPER = [json.loads(fg.load_scenario(n).to_json()) for n in ("paper_fig1_v0", "paper_fig2_v0")]
+GRAZING = grazing_scenarios()
 
 
 @pytest.fixture(scope="module")
 def references():
-    # The 22 scipy solutions are independent: solved in parallel on every core (spawned
+    # The scipy solutions are independent: solved in parallel on every core (spawned
     # processes, so that none inherits this one's threads), the same results as one by one.
-    cases = PAPER + CASES
+    cases = PAPER + CASES + GRAZING
+    solve = functools.partial(solve_reference, max_events=100_000)
     workers = min(len(cases), os.cpu_count() or 1)
     if workers < 2:
-        return {d["name"]: solve_reference(d) for d in cases}
+        return {d["name"]: solve(d) for d in cases}
     with multiprocessing.get_context("spawn").Pool(workers) as pool:
-        solved = pool.map(solve_reference, cases, chunksize=1)
+        solved = pool.map(solve, cases, chunksize=1)
     return {d["name"]: s for d, s in zip(cases, solved)}
 
 
@@ -54,19 +57,33 @@ def test_random_cases_cover_the_requested_ranges():
     print(f"\n{N_RANDOM} regular cases among seeds 0..{SEEDS_DRAWN - 1}")
 
 
-@pytest.mark.parametrize("d", PAPER + CASES, ids=lambda d: d["name"])
+@pytest.mark.parametrize("d", PAPER + CASES + GRAZING, ids=lambda d: d["name"])
 def test_dopri5_matches_reference_to_1e_6(d, references):
     t, p_ref, n_events = references[d["name"]]
     tr = fg.simulate(d, sim={"integrator": "dopri5"})
     err = np.abs(tr.p - p_ref).max()
-    crossings = tr.metrics["integrator"]["crossings"]
+    st = tr.metrics["integrator"]
+    crossings = st["crossings"]
     print(f"\n{d['name']}: max |p - p_ref| = {err:.2e} (dopri5), crossings core {crossings} / scipy {n_events}")
     np.testing.assert_array_equal(tr.t, t)
-    assert crossings == n_events
+    if st["sliding_entries"] == 0:
+        assert crossings == n_events
+    else:
+        # A robot that rode a rim: the core followed the Filippov motion instead of the chatter.
+        assert crossings < n_events
     assert err <= 1e-6
 
 
-@pytest.mark.parametrize("d", PAPER + CASES, ids=lambda d: d["name"])
+def test_the_grazing_cases_graze_as_described(references):
+    # Hundreds of crossings where a robot rides a rim; a path tangent to a rim from outside
+    # meets none; every case but that one crosses.
+    n = {d["name"]: references[d["name"]][2] for d in GRAZING}
+    print(f"\ncrossings in scipy's solutions: {n}")
+    assert n["graze_tangent_outside"] == 0 and n["graze_tangent_inside"] >= 2 and n["graze_two_in_turn"] >= 4
+    assert all(n[f"graze_hundreds_{x}"] >= 300 for x in "abc") and n["graze_three_at_once"] >= 300
+
+
+@pytest.mark.parametrize("d", PAPER + CASES + GRAZING, ids=lambda d: d["name"])
 def test_default_settings_match_reference_to_1e_5(d, references):
     # RK4 at 8 substeps with the exact free-space steps and substeps, and the near-rim split
     # (measured worst 6.8e-6 on random_18; 3.2e-5 with `exact_free_space` off).
