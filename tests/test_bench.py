@@ -83,6 +83,10 @@ def test_rows_columns_and_summary(small):
             assert r["path_length"] == 0.0 and r["control_effort"] == 0.0 and not r["success"]
         if r["controller"] == "nominal_cbf":
             assert r["collisions"] == 0 and r["min_clearance"] >= 0.1 - 1e-9
+        if r["controller"] == "nominal_cbf_rsafe":
+            assert r["collisions"] == 0 and r["min_clearance"] >= 0.5 - 1e-9
+        # safe_success is success with the clearance and formation limits on top.
+        assert not r["safe_success"] or (r["success"] and r["min_clearance"] >= 0.25)
     s = small.summary()
     assert [(x["family"], x["controller"]) for x in s][:2] == [
         ("random_sparse_v0", "paper"),
@@ -100,7 +104,7 @@ def test_rows_columns_and_summary(small):
         )
     md = small.markdown().splitlines()
     assert md[0].startswith(
-        "| family | controller | n | success | collision | min clearance (m) | peak formation err (m)"
+        "| family | controller | n | success | safe success | collision | min clearance (m) | peak formation err (m)"
     )
     assert len(md) == 2 + len(s)
 
@@ -509,3 +513,91 @@ def test_a_diverged_policy_episode_is_a_failed_row_not_a_failed_bench(monkeypatc
     res = bench.run(["corridor_v0"], [bench.PolicyController("p", zero_policy)], episodes=2, progress=False)
     assert [r["error"] for r in res.rows] == ["integration diverged at t = 0.5: step size underflow"] * 2
     assert not any(r["success"] for r in res.rows)
+
+
+# --- safe_success: hand-made episodes at the limits' edges ----------------------------------
+
+# Two robots in formation at the goal stay put under the law (u_f = u_g = zeta = 0, no annulus
+# in reach), so the episode's clearance and formation error are the start's, exactly.
+EDGE = 2.0**-40
+
+
+def still_pair(obstacle_radius: float | None = None, spread: float = 1.0, **metrics) -> fg.Scenario:
+    """Robots at (-spread, 0) and (spread, 0) for offsets (-1, 0), (1, 0) (shortest edge 2 m,
+    centroid at the goal); R_safe 0.125 m, so an obstacle at (1, 1) of radius 0.75 (clearance
+    0.25 m) does not act."""
+    obstacles = [] if obstacle_radius is None else [{"center": [1.0, 1.0], "radius": obstacle_radius}]
+    return fg.load_scenario(
+        {
+            "name": "still_pair",
+            "agents": [{"position": [-spread, 0.0]}, {"position": [spread, 0.0]}],
+            "formation": {"offsets": [[-1.0, 0.0], [1.0, 0.0]]},
+            "graph": {"edges": [[0, 1]]},
+            "obstacles": obstacles,
+            "gains": {"c_f": 10, "c_p": 1, "c_i": 0.9, "c_alpha": 400, "c_zeta": 10},
+            "r_safe": 0.125,
+            "sim": {"dt": 0.01, "t_final": 2.0},
+            "metrics": metrics,
+        }
+    )
+
+
+def law_row(sc: fg.Scenario) -> dict:
+    """The bench row of the paper's law on ``sc`` (steer with a zero action is the law),
+    through the same env and row code as a policy's bench episode."""
+    env = fg._core.Env(
+        sc, {"mode": "steer", "record_metrics": True, "terminate_on_success": False, "terminate_on_collision": False}
+    )
+    env.reset(0)
+    while not env.truncated:
+        env.step(np.zeros((2, 2)))
+    return env.episode_row("hand", "paper", 0, 0, 1)
+
+
+def env_safe_success(sc: fg.Scenario) -> tuple[bool, bool]:
+    """(success, safe_success) of the env's first step on ``sc`` under the law."""
+    env = fg.parallel_env(sc, mode="steer")
+    env.reset(seed=0)
+    _, _, _, _, infos = env.step({a: np.zeros(2) for a in env.agents})
+    return infos["agent_0"]["success"], infos["agent_0"]["safe_success"]
+
+
+def test_safe_success_clearance_edge():
+    # Limit 2 x 0.125 = 0.25 m; clearance 1 - 0.75 = 0.25 m exactly: safe at the edge.
+    at = law_row(still_pair(0.75, safe_clearance_ratio=2.0))
+    assert at["min_clearance"] == 0.25 and at["formation_error_peak"] < 1e-12 and at["success"]
+    assert at["safe_success"]
+    inside = law_row(still_pair(0.75 + EDGE, safe_clearance_ratio=2.0))
+    assert inside["min_clearance"] < 0.25 and inside["success"] and not inside["safe_success"]
+    assert env_safe_success(still_pair(0.75, safe_clearance_ratio=2.0)) == (True, True)
+    assert env_safe_success(still_pair(0.75 + EDGE, safe_clearance_ratio=2.0)) == (True, False)
+    # A looser limit admits it again; no obstacle at all is clear of every obstacle.
+    assert law_row(still_pair(0.75 + EDGE, safe_clearance_ratio=1.0))["safe_success"]
+    assert law_row(still_pair(None, safe_clearance_ratio=2.0))["safe_success"]
+
+
+def test_safe_success_formation_edge():
+    # Limit 0.5 x 2 m = 1 m; the pair starts 1 m out of formation (error 1.0 exactly, then it
+    # decays): safe at the edge, not a hair past it.
+    at = law_row(still_pair(spread=1.5, safe_formation_ratio=0.5))
+    assert at["formation_error_peak"] == 1.0 and at["success"] and at["safe_success"]
+    past = law_row(still_pair(spread=1.5 + 2 * EDGE, safe_formation_ratio=0.5))
+    assert past["formation_error_peak"] > 1.0 and past["success"] and not past["safe_success"]
+    env = fg.parallel_env(still_pair(spread=1.5 + 2 * EDGE, safe_formation_ratio=0.5), mode="steer")
+    env.reset(seed=0)
+    while env.agents:
+        *_, infos = env.step({a: np.zeros(2) for a in env.agents})
+    assert infos["agent_0"]["success"] and not infos["agent_0"]["safe_success"]
+    assert env_safe_success(still_pair(spread=1.5, safe_formation_ratio=0.5))[1] is False  # not converged yet
+    assert law_row(still_pair(spread=1.5 + 2 * EDGE, safe_formation_ratio=0.51))["safe_success"]
+
+
+def test_safe_success_needs_success_and_its_limits_are_checked():
+    # Without convergence (the horizon too short for the formation to close) there is no
+    # safe success, whatever the limits.
+    sc = fg.load_scenario({**json.loads(still_pair(spread=1.5).to_json()), "sim": {"dt": 0.01, "t_final": 0.1}})
+    row = law_row(sc)
+    assert not row["success"] and not row["safe_success"]
+    for field, bad in (("safe_clearance_ratio", -0.1), ("safe_formation_ratio", float("nan"))):
+        with pytest.raises(fg.ScenarioError, match=rf"metrics\.{field}: must be in \[0, 1000000\]"):
+            still_pair(**{field: bad})

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import pickle
 
 import gymnasium as gym
@@ -91,3 +92,36 @@ def test_a_drawn_layout_carries_its_exact_step_policy_through_json():
     eager = fg.simulate(drawn, sim={"exact_amortize": False})
     assert eager.p.tobytes() != a.p.tobytes()  # the policy changes which steps are exact
     assert np.abs(eager.p - a.p).max() < 1e-6
+
+
+def test_neighbour_slots_give_every_layout_of_a_varying_family_one_observation_size():
+    # random_dense_v0's graphs have degree 1-5: with 5 slots every layout's observation is
+    # 4 + 5 x 7 + 2 x 3 = 45 numbers, the unpadded one with zero slots after its own.
+    dims = set()
+    for seed in range(12):
+        sc = fg.sample_scenario("random_dense_v0", seed)
+        plain = fg.parallel_env(sc)
+        padded = fg.parallel_env(sc, neighbour_slots=5)
+        o, _ = plain.reset(seed=0)
+        q, _ = padded.reset(seed=0)
+        d = plain.spec["obs_blocks"][2]["slots"]
+        for a in plain.agents:
+            assert q[a].shape == (45,)
+            np.testing.assert_array_equal(q[a][: 4 + 7 * d], o[a][: 4 + 7 * d])
+            assert not q[a][4 + 7 * d : 39].any()
+            np.testing.assert_array_equal(q[a][39:], o[a][4 + 7 * d :])
+        dims.add(d)
+    assert len(dims) > 1  # the layouts' own sizes differ
+    with pytest.raises(fg.OptionsError, match=r"neighbour_slots: must be in \[3, 10000\] .* got 2"):
+        fg.BatchEnv("random_n4_v0", 2, neighbour_slots=2)
+    assert fg.BatchEnv("random_n4_v0", 2, neighbour_slots=5).obs.shape == (2, 4, 45)
+
+
+def test_every_shipped_family_states_its_safe_success_limits():
+    # The paper's scales: half of R_safe from every obstacle, half the shortest formation edge.
+    names = fg.family_names()
+    assert {"random_n4_v0", "random_sparse_v0", "random_dense_v0", "random_large_v0", "corridor_v0"} <= set(names)
+    for name in names:
+        spec = json.loads(fg.load_family(name).to_json())
+        assert spec["metrics"]["safe_clearance_ratio"] == 0.5, name
+        assert spec["metrics"]["safe_formation_ratio"] == 0.5, name

@@ -253,7 +253,7 @@ def policy_episode(family: Family, episode: int, seed: int, ctrl: PolicyControll
             break
     row = env.episode_row(family.name, ctrl.name, episode, seed, draws)
     if error:
-        row.update(success=False, time_to_converge=None, error=error)
+        row.update(success=False, safe_success=False, time_to_converge=None, error=error)
     return row
 
 

@@ -31,6 +31,7 @@ COLUMNS: tuple[str, ...] = (
     "n_obstacles",
     "draws",
     "success",
+    "safe_success",
     "collisions",
     "assumption_violations",
     "assumption_violation_time",
@@ -78,7 +79,7 @@ def rows_csv(rows: Sequence[dict]) -> str:
         >>> from formation_gym.bench.reports import COLUMNS, rows_csv
         >>> row = dict.fromkeys(COLUMNS, 0) | {"min_clearance": 0.1, "time_to_converge": None}
         >>> rows_csv([row]).splitlines()[1]
-        '0,0,0,0,0,0,0,0,0,0,0,0.1,0,0,0,,0,0,0,0'
+        '0,0,0,0,0,0,0,0,0,0,0,0,0.1,0,0,0,,0,0,0,0'
     """
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
@@ -127,6 +128,7 @@ def markdown(summary: Sequence[dict]) -> str:
         "controller",
         "n",
         "success",
+        "safe success",
         "collision",
         "min clearance (m)",
         "peak formation err (m)",
@@ -144,6 +146,7 @@ def markdown(summary: Sequence[dict]) -> str:
             s["controller"],
             str(s["episodes"]),
             rate(s["success_rate"]),
+            rate(s["safe_success_rate"]),
             rate(s["collision_rate"]),
             mean(s["min_clearance"]),
             mean(s["formation_error_peak"]),

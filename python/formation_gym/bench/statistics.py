@@ -24,6 +24,7 @@ MEAN_METRICS: tuple[str, ...] = (
 #: Rates summarised with a Wilson interval: summary key -> whether a row counts.
 RATES: dict[str, Any] = {
     "success_rate": lambda r: bool(r["success"]),
+    "safe_success_rate": lambda r: bool(r["safe_success"]),
     "collision_rate": lambda r: r["collisions"] > 0,
     "assumption_violation_rate": lambda r: r["assumption_violations"] > 0,
 }

@@ -32,7 +32,7 @@ use crate::model::avoidance::boundary_distance;
 use crate::model::dynamics::{AgentInput, Layout};
 use crate::model::group::{centroid, u_group};
 use crate::model::shield::cbf_filter;
-use crate::run::metrics::{Metrics, Observing, Recorder};
+use crate::run::metrics::{Metrics, Observing, Recorder, SafeLimits};
 use crate::scenario::family::Family;
 use crate::scenario::Scenario;
 use crate::{Real, Vec2};
@@ -63,6 +63,9 @@ pub struct Env {
     ep_return: Vec<Real>,
     /// Minimum clearance of any robot over the episode so far.
     ep_min_clearance: Real,
+    /// Peak formation error over the episode so far, and the layout's `safe_success` limits.
+    ep_peak_formation_error: Real,
+    safe: SafeLimits,
     cycles: usize,
     prev_centroid_dist: Real,
     /// Episode ended by collision or success.
@@ -193,6 +196,19 @@ impl Env {
 
     fn build(sc: Arc<Scenario>, opts: EnvOptions, max_degree: usize) -> Result<Self> {
         let r = opts.resolve(&sc)?;
+        let max_degree = match opts.neighbour_slots {
+            None => max_degree,
+            Some(s) if s >= max_degree && s <= options::MAX_NEIGHBOUR_SLOTS => s,
+            Some(s) => {
+                return Err(Error::options(
+                    "neighbour_slots",
+                    format!(
+                        "must be in [{max_degree}, {}] (the graph's maximum degree is {max_degree}), got {s}",
+                        options::MAX_NEIGHBOUR_SLOTS
+                    ),
+                ))
+            }
+        };
         let (n, m) = (sc.num_agents(), sc.num_obstacles());
         let blocks = spec::obs_blocks(max_degree, r.k_obstacles, opts.observation, n, m);
         let spec = Arc::new(EnvSpec::new(&r.controlled, n, m, sc.sim().dt, r.max_cycles, blocks, opts.mode));
@@ -227,6 +243,8 @@ impl Env {
             cbf_feasible: vec![true; k],
             ep_return: vec![0.0; k],
             ep_min_clearance: Real::INFINITY,
+            ep_peak_formation_error: 0.0,
+            safe: SafeLimits::of(&sc),
             cycles: 0,
             prev_centroid_dist: 0.0,
             terminated: false,
@@ -347,6 +365,7 @@ impl Env {
         self.cold.p0 = sc.initial_positions();
         // The integrator's settings and sizes are the family's, the same for every draw.
         self.max_cycles = self.opts.max_cycles.unwrap_or(sc.steps);
+        self.safe = SafeLimits::of(&sc);
         self.sc = Arc::new(sc);
         self.layout = (seed, s.draws);
         Ok(())
@@ -463,6 +482,7 @@ impl Env {
         self.cbf_feasible.iter_mut().for_each(|f| *f = true);
         self.ep_return.iter_mut().for_each(|r| *r = 0.0);
         self.ep_min_clearance = Real::INFINITY;
+        self.ep_peak_formation_error = 0.0;
         let p = Layout { n: self.sc.num_agents() }.p(&self.state.y);
         self.prev_centroid_dist = (centroid(p) - self.sc.goal).norm();
         if self.opts.record_metrics {
@@ -712,6 +732,9 @@ impl Env {
             self.truncated = !self.terminated && self.cycles >= self.max_cycles;
             self.ep_min_clearance = min_d.iter().fold(self.ep_min_clearance, |a, &d| a.min(d));
         }
+        // The episode's peak counts the reset's sample too, as the bench's metrics do.
+        self.ep_peak_formation_error = self.ep_peak_formation_error.max(ferr);
+        let safe = self.safe.admit(self.success, self.ep_min_clearance, self.ep_peak_formation_error);
         let ended = self.terminated || self.truncated;
         // Reward, return and the episode's return in one loop (a loop of zeros alone is a call
         // to memset, measured: one per env step).
@@ -728,6 +751,7 @@ impl Env {
         out.terminated[0] = self.terminated;
         out.truncated[0] = self.truncated;
         out.success[0] = self.success;
+        out.safe_success[0] = safe;
         out.collision[0] = self.collision;
         if ended {
             out.episode_length[0] = self.cycles as u32;

@@ -74,6 +74,10 @@ pub struct EnvOptions {
     /// Obstacles observed per agent (nearest first, within `sensing_radius`); default
     /// min(2, number of obstacles), at most the number of obstacles.
     pub k_obstacles: Option<usize>,
+    /// Neighbour slots in the observation (zero-padded), at least the graph's maximum degree
+    /// (a family's: the most its graphs can need); default that degree. A fixed count gives
+    /// every layout of a family whose graphs vary one observation size.
+    pub neighbour_slots: Option<usize>,
     /// Range of the obstacle sensor, metres from the boundary.
     pub sensing_radius: Real,
     /// Truncation after this many steps; default the scenario's t_final / dt.
@@ -107,6 +111,7 @@ impl Default for EnvOptions {
             action_repeat: 1,
             observation: ObsPreset::Local,
             k_obstacles: None,
+            neighbour_slots: None,
             sensing_radius: 3.0,
             max_cycles: None,
             terminate_on_collision: true,
@@ -128,6 +133,9 @@ pub const MIN_SPEED: Real = 1e-6;
 
 /// Largest `action_repeat`: 1e4 steps (100 s at dt = 10 ms) per decision.
 pub const MAX_ACTION_REPEAT: usize = 10_000;
+
+/// Most neighbour slots an observation may have (`neighbour_slots`).
+pub const MAX_NEIGHBOUR_SLOTS: usize = 10_000;
 
 /// Longest episode an env accepts, steps (`max_cycles`): 1e9 steps is 115 days at dt = 10 ms.
 pub const MAX_CYCLES: usize = 1_000_000_000;

@@ -29,6 +29,7 @@ macro_rules! for_each_output {
             terminated: bool [] "the episode ended by collision or success";
             truncated: bool [] "the episode ended by max_cycles";
             success: bool [] "formation error and centroid distance below success_tol now";
+            safe_success: bool [] "success now, and over the episode every clearance >= metrics.safe_clearance_ratio x r_safe and the formation error <= metrics.safe_formation_ratio x the shortest formation edge";
             collision: bool [] "some robot was inside an obstacle during the step";
             state: f32 [State] "global state: p (2N), zeta (2N), gamma (2), goal (2), obstacles (3m)";
             positions: f64 [N, Two] "positions of all robots, m";

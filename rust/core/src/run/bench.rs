@@ -13,7 +13,7 @@ use serde::Serialize;
 use crate::env::batch::check_threads;
 use crate::error::{Error, Result};
 use crate::run::controller::Controller;
-use crate::run::metrics::Metrics;
+use crate::run::metrics::{Metrics, SafeLimits};
 use crate::run::sim::Simulator;
 use crate::scenario::family::Family;
 use crate::scenario::Scenario;
@@ -33,6 +33,10 @@ pub struct EpisodeRow {
     /// Converged (formation error and centroid distance below converge_tol for good) with no
     /// collision before the horizon.
     pub success: bool,
+    /// Success while avoiding and keeping the formation: every clearance >= the scenario's
+    /// `metrics.safe_clearance_ratio` x R_safe and the peak formation error <=
+    /// `metrics.safe_formation_ratio` x the formation's shortest edge ([`SafeLimits`]).
+    pub safe_success: bool,
     /// Episodes of penetration (agent inside an obstacle).
     pub collisions: usize,
     /// Intervals with two or more agents inside safe annuli (Assumption 2.1), and their time.
@@ -67,6 +71,7 @@ impl EpisodeRow {
         m: &Metrics,
     ) -> Self {
         let n = sc.num_agents();
+        let success = m.time_to_converge.is_some() && m.collisions.is_empty();
         EpisodeRow {
             family: family.to_string(),
             controller: controller.to_string(),
@@ -75,7 +80,8 @@ impl EpisodeRow {
             n_agents: n,
             n_obstacles: sc.num_obstacles(),
             draws,
-            success: m.time_to_converge.is_some() && m.collisions.is_empty(),
+            success,
+            safe_success: SafeLimits::of(sc).admit(success, m.min_clearance_overall, m.formation_error_peak),
             collisions: m.collisions.len(),
             assumption_violations: m.assumption_2_1_violations.len(),
             assumption_violation_time: m.assumption_2_1_violation_time,
@@ -132,6 +138,7 @@ pub fn run_episode(
     let mut row = EpisodeRow::from_metrics(&name, controller.name(), episode, seed, &sc, draws, &metrics);
     if !error.is_empty() {
         row.success = false;
+        row.safe_success = false;
         row.time_to_converge = None;
         row.error = error;
     }

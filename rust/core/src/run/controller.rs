@@ -24,23 +24,28 @@ pub enum Controller {
     /// Formation + group law (eqs. (3), (6)) as the nominal input, filtered by the CBF-QP of the
     /// env's `cbf` shield (Ames et al. 2017, the paper's ref. [8]), held over each env step.
     NominalCbf,
+    /// `nominal_cbf` with the CBF margin at the scenario's R_safe: the CBF-QP keeps every robot
+    /// outside the paper's safe annulus (the region where eq. (8) acts).
+    NominalCbfRsafe,
     /// u_i = 0: the robots stay where they are.
     Zero,
 }
 
 /// Names accepted by [`Controller::from_name`], in the order of the summary tables.
-pub const NAMES: [&str; 5] = ["paper", "paper_no_diffusion", "paper_no_integral", "nominal_cbf", "zero"];
+pub const NAMES: [&str; 6] =
+    ["paper", "paper_no_diffusion", "paper_no_integral", "nominal_cbf", "nominal_cbf_rsafe", "zero"];
 
 /// CBF settings of `nominal_cbf` (the env's defaults: margin 0.1 m, kappa 20 1/s).
 pub const CBF_MARGIN: Real = 0.1;
 pub const CBF_KAPPA: Real = 20.0;
 
 impl Controller {
-    pub const ALL: [Controller; 5] = [
+    pub const ALL: [Controller; 6] = [
         Controller::Paper,
         Controller::PaperNoDiffusion,
         Controller::PaperNoIntegral,
         Controller::NominalCbf,
+        Controller::NominalCbfRsafe,
         Controller::Zero,
     ];
 
@@ -67,7 +72,7 @@ impl Controller {
 
     /// Whether the input is recomputed and held at each env step (else it is continuous).
     pub fn held(self) -> bool {
-        matches!(self, Controller::NominalCbf | Controller::Zero)
+        matches!(self, Controller::NominalCbf | Controller::NominalCbfRsafe | Controller::Zero)
     }
 
     /// Writes each agent's input for the coming env step at state y.
@@ -76,14 +81,15 @@ impl Controller {
             Controller::Paper | Controller::PaperNoIntegral => out.iter_mut().for_each(|u| *u = AgentInput::Law),
             Controller::PaperNoDiffusion => out.iter_mut().for_each(|u| *u = AgentInput::LawNoDiffusion),
             Controller::Zero => out.iter_mut().for_each(|u| *u = AgentInput::Replace(Vec2::zeros())),
-            Controller::NominalCbf => {
+            Controller::NominalCbf | Controller::NominalCbfRsafe => {
+                let margin = if self == Controller::NominalCbf { CBF_MARGIN } else { sc.r_safe };
                 let l = Layout { n: sc.num_agents() };
                 let p = l.p(y);
                 let g = &sc.gains;
                 let ug = u_group(centroid(p), l.gamma_of(y), sc.goal, g.c_p, g.c_i);
                 for (i, u) in out.iter_mut().enumerate() {
                     let nominal = u_formation(i, p, &sc.offsets, &sc.graph, g.c_f) + ug;
-                    *u = AgentInput::Replace(cbf_filter(p[i], nominal, &sc.obstacles, CBF_MARGIN, CBF_KAPPA).u);
+                    *u = AgentInput::Replace(cbf_filter(p[i], nominal, &sc.obstacles, margin, CBF_KAPPA).u);
                 }
             }
         }

@@ -25,6 +25,44 @@ fn finite_or_null_rows<S: Serializer>(v: &[Vec<Real>], s: S) -> Result<S::Ok, S:
     s.collect_seq(v.iter().map(|row| row.iter().map(|x| x.is_finite().then_some(*x)).collect::<Vec<_>>()))
 }
 
+/// The limits of `safe_success` on a scenario, in metres: avoid while keeping the formation.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SafeLimits {
+    /// Least clearance to every obstacle boundary: `safe_clearance_ratio` x R_safe.
+    pub clearance: Real,
+    /// Largest formation error: `safe_formation_ratio` x the formation's shortest edge
+    /// (+inf without edges).
+    pub formation_error: Real,
+}
+
+impl SafeLimits {
+    /// The limits of `sc` (its `metrics` section).
+    pub fn of(sc: &Scenario) -> Self {
+        let m = &sc.spec().metrics;
+        SafeLimits {
+            clearance: m.safe_clearance_ratio * sc.r_safe,
+            formation_error: m.safe_formation_ratio * shortest_edge(sc),
+        }
+    }
+
+    /// Whether an episode with this outcome is a safe success: `success`, every clearance >=
+    /// the limit (so no collision) and the formation error never above its limit. A NaN fails.
+    pub fn admit(&self, success: bool, min_clearance: Real, formation_error_peak: Real) -> bool {
+        success && min_clearance >= self.clearance && formation_error_peak <= self.formation_error
+    }
+}
+
+/// The formation's scale: the least ||p*_j - p*_i|| over the graph's edges (+inf without edges).
+pub fn shortest_edge(sc: &Scenario) -> Real {
+    let mut least = Real::INFINITY;
+    for i in 0..sc.num_agents() {
+        for (j, _) in sc.graph.neighbours(i) {
+            least = least.min((sc.offsets[j] - sc.offsets[i]).norm());
+        }
+    }
+    least
+}
+
 /// Entry into or exit from a safe annulus (the barrier term of eq. (8) switching on or off).
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct AnnulusEvent {
@@ -274,5 +312,36 @@ impl Recorder {
                 self.violations.push([t0, time]);
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn fig1() -> Scenario {
+        crate::scenario::builtin::load("paper_fig1_v0").unwrap()
+    }
+
+    #[test]
+    fn safe_limits_come_from_r_safe_and_the_shortest_edge() {
+        // Offsets (0, 0), (0, 3), (-2, 0) on the complete graph: edges 3, 2 and sqrt(13) m.
+        let sc = fig1();
+        assert_eq!(shortest_edge(&sc), 2.0);
+        assert_eq!(SafeLimits::of(&sc), SafeLimits { clearance: 0.25, formation_error: 1.0 });
+    }
+
+    #[test]
+    fn admit_holds_at_both_edges_and_fails_past_them() {
+        let lim = SafeLimits { clearance: 0.25, formation_error: 1.0 };
+        let below = |x: Real| x - x * Real::EPSILON;
+        let above = |x: Real| x + x * Real::EPSILON;
+        assert!(lim.admit(true, 0.25, 1.0));
+        assert!(!lim.admit(false, 0.25, 1.0));
+        assert!(!lim.admit(true, below(0.25), 1.0));
+        assert!(!lim.admit(true, 0.25, above(1.0)));
+        assert!(lim.admit(true, Real::INFINITY, 0.0), "no obstacle is clear of every obstacle");
+        assert!(!lim.admit(true, Real::NAN, 0.0) && !lim.admit(true, 1.0, Real::NAN));
+        assert!(!lim.admit(true, -0.1, 0.0), "a collision is never safe");
     }
 }

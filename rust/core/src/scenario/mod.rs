@@ -150,17 +150,25 @@ pub const DEFAULT_MAX_RHS_EVALS: u64 = 200_000;
 /// Default RK4 substeps per env step (see the accuracy table in the README).
 pub const DEFAULT_SUBSTEPS: u32 = 8;
 
+/// Largest `safe_clearance_ratio` / `safe_formation_ratio` (far beyond any use).
+pub const MAX_SAFE_RATIO: Real = 1e6;
+
 /// Metric settings.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct MetricsSpec {
     /// Converged when formation error and centroid distance are both below this, for good.
     pub converge_tol: Real,
+    /// `safe_success` needs every robot's clearance to every obstacle >= this times r_safe.
+    pub safe_clearance_ratio: Real,
+    /// `safe_success` needs the peak formation error <= this times the formation's shortest
+    /// edge (the least ||p*_j - p*_i|| over the graph's edges).
+    pub safe_formation_ratio: Real,
 }
 
 impl Default for MetricsSpec {
     fn default() -> Self {
-        MetricsSpec { converge_tol: 1e-3 }
+        MetricsSpec { converge_tol: 1e-3, safe_clearance_ratio: 0.5, safe_formation_ratio: 0.5 }
     }
 }
 
@@ -431,6 +439,14 @@ impl Scenario {
             return Err(Error::invalid("sim.max_events", "must be >= 1, got 0"));
         }
         positive("metrics.converge_tol", spec.metrics.converge_tol)?;
+        for (name, x) in [
+            ("metrics.safe_clearance_ratio", spec.metrics.safe_clearance_ratio),
+            ("metrics.safe_formation_ratio", spec.metrics.safe_formation_ratio),
+        ] {
+            if !(x.is_finite() && (0.0..=MAX_SAFE_RATIO).contains(&x)) {
+                return Err(Error::invalid(name, format!("must be in [0, {MAX_SAFE_RATIO}], got {x}")));
+            }
+        }
         let r = &spec.reward;
         for (name, w) in [
             ("formation", r.formation),
