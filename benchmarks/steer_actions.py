@@ -3,7 +3,8 @@
     python benchmarks/steer_actions.py benchmarks/results/train/steer_cbf_seed0/checkpoint
 
 Runs the checkpoint's deterministic policy (NumPy) on the first 50 held-out layouts (seeds
-1,000,000-1,000,049) until each episode ends and prints, for |zeta_i| below 0.1, 0.1-10 and
+1,000,000-1,000,049) of its family, in the bench's env, until each episode ends (converged to
+the training's success_tol, or the horizon) and prints, for |zeta_i| below 0.1, 0.1-10 and
 above 10 m/s, the number of decisions, the mean turn a0 and |a0| (quarter turns) and the mean
 scale 1 + a1 (0 = the term dropped, 1 = the law's).
 """
@@ -17,6 +18,8 @@ import os
 import numpy as np
 
 import formation_gym as fg
+from formation_gym import bench
+from formation_gym.bench.episodes import policy_env
 from formation_gym.train import checkpoint
 from formation_gym.train.trainer import HELDOUT_SEED
 
@@ -31,20 +34,22 @@ def main() -> None:
         cfg = json.load(f)
     if cfg["env_options"].get("mode") != "steer":
         raise SystemExit(f"{args.checkpoint}: mode {cfg['env_options'].get('mode')!r}, not 'steer'")
-    b = args.layouts
-    env = fg.BatchEnv(cfg["family"], num_envs=b, **cfg["env_options"])
-    obs, info = env.reset(seed=HELDOUT_SEED)
-    n, k = env.spec["num_robots"], len(env.spec["controlled"])
-    live = np.ones(b, bool)
+    # Each layout in the bench's own env of a policy episode (the family's, or the layout's
+    # with the checkpoint's neighbour_slots), run until the episode ends.
+    family = fg.load_family(cfg["family"])
+    opts = {k: v for k, v in pol.env_options.items() if k not in ("mode", "shield")}
+    ctrl = bench.PolicyController("steer", pol, shield=pol.env_options["shield"], mode="steer", options=opts)
     a0s, a1s, zs = [], [], []
-    while live.any():
-        a = np.clip(pol(obs.reshape(b * k, -1)).reshape(b, k, 2), -1, 1)
-        zeta = np.linalg.norm(info["state"][:, 2 * n : 4 * n].reshape(b, n, 2), axis=-1)
-        a0s.append(a[live, :, 0].ravel())
-        a1s.append(a[live, :, 1].ravel())
-        zs.append(zeta[live][:, env.spec["controlled"]].ravel())
-        obs, _, term, trunc, info = env.step(a)
-        live &= ~(term | trunc)  # autoreset: count each env's first episode only
+    for seed in range(HELDOUT_SEED, HELDOUT_SEED + args.layouts):
+        env = policy_env(family, seed, ctrl)
+        n = len(env.controlled)
+        while not (env.success or env.truncated):  # success at the training's success_tol
+            a = np.clip(pol(env.observations()), -1, 1)
+            zeta = np.linalg.norm(env.state()[2 * n : 4 * n].reshape(n, 2), axis=-1)
+            a0s.append(a[:, 0])
+            a1s.append(a[:, 1])
+            zs.append(zeta)
+            env.step(a)
     a0, a1, z = np.concatenate(a0s), np.concatenate(a1s), np.concatenate(zs)
     bands = (("|zeta| < 0.1", z < 0.1), ("0.1 <= |zeta| < 10", (z >= 0.1) & (z < 10)), ("|zeta| >= 10", z >= 10))
     for name, m in bands:

@@ -179,6 +179,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         "residual_gate",
         "learning_rate",
         "n_steps",
+        "cbf_margin",
+        "safe_bonus",
     ):
         v = getattr(args, name)
         if v is not None:
@@ -199,9 +201,11 @@ def cmd_train(args: argparse.Namespace) -> int:
     run = train(cfg, args.out, progress=not args.quiet)
     print(
         f"{run['env_steps']} env steps in {run['wall_s']} s ({run['env_steps_per_s']:.0f} env steps/s); "
-        f"best eval success {run['best']['eval_success']:.2f} at {run['best']['env_steps']} env steps; "
+        f"best eval safe success {run['best']['eval_safe_success']:.2f} (success {run['best']['eval_success']:.2f}) "
+        f"at {run['best']['env_steps']} env steps; "
         f"wrote checkpoint/, last/, curve.csv, learning_curve.png, run.json to {args.out}/\n"
-        f"evaluate it: formation-gym bench {cfg.family} --controllers paper,nominal_cbf,policy:{args.out}/checkpoint"
+        f"evaluate it: formation-gym bench {cfg.family} --controllers "
+        f"paper,paper_no_diffusion,nominal_cbf,nominal_cbf_rsafe,policy:{args.out}/checkpoint"
         " --episodes 200 --seed 1000000"
     )
     return 0
@@ -281,7 +285,7 @@ def parser() -> argparse.ArgumentParser:
         help="comma-separated: "
         + ", ".join(CONTROLLERS)
         + ", py:module:function[:shield[:mode]] for a Python policy (shield none/paper/cbf,"
-        " mode replace/residual/steer; the module may be in the current directory), or policy:DIR for a"
+        " mode replace/residual/steer/saturate; the module may be in the current directory), or policy:DIR for a"
         " checkpoint of formation-gym train (default: all reference controllers)",
     )
     b.add_argument(
@@ -322,11 +326,12 @@ def parser() -> argparse.ArgumentParser:
         help="train shared-parameter PPO (Stable-Baselines3; the train extra) on a family; write a checkpoint the"
         " bench runs as policy:DIR, curve.csv and learning_curve.png",
     )
-    t.add_argument("family", help="built-in family name or family JSON path with a fixed shape (e.g. random_n4_v0)")
+    t.add_argument("family", help="built-in family name or family JSON path (e.g. random_n4_v0, random_dense_v0)")
     t.add_argument(
         "--mode",
-        choices=["steer", "residual", "replace"],
-        help="what the action does: turn and scale zeta_i (default), a velocity residual, or u_i itself",
+        choices=["steer", "saturate", "residual", "replace"],
+        help="what the action does: turn and scale zeta_i (default), turn and cap zeta_i, a velocity residual,"
+        " or u_i itself",
     )
     t.add_argument("--shield", choices=["none", "paper", "cbf"], default="cbf")
     t.add_argument("--steps", type=_number, default=50_000_000, help="env steps of dt (default 5e7)")
@@ -344,6 +349,10 @@ def parser() -> argparse.ArgumentParser:
     )
     t.add_argument("--learning-rate", type=float, help="Adam step size (default 3e-4)")
     t.add_argument("--n-steps", type=_int_at_least(1), help="decisions per env per rollout (default 64)")
+    t.add_argument("--cbf-margin", type=float, help="margin of the cbf shield, m (default the env's 0.1)")
+    t.add_argument(
+        "--safe-bonus", type=float, help="reward to each robot when an episode ends in safe success (default 0)"
+    )
     t.add_argument(
         "--reward",
         type=_weights,

@@ -54,8 +54,9 @@ class PolicyController:
         policy: ``policy(obs) -> actions``, obs (N, obs_dim) float32 as in ``parallel_env``
             (agent order), actions (N, 2) in [-1, 1] (scaled by ``u_max``).
         shield: ``"none"``, ``"paper"`` or ``"cbf"`` (see ``parallel_env``).
-        mode: ``"replace"``, ``"residual"`` (the action is added to the paper's law) or
-            ``"steer"`` (the action turns and scales the law's avoidance term).
+        mode: ``"replace"``, ``"residual"`` (the action is added to the paper's law),
+            ``"steer"`` (the action turns and scales the law's avoidance term) or ``"saturate"``
+            (it turns the term and sets the cap on its length).
         options: further env options (``u_max``, ``observation``, ...).
 
     Example:

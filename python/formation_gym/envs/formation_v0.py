@@ -17,6 +17,11 @@ infinite values raise ``ActionError``, naming the agent. ``mode`` says how an ac
 | ``replace`` (default) | ``u_max * action`` |
 | ``residual`` | the paper's u_i + ``u_max * action`` (a zero action reproduces the paper) |
 | ``steer`` | the paper's u_i, its zeta_i turned ``action[0]`` quarter turns, times ``1 + action[1]`` |
+| ``saturate`` | the paper's u_i, zeta_i turned ``action[0]`` quarter turns, capped at ``zeta_limit * 4**action[1]`` |
+
+In mode ``saturate`` each action component within 0.25 of 0 acts as exactly 0 (a dead band; the
+rest of [-1, 1] is stretched over the range), so a policy's small outputs give every robot the
+same avoidance term, as the formation needs at the goal.
 
 ``shield`` adds a safety layer on top: ``"paper"`` adds the paper's avoidance term zeta_i to
 the policy's u_i (``replace`` only). ``"cbf"`` passes u_i through a CBF-QP filter that keeps
@@ -58,8 +63,11 @@ error and centroid distance below ``success_tol``). Truncation after ``max_cycle
 ``controlled``, ``mode``, ``shield``, ``u_max`` (10), ``observation`` ("local" / "global"),
 ``k_obstacles`` (2), ``sensing_radius`` (3), ``max_cycles``, ``terminate_on_collision`` (True),
 ``success_tol`` (1e-2), ``cost_margin`` (0.05), ``cbf_margin`` (0.1), ``cbf_kappa`` (20) and
-``reset_noise`` (0), ``residual_scale`` (mode residual: m/s of a unit residual; default u_max) and
-``action_repeat`` (1: env steps each action is held for; rewards summed). Unknown options are errors.
+``reset_noise`` (0), ``residual_scale`` (mode residual: m/s of a unit residual; default u_max),
+``zeta_limit`` (mode saturate: the cap at a zero action, 16 m/s), ``neighbour_slots`` (default the
+graph's maximum degree: a fixed count gives the layouts of a family whose graphs vary one
+observation size) and ``action_repeat`` (1: env steps each action is held for; rewards summed).
+Unknown options are errors.
 
 ``scenario`` may also be a scenario family with a fixed number of robots and obstacles (a
 built-in name such as ``"random_n4_v0"``, a family file or a ``Family``): each reset then draws a

@@ -1,11 +1,14 @@
-"""The held-out table and the combined learning curve of a set of training runs.
+"""The held-out tables and the learning curves of a set of training runs.
 
-``python -m formation_gym.train.report RESULTS`` benches ``paper``, ``nominal_cbf``, the zero
-residual + cbf and every ``RESULTS/*/checkpoint`` on the 200 held-out layouts (seeds
-1,000,000-1,000,199, never trained on: each run's ``run.json`` says so), writes the bench's
-files to ``RESULTS/heldout/``, the table to ``RESULTS/results.md`` and the curves of the runs
-to ``RESULTS/learning_curve.png`` (``steer*`` runs), ``learning_curve_residual.png`` and
-``learning_curve_replace.png``. NumPy only (plus matplotlib for the plot): no torch.
+``python -m formation_gym.train.report RESULTS`` benches, per family trained on, the reference
+controllers (``paper``, ``paper_no_diffusion``, ``nominal_cbf``, ``nominal_cbf_rsafe``), each
+run's shield with a zero action (the law with that shield; for steer runs also the avoidance
+term dropped, which is ``nominal_cbf`` at the run's CBF margin) and every ``RESULTS/*/checkpoint``
+on the 200 held-out layouts (seeds 1,000,000-1,000,199, never trained on: each run's
+``run.json`` says so). It writes the bench's files to ``RESULTS/heldout_<family>/``, the tables
+to ``RESULTS/results.md`` and one figure of learning curves per group of runs (the run folders'
+names without their ``_seed<K>``) to ``RESULTS/learning_curve_<group>.png``. NumPy only (plus
+matplotlib for the plots): no torch.
 """
 
 from __future__ import annotations
@@ -14,12 +17,54 @@ import argparse
 import json
 import math
 import os
+import re
+
+import numpy as np
 
 from formation_gym import bench
 from formation_gym.bench.episodes import checkpoint_controller
-from formation_gym.train.trainer import HELDOUT_EPISODES, HELDOUT_SEED, plot_curves
+from formation_gym.train.trainer import HELDOUT_EPISODES, HELDOUT_SEED, REFERENCES, plot_curves
 
-ZERO_RESIDUAL = "py:formation_gym.train.checkpoint:zero_residual:cbf:residual"
+#: The env's default CBF margin (``cbf_margin``), m.
+DEFAULT_MARGIN = 0.1
+
+
+def zero_action(obs: np.ndarray) -> np.ndarray:
+    """The zero action for every robot: the paper's law in modes residual and steer."""
+    return np.zeros((np.asarray(obs).shape[0], 2))
+
+
+def drop_avoidance(obs: np.ndarray) -> np.ndarray:
+    """Mode steer's (0, -1) for every robot: the avoidance term dropped, u_i = uf_i + ug; with
+    the cbf shield this is ``nominal_cbf`` at the shield's margin."""
+    a = np.zeros((np.asarray(obs).shape[0], 2))
+    a[:, 1] = -1.0
+    return a
+
+
+def shield_rows(run: dict) -> list[bench.PolicyController]:
+    """The rows that show what a run's action and shield do without the policy: its mode's zero
+    action (the law in modes residual and steer; in mode saturate the law with zeta_i capped at
+    ``zeta_limit``), and for a cbf shield at another margin than nominal_cbf's, the law with the
+    shield (if not that already) and ``nominal_cbf`` at that margin (the avoidance term dropped)."""
+    opts = dict(run["env_options"])
+    mode, shield = opts.pop("mode"), opts.pop("shield")
+    for k in ("action_repeat", "success_tol"):
+        opts.pop(k, None)
+    margin = opts.get("cbf_margin", DEFAULT_MARGIN)
+    tag = shield if shield != "cbf" or margin == DEFAULT_MARGIN else f"cbf_m{margin:g}"
+    law_opts = {k: v for k, v in opts.items() if k not in ("zeta_limit", "residual_scale")}
+    rows = []
+    if mode == "saturate":
+        cap = opts.get("zeta_limit", 16.0)
+        rows.append(bench.PolicyController(f"zeta_cap{cap:g}+{tag}", zero_action, shield, "saturate", opts))
+    if mode in ("residual", "steer") or (mode == "saturate" and shield == "cbf"):
+        rows.append(bench.PolicyController(f"law+{tag}", zero_action, shield, "steer", law_opts))
+    if mode in ("steer", "saturate") and shield == "cbf" and margin != DEFAULT_MARGIN:
+        # nominal_cbf (margin 0.1) is a reference row already; at another margin, this one.
+        name = f"nominal_cbf_m{margin:g}"
+        rows.append(bench.PolicyController(name, drop_avoidance, shield, "steer", law_opts))
+    return rows
 
 
 def runs_in(results: str) -> list[str]:
@@ -31,25 +76,42 @@ def runs_in(results: str) -> list[str]:
     )
 
 
+def group_of(run_dir: str) -> str:
+    """A run folder's group: its name without ``_seed<K>`` (``steer_cbf_seed2`` -> ``steer_cbf``)."""
+    return re.sub(r"_seed\d+$", "", os.path.basename(os.path.normpath(run_dir)))
+
+
+def _mean(t: list | tuple, digits: int = 0) -> str:
+    m, h, n = t
+    if not n or not math.isfinite(m):
+        return "-"
+    return f"{m:.{digits}f}" + (f" ± {h:.{digits}f}" if math.isfinite(h) else "")
+
+
 def table(summary: list[dict], runs: dict[str, dict]) -> str:
-    """Markdown: success, collisions, effort, time to converge per controller, with each run's
-    training budget."""
+    """Markdown: safe success, success, collisions, min clearance, peak formation error, effort
+    and time to converge per controller, with each run's training budget."""
     lines = [
-        "| controller | success (bench, 1e-3 held) | collisions | effort | time to converge (s) "
-        "| training: env steps, wall, collisions |",
-        "|---|---|---|---|---|---|",
+        "| controller | safe success | success | collisions | min clearance (m) | peak formation err (m) "
+        "| effort | time to converge (s) | training: env steps, wall, collisions |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for s in summary:
-        rate, lo, hi = s["success_rate"]
-        eff = s["control_effort"]
-        ttc = s["time_to_converge"]
         r = runs.get(s["controller"])
         budget = f"{r['env_steps'] / 1e6:.1f}M, {r['wall_s'] / 60:.1f} min, {r['stats']['collisions']}" if r else "-"
-        ttc_text = f"{ttc[0]:.1f} ± {ttc[1]:.1f}" if math.isfinite(ttc[0]) and math.isfinite(ttc[1]) else "-"
-        lines.append(
-            f"| {s['controller']} | {rate:.3f} [{lo:.2f}, {hi:.2f}] | {s['collision_rate'][0]:.2f} "
-            f"| {eff[0]:.0f} ± {eff[1]:.0f} | {ttc_text} | {budget} |"
-        )
+        cells = [s["controller"]]
+        for key in ("safe_success_rate", "success_rate"):
+            rate, lo, hi = s[key]
+            cells.append(f"{rate:.3f} [{lo:.2f}, {hi:.2f}]")
+        cells += [
+            f"{s['collision_rate'][0]:.2f}",
+            _mean(s["min_clearance"], 3),
+            _mean(s["formation_error_peak"], 3),
+            _mean(s["control_effort"]),
+            _mean(s["time_to_converge"], 1),
+            budget,
+        ]
+        lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -59,34 +121,42 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--episodes", type=int, default=HELDOUT_EPISODES)
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
-    dirs = runs_in(args.results)
-    ctrls = ["paper", "nominal_cbf", bench.parse_controller(ZERO_RESIDUAL)]
-    runs: dict[str, dict] = {}
-    mode_of: dict[str, str] = {}
-    for d in dirs:
-        c = checkpoint_controller(os.path.join(d, "checkpoint"))
+    by_family: dict[str, list[str]] = {}
+    run_of: dict[str, dict] = {}
+    for d in runs_in(args.results):
         with open(os.path.join(d, "run.json"), encoding="utf-8") as f:
             run = json.load(f)
-        seen = run["eval_layouts_seen_in_training"]
         lo, hi = run["heldout_seeds"]
-        if seen or lo > HELDOUT_SEED or hi < HELDOUT_SEED + args.episodes - 1:
+        if run["eval_layouts_seen_in_training"] or lo > HELDOUT_SEED or hi < HELDOUT_SEED + args.episodes - 1:
             raise SystemExit(f"{d}: its held-out seeds {lo}..{hi} do not cover the evaluation, or were trained on")
-        runs[c.name] = run
-        mode_of[d] = run["env_options"]["mode"]
-        ctrls.append(c)
-    out = os.path.join(args.results, "heldout")
-    res = bench.run(["random_n4_v0"], ctrls, episodes=args.episodes, seed=HELDOUT_SEED, progress=not args.quiet)
-    res.write(out, plots=False, trajectories=0)
-    text = table(res.summary(), runs)
+        run_of[d] = run
+        by_family.setdefault(run["config"]["family"], []).append(d)
+    texts = []
+    for family, dirs in by_family.items():
+        ctrls: list = list(REFERENCES)
+        named: dict[str, dict] = {}
+        for d in dirs:
+            for c in shield_rows(run_of[d]):
+                if c.name not in {x if isinstance(x, str) else x.name for x in ctrls}:
+                    ctrls.append(c)
+        for d in dirs:
+            c = checkpoint_controller(os.path.join(d, "checkpoint"))
+            named[c.name] = run_of[d]
+            ctrls.append(c)
+        res = bench.run([family], ctrls, episodes=args.episodes, seed=HELDOUT_SEED, progress=not args.quiet)
+        res.write(os.path.join(args.results, f"heldout_{family}"), plots=False, trajectories=0)
+        texts.append(f"### {family}\n\n" + table(res.summary(), named))
+    text = "\n\n".join(texts)
     with open(os.path.join(args.results, "results.md"), "w", encoding="utf-8") as f:
         f.write(text + "\n")
-    # One figure per mode (as each run recorded it): learning_curve.png for steer (the
-    # headline), _residual, _replace.
-    for mode, title in (("steer", "steer + cbf"), ("residual", "residual + cbf"), ("replace", "replace + cbf")):
-        group = [d for d in dirs if mode_of[d] == mode]
-        if group:
-            name = "learning_curve.png" if mode == "steer" else f"learning_curve_{mode}.png"
-            plot_curves(group, os.path.join(args.results, name), title=f"{title}, random_n4_v0")
+    groups: dict[str, list[str]] = {}
+    for d in run_of:
+        groups.setdefault(group_of(d), []).append(d)
+    for g, dirs in groups.items():
+        run = run_of[dirs[0]]
+        opts = run["env_options"]
+        title = f"{g}: {run['config']['family']}, {opts['mode']} + {opts['shield']}"
+        plot_curves(sorted(dirs), os.path.join(args.results, f"learning_curve_{g}.png"), title=title)
     print(text)
     return 0
 

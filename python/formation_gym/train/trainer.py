@@ -4,10 +4,21 @@
 ``VecNormalize`` (running observation and return normalisation), trains ``PPO("MlpPolicy")``
 and, every ``eval_every`` env steps, runs the current deterministic policy in NumPy (the
 checkpoint's own inference) through ``bench.run`` on ``eval_episodes`` fixed layouts (seeds
-``EVAL_SEED`` ...), the bench's definition of success (converged to 1e-3 and held to the end).
-The best policy on those layouts is ``OUT/checkpoint``, the last one ``OUT/last``; neither the
-curve's layouts nor the bench's held-out ones (``HELDOUT_SEED`` ...) are ever trained on, and
-``train`` checks it from the seeds of every training layout.
+``EVAL_SEED`` ...), with the bench's success and safe success (converged to 1e-3 and held to
+the end; safe: also clear of the obstacles and in formation, the family's ``metrics`` limits).
+The best policy on those layouts (by safe success, then success) is ``OUT/checkpoint``, the
+last one ``OUT/last``; neither the curve's layouts nor the bench's held-out ones
+(``HELDOUT_SEED`` ...) are ever trained on, and ``train`` checks it from the seeds of every
+training layout.
+
+A family whose robot and obstacle counts vary (``random_dense_v0``) trains on one
+``BatchVecEnv`` per (N, m) shape (``ShapeMixVecEnv``), each drawing from the family's spec with
+N and m fixed (the family's layouts of that shape: a rejected draw is redrawn whole, so fixing
+N and m leaves the rest of the draw's distribution as it is), with envs in proportion to how
+often the family draws each shape, and every layout's observation padded to the family's
+largest degree (``neighbour_slots``), so one policy sees one observation size. Its layouts are
+named after their shape (``random_dense_v0_n4_m7_seed...``): none is a layout of the family's
+own seeds, the curve's and the held-out ones included.
 
 Env steps are steps of dt = 10 ms of one env (all its robots); with ``action_repeat`` R a
 decision covers R of them.
@@ -28,7 +39,10 @@ import numpy as np
 
 from formation_gym.train import checkpoint as _ckpt
 
-__all__ = ["TrainConfig", "train", "EVAL_SEED", "HELDOUT_SEED", "CURVE_COLUMNS"]
+__all__ = ["TrainConfig", "train", "EVAL_SEED", "HELDOUT_SEED", "CURVE_COLUMNS", "REFERENCES", "shapes_of"]
+
+#: The reference controllers of the learning curve's levels and of the held-out table.
+REFERENCES = ("paper", "paper_no_diffusion", "nominal_cbf", "nominal_cbf_rsafe")
 
 #: First layout seed of the learning curve's evaluation (50 layouts by default).
 EVAL_SEED = 2_000_000
@@ -43,10 +57,16 @@ CURVE_COLUMNS = [
     "eval_success",
     "eval_success_low",
     "eval_success_high",
+    "eval_safe_success",
+    "eval_safe_success_low",
+    "eval_safe_success_high",
     "eval_collisions",
     "eval_effort",
+    "eval_formation_error_peak",
+    "eval_min_clearance",
     "train_episodes",
     "train_success",
+    "train_safe_success",
     "train_collisions",
     "team_return",
     "policy_loss",
@@ -97,6 +117,12 @@ class TrainConfig:
     eval_episodes: int = 50
     max_minutes: float = 0.0
     threads: int = 1
+    #: The cbf shield's margin, m (None: the env's 0.1).
+    cbf_margin: float | None = None
+    #: Added to every robot's reward on the decision that ends an episode in safe success
+    #: (the env's ``safe_success``: converged to ``success_tol``, clear of the obstacles and in
+    #: formation by the family's limits).
+    safe_bonus: float = 0.0
     #: Overrides of the family's reward weights while training (``{"effort": 1e-3}``); the
     #: evaluations use the bench's metrics, not rewards.
     reward: dict[str, float] = dataclasses.field(default_factory=lambda: {"effort": 2e-3})
@@ -121,7 +147,91 @@ class TrainConfig:
             opts["success_tol"] = self.success_tol
         if self.mode == "residual":
             opts["residual_scale"] = self.residual_scale
+        if self.cbf_margin is not None:
+            opts["cbf_margin"] = self.cbf_margin
+        slots = neighbour_bound(self.family)
+        if slots is not None:
+            opts["neighbour_slots"] = slots
         return opts
+
+
+def _family_spec(family: Any) -> dict[str, Any] | None:
+    """The family's spec as a dict, or None for a scenario."""
+    from formation_gym.scenarios import Family, load_source
+
+    fam = family if isinstance(family, Family) else load_source(family)
+    return json.loads(fam.to_json()) if isinstance(fam, Family) else None
+
+
+def _fixed(count: Any) -> bool:
+    return isinstance(count, int) or (isinstance(count, list) and count[0] == count[1])
+
+
+def neighbour_bound(family: Any) -> int | None:
+    """For a family whose robot or obstacle count varies, the most neighbours any of its
+    graphs can give a robot (the observation's ``neighbour_slots``); None for a fixed-shape
+    family or a scenario (their envs already have one observation size)."""
+    spec = _family_spec(family)
+    if spec is None or (_fixed(spec["agents"]) and _fixed(spec["obstacles"]["count"])):
+        return None
+    n_max = spec["agents"] if isinstance(spec["agents"], int) else spec["agents"][1]
+    cap = n_max - 1
+    bound = {"complete": cap, "ring": min(cap, 2), "path": min(cap, 2)}
+    g = spec["graph"]
+    return max(bound.get(k, min(cap, max(2, g.get("max_degree", 4)))) for k in g["kinds"])
+
+
+#: Layouts drawn to estimate how often a family draws each (N, m) shape (seeds 0..SHAPE_DRAWS-1:
+#: the shapes only, neither the curve's nor the held-out layouts).
+SHAPE_DRAWS = 1000
+
+
+def shapes_of(family: Any) -> list[tuple[Any, float]]:
+    """The fixed-shape families of a family's (N, m) shapes, with the fraction of its layouts
+    (out of ``SHAPE_DRAWS`` draws) that have each: the family's spec with ``agents`` and
+    ``obstacles.count`` fixed, named ``<family>_n<N>_m<m>``. A fixed-shape family is its own
+    only shape, and so is a scenario."""
+    from formation_gym.scenarios import Family, load_source
+
+    fam = family if isinstance(family, Family) else load_source(family)
+    if not isinstance(fam, Family):
+        return [(fam, 1.0)]
+    spec = json.loads(fam.to_json())
+    if _fixed(spec["agents"]) and _fixed(spec["obstacles"]["count"]):
+        return [(fam, 1.0)]
+    counts: dict[tuple[int, int], int] = {}
+    corridor = spec["obstacles"]["kind"] == "corridor"
+    for seed in range(SHAPE_DRAWS):
+        sc, _ = fam.sample(seed)
+        m = sc.num_obstacles // 2 if corridor else sc.num_obstacles
+        counts[(sc.num_agents, m)] = counts.get((sc.num_agents, m), 0) + 1
+    out = []
+    for (n, m), c in sorted(counts.items()):
+        v = json.loads(json.dumps(spec))
+        v["family"], v["agents"] = f"{spec['family']}_n{n}_m{m}", n
+        v["obstacles"]["count"] = m
+        out.append((Family.from_json(json.dumps(v)), c / SHAPE_DRAWS))
+    return out
+
+
+def split_envs(weights: list[float], total: int) -> list[int]:
+    """``total`` envs over shapes in proportion to ``weights``, at least one each (largest
+    remainders first, ties to the earlier shape).
+
+    Example:
+        >>> split_envs([0.5, 0.3, 0.2], 10)
+        [5, 3, 2]
+        >>> split_envs([0.9, 0.05, 0.05], 4)
+        [2, 1, 1]
+    """
+    if total < len(weights):
+        raise ValueError(f"num_envs: {total} envs cannot cover the family's {len(weights)} shapes (one env each)")
+    share = [w / sum(weights) * (total - len(weights)) for w in weights]
+    counts = [1 + math.floor(x) for x in share]
+    order = sorted(range(len(weights)), key=lambda i: (-(share[i] - math.floor(share[i])), i))
+    for i in order[: total - sum(counts)]:
+        counts[i] += 1
+    return counts
 
 
 def _policy_arrays(model, venv_norm) -> dict[str, np.ndarray]:
@@ -172,12 +282,25 @@ def evaluate(policy, cfg: TrainConfig, episodes: int, seed: int, name: str = "po
 
 
 def reference_levels(cfg: TrainConfig, episodes: int, seed: int) -> dict[str, dict]:
-    """Summaries of ``paper``, ``nominal_cbf`` and the zero residual + shield on the curve's layouts."""
+    """Summaries of the ``REFERENCES`` controllers on the curve's layouts."""
     from formation_gym import bench
 
-    res = bench.run([cfg.family], ["paper", "nominal_cbf"], episodes=episodes, seed=seed, workers=1, progress=False)
-    out = {s["controller"]: s for s in res.summary()}
-    return out
+    res = bench.run([cfg.family], list(REFERENCES), episodes=episodes, seed=seed, workers=1, progress=False)
+    return {s["controller"]: s for s in res.summary()}
+
+
+def make_vec_env(cfg: TrainConfig, num_threads: int = 1):
+    """The training env of ``cfg``: a ``SafeVecEnv`` on a fixed-shape family, a
+    ``ShapeMixVecEnv`` of one per shape (``shapes_of``, envs by ``split_envs``) otherwise."""
+    from formation_gym.train.shapes import SafeVecEnv, ShapeMixVecEnv
+
+    gate = cfg.residual_gate if cfg.mode == "residual" else 0.0
+    kw: dict[str, Any] = dict(num_threads=num_threads, copy=False, residual_gate=gate, safe_bonus=cfg.safe_bonus)
+    shapes = shapes_of(cfg.training_source())
+    if len(shapes) == 1:
+        return SafeVecEnv(shapes[0][0], cfg.num_envs, **kw, **cfg.env_options())
+    counts = split_envs([w for _, w in shapes], cfg.num_envs)
+    return ShapeMixVecEnv([SafeVecEnv(f, b, **kw, **cfg.env_options()) for (f, _), b in zip(shapes, counts)])
 
 
 def train(cfg: TrainConfig, out: str, *, progress: bool = True) -> dict[str, Any]:
@@ -197,18 +320,12 @@ def train(cfg: TrainConfig, out: str, *, progress: bool = True) -> dict[str, Any
         raise ImportError("training needs stable-baselines3 and torch: pip install 'formation-gym[train]'") from e
     from tqdm import tqdm
 
-    from formation_gym.train.vec_env import BatchVecEnv
-
     torch.set_num_threads(max(1, cfg.threads))
     os.makedirs(out, exist_ok=True)
     t_start = time.time()
     levels = reference_levels(cfg, cfg.eval_episodes, EVAL_SEED)
 
-    gate = cfg.residual_gate if cfg.mode == "residual" else 0.0
-    raw = BatchVecEnv(
-        cfg.training_source(), cfg.num_envs, num_threads=1, copy=False, residual_gate=gate, **cfg.env_options()
-    )
-    k = raw.k
+    raw = make_vec_env(cfg)
     venv = VecNormalize(raw, norm_obs=True, norm_reward=True, clip_obs=cfg.clip_obs, gamma=cfg.gamma)
     model = PPO(
         "MlpPolicy",
@@ -235,13 +352,13 @@ def train(cfg: TrainConfig, out: str, *, progress: bool = True) -> dict[str, Any
     env_steps_per_call = cfg.num_envs * cfg.action_repeat  # env steps of one VecEnv step (upper bound)
     total_timesteps = max(1, math.ceil(cfg.steps / env_steps_per_call)) * raw.num_envs
     rows: list[dict[str, Any]] = []
-    best: dict[str, Any] = {"success": -1.0}
+    best: dict[str, Any] = {"success": -1.0, "safe_success": -1.0}
     deadline = t_start + 60 * cfg.max_minutes if cfg.max_minutes > 0 else math.inf
     bar = tqdm(total=cfg.steps, unit="step", unit_scale=True, disable=not progress, desc=f"train seed {cfg.seed}")
 
     def env_steps() -> int:
         # Decisions taken so far, in env steps (a decision near an episode's end may be shorter).
-        return model.num_timesteps // k * cfg.action_repeat
+        return raw.stats["decisions"] * cfg.action_repeat
 
     def eval_row() -> dict[str, Any]:
         arrays = _policy_arrays(model, venv)
@@ -258,10 +375,16 @@ def train(cfg: TrainConfig, out: str, *, progress: bool = True) -> dict[str, Any
             "eval_success": s["success_rate"][0],
             "eval_success_low": s["success_rate"][1],
             "eval_success_high": s["success_rate"][2],
+            "eval_safe_success": s["safe_success_rate"][0],
+            "eval_safe_success_low": s["safe_success_rate"][1],
+            "eval_safe_success_high": s["safe_success_rate"][2],
             "eval_collisions": s["collision_rate"][0],
             "eval_effort": s["control_effort"][0],
+            "eval_formation_error_peak": s["formation_error_peak"][0],
+            "eval_min_clearance": s["min_clearance"][0],
             "train_episodes": n_ep,
             "train_success": raw.stats["successes"] / n_ep if n_ep else float("nan"),
+            "train_safe_success": raw.stats["safe_successes"] / n_ep if n_ep else float("nan"),
             "train_collisions": raw.stats["collisions"],
             "team_return": float(np.mean(recent)) if recent else float("nan"),
             "policy_loss": lv.get("train/policy_gradient_loss", float("nan")),
@@ -270,8 +393,14 @@ def train(cfg: TrainConfig, out: str, *, progress: bool = True) -> dict[str, Any
             "approx_kl": lv.get("train/approx_kl", float("nan")),
             "std": float(np.exp(arrays["log_std"]).mean()),
         }
-        if row["eval_success"] >= best["success"]:
-            best.update(success=row["eval_success"], env_steps=row["env_steps"], arrays=arrays)
+        # The objective first (avoid while keeping the formation), then success.
+        if (row["eval_safe_success"], row["eval_success"]) >= (best["safe_success"], best["success"]):
+            best.update(
+                safe_success=row["eval_safe_success"],
+                success=row["eval_success"],
+                env_steps=row["env_steps"],
+                arrays=arrays,
+            )
         return row
 
     class Progress(BaseCallback):
@@ -287,7 +416,8 @@ def train(cfg: TrainConfig, out: str, *, progress: bool = True) -> dict[str, Any
             n_ep = raw.stats["episodes"]
             bar.set_postfix(
                 success=f"{raw.stats['successes'] / n_ep:.2f}" if n_ep else "-",
-                eval=f"{rows[-1]['eval_success']:.2f}" if rows else "-",
+                safe=f"{raw.stats['safe_successes'] / n_ep:.2f}" if n_ep else "-",
+                eval=f"{rows[-1]['eval_success']:.2f}/{rows[-1]['eval_safe_success']:.2f}" if rows else "-",
                 refresh=False,
             )
             bar.refresh()
@@ -316,7 +446,7 @@ def train(cfg: TrainConfig, out: str, *, progress: bool = True) -> dict[str, Any
     stats = dict(raw.stats)
     extra = {
         "stats": stats,
-        "training_layouts": len(raw.layout_seeds),
+        "training_layouts": getattr(raw, "layouts", len(raw.layout_seeds)),
         "eval_layouts_seen_in_training": 0,
         "env_steps": env_steps(),
         "wall_s": round(train_wall, 1),
@@ -324,15 +454,30 @@ def train(cfg: TrainConfig, out: str, *, progress: bool = True) -> dict[str, Any
         "agent_decisions_per_s": round(model.num_timesteps / train_wall, 1),
     }
     _ckpt.save_arrays(os.path.join(out, "last"), _policy_arrays(model, venv), _ckpt_config(cfg, venv, extra))
-    best_extra = dict(extra, selected_at_env_steps=best["env_steps"], selected_eval_success=best["success"])
+    best_extra = dict(
+        extra,
+        selected_at_env_steps=best["env_steps"],
+        selected_eval_success=best["success"],
+        selected_eval_safe_success=best["safe_success"],
+    )
     _ckpt.save_arrays(os.path.join(out, "checkpoint"), best["arrays"], _ckpt_config(cfg, venv, best_extra))
     run = {
         "config": dataclasses.asdict(cfg),
         "env_options": cfg.env_options(),
         **extra,
-        "best": {"env_steps": best["env_steps"], "eval_success": best["success"]},
+        "best": {
+            "env_steps": best["env_steps"],
+            "eval_success": best["success"],
+            "eval_safe_success": best["safe_success"],
+        },
         "levels": {
-            c: {"success": s["success_rate"][0], "control_effort": s["control_effort"][0]} for c, s in levels.items()
+            c: {
+                "success": s["success_rate"][0],
+                "safe_success": s["safe_success_rate"][0],
+                "control_effort": s["control_effort"][0],
+                "formation_error_peak": s["formation_error_peak"][0],
+            }
+            for c, s in levels.items()
         },
         "eval_seeds": [EVAL_SEED, EVAL_SEED + cfg.eval_episodes - 1],
         "heldout_seeds": [HELDOUT_SEED, HELDOUT_SEED + HELDOUT_EPISODES - 1],
@@ -363,15 +508,20 @@ def read_curve(path: str) -> list[dict[str, float]]:
 
 
 def plot_curves(runs: list[str], path: str, title: str | None = None) -> None:
-    """``learning_curve.png``: eval success and control effort vs env steps and wall time for
-    the run folders ``runs`` (each line one seed), with the ``paper`` and ``nominal_cbf`` levels
-    of the same layouts."""
+    """``learning_curve.png``: the curve's success, safe success and control effort against env
+    steps and wall time for the run folders ``runs`` (one line each), with the reference
+    controllers' levels on the same layouts (a run that predates safe success has no such line)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(2, 2, figsize=(11, 7), constrained_layout=True)
+    panels = (
+        ("eval_success", "success", "bench success (curve's layouts)"),
+        ("eval_safe_success", "safe_success", "bench safe success (curve's layouts)"),
+        ("eval_effort", "control_effort", "control effort (curve's layouts)"),
+    )
+    fig, axes = plt.subplots(3, 2, figsize=(11, 10), constrained_layout=True)
     levels: dict[str, dict] = {}
     for d in runs:
         curve = read_curve(os.path.join(d, "curve.csv"))
@@ -381,21 +531,23 @@ def plot_curves(runs: list[str], path: str, title: str | None = None) -> None:
         label = f"{os.path.basename(os.path.normpath(d))}"
         for col, x in enumerate(("env_steps", "wall_s")):
             xs = [r[x] / (1e6 if x == "env_steps" else 60) for r in curve]
-            axes[0, col].plot(xs, [r["eval_success"] for r in curve], marker="o", ms=3, label=label)
-            axes[1, col].plot(xs, [r["eval_effort"] for r in curve], marker="o", ms=3, label=label)
+            for row, (key, _, _) in enumerate(panels):
+                ys = [r.get(key, math.nan) for r in curve]
+                axes[row, col].plot(xs, ys, marker="o", ms=3, label=label)
+    styles = dict(zip(REFERENCES, ("--", "-.", ":", (0, (1, 4)))))
     for col in range(2):
-        for name, style in (("paper", "--"), ("nominal_cbf", ":")):
-            if name in levels:
-                axes[0, col].axhline(levels[name]["success"], color="k", ls=style, lw=1, label=name)
-                axes[1, col].axhline(levels[name]["control_effort"], color="k", ls=style, lw=1, label=name)
-        axes[0, col].set_ylim(-0.02, 1.02)
-        axes[0, col].set_ylabel("bench success (held-out layouts)")
-        axes[1, col].set_ylabel("control effort (held-out layouts)")
-        axes[1, col].set_yscale("log")
-        for row in range(2):
+        for name, style in styles.items():
+            for row, (_, level, _) in enumerate(panels):
+                if level in levels.get(name, {}):
+                    axes[row, col].axhline(levels[name][level], color="k", ls=style, lw=1, label=name)
+        for row, (_, _, ylabel) in enumerate(panels):
+            axes[row, col].set_ylabel(ylabel)
             axes[row, col].set_xlabel("env steps (millions)" if col == 0 else "wall time (min)")
             axes[row, col].grid(alpha=0.3)
-    axes[0, 0].legend(fontsize=8)
+            if row < 2:
+                axes[row, col].set_ylim(-0.02, 1.02)
+        axes[2, col].set_yscale("log")
+    axes[1, 0].legend(fontsize=8)
     if title:
         fig.suptitle(title)
     tmp = path + ".tmp.png"

@@ -21,6 +21,14 @@ pub enum Mode {
     /// slide round an obstacle where the law's terms cancel (its deadlocks); a1 = -1 drops the
     /// term (then only a shield avoids).
     Steer,
+    /// The paper's u_i with its avoidance term zeta_i (eq. (11)) capped in length at
+    /// `zeta_limit` x 4^action[1] m/s and turned by action[0] * 90 degrees:
+    /// u_i = uf_i + ug + R(a0 pi/2) zeta_i min(1, S / |zeta_i|), S = zeta_limit 4^a1, each
+    /// action component through a dead band (|a| <= 0.25 acts as 0, the rest stretched to
+    /// [-1, 1]). The cap keeps zeta_i's diffused push (the group avoids together, in formation)
+    /// but not the wind-up that deadlocks the law; a small action is the law with the cap at
+    /// `zeta_limit`, exactly.
+    Saturate,
 }
 
 /// Safety layer on top of the mode.
@@ -62,6 +70,8 @@ pub struct EnvOptions {
     pub shield: Shield,
     /// Speed of a unit action, m/s.
     pub u_max: Real,
+    /// Mode `saturate`: the cap on zeta_i's length in u_i at a zero action, m/s.
+    pub zeta_limit: Real,
     /// Speed of a unit residual action in mode `residual`, m/s; default `u_max`. The paper's
     /// own u_i is about 0.1 u_max, so a smaller scale keeps exploration near the law.
     pub residual_scale: Option<Real>,
@@ -107,6 +117,7 @@ impl Default for EnvOptions {
             mode: Mode::Replace,
             shield: Shield::None,
             u_max: 10.0,
+            zeta_limit: 16.0,
             residual_scale: None,
             action_repeat: 1,
             observation: ObsPreset::Local,
@@ -189,6 +200,7 @@ impl EnvOptions {
             }
         };
         speed("u_max", self.u_max)?;
+        speed("zeta_limit", self.zeta_limit)?;
         if let Some(r) = self.residual_scale {
             speed("residual_scale", r)?;
             if self.mode != Mode::Residual {
@@ -219,7 +231,11 @@ impl EnvOptions {
             return Err(Error::options("cbf_kappa", format!("kappa * dt must be <= 1, got {} * {dt}", self.cbf_kappa)));
         }
         if self.shield == Shield::Paper && self.mode != Mode::Replace {
-            let mode = if self.mode == Mode::Residual { "residual" } else { "steer" };
+            let mode = match self.mode {
+                Mode::Residual => "residual",
+                Mode::Steer => "steer",
+                _ => "saturate",
+            };
             return Err(Error::options(
                 "shield",
                 format!("'paper' adds zeta_i to the policy's u_i, but mode '{mode}' already contains it; use mode 'replace'"),

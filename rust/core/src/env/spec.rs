@@ -266,6 +266,10 @@ impl EnvSpec {
                     Mode::Replace => "one agent's velocity in units of u_max",
                     Mode::Residual => "one agent's velocity added to the paper's u_i, in units of residual_scale",
                     Mode::Steer => "[turn, scale] of the agent's avoidance term zeta_i: a0 quarter turns, times 1 + a1",
+                    Mode::Saturate => {
+                        "[turn, cap] of the agent's avoidance term zeta_i: a0 quarter turns, its length capped at \
+                         zeta_limit x 4^a1, each past a dead band of 0.25"
+                    }
                 }
                 .to_owned()
                     + " (clipped to the box; non-finite is an error)",
