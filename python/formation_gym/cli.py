@@ -161,13 +161,14 @@ def _weights(text: str) -> dict[str, float]:
 def cmd_train(args: argparse.Namespace) -> int:
     from formation_gym.train.trainer import TrainConfig
 
+    if args.backend == "ars":
+        return _train_ars(args)
     cfg = TrainConfig(
         family=args.family,
         shield=args.shield,
         steps=args.steps,
         seed=args.seed,
         max_minutes=args.max_minutes,
-        eval_every=args.eval_every,
         eval_episodes=args.eval_episodes,
         num_envs=args.num_envs,
     )
@@ -181,6 +182,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         "n_steps",
         "cbf_margin",
         "safe_bonus",
+        "eval_every",
     ):
         v = getattr(args, name)
         if v is not None:
@@ -207,6 +209,25 @@ def cmd_train(args: argparse.Namespace) -> int:
         f"evaluate it: formation-gym bench {cfg.family} --controllers "
         f"paper,paper_no_diffusion,nominal_cbf,nominal_cbf_rsafe,policy:{args.out}/checkpoint"
         " --episodes 200 --seed 1000000"
+    )
+    return 0
+
+
+def _train_ars(args: argparse.Namespace) -> int:
+    from formation_gym.train.ars import ARSConfig, train_ars
+
+    cfg = ARSConfig(family=args.family, shield=args.shield, steps=args.steps, seed=args.seed)
+    cfg.max_minutes, cfg.eval_episodes = args.max_minutes, args.eval_episodes
+    for name in ("mode", "action_repeat", "cbf_margin", "eval_every"):
+        v = getattr(args, name)
+        if v is not None:
+            setattr(cfg, name, v)
+    run = train_ars(cfg, args.out, progress=not args.quiet)
+    print(
+        f"{run['env_steps']} env steps in {run['wall_s']} s ({run['iterations']} iterations); best eval safe success "
+        f"{run['best']['eval_safe_success']:.2f} (success {run['best']['eval_success']:.2f}) at "
+        f"{run['best']['env_steps']} env steps; wrote checkpoint/, last/, curve.csv, learning_curve.png, run.json "
+        f"to {args.out}/"
     )
     return 0
 
@@ -338,7 +359,7 @@ def parser() -> argparse.ArgumentParser:
     t.add_argument("--seed", type=_int_at_least(0), default=0)
     t.add_argument("--out", default="runs/train", help="output folder (default runs/train)")
     t.add_argument("--max-minutes", type=float, default=0.0, help="stop after this wall time (0: no limit)")
-    t.add_argument("--eval-every", type=_number, default=2_000_000, help="env steps between evaluations")
+    t.add_argument("--eval-every", type=_number, help="env steps between evaluations (default 2e6; --backend ars: 2e7)")
     t.add_argument("--eval-episodes", type=_int_at_least(1), default=50, help="held-out layouts of the curve")
     t.add_argument("--num-envs", type=_int_at_least(1), default=32, help="envs B (B x robots SB3 sub-envs)")
     t.add_argument("--residual-scale", type=float, help="m/s of a unit residual (default 2)")
@@ -360,9 +381,10 @@ def parser() -> argparse.ArgumentParser:
     )
     t.add_argument(
         "--backend",
-        choices=["sb3", "rllib"],
+        choices=["sb3", "rllib", "ars"],
         default="sb3",
-        help="sb3 (default: the bench checkpoint) or rllib (PPO with env runners as Ray actors; the rllib extra)",
+        help="sb3 (default: the bench checkpoint), rllib (PPO with env runners as Ray actors; the rllib extra) or"
+        " ars (augmented random search of a linear policy, NumPy only; its defaults: mode saturate, cbf margin 0.3)",
     )
     t.add_argument("--ray-address", default=None, help="ray.init(address=...) for --backend rllib (default: local)")
     t.add_argument("--quiet", action="store_true", help="no progress bar")

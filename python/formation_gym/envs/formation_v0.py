@@ -19,9 +19,9 @@ infinite values raise ``ActionError``, naming the agent. ``mode`` says how an ac
 | ``steer`` | the paper's u_i, its zeta_i turned ``action[0]`` quarter turns, times ``1 + action[1]`` |
 | ``saturate`` | the paper's u_i, zeta_i turned ``action[0]`` quarter turns, capped at ``zeta_limit * 4**action[1]`` |
 
-In mode ``saturate`` each action component within 0.25 of 0 acts as exactly 0 (a dead band; the
-rest of [-1, 1] is stretched over the range), so a policy's small outputs give every robot the
-same avoidance term, as the formation needs at the goal.
+In mode ``saturate`` the action acts while the robot is within R_safe of an obstacle (where the
+paper's barrier acts); elsewhere, at the goal included, the cap is ``zeta_limit`` and there is no
+turn, so every robot's avoidance term settles to the same bias, which the integral term cancels.
 
 ``shield`` adds a safety layer on top: ``"paper"`` adds the paper's avoidance term zeta_i to
 the policy's u_i (``replace`` only). ``"cbf"`` passes u_i through a CBF-QP filter that keeps

@@ -393,8 +393,10 @@ def train(cfg: TrainConfig, out: str, *, progress: bool = True) -> dict[str, Any
             "approx_kl": lv.get("train/approx_kl", float("nan")),
             "std": float(np.exp(arrays["log_std"]).mean()),
         }
-        # The objective first (avoid while keeping the formation), then success.
-        if (row["eval_safe_success"], row["eval_success"]) >= (best["safe_success"], best["success"]):
+        # The objective first (avoid while keeping the formation), then success; among trained
+        # policies (the untrained network at 0 steps is on the curve, not a candidate).
+        key = (row["eval_safe_success"], row["eval_success"])
+        if row["env_steps"] > 0 and key >= (best["safe_success"], best["success"]):
             best.update(
                 safe_success=row["eval_safe_success"],
                 success=row["eval_success"],
@@ -491,13 +493,13 @@ def train(cfg: TrainConfig, out: str, *, progress: bool = True) -> dict[str, Any
     return run
 
 
-def _write_curve(out: str, rows: list[dict]) -> None:
+def _write_curve(out: str, rows: list[dict], columns: list[str] = CURVE_COLUMNS) -> None:
     tmp = os.path.join(out, "curve.csv.tmp")
     with open(tmp, "w", newline="", encoding="utf-8") as f:
-        w = csv.DictWriter(f, fieldnames=CURVE_COLUMNS)
+        w = csv.DictWriter(f, fieldnames=columns)
         w.writeheader()
         for r in rows:
-            w.writerow({c: r[c] for c in CURVE_COLUMNS})
+            w.writerow({c: r[c] for c in columns})
     os.replace(tmp, os.path.join(out, "curve.csv"))
 
 

@@ -610,7 +610,13 @@ impl Env {
             // minus zeta_i. Held over the env step like every policy input.
             let a = match self.opts.mode {
                 Mode::Steer => steer_zeta(zeta[i], a0, a1) - zeta[i],
-                Mode::Saturate => saturate_zeta(zeta[i], a0, a1, self.opts.zeta_limit) - zeta[i],
+                Mode::Saturate => {
+                    // The policy's say holds within R_safe of an obstacle only (where eq. (8)
+                    // acts); elsewhere, at the goal included, the cap at zeta_limit.
+                    let near = self.sc.obstacles.iter().any(|o| boundary_distance(p[i], o) < self.sc.r_safe);
+                    let (a0, a1) = if near { (a0, a1) } else { (0.0, 0.0) };
+                    saturate_zeta(zeta[i], a0, a1, self.opts.zeta_limit) - zeta[i]
+                }
                 _ => scale * Vec2::new(a0, a1),
             };
             // (input, u applied, u requested by the policy)
@@ -763,11 +769,13 @@ impl Env {
             out.episode_formation_error[0] = ferr;
             out.episode_centroid_error[0] = cen_d;
             out.episode_min_clearance[0] = if no_obstacles { CLEARANCE_NONE } else { self.ep_min_clearance };
+            out.episode_formation_error_peak[0] = self.ep_peak_formation_error;
         } else {
             out.episode_length[0] = 0;
             out.episode_formation_error[0] = 0.0;
             out.episode_centroid_error[0] = 0.0;
             out.episode_min_clearance[0] = 0.0;
+            out.episode_formation_error_peak[0] = 0.0;
         }
         out.positions.copy_from_slice(&y[..2 * n]);
         self.write_state(out.state);
@@ -817,23 +825,10 @@ pub(crate) fn steer_zeta(zeta: Vec2, a0: Real, a1: Real) -> Vec2 {
     k * Vec2::new(c * zeta.x - s * zeta.y, s * zeta.x + c * zeta.y)
 }
 
-/// Mode `saturate`'s dead band: an action component within +-DEAD_BAND of 0 acts as exactly 0,
-/// and the rest of [-1, 1] is stretched over the whole range. At the goal the diffused zeta
-/// settles to a common bias that the integral term cancels; robots whose (slightly different)
-/// actions turned or capped it differently would hold the formation off its shape, so small
-/// outputs must give the same, exact, term.
-pub const DEAD_BAND: Real = 0.25;
-
-fn dead_band(a: Real) -> Real {
-    let x = (a.abs() - DEAD_BAND).max(0.0) / (1.0 - DEAD_BAND);
-    x.copysign(a)
-}
-
 /// Mode `saturate`: the avoidance term of eq. (11), u_o = zeta_i, capped in length at
-/// `limit` x 4^`a1` and turned by `a0` quarter turns (counter-clockwise), each action component
-/// through [`DEAD_BAND`]. Below the cap and unturned it is zeta_i bit for bit.
+/// `limit` x 4^`a1` and turned by `a0` quarter turns (counter-clockwise). Below the cap and
+/// unturned it is zeta_i bit for bit.
 pub(crate) fn saturate_zeta(zeta: Vec2, a0: Real, a1: Real, limit: Real) -> Vec2 {
-    let (a0, a1) = (dead_band(a0), dead_band(a1));
     let cap = if a1 == 0.0 { limit } else { limit * (4.0 as Real).powf(a1) };
     let len = zeta.norm();
     let z = if len > cap { zeta * (cap / len) } else { zeta };
@@ -851,15 +846,12 @@ mod saturate_tests {
     #[test]
     fn saturate_caps_the_length_keeps_the_direction_and_turns() {
         let z = Vec2::new(30.0, -40.0); // length 50
-        let d = DEAD_BAND;
-        assert_eq!(saturate_zeta(z, 0.9 * d, -0.9 * d, 16.0), saturate_zeta(z, 0.0, 0.0, 16.0), "the dead band");
         assert_eq!(saturate_zeta(z, 0.0, 0.0, 100.0), z, "below the cap: zeta itself");
         let c = saturate_zeta(z, 0.0, 0.0, 16.0);
         assert!((c.norm() - 16.0).abs() < 1e-12 && (c.normalize() - z.normalize()).norm() < 1e-15);
         assert!((saturate_zeta(z, 0.0, 1.0, 4.0).norm() - 16.0).abs() < 1e-12, "a1 = 1: four times the cap");
         assert!((saturate_zeta(z, 0.0, -1.0, 64.0).norm() - 16.0).abs() < 1e-12, "a1 = -1: a quarter");
-        let half = d + (1.0 - d) / 2.0; // past the band, half way to 1
-        assert!((saturate_zeta(z, 0.0, half, 8.0).norm() - 16.0).abs() < 1e-12, "a1 = 1/2 after the band: x2");
+        assert!((saturate_zeta(z, 0.0, 0.5, 8.0).norm() - 16.0).abs() < 1e-12, "a1 = 1/2: twice the cap");
         let t = saturate_zeta(z, 1.0, 0.0, 100.0);
         assert!((t - Vec2::new(40.0, 30.0)).norm() < 1e-12, "a quarter turn counter-clockwise: {t:?}");
         assert_eq!(saturate_zeta(Vec2::zeros(), 0.5, 0.3, 16.0), Vec2::zeros());

@@ -23,11 +23,13 @@ pub enum Mode {
     Steer,
     /// The paper's u_i with its avoidance term zeta_i (eq. (11)) capped in length at
     /// `zeta_limit` x 4^action[1] m/s and turned by action[0] * 90 degrees:
-    /// u_i = uf_i + ug + R(a0 pi/2) zeta_i min(1, S / |zeta_i|), S = zeta_limit 4^a1, each
-    /// action component through a dead band (|a| <= 0.25 acts as 0, the rest stretched to
-    /// [-1, 1]). The cap keeps zeta_i's diffused push (the group avoids together, in formation)
-    /// but not the wind-up that deadlocks the law; a small action is the law with the cap at
-    /// `zeta_limit`, exactly.
+    /// u_i = uf_i + ug + R(a0 pi/2) zeta_i min(1, S / |zeta_i|), S = zeta_limit 4^a1, while the
+    /// robot is within R_safe of an obstacle (where eq. (8) acts); elsewhere the action is
+    /// ignored and S = zeta_limit. The cap keeps zeta_i's diffused push (the group avoids
+    /// together, in formation) but not the wind-up that deadlocks the law; a zero action is the
+    /// law with the cap at `zeta_limit`. At the goal the diffused zeta settles to a common bias
+    /// that the integral term cancels: robots that turned or capped it differently there would
+    /// hold the formation off its shape, so the goal (outside every annulus) is the rule's.
     Saturate,
 }
 

@@ -38,6 +38,7 @@ macro_rules! for_each_output {
             episode_formation_error: f64 [] "on the step that ends an episode: the final formation error, m; else 0";
             episode_centroid_error: f64 [] "on the step that ends an episode: the final centroid distance to the goal, m; else 0";
             episode_min_clearance: f64 [] "on the step that ends an episode: its minimum clearance, m (1e9 without obstacles); else 0";
+            episode_formation_error_peak: f64 [] "on the step that ends an episode: its peak formation error, m; else 0";
         }
     };
 }

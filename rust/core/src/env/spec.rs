@@ -267,8 +267,8 @@ impl EnvSpec {
                     Mode::Residual => "one agent's velocity added to the paper's u_i, in units of residual_scale",
                     Mode::Steer => "[turn, scale] of the agent's avoidance term zeta_i: a0 quarter turns, times 1 + a1",
                     Mode::Saturate => {
-                        "[turn, cap] of the agent's avoidance term zeta_i: a0 quarter turns, its length capped at \
-                         zeta_limit x 4^a1, each past a dead band of 0.25"
+                        "[turn, cap] of the agent's avoidance term zeta_i within R_safe of an obstacle: a0 quarter \
+                         turns, its length capped at zeta_limit x 4^a1 (elsewhere zeta_limit)"
                     }
                 }
                 .to_owned()
