@@ -1,6 +1,8 @@
 """The core against an independent scipy solution of the same equations (tests/reference.py)."""
 
 import json
+import multiprocessing
+import os
 
 import numpy as np
 import pytest
@@ -17,8 +19,9 @@ def _regular_random_cases():
     cases, seed = [], 0
     while len(cases) < N_RANDOM:
         d = random_scenario(seed)
-        # Selected with the integrators as before issue 13 (no exact steps, no sliding treatment,
-        # dopri5's crossing budget per env step), so that the cases stay those of the README.
+        # Selected with the located-crossing integrators alone (no exact steps, no sliding
+        # treatment, dopri5's crossing budget per env step), so that the cases do not depend on
+        # the exact free-space step and stay those of the Accuracy table.
         st = fg.simulate(d, sim={"integrator": "dopri5", "exact_free_space": False}).metrics["integrator"]
         if st["fallback_steps"] == 0 and st["crossings"] < 1000:
             cases.append(d)
@@ -32,7 +35,15 @@ PAPER = [json.loads(fg.load_scenario(n).to_json()) for n in ("paper_fig1_v0", "p
 
 @pytest.fixture(scope="module")
 def references():
-    return {d["name"]: solve_reference(d) for d in PAPER + CASES}
+    # The 22 scipy solutions are independent: solved in parallel on every core (spawned
+    # processes, so that none inherits this one's threads), the same results as one by one.
+    cases = PAPER + CASES
+    workers = min(len(cases), os.cpu_count() or 1)
+    if workers < 2:
+        return {d["name"]: solve_reference(d) for d in cases}
+    with multiprocessing.get_context("spawn").Pool(workers) as pool:
+        solved = pool.map(solve_reference, cases, chunksize=1)
+    return {d["name"]: s for d, s in zip(cases, solved)}
 
 
 def test_random_cases_cover_the_requested_ranges():
@@ -58,7 +69,7 @@ def test_dopri5_matches_reference_to_1e_6(d, references):
 @pytest.mark.parametrize("d", PAPER + CASES, ids=lambda d: d["name"])
 def test_default_settings_match_reference_to_1e_5(d, references):
     # RK4 at 8 substeps with the exact free-space steps and substeps, and the near-rim split
-    # (measured worst 6.8e-6 on random_18; 3.2e-5 before them, issue 13).
+    # (measured worst 6.8e-6 on random_18; 3.2e-5 with `exact_free_space` off).
     _, p_ref, _ = references[d["name"]]
     tr = fg.simulate(d)
     err = np.abs(tr.p - p_ref).max()

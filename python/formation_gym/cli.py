@@ -129,12 +129,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     )
     wrote = res.write(args.out, plots=not args.no_plot, trajectories=0 if args.no_plot else args.trajectories)
     if args.readme:
-        c = res.config
-        bench.update_readme(
-            args.readme,
-            f"{c['episodes']} episodes per family and controller, seeds {c['seed']}..{c['seed'] + c['episodes'] - 1}, "
-            f"{len(res.rows)} episodes in {c['elapsed_s']:.0f} s on this machine (`{args.out}/`):\n\n" + res.markdown(),
-        )
+        bench.update_readme(args.readme, readme_text(res.config, res.summary(), args.out))
         wrote.append(args.readme)
     print(res.markdown())
     resumed = f" ({res.config['resumed_episodes']} from the journal)" if res.config["resumed_episodes"] else ""
@@ -142,6 +137,38 @@ def cmd_bench(args: argparse.Namespace) -> int:
         f"\n{len(res.rows)} episodes{resumed} in {res.config['elapsed_s']} s; wrote {', '.join(wrote)} to {args.out}/"
     )
     return 0
+
+
+def readme_text(config: dict, summary: list[dict], out: str) -> str:
+    """What ``bench --readme`` writes between the README's markers: the run's caption and the
+    success rates (``summary.md`` in ``out`` has every metric)."""
+    c = config
+    return (
+        f"{c['episodes']} episodes per family and controller, seeds {c['seed']}..{c['seed'] + c['episodes'] - 1};"
+        f" success and safe success (also clear of the obstacles and in formation) rates with their 95% intervals"
+        f" (every metric: `{out}/summary.md`):\n\n"
+        + _success_table(summary)
+        + "\n\n"
+        + _success_table(summary, "safe_success_rate")
+    )
+
+
+def _success_table(summary: list[dict], rate: str = "success_rate") -> str:
+    """A rate [95% interval] per controller (rows) and family (columns): the README's summary of
+    a bench run, whose every metric is in summary.md."""
+    families = list(dict.fromkeys(r["family"] for r in summary))
+    controllers = list(dict.fromkeys(r["controller"] for r in summary))
+    cell = {(r["family"], r["controller"]): r[rate] for r in summary}
+    head = "controller" if rate == "success_rate" else "controller (safe success)"
+    lines = [f"| {head} | " + " | ".join(families) + " |", "|---|" + "---|" * len(families)]
+    for ctrl in controllers:
+        rates = [cell.get((f, ctrl)) for f in families]
+        lines.append(
+            f"| {ctrl} | "
+            + " | ".join("-" if r is None else f"{r[0]:.2f} [{r[1]:.2f}, {r[2]:.2f}]" for r in rates)
+            + " |"
+        )
+    return "\n".join(lines)
 
 
 def _weights(text: str) -> dict[str, float]:
@@ -183,6 +210,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         "cbf_margin",
         "safe_bonus",
         "eval_every",
+        "env_address",
     ):
         v = getattr(args, name)
         if v is not None:
@@ -190,6 +218,10 @@ def cmd_train(args: argparse.Namespace) -> int:
     if args.reward:
         cfg.reward = {**cfg.reward, **args.reward}
     if args.backend == "rllib":
+        if args.env_address:
+            raise SystemExit(
+                "formation-gym train: --env-address works with --backend sb3 (rllib's env runners step their own envs)"
+            )
         from formation_gym.train import rllib
 
         run = rllib.train(cfg, args.out, ray_address=args.ray_address, progress=not args.quiet)
@@ -387,6 +419,12 @@ def parser() -> argparse.ArgumentParser:
         " ars (augmented random search of a linear policy, NumPy only; its defaults: mode saturate, cbf margin 0.3)",
     )
     t.add_argument("--ray-address", default=None, help="ray.init(address=...) for --backend rllib (default: local)")
+    t.add_argument(
+        "--env-address",
+        default=None,
+        metavar="A[,B,...]",
+        help="run the training envs on formation-server(s) at host:port (several share the envs; --backend sb3)",
+    )
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     sv = sub.add_parser(
         "serve",

@@ -95,9 +95,9 @@ class ARSConfig:
     seed: int = 0
     directions: int = 8
     top: int = 4
-    layouts: int = 32
-    step_size: float = 0.02
-    noise: float = 0.05
+    layouts: int = 48
+    step_size: float = 0.01
+    noise: float = 0.02
     eval_every: int = 20_000_000
     eval_episodes: int = 50
     max_minutes: float = 0.0

@@ -8,7 +8,10 @@ on the 200 held-out layouts (seeds 1,000,000-1,000,199, never trained on: each r
 ``run.json`` says so). It writes the bench's files to ``RESULTS/heldout_<family>/``, the tables
 to ``RESULTS/results.md`` and one figure of learning curves per group of runs (the run folders'
 names without their ``_seed<K>``) to ``RESULTS/learning_curve_<group>.png``. NumPy only (plus
-matplotlib for the plots): no torch.
+matplotlib for the plots): no torch. ``--from-saved`` takes the held-out rows already in
+``RESULTS/heldout_<family>/`` instead of running the bench again (and writes the tables only,
+not the figures); ``--readme PATH`` also writes the headline table (per family, the references
+and one row per training setup) between PATH's ``train`` markers.
 """
 
 from __future__ import annotations
@@ -81,11 +84,63 @@ def group_of(run_dir: str) -> str:
     return re.sub(r"_seed\d+$", "", os.path.basename(os.path.normpath(run_dir)))
 
 
+def _finite(x: float | None) -> bool:
+    return x is not None and math.isfinite(x)  # saved summaries write null for nan
+
+
 def _mean(t: list | tuple, digits: int = 0) -> str:
     m, h, n = t
-    if not n or not math.isfinite(m):
+    if not n or not _finite(m):
         return "-"
-    return f"{m:.{digits}f}" + (f" ± {h:.{digits}f}" if math.isfinite(h) else "")
+    return f"{m:.{digits}f}" + (f" ± {h:.{digits}f}" if _finite(h) else "")
+
+
+def saved_summaries(results: str) -> dict[str, list[dict]]:
+    """The held-out summaries written by a run of this script, per family."""
+    out = {}
+    for d in sorted(os.listdir(results)):
+        path = os.path.join(results, d, "summary.json")
+        if d.startswith("heldout_") and os.path.isfile(path):
+            with open(path, encoding="utf-8") as f:
+                out[d.removeprefix("heldout_")] = json.load(f)
+    return out
+
+
+def headline(summaries: dict[str, list[dict]], runs: dict[str, dict]) -> str:
+    """Markdown: per family, the controllers that are not trained policies, then one row per
+    training setup (runs named ``<setup>_seed<k>``) with the range of its seeds' held-out safe
+    success, success and effort."""
+    lines = [
+        "| family | controller | seeds | safe success | success | collisions | effort |",
+        "|---|---|---|---|---|---|---|",
+    ]
+
+    def span(values: list[float], fmt: str) -> str:
+        lo, hi = min(values), max(values)
+        return fmt.format(lo) if lo == hi else f"{fmt.format(lo)}-{fmt.format(hi)}"
+
+    for family, summary in summaries.items():
+        groups: dict[str, list[dict]] = {}
+        for s in summary:
+            run = runs.get(s["controller"])
+            if run is not None:
+                algo = run["config"].get("algorithm", "ppo").upper()
+                setup = f"{algo}, " + re.sub(r"_seed\d+$", "", s["controller"].removeprefix("policy:"))
+                groups.setdefault(setup, []).append(s)
+                continue
+            cells = [f"{x[0]:.3f} [{x[1]:.2f}, {x[2]:.2f}]" for x in (s["safe_success_rate"], s["success_rate"])]
+            lines.append(
+                f"| {family} | {s['controller']} | - | {cells[0]} | {cells[1]} | {s['collision_rate'][0]:.2f} "
+                f"| {s['control_effort'][0]:.0f} |"
+            )
+        for setup, rows in groups.items():
+            lines.append(
+                f"| {family} | {setup} | {len(rows)} | {span([r['safe_success_rate'][0] for r in rows], '{:.3f}')} "
+                f"| {span([r['success_rate'][0] for r in rows], '{:.3f}')} "
+                f"| {span([r['collision_rate'][0] for r in rows], '{:.2f}')} "
+                f"| {span([r['control_effort'][0] for r in rows], '{:.0f}')} |"
+            )
+    return "\n".join(lines)
 
 
 def table(summary: list[dict], runs: dict[str, dict]) -> str:
@@ -120,7 +175,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("results", help="folder of run folders (e.g. benchmarks/results/train)")
     ap.add_argument("--episodes", type=int, default=HELDOUT_EPISODES)
     ap.add_argument("--quiet", action="store_true")
+    ap.add_argument("--from-saved", action="store_true", help="use RESULTS/heldout_*/summary.json; run no episode")
+    ap.add_argument("--readme", help="also write the headline table between this file's train markers")
     args = ap.parse_args(argv)
+    saved = saved_summaries(args.results) if args.from_saved else {}
     by_family: dict[str, list[str]] = {}
     run_of: dict[str, dict] = {}
     for d in runs_in(args.results):
@@ -132,9 +190,10 @@ def main(argv: list[str] | None = None) -> int:
         run_of[d] = run
         by_family.setdefault(run["config"]["family"], []).append(d)
     texts = []
+    summaries: dict[str, list[dict]] = {}
+    named: dict[str, dict] = {}
     for family, dirs in by_family.items():
         ctrls: list = list(REFERENCES)
-        named: dict[str, dict] = {}
         for d in dirs:
             for c in shield_rows(run_of[d]):
                 if c.name not in {x if isinstance(x, str) else x.name for x in ctrls}:
@@ -143,20 +202,36 @@ def main(argv: list[str] | None = None) -> int:
             c = checkpoint_controller(os.path.join(d, "checkpoint"))
             named[c.name] = run_of[d]
             ctrls.append(c)
-        res = bench.run([family], ctrls, episodes=args.episodes, seed=HELDOUT_SEED, progress=not args.quiet)
-        res.write(os.path.join(args.results, f"heldout_{family}"), plots=False, trajectories=0)
-        texts.append(f"### {family}\n\n" + table(res.summary(), named))
+        if args.from_saved:
+            if family not in saved:
+                raise SystemExit(f"--from-saved: {args.results}/heldout_{family}/summary.json: not found")
+            summaries[family] = saved[family]
+        else:
+            res = bench.run([family], ctrls, episodes=args.episodes, seed=HELDOUT_SEED, progress=not args.quiet)
+            res.write(os.path.join(args.results, f"heldout_{family}"), plots=False, trajectories=0)
+            summaries[family] = res.summary()
+        texts.append(f"### {family}\n\n" + table(summaries[family], named))
     text = "\n\n".join(texts)
     with open(os.path.join(args.results, "results.md"), "w", encoding="utf-8") as f:
         f.write(text + "\n")
     groups: dict[str, list[str]] = {}
     for d in run_of:
         groups.setdefault(group_of(d), []).append(d)
-    for g, dirs in groups.items():
+    for g, dirs in groups.items() if not args.from_saved else ():  # the tables only, from saved rows
         run = run_of[dirs[0]]
         opts = run["env_options"]
         title = f"{g}: {run['config']['family']}, {opts['mode']} + {opts['shield']}"
         plot_curves(sorted(dirs), os.path.join(args.results, f"learning_curve_{g}.png"), title=title)
+    if args.readme:
+        from formation_gym.bench.reports import atomic_write
+
+        with open(args.readme, encoding="utf-8") as f:
+            doc = f.read()
+        start, end = "<!-- train:start -->", "<!-- train:end -->"
+        if start not in doc or end not in doc:
+            raise SystemExit(f"--readme: {args.readme}: no {start} ... {end} markers")
+        head, rest = doc.split(start, 1)
+        atomic_write(args.readme, f"{head}{start}\n{headline(summaries, named)}\n{end}{rest.split(end, 1)[1]}")
     print(text)
     return 0
 

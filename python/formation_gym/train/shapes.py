@@ -28,23 +28,32 @@ class SafeVecEnv(BatchVecEnv):
     """
 
     def __init__(self, scenario: Any, num_envs: int, *, safe_bonus: float = 0.0, **kwargs: Any) -> None:
+        #: Whether safe successes are seen: a remote batch fetches only the outputs BatchVecEnv
+        #: reads, safe_success not among them.
+        self.counts_safe = kwargs.get("env_address") is None
+        if safe_bonus and not self.counts_safe:
+            raise ValueError("safe_bonus: needs the envs in process (safe_success is not fetched from a server)")
         super().__init__(scenario, num_envs, **kwargs)
         self.safe_bonus = float(safe_bonus)
         self.stats["safe_successes"] = 0
         self._safe = np.zeros(self.B, dtype=bool)
+        if not self.counts_safe:
+            return
         # The ending step's flags are overwritten by the same-step reset, so keep them as the
-        # batch returns them.
-        step = self.batch.step
+        # batch returns them (BatchVecEnv collects each step with step_wait).
+        collect = self.batch.step_wait
 
-        def step_and_keep(actions: np.ndarray):
-            out = step(actions)
+        def collect_and_keep():
+            out = collect()
             np.copyto(self._safe, out[4]["safe_success"])
             return out
 
-        self.batch.step = step_and_keep  # type: ignore[method-assign]
+        self.batch.step_wait = collect_and_keep  # type: ignore[method-assign]
 
     def step_wait(self):
         obs, rewards, dones, infos = super().step_wait()
+        if not self.counts_safe:
+            return obs, rewards, dones, infos
         for b in np.flatnonzero(dones[:: self.k]):
             safe = bool(self._safe[b])
             self.stats["safe_successes"] += safe
@@ -74,7 +83,7 @@ class ShapeMixVecEnv(VecEnv):
         self._cuts = np.cumsum([0] + [p.num_envs for p in parts])
         self.render_mode = None
         super().__init__(int(self._cuts[-1]), first.observation_space, first.action_space)
-        for name in ("residual_gate", "u_max", "residual_scale"):
+        for name in ("residual_gate", "u_max", "residual_scale", "counts_safe"):
             setattr(self, name, getattr(first, name))
 
     @property

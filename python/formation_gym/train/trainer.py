@@ -79,11 +79,11 @@ CURVE_COLUMNS = [
 
 @dataclasses.dataclass
 class TrainConfig:
-    """What a run does. Defaults: the settings of the committed runs (README, Training).
+    """What a run does. Defaults: the settings of the committed runs (the docs' Training page).
 
     Mode ``steer`` (the policy turns and scales the law's avoidance term zeta_i, where the
     law's deadlocks are), an effort weight of 2e-3 (the family's 1e-4 let turning a wound-up
-    zeta cost little), and the levers from ``shared/research/training.md``: a 0.1 s decision
+    zeta cost little), and the levers that PPO on continuous control is known to need: a 0.1 s decision
     period (``action_repeat`` 10, so gamma 0.995 looks 20 s ahead instead of 2 s), in mode
     ``residual`` a residual of at most ``residual_scale`` m/s (the paper's own command is about
     0.8 m/s, u_max is 10 m/s), exploration noise ``exp(log_std_init)`` action units, running
@@ -123,6 +123,9 @@ class TrainConfig:
     #: (the env's ``safe_success``: converged to ``success_tol``, clear of the obstacles and in
     #: formation by the family's limits).
     safe_bonus: float = 0.0
+    #: formation-server(s) to run the training envs on (``"host:port"``, or comma-separated
+    #: several); None: in process. Evaluations run in process.
+    env_address: str | None = None
     #: Overrides of the family's reward weights while training (``{"effort": 1e-3}``); the
     #: evaluations use the bench's metrics, not rewards.
     reward: dict[str, float] = dataclasses.field(default_factory=lambda: {"effort": 2e-3})
@@ -295,7 +298,9 @@ def make_vec_env(cfg: TrainConfig, num_threads: int = 1):
     from formation_gym.train.shapes import SafeVecEnv, ShapeMixVecEnv
 
     gate = cfg.residual_gate if cfg.mode == "residual" else 0.0
-    kw: dict[str, Any] = dict(num_threads=num_threads, copy=False, residual_gate=gate, safe_bonus=cfg.safe_bonus)
+    kw: dict[str, Any] = dict(
+        num_threads=num_threads, copy=False, residual_gate=gate, safe_bonus=cfg.safe_bonus, env_address=cfg.env_address
+    )
     shapes = shapes_of(cfg.training_source())
     if len(shapes) == 1:
         return SafeVecEnv(shapes[0][0], cfg.num_envs, **kw, **cfg.env_options())
@@ -384,7 +389,7 @@ def train(cfg: TrainConfig, out: str, *, progress: bool = True) -> dict[str, Any
             "eval_min_clearance": s["min_clearance"][0],
             "train_episodes": n_ep,
             "train_success": raw.stats["successes"] / n_ep if n_ep else float("nan"),
-            "train_safe_success": raw.stats["safe_successes"] / n_ep if n_ep else float("nan"),
+            "train_safe_success": raw.stats["safe_successes"] / n_ep if n_ep and raw.counts_safe else float("nan"),
             "train_collisions": raw.stats["collisions"],
             "team_return": float(np.mean(recent)) if recent else float("nan"),
             "policy_loss": lv.get("train/policy_gradient_loss", float("nan")),
@@ -418,7 +423,7 @@ def train(cfg: TrainConfig, out: str, *, progress: bool = True) -> dict[str, Any
             n_ep = raw.stats["episodes"]
             bar.set_postfix(
                 success=f"{raw.stats['successes'] / n_ep:.2f}" if n_ep else "-",
-                safe=f"{raw.stats['safe_successes'] / n_ep:.2f}" if n_ep else "-",
+                safe=f"{raw.stats['safe_successes'] / n_ep:.2f}" if n_ep and raw.counts_safe else "-",
                 eval=f"{rows[-1]['eval_success']:.2f}/{rows[-1]['eval_safe_success']:.2f}" if rows else "-",
                 refresh=False,
             )

@@ -6,6 +6,7 @@ mod bench;
 mod env;
 mod errors;
 mod outputs;
+mod remote;
 mod scenario;
 mod server;
 mod shared;
@@ -27,10 +28,11 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(scenario::builtin_names, m)?)?;
     m.add_function(wrap_pyfunction!(scenario::builtin_text, m)?)?;
     m.add_class::<server::PyServer>()?;
+    m.add_class::<remote::PyRemoteCore>()?;
     m.add_function(wrap_pyfunction!(server::serve, m)?)?;
     errors::register(m)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
-    // "pgo" from scripts/build_pgo, so that a benchmark can say which build it measured.
+    // "pgo" from dev/build_pgo, so that a benchmark can say which build it measured.
     m.add("__build__", option_env!("FORMATION_GYM_BUILD").unwrap_or("release"))?;
     Ok(())
 }

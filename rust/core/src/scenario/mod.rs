@@ -27,6 +27,7 @@ pub struct AgentSpec {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct FormationSpec {
+    /// Desired position p*_i of each agent, one per agent; only the differences p*_j - p*_i matter.
     pub offsets: Vec<[Real; 2]>,
 }
 
@@ -34,7 +35,9 @@ pub struct FormationSpec {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct GraphSpec {
+    /// Undirected edges [i, j] between agent indices: connected, no self-loops or duplicates.
     pub edges: Vec<[usize; 2]>,
+    /// Weight w_ij of each edge in eq. (3), in the order of `edges`; default 1 each.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub weights: Option<Vec<Real>>,
 }
@@ -43,7 +46,9 @@ pub struct GraphSpec {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ObstacleSpec {
+    /// Centre c_k, metres.
     pub center: [Real; 2],
+    /// Radius R_k, metres.
     pub radius: Real,
 }
 
@@ -74,7 +79,8 @@ pub enum Method {
     Dopri5,
 }
 
-/// Time stepping. Defaults: dt 0.01 s, t_final 30 s, rk4 with 8 substeps (h = 1.25 ms: error < 1e-4, README).
+/// Time stepping. Defaults: dt 0.01 s, t_final 30 s, rk4 with 8 substeps (h = 1.25 ms: error
+/// < 1e-5, the docs' Accuracy page).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SimSpec {
@@ -99,15 +105,15 @@ pub struct SimSpec {
     pub law_sampling: LawSampling,
     /// Work budget: right-hand-side evaluations allowed in one env step, by either integrator
     /// (default 200,000, over 20x the most any shipped scenario or family layout uses, 8,743,
-    /// `examples/work_per_step.rs`). A step that needs more fails with a `Diverged` error
+    /// `dev/rust/src/bin/work_per_step.rs`). A step that needs more fails with a `Diverged` error
     /// naming this setting: a stiff or ill-posed setting (e.g. `gains.c_f = 1e9` under dopri5)
     /// fails in well under a second instead of running for hours.
     pub max_rhs_evals: u64,
     /// Take an env step in closed form when no robot can reach a safe annulus within it (the
     /// closed loop is linear there; default true), integrate sliding motion on a rim as its
     /// Filippov solution, and give dopri5 RK4's crossing budget per substep. Off, every step is
-    /// integrated by `integrator` with crossings located one by one, as before (the reference
-    /// setting for comparisons with earlier results).
+    /// integrated by `integrator` with crossings located one by one (the setting the accuracy
+    /// cases are selected with).
     pub exact_free_space: bool,
     /// Set on the layouts a family draws (never needed by hand): each episode then integrates
     /// its first free steps (`integrate::exact::threshold`: 10 at N = 3, 270 at N = 10) with
@@ -147,7 +153,7 @@ impl Default for SimSpec {
 /// Default of [`SimSpec::max_rhs_evals`].
 pub const DEFAULT_MAX_RHS_EVALS: u64 = 200_000;
 
-/// Default RK4 substeps per env step (see the accuracy table in the README).
+/// Default RK4 substeps per env step (see the docs' Accuracy page).
 pub const DEFAULT_SUBSTEPS: u32 = 8;
 
 /// Largest `safe_clearance_ratio` / `safe_formation_ratio` (far beyond any use).
