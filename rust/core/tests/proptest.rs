@@ -817,7 +817,7 @@ fn parse_options(v: &Value) -> std::result::Result<EnvOptions, Error> {
 }
 
 /// Names of the env options, in the order of [`valid_option`] and [`bad_option`].
-const OPTION_NAMES: [&str; 19] = [
+const OPTION_NAMES: [&str; 21] = [
     "controlled",
     "mode",
     "shield",
@@ -836,6 +836,8 @@ const OPTION_NAMES: [&str; 19] = [
     "reset_noise",
     "terminate_on_success",
     "record_metrics",
+    "zeta_limit",
+    "neighbour_slots",
     "bogus_option",
 ];
 
@@ -859,6 +861,8 @@ fn valid_option(i: usize) -> BoxedStrategy<Value> {
         "cbf_margin" => real(0.0, 0.5),
         "cbf_kappa" => real(1.0, 100.0),
         "reset_noise" => real(0.0, 0.5),
+        "zeta_limit" => real(0.1, 50.0),
+        "neighbour_slots" => pick(vec![json!(null), json!(64)]),
         "bogus_option" => pick(vec![json!(1)]),
         _ => any::<bool>().prop_map(|b| json!(b)).boxed(),
     }
@@ -901,7 +905,7 @@ fn bad_option(i: usize) -> BoxedStrategy<Value> {
         ])
         .boxed(),
         "mode" | "shield" | "observation" => word.boxed(),
-        "k_obstacles" | "max_cycles" | "action_repeat" => int.boxed(),
+        "k_obstacles" | "max_cycles" | "action_repeat" | "neighbour_slots" => int.boxed(),
         "terminate_on_collision" | "terminate_on_success" | "record_metrics" => {
             prop::sample::select(vec![json!(0), json!("true"), json!(null), json!([])]).boxed()
         }

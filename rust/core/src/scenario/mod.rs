@@ -363,7 +363,16 @@ impl Scenario {
                     format!("expected {} weights (one per edge), got {}", spec.graph.edges.len(), w.len()),
                 ))
             }
-            Some(w) => w.clone(),
+            Some(w) => {
+                // Bounded as the gains are: c_f w_ij e must stay finite.
+                if let Some((e, x)) = w.iter().enumerate().find(|(_, x)| **x > MAX_GAIN) {
+                    return Err(Error::invalid(
+                        format!("graph.weights[{e}]"),
+                        format!("must be <= {MAX_GAIN:e}, got {x:e}"),
+                    ));
+                }
+                w.clone()
+            }
             None => vec![1.0; spec.graph.edges.len()],
         };
         if spec.graph.edges.len() > MAX_EDGES {
