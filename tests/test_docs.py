@@ -101,8 +101,7 @@ def test_result_tables_are_what_the_scripts_write_from_the_committed_results():
     with open(os.path.join(bench_dir, "summary.json"), encoding="utf-8") as f:
         summary = json.load(f)
     train = os.path.join(RESULTS, "train")
-    with open(os.path.join(train, "heldout", "summary.json"), encoding="utf-8") as f:
-        heldout = json.load(f)
+    heldout = report.saved_summaries(train)
     runs = {}
     for d in report.runs_in(train):
         with open(os.path.join(d, "run.json"), encoding="utf-8") as f:

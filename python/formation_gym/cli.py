@@ -145,17 +145,22 @@ def readme_text(config: dict, summary: list[dict], out: str) -> str:
     c = config
     return (
         f"{c['episodes']} episodes per family and controller, seeds {c['seed']}..{c['seed'] + c['episodes'] - 1};"
-        f" success rate with its 95% interval (every metric: `{out}/summary.md`):\n\n" + _success_table(summary)
+        f" success and safe success (also clear of the obstacles and in formation) rates with their 95% intervals"
+        f" (every metric: `{out}/summary.md`):\n\n"
+        + _success_table(summary)
+        + "\n\n"
+        + _success_table(summary, "safe_success_rate")
     )
 
 
-def _success_table(summary: list[dict]) -> str:
-    """Success rate [95% interval] per controller (rows) and family (columns): the README's
-    summary of a bench run, whose every metric is in summary.md."""
+def _success_table(summary: list[dict], rate: str = "success_rate") -> str:
+    """A rate [95% interval] per controller (rows) and family (columns): the README's summary of
+    a bench run, whose every metric is in summary.md."""
     families = list(dict.fromkeys(r["family"] for r in summary))
     controllers = list(dict.fromkeys(r["controller"] for r in summary))
-    cell = {(r["family"], r["controller"]): r["success_rate"] for r in summary}
-    lines = ["| controller | " + " | ".join(families) + " |", "|---|" + "---|" * len(families)]
+    cell = {(r["family"], r["controller"]): r[rate] for r in summary}
+    head = "controller" if rate == "success_rate" else "controller (safe success)"
+    lines = [f"| {head} | " + " | ".join(families) + " |", "|---|" + "---|" * len(families)]
     for ctrl in controllers:
         rates = [cell.get((f, ctrl)) for f in families]
         lines.append(
@@ -183,13 +188,14 @@ def _weights(text: str) -> dict[str, float]:
 def cmd_train(args: argparse.Namespace) -> int:
     from formation_gym.train.trainer import TrainConfig
 
+    if args.backend == "ars":
+        return _train_ars(args)
     cfg = TrainConfig(
         family=args.family,
         shield=args.shield,
         steps=args.steps,
         seed=args.seed,
         max_minutes=args.max_minutes,
-        eval_every=args.eval_every,
         eval_episodes=args.eval_episodes,
         num_envs=args.num_envs,
     )
@@ -201,6 +207,9 @@ def cmd_train(args: argparse.Namespace) -> int:
         "residual_gate",
         "learning_rate",
         "n_steps",
+        "cbf_margin",
+        "safe_bonus",
+        "eval_every",
         "env_address",
     ):
         v = getattr(args, name)
@@ -226,10 +235,31 @@ def cmd_train(args: argparse.Namespace) -> int:
     run = train(cfg, args.out, progress=not args.quiet)
     print(
         f"{run['env_steps']} env steps in {run['wall_s']} s ({run['env_steps_per_s']:.0f} env steps/s); "
-        f"best eval success {run['best']['eval_success']:.2f} at {run['best']['env_steps']} env steps; "
+        f"best eval safe success {run['best']['eval_safe_success']:.2f} (success {run['best']['eval_success']:.2f}) "
+        f"at {run['best']['env_steps']} env steps; "
         f"wrote checkpoint/, last/, curve.csv, learning_curve.png, run.json to {args.out}/\n"
-        f"evaluate it: formation-gym bench {cfg.family} --controllers paper,nominal_cbf,policy:{args.out}/checkpoint"
+        f"evaluate it: formation-gym bench {cfg.family} --controllers "
+        f"paper,paper_no_diffusion,nominal_cbf,nominal_cbf_rsafe,policy:{args.out}/checkpoint"
         " --episodes 200 --seed 1000000"
+    )
+    return 0
+
+
+def _train_ars(args: argparse.Namespace) -> int:
+    from formation_gym.train.ars import ARSConfig, train_ars
+
+    cfg = ARSConfig(family=args.family, shield=args.shield, steps=args.steps, seed=args.seed)
+    cfg.max_minutes, cfg.eval_episodes = args.max_minutes, args.eval_episodes
+    for name in ("mode", "action_repeat", "cbf_margin", "eval_every"):
+        v = getattr(args, name)
+        if v is not None:
+            setattr(cfg, name, v)
+    run = train_ars(cfg, args.out, progress=not args.quiet)
+    print(
+        f"{run['env_steps']} env steps in {run['wall_s']} s ({run['iterations']} iterations); best eval safe success "
+        f"{run['best']['eval_safe_success']:.2f} (success {run['best']['eval_success']:.2f}) at "
+        f"{run['best']['env_steps']} env steps; wrote checkpoint/, last/, curve.csv, learning_curve.png, run.json "
+        f"to {args.out}/"
     )
     return 0
 
@@ -308,7 +338,7 @@ def parser() -> argparse.ArgumentParser:
         help="comma-separated: "
         + ", ".join(CONTROLLERS)
         + ", py:module:function[:shield[:mode]] for a Python policy (shield none/paper/cbf,"
-        " mode replace/residual/steer; the module may be in the current directory), or policy:DIR for a"
+        " mode replace/residual/steer/saturate; the module may be in the current directory), or policy:DIR for a"
         " checkpoint of formation-gym train (default: all reference controllers)",
     )
     b.add_argument(
@@ -349,18 +379,19 @@ def parser() -> argparse.ArgumentParser:
         help="train shared-parameter PPO (Stable-Baselines3; the train extra) on a family; write a checkpoint the"
         " bench runs as policy:DIR, curve.csv and learning_curve.png",
     )
-    t.add_argument("family", help="built-in family name or family JSON path with a fixed shape (e.g. random_n4_v0)")
+    t.add_argument("family", help="built-in family name or family JSON path (e.g. random_n4_v0, random_dense_v0)")
     t.add_argument(
         "--mode",
-        choices=["steer", "residual", "replace"],
-        help="what the action does: turn and scale zeta_i (default), a velocity residual, or u_i itself",
+        choices=["steer", "saturate", "residual", "replace"],
+        help="what the action does: turn and scale zeta_i (default), turn and cap zeta_i, a velocity residual,"
+        " or u_i itself",
     )
     t.add_argument("--shield", choices=["none", "paper", "cbf"], default="cbf")
     t.add_argument("--steps", type=_number, default=50_000_000, help="env steps of dt (default 5e7)")
     t.add_argument("--seed", type=_int_at_least(0), default=0)
     t.add_argument("--out", default="runs/train", help="output folder (default runs/train)")
     t.add_argument("--max-minutes", type=float, default=0.0, help="stop after this wall time (0: no limit)")
-    t.add_argument("--eval-every", type=_number, default=2_000_000, help="env steps between evaluations")
+    t.add_argument("--eval-every", type=_number, help="env steps between evaluations (default 2e6; --backend ars: 2e7)")
     t.add_argument("--eval-episodes", type=_int_at_least(1), default=50, help="held-out layouts of the curve")
     t.add_argument("--num-envs", type=_int_at_least(1), default=32, help="envs B (B x robots SB3 sub-envs)")
     t.add_argument("--residual-scale", type=float, help="m/s of a unit residual (default 2)")
@@ -371,6 +402,10 @@ def parser() -> argparse.ArgumentParser:
     )
     t.add_argument("--learning-rate", type=float, help="Adam step size (default 3e-4)")
     t.add_argument("--n-steps", type=_int_at_least(1), help="decisions per env per rollout (default 64)")
+    t.add_argument("--cbf-margin", type=float, help="margin of the cbf shield, m (default the env's 0.1)")
+    t.add_argument(
+        "--safe-bonus", type=float, help="reward to each robot when an episode ends in safe success (default 0)"
+    )
     t.add_argument(
         "--reward",
         type=_weights,
@@ -378,9 +413,10 @@ def parser() -> argparse.ArgumentParser:
     )
     t.add_argument(
         "--backend",
-        choices=["sb3", "rllib"],
+        choices=["sb3", "rllib", "ars"],
         default="sb3",
-        help="sb3 (default: the bench checkpoint) or rllib (PPO with env runners as Ray actors; the rllib extra)",
+        help="sb3 (default: the bench checkpoint), rllib (PPO with env runners as Ray actors; the rllib extra) or"
+        " ars (augmented random search of a linear policy, NumPy only; its defaults: mode saturate, cbf margin 0.3)",
     )
     t.add_argument("--ray-address", default=None, help="ray.init(address=...) for --backend rllib (default: local)")
     t.add_argument(

@@ -32,7 +32,7 @@ use crate::model::avoidance::boundary_distance;
 use crate::model::dynamics::{AgentInput, Layout};
 use crate::model::group::{centroid, u_group};
 use crate::model::shield::cbf_filter;
-use crate::run::metrics::{Metrics, Observing, Recorder};
+use crate::run::metrics::{Metrics, Observing, Recorder, SafeLimits};
 use crate::scenario::family::Family;
 use crate::scenario::Scenario;
 use crate::{Real, Vec2};
@@ -63,6 +63,9 @@ pub struct Env {
     ep_return: Vec<Real>,
     /// Minimum clearance of any robot over the episode so far.
     ep_min_clearance: Real,
+    /// Peak formation error over the episode so far, and the layout's `safe_success` limits.
+    ep_peak_formation_error: Real,
+    safe: SafeLimits,
     cycles: usize,
     prev_centroid_dist: Real,
     /// Episode ended by collision or success.
@@ -213,6 +216,8 @@ impl Env {
             cbf_feasible: vec![true; k],
             ep_return: vec![0.0; k],
             ep_min_clearance: Real::INFINITY,
+            ep_peak_formation_error: 0.0,
+            safe: SafeLimits::of(&sc),
             cycles: 0,
             prev_centroid_dist: 0.0,
             terminated: false,
@@ -331,6 +336,7 @@ impl Env {
         self.cold.p0 = sc.initial_positions();
         // The integrator's settings and sizes are the family's, the same for every draw.
         self.max_cycles = self.opts.max_cycles.unwrap_or(sc.steps);
+        self.safe = SafeLimits::of(&sc);
         self.sc = Arc::new(sc);
         self.layout = (seed, s.draws);
         Ok(())
@@ -448,6 +454,7 @@ impl Env {
         self.cbf_feasible.iter_mut().for_each(|f| *f = true);
         self.ep_return.iter_mut().for_each(|r| *r = 0.0);
         self.ep_min_clearance = Real::INFINITY;
+        self.ep_peak_formation_error = 0.0;
         let p = Layout { n: self.sc.num_agents() }.p(&self.state.y);
         self.prev_centroid_dist = (centroid(p) - self.sc.goal).norm();
         if self.opts.record_metrics {
@@ -575,14 +582,25 @@ impl Env {
             // minus zeta_i. Held over the env step like every policy input.
             let a = match self.opts.mode {
                 Mode::Steer => steer_zeta(zeta[i], a0, a1) - zeta[i],
+                Mode::Saturate => {
+                    // The policy's say holds within R_safe of an obstacle only (where eq. (8)
+                    // acts); elsewhere, at the goal included, the cap at zeta_limit.
+                    let near = self.sc.obstacles.iter().any(|o| boundary_distance(p[i], o) < self.sc.r_safe);
+                    let (a0, a1) = if near { (a0, a1) } else { (0.0, 0.0) };
+                    saturate_zeta(zeta[i], a0, a1, self.opts.zeta_limit) - zeta[i]
+                }
                 _ => scale * Vec2::new(a0, a1),
             };
             // (input, u applied, u requested by the policy)
             let (input, u0, req) = match (self.opts.mode, self.opts.shield) {
                 (Mode::Replace, Shield::None) => (AgentInput::Replace(a), a, a),
-                (Mode::Residual | Mode::Steer, Shield::None) => (AgentInput::Residual(a), law + a, law + a),
+                (Mode::Residual | Mode::Steer | Mode::Saturate, Shield::None) => {
+                    (AgentInput::Residual(a), law + a, law + a)
+                }
                 (Mode::Replace, Shield::Paper) => (AgentInput::ReplacePlusZeta(a), a + zeta[i], a),
-                (Mode::Residual | Mode::Steer, Shield::Paper) => unreachable!("rejected by EnvOptions::resolve"),
+                (Mode::Residual | Mode::Steer | Mode::Saturate, Shield::Paper) => {
+                    unreachable!("rejected by EnvOptions::resolve")
+                }
                 (mode, Shield::Cbf) => {
                     let u_nom = if mode == Mode::Replace { a } else { law + a };
                     let f = cbf_filter(p[i], u_nom, &self.sc.obstacles, self.opts.cbf_margin, self.opts.cbf_kappa);
@@ -697,6 +715,9 @@ impl Env {
             self.truncated = !self.terminated && self.cycles >= self.max_cycles;
             self.ep_min_clearance = min_d.iter().fold(self.ep_min_clearance, |a, &d| a.min(d));
         }
+        // The episode's peak counts the reset's sample too, as the bench's metrics do.
+        self.ep_peak_formation_error = self.ep_peak_formation_error.max(ferr);
+        let safe = self.safe.admit(self.success, self.ep_min_clearance, self.ep_peak_formation_error);
         let ended = self.terminated || self.truncated;
         // Reward, return and the episode's return in one loop (a loop of zeros alone is a call
         // to memset, measured: one per env step).
@@ -713,17 +734,20 @@ impl Env {
         out.terminated[0] = self.terminated;
         out.truncated[0] = self.truncated;
         out.success[0] = self.success;
+        out.safe_success[0] = safe;
         out.collision[0] = self.collision;
         if ended {
             out.episode_length[0] = self.cycles as u32;
             out.episode_formation_error[0] = ferr;
             out.episode_centroid_error[0] = cen_d;
             out.episode_min_clearance[0] = if no_obstacles { CLEARANCE_NONE } else { self.ep_min_clearance };
+            out.episode_formation_error_peak[0] = self.ep_peak_formation_error;
         } else {
             out.episode_length[0] = 0;
             out.episode_formation_error[0] = 0.0;
             out.episode_centroid_error[0] = 0.0;
             out.episode_min_clearance[0] = 0.0;
+            out.episode_formation_error_peak[0] = 0.0;
         }
         out.positions.copy_from_slice(&y[..2 * n]);
         self.write_state(out.state);
@@ -771,4 +795,37 @@ pub(crate) fn steer_zeta(zeta: Vec2, a0: Real, a1: Real) -> Vec2 {
     let (s, c) = (a0 * std::f64::consts::FRAC_PI_2).sin_cos();
     let k = 1.0 + a1;
     k * Vec2::new(c * zeta.x - s * zeta.y, s * zeta.x + c * zeta.y)
+}
+
+/// Mode `saturate`: the avoidance term of eq. (11), u_o = zeta_i, capped in length at
+/// `limit` x 4^`a1` and turned by `a0` quarter turns (counter-clockwise). Below the cap and
+/// unturned it is zeta_i bit for bit.
+pub(crate) fn saturate_zeta(zeta: Vec2, a0: Real, a1: Real, limit: Real) -> Vec2 {
+    let cap = if a1 == 0.0 { limit } else { limit * (4.0 as Real).powf(a1) };
+    let len = zeta.norm();
+    let z = if len > cap { zeta * (cap / len) } else { zeta };
+    if a0 == 0.0 {
+        return z;
+    }
+    let (s, c) = (a0 * std::f64::consts::FRAC_PI_2).sin_cos();
+    Vec2::new(c * z.x - s * z.y, s * z.x + c * z.y)
+}
+
+#[cfg(test)]
+mod saturate_tests {
+    use super::*;
+
+    #[test]
+    fn saturate_caps_the_length_keeps_the_direction_and_turns() {
+        let z = Vec2::new(30.0, -40.0); // length 50
+        assert_eq!(saturate_zeta(z, 0.0, 0.0, 100.0), z, "below the cap: zeta itself");
+        let c = saturate_zeta(z, 0.0, 0.0, 16.0);
+        assert!((c.norm() - 16.0).abs() < 1e-12 && (c.normalize() - z.normalize()).norm() < 1e-15);
+        assert!((saturate_zeta(z, 0.0, 1.0, 4.0).norm() - 16.0).abs() < 1e-12, "a1 = 1: four times the cap");
+        assert!((saturate_zeta(z, 0.0, -1.0, 64.0).norm() - 16.0).abs() < 1e-12, "a1 = -1: a quarter");
+        assert!((saturate_zeta(z, 0.0, 0.5, 8.0).norm() - 16.0).abs() < 1e-12, "a1 = 1/2: twice the cap");
+        let t = saturate_zeta(z, 1.0, 0.0, 100.0);
+        assert!((t - Vec2::new(40.0, 30.0)).norm() < 1e-12, "a quarter turn counter-clockwise: {t:?}");
+        assert_eq!(saturate_zeta(Vec2::zeros(), 0.5, 0.3, 16.0), Vec2::zeros());
+    }
 }

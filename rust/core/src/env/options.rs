@@ -22,6 +22,16 @@ pub enum Mode {
     /// slide round an obstacle where the law's terms cancel (its deadlocks); a1 = -1 drops the
     /// term (then only a shield avoids).
     Steer,
+    /// The paper's u_i with its avoidance term zeta_i (eq. (11)) capped in length at
+    /// `zeta_limit` x 4^action[1] m/s and turned by action[0] * 90 degrees:
+    /// u_i = uf_i + ug + R(a0 pi/2) zeta_i min(1, S / |zeta_i|), S = zeta_limit 4^a1, while the
+    /// robot is within R_safe of an obstacle (where eq. (8) acts); elsewhere the action is
+    /// ignored and S = zeta_limit. The cap keeps zeta_i's diffused push (the group avoids
+    /// together, in formation) but not the wind-up that deadlocks the law; a zero action is the
+    /// law with the cap at `zeta_limit`. At the goal the diffused zeta settles to a common bias
+    /// that the integral term cancels: robots that turned or capped it differently there would
+    /// hold the formation off its shape, so the goal (outside every annulus) is the rule's.
+    Saturate,
 }
 
 /// Safety layer on top of the mode.
@@ -66,6 +76,8 @@ pub struct EnvOptions {
     pub shield: Shield,
     /// Speed of a unit action, m/s.
     pub u_max: Real,
+    /// Mode `saturate`: the cap on zeta_i's length in u_i at a zero action, m/s.
+    pub zeta_limit: Real,
     /// Speed of a unit residual action in mode `residual`, m/s; default `u_max`. The paper's
     /// own u_i is about 0.1 u_max, so a smaller scale keeps exploration near the law.
     pub residual_scale: Option<Real>,
@@ -78,6 +90,10 @@ pub struct EnvOptions {
     /// Obstacles observed per agent (nearest first, within `sensing_radius`); default
     /// min(2, number of obstacles), at most the number of obstacles.
     pub k_obstacles: Option<usize>,
+    /// Neighbour slots in the observation (zero-padded), at least the graph's maximum degree
+    /// (a family's: the most its graphs can need); default that degree. A fixed count gives
+    /// every layout of a family whose graphs vary one observation size.
+    pub neighbour_slots: Option<usize>,
     /// Range of the obstacle sensor, metres from the boundary.
     pub sensing_radius: Real,
     /// Truncation after this many steps; default the scenario's t_final / dt.
@@ -107,10 +123,12 @@ impl Default for EnvOptions {
             mode: Mode::Replace,
             shield: Shield::None,
             u_max: 10.0,
+            zeta_limit: 16.0,
             residual_scale: None,
             action_repeat: 1,
             observation: ObsPreset::Local,
             k_obstacles: None,
+            neighbour_slots: None,
             sensing_radius: 3.0,
             max_cycles: None,
             terminate_on_collision: true,
@@ -132,6 +150,9 @@ pub const MIN_SPEED: Real = 1e-6;
 
 /// Largest `action_repeat`: 1e4 steps (100 s at dt = 10 ms) per decision.
 pub const MAX_ACTION_REPEAT: usize = 10_000;
+
+/// Most neighbour slots an observation may have (`neighbour_slots`).
+pub const MAX_NEIGHBOUR_SLOTS: usize = 10_000;
 
 /// Longest episode an env accepts, steps (`max_cycles`): 1e9 steps is 115 days at dt = 10 ms.
 pub const MAX_CYCLES: usize = 1_000_000_000;
@@ -185,6 +206,7 @@ impl EnvOptions {
             }
         };
         speed("u_max", self.u_max)?;
+        speed("zeta_limit", self.zeta_limit)?;
         if let Some(r) = self.residual_scale {
             speed("residual_scale", r)?;
             if self.mode != Mode::Residual {
@@ -215,7 +237,11 @@ impl EnvOptions {
             return Err(Error::options("cbf_kappa", format!("kappa * dt must be <= 1, got {} * {dt}", self.cbf_kappa)));
         }
         if self.shield == Shield::Paper && self.mode != Mode::Replace {
-            let mode = if self.mode == Mode::Residual { "residual" } else { "steer" };
+            let mode = match self.mode {
+                Mode::Residual => "residual",
+                Mode::Steer => "steer",
+                _ => "saturate",
+            };
             return Err(Error::options(
                 "shield",
                 format!("'paper' adds zeta_i to the policy's u_i, but mode '{mode}' already contains it; use mode 'replace'"),

@@ -5,7 +5,7 @@
 
 use serde::Serialize;
 
-use crate::env::options::{EnvOptions, Mode, ObsPreset, Resolved};
+use crate::env::options::{EnvOptions, Mode, ObsPreset, Resolved, MAX_NEIGHBOUR_SLOTS};
 use crate::env::outputs::{DType, Dims, FIELDS, MAX_ENV_OUTPUT_BYTES};
 use crate::error::{Error, Result};
 use crate::scenario::family::Family;
@@ -230,7 +230,21 @@ impl EnvSpec {
     }
 
     /// The spec from resolved options; an env whose outputs are over the size limit is refused.
+    /// `max_degree` is the most neighbours the scenario's (or family's) graphs give a robot;
+    /// `neighbour_slots` may only raise it.
     pub(crate) fn build(sc: &Scenario, opts: &EnvOptions, r: &Resolved, max_degree: usize) -> Result<Self> {
+        let max_degree = match opts.neighbour_slots {
+            None => max_degree,
+            Some(s) if s >= max_degree && s <= MAX_NEIGHBOUR_SLOTS => s,
+            Some(s) => {
+                return Err(Error::options(
+                    "neighbour_slots",
+                    format!(
+                        "must be in [{max_degree}, {MAX_NEIGHBOUR_SLOTS}] (the graph's maximum degree is {max_degree}), got {s}"
+                    ),
+                ))
+            }
+        };
         let (n, m) = (sc.num_agents(), sc.num_obstacles());
         let blocks = obs_blocks(max_degree, r.k_obstacles, opts.observation, n, m);
         let spec = EnvSpec::new(&r.controlled, n, m, sc.sim().dt, r.max_cycles, blocks, opts.mode);
@@ -310,6 +324,10 @@ impl EnvSpec {
                     Mode::Replace => "one agent's velocity in units of u_max",
                     Mode::Residual => "one agent's velocity added to the paper's u_i, in units of residual_scale",
                     Mode::Steer => "[turn, scale] of the agent's avoidance term zeta_i: a0 quarter turns, times 1 + a1",
+                    Mode::Saturate => {
+                        "[turn, cap] of the agent's avoidance term zeta_i within R_safe of an obstacle: a0 quarter \
+                         turns, its length capped at zeta_limit x 4^a1 (elsewhere zeta_limit)"
+                    }
                 }
                 .to_owned()
                     + " (clipped to the box; non-finite is an error)",

@@ -156,17 +156,25 @@ pub const DEFAULT_MAX_RHS_EVALS: u64 = 200_000;
 /// Default RK4 substeps per env step (see the docs' Accuracy page).
 pub const DEFAULT_SUBSTEPS: u32 = 8;
 
+/// Largest `safe_clearance_ratio` / `safe_formation_ratio` (far beyond any use).
+pub const MAX_SAFE_RATIO: Real = 1e6;
+
 /// Metric settings.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct MetricsSpec {
     /// Converged when formation error and centroid distance are both below this, for good.
     pub converge_tol: Real,
+    /// `safe_success` needs every robot's clearance to every obstacle >= this times r_safe.
+    pub safe_clearance_ratio: Real,
+    /// `safe_success` needs the peak formation error <= this times the formation's shortest
+    /// edge (the least ||p*_j - p*_i|| over the graph's edges).
+    pub safe_formation_ratio: Real,
 }
 
 impl Default for MetricsSpec {
     fn default() -> Self {
-        MetricsSpec { converge_tol: 1e-3 }
+        MetricsSpec { converge_tol: 1e-3, safe_clearance_ratio: 0.5, safe_formation_ratio: 0.5 }
     }
 }
 
@@ -369,7 +377,16 @@ impl SimSpec {
 impl MetricsSpec {
     /// Checks the metric settings.
     pub fn validate(&self) -> Result<()> {
-        positive("metrics.converge_tol", self.converge_tol).map(|_| ())
+        positive("metrics.converge_tol", self.converge_tol)?;
+        for (name, x) in [
+            ("metrics.safe_clearance_ratio", self.safe_clearance_ratio),
+            ("metrics.safe_formation_ratio", self.safe_formation_ratio),
+        ] {
+            if !(x.is_finite() && (0.0..=MAX_SAFE_RATIO).contains(&x)) {
+                return Err(Error::invalid(name, format!("must be in [0, {MAX_SAFE_RATIO}], got {x}")));
+            }
+        }
+        Ok(())
     }
 }
 
@@ -443,7 +460,16 @@ impl Scenario {
                     format!("expected {} weights (one per edge), got {}", spec.graph.edges.len(), w.len()),
                 ))
             }
-            Some(w) => w.clone(),
+            Some(w) => {
+                // Bounded as the gains are: c_f w_ij e must stay finite.
+                if let Some((e, x)) = w.iter().enumerate().find(|(_, x)| **x > MAX_GAIN) {
+                    return Err(Error::invalid(
+                        format!("graph.weights[{e}]"),
+                        format!("must be <= {MAX_GAIN:e}, got {x:e}"),
+                    ));
+                }
+                w.clone()
+            }
             None => vec![1.0; spec.graph.edges.len()],
         };
         if spec.graph.edges.len() > MAX_EDGES {
