@@ -82,6 +82,7 @@ def test_result_tables_are_what_the_scripts_write_from_the_committed_results():
         accuracy = _load("benchmarks/accuracy.py", "accuracy_script")
         throughput = _load("benchmarks/throughput.py", "throughput_script")
         reliability = _load("benchmarks/reliability.py", "reliability_script")
+        thresholds = _load("benchmarks/safe_thresholds.py", "safe_thresholds_script")
     finally:
         sys.path.remove(os.path.join(ROOT, "benchmarks"))
     from formation_gym.bench.episodes import checkpoint_controller
@@ -115,6 +116,8 @@ def test_result_tables_are_what_the_scripts_write_from_the_committed_results():
     assert table_of(_between(_read("docs", "reliability.md"), "reliability")) == reliability.table(rel), how
     assert table_of(_between(readme, "bench")) == table_of(readme_text(config, summary, "benchmarks/results/bench_v0"))
     assert _between(readme, "train") == report.headline(heldout, runs), how
+    safe = thresholds.table(thresholds.summarise(thresholds.read_rows(bench_dir)), bench_dir)
+    assert _between(_read("docs", "controllers.md"), "thresholds") == safe, how
 
 
 def table_of(text: str) -> str:
