@@ -6,18 +6,20 @@
 //! A reply later than the connection's timeout, or a stream that breaks, closes the connection
 //! for good: every later call fails with the same error, which names the server's address.
 
-use std::collections::HashMap;
+use std::collections::{HashMap, VecDeque};
+use std::pin::Pin;
+use std::task::{Context, Poll};
 use std::time::Duration;
 
-use prost::bytes::{Buf, BufMut, Bytes};
+use http_body::{Body, Frame};
+use prost::bytes::Bytes;
 use prost::Message;
 use tokio::sync::mpsc;
 use tokio::time::Instant;
-use tokio_stream::wrappers::ReceiverStream;
-use tonic::codec::{Codec, DecodeBuf, Decoder, EncodeBuf, Encoder};
-use tonic::transport::{ClientTlsConfig, Endpoint};
+use tonic::codegen::{http, Service};
+use tonic::transport::{Channel, ClientTlsConfig, Endpoint};
 pub use tonic::Code;
-use tonic::{Status, Streaming};
+use tonic::Status;
 
 use crate::error::{Failure, KIND_TYPE_URL};
 use crate::gen::dm_env_rpc::v1 as pb;
@@ -152,42 +154,25 @@ mod pinned {
     }
 }
 
-/// Messages as their bytes, both ways.
-#[derive(Clone, Copy, Default)]
-struct RawCodec;
-struct RawEncoder;
-struct RawDecoder;
+/// The request body: the frames queued by [`Connection::send`], as they come.
+struct RequestBody {
+    rx: mpsc::Receiver<Bytes>,
+}
 
-impl Encoder for RawEncoder {
-    type Item = Bytes;
+impl Body for RequestBody {
+    type Data = Bytes;
     type Error = Status;
-    fn encode(&mut self, item: Bytes, dst: &mut EncodeBuf<'_>) -> std::result::Result<(), Status> {
-        dst.put_slice(&item);
-        Ok(())
+    fn poll_frame(
+        mut self: Pin<&mut Self>,
+        cx: &mut Context<'_>,
+    ) -> Poll<Option<std::result::Result<Frame<Bytes>, Status>>> {
+        self.rx.poll_recv(cx).map(|b| b.map(|b| Ok(Frame::data(b))))
     }
 }
 
-impl Decoder for RawDecoder {
-    type Item = Bytes;
-    type Error = Status;
-    fn decode(&mut self, src: &mut DecodeBuf<'_>) -> std::result::Result<Option<Bytes>, Status> {
-        // The whole message is buffered by now: this splits it off without a copy.
-        let n = src.remaining();
-        Ok(Some(src.copy_to_bytes(n)))
-    }
-}
-
-impl Codec for RawCodec {
-    type Encode = Bytes;
-    type Decode = Bytes;
-    type Encoder = RawEncoder;
-    type Decoder = RawDecoder;
-    fn encoder(&mut self) -> RawEncoder {
-        RawEncoder
-    }
-    fn decoder(&mut self) -> RawDecoder {
-        RawDecoder
-    }
+/// `message` as a gRPC frame: uncompressed, its length big-endian, then its bytes.
+fn frame(message: &impl Message) -> Bytes {
+    crate::tensor::wire::framed(message).into()
 }
 
 /// An error and its sources, one line.
@@ -206,7 +191,10 @@ fn chain(e: &dyn std::error::Error) -> String {
 pub struct Connection {
     address: String,
     tx: mpsc::Sender<Bytes>,
-    rx: Streaming<Bytes>,
+    /// The response body, and its DATA chunks not yet taken as messages.
+    body: tonic::body::Body,
+    framer: Framer,
+    max_message_bytes: usize,
     timeout: Duration,
     /// The requests whose replies are due, oldest first (their names, for errors).
     due: std::collections::VecDeque<&'static str>,
@@ -224,9 +212,9 @@ fn seconds(d: Duration) -> String {
     }
 }
 
-/// The name of a request's payload (dm_env_rpc's field names).
-fn request_name(bytes: &[u8]) -> &'static str {
-    match bytes.first().map(|b| b >> 3) {
+/// The name of a request's payload (dm_env_rpc's field names), from its gRPC frame.
+fn request_name(frame: &[u8]) -> &'static str {
+    match frame.get(5).map(|b| b >> 3) {
         Some(1) => "create_world",
         Some(2) => "join_world",
         Some(3) => "step",
@@ -279,31 +267,49 @@ impl Connection {
             Ok(Ok(c)) => c,
         };
         let (tx, rx) = mpsc::channel::<Bytes>(16);
-        let mut grpc = tonic::client::Grpc::new(channel)
-            .max_decoding_message_size(opts.max_message_bytes)
-            .max_encoding_message_size(opts.max_message_bytes);
-        let mut request = tonic::Request::new(ReceiverStream::new(rx));
+        let uri = format!("{scheme}://{address}{PROCESS_PATH}");
+        let mut request = http::Request::builder()
+            .method(http::Method::POST)
+            .uri(uri)
+            .version(http::Version::HTTP_2)
+            .header(http::header::TE, "trailers")
+            .header(http::header::CONTENT_TYPE, "application/grpc")
+            .body(tonic::body::Body::new(RequestBody { rx }))
+            .map_err(|e| ClientError::Unreachable(format!("address: {address:?} is not host:port ({e})")))?;
         if let Some(t) = &opts.token {
             let value = format!("Bearer {t}")
                 .parse()
                 .map_err(|_| ClientError::Unreachable("token: not valid in an HTTP header".into()))?;
-            request.metadata_mut().insert("authorization", value);
+            request.headers_mut().insert(http::header::AUTHORIZATION, value);
         }
         let lost = |s: Status| ClientError::Lost(stream_failure(address, &s));
         let start = async {
-            grpc.ready().await.map_err(|e| ClientError::Unreachable(chain(&e)))?;
-            grpc.streaming(request, tonic::codegen::http::uri::PathAndQuery::from_static(PROCESS_PATH), RawCodec)
-                .await
-                .map_err(lost)
+            let mut channel: Channel = channel;
+            std::future::poll_fn(|cx| channel.poll_ready(cx)).await.map_err(|e| ClientError::Unreachable(chain(&e)))?;
+            channel.call(request).await.map_err(|e| lost(Status::from_error(Box::new(e))))
         };
         let response = match tokio::time::timeout(opts.timeout, start).await {
             Err(_) => return Err(unreachable("no answer to the stream's start".into())),
             Ok(r) => r?,
         };
+        // A refused stream (a wrong token, too many connections) is answered with its status
+        // in the headers and no body.
+        if let Some(status) = Status::from_header_map(response.headers()) {
+            return Err(lost(if status.code() == Code::Ok {
+                Status::unavailable("the stream ended before any reply")
+            } else {
+                status
+            }));
+        }
+        if response.status() != http::StatusCode::OK {
+            return Err(lost(Status::unavailable(format!("HTTP status {} (not a gRPC server?)", response.status()))));
+        }
         Ok(Connection {
             address: address.to_string(),
             tx,
-            rx: response.into_inner(),
+            body: response.into_body(),
+            framer: Framer::default(),
+            max_message_bytes: opts.max_message_bytes,
             timeout: opts.timeout,
             due: Default::default(),
             lost: None,
@@ -320,7 +326,7 @@ impl Connection {
         Instant::now() + self.timeout
     }
 
-    /// Queues one request's bytes (its reply comes in order, from [`Connection::recv`]).
+    /// Queues one request's gRPC frame (its reply comes in order, from [`Connection::recv`]).
     pub fn send(&mut self, request: Bytes) -> Result<()> {
         if let Some(f) = &self.lost {
             return Err(ClientError::Lost(f.clone()));
@@ -336,14 +342,14 @@ impl Connection {
         Ok(())
     }
 
-    /// The next reply's bytes, by `deadline`.
-    pub async fn recv(&mut self, deadline: Instant) -> Result<Bytes> {
+    /// The next reply, by `deadline`: its message as the chunks it arrived in.
+    pub async fn recv(&mut self, deadline: Instant) -> Result<Chunks> {
         if let Some(f) = &self.lost {
             return Err(ClientError::Lost(f.clone()));
         }
         let what = self.due.pop_front().unwrap_or("a request");
-        let f = match tokio::time::timeout_at(deadline, self.rx.message()).await {
-            Ok(Ok(Some(b))) => return Ok(b),
+        let f = match tokio::time::timeout_at(deadline, self.next_message()).await {
+            Ok(Ok(m)) => return Ok(m),
             Err(_) => Failure::new(
                 Code::DeadlineExceeded,
                 format!(
@@ -353,21 +359,133 @@ impl Connection {
                     seconds(self.timeout)
                 ),
             ),
-            Ok(Ok(None)) => {
-                Failure::new(Code::Unavailable, format!("formation-server at {} closed the stream", self.address))
-            }
-            Ok(Err(s)) => stream_failure(&self.address, &s),
+            Ok(Err(f)) => f,
         };
         self.lost = Some(f.clone());
         Err(ClientError::Lost(f))
     }
 
+    /// The next message of the response body: DATA chunks are taken until one is whole.
+    async fn next_message(&mut self) -> std::result::Result<Chunks, Failure> {
+        loop {
+            match self.framer.next(self.max_message_bytes) {
+                Ok(Some(m)) => return Ok(m),
+                Ok(None) => {}
+                Err(e) => return Err(e.failure(&self.address, self.max_message_bytes)),
+            }
+            let frame = std::future::poll_fn(|cx| Pin::new(&mut self.body).poll_frame(cx)).await;
+            match frame {
+                Some(Ok(frame)) => match frame.into_data() {
+                    Ok(data) => self.framer.push(data),
+                    Err(frame) => {
+                        // Trailers: the stream's end, with its status.
+                        let status = frame.into_trailers().ok().and_then(|t| Status::from_header_map(&t));
+                        return Err(match status {
+                            Some(s) if s.code() != Code::Ok => stream_failure(&self.address, &s),
+                            _ => self.closed(),
+                        });
+                    }
+                },
+                Some(Err(status)) => return Err(stream_failure(&self.address, &status)),
+                None => return Err(self.closed()),
+            }
+        }
+    }
+
+    fn closed(&self) -> Failure {
+        let within = if self.framer.buffered > 0 { " within a reply" } else { "" };
+        Failure::new(Code::Unavailable, format!("formation-server at {} closed the stream{within}", self.address))
+    }
+
     /// One request and its reply's payload (`field` of `EnvironmentResponse`).
     pub async fn exchange(&mut self, request: Req, field: u32) -> Result<Bytes> {
-        let bytes = pb::EnvironmentRequest { payload: Some(request) }.encode_to_vec();
-        self.send(bytes.into())?;
+        self.send(frame(&pb::EnvironmentRequest { payload: Some(request) }))?;
         let reply = self.recv(self.deadline()).await?;
-        payload(&reply, field)
+        payload(&reply, field).map(|p| p.contiguous())
+    }
+}
+
+/// Received DATA chunks, cut into messages at their gRPC frame prefixes without a copy (a
+/// message may span chunks, and a chunk hold several messages).
+#[derive(Default)]
+struct Framer {
+    chunks: VecDeque<Bytes>,
+    buffered: usize,
+}
+
+/// Why a frame cannot be taken.
+#[derive(Debug, PartialEq)]
+enum FrameError {
+    Compressed,
+    TooLarge(usize),
+}
+
+impl FrameError {
+    fn failure(&self, address: &str, max: usize) -> Failure {
+        match self {
+            FrameError::Compressed => Failure::new(
+                Code::Unimplemented,
+                format!("formation-server at {address} sent a compressed reply (this client asks for none)"),
+            ),
+            FrameError::TooLarge(n) => Failure::new(
+                Code::ResourceExhausted,
+                format!(
+                    "formation-server at {address} sent a reply of {n} bytes, over this client's limit of {max} bytes"
+                ),
+            ),
+        }
+    }
+}
+
+impl Framer {
+    fn push(&mut self, data: Bytes) {
+        if !data.is_empty() {
+            self.buffered += data.len();
+            self.chunks.push_back(data);
+        }
+    }
+
+    /// The next whole message, if it is buffered; its size is checked from the prefix before
+    /// its bytes are waited for.
+    fn next(&mut self, max: usize) -> std::result::Result<Option<Chunks>, FrameError> {
+        if self.buffered < 5 {
+            return Ok(None);
+        }
+        let mut head = [0u8; 5];
+        let mut got = 0;
+        for c in &self.chunks {
+            let n = (5 - got).min(c.len());
+            head[got..got + n].copy_from_slice(&c[..n]);
+            got += n;
+            if got == 5 {
+                break;
+            }
+        }
+        if head[0] != 0 {
+            return Err(FrameError::Compressed);
+        }
+        let len = u32::from_be_bytes([head[1], head[2], head[3], head[4]]) as usize;
+        if len > max {
+            return Err(FrameError::TooLarge(len));
+        }
+        if self.buffered < 5 + len {
+            return Ok(None);
+        }
+        self.take(5);
+        Ok(Some(Chunks(self.take(len))))
+    }
+
+    /// The first `n` buffered bytes (at most as many as are buffered), as chunks.
+    fn take(&mut self, mut n: usize) -> Vec<Bytes> {
+        let mut parts = Vec::with_capacity(1);
+        while n > 0 {
+            let Some(front) = self.chunks.front_mut() else { break };
+            let part = if front.len() <= n { self.chunks.pop_front().unwrap_or_default() } else { front.split_to(n) };
+            n -= part.len();
+            self.buffered -= part.len();
+            parts.push(part);
+        }
+        parts
     }
 }
 
@@ -407,24 +525,85 @@ fn stream_failure(address: &str, s: &Status) -> Failure {
     Failure::new(s.code(), format!("formation-server at {address}: {why}"))
 }
 
-/// A protobuf wire reader over one message.
-struct Wire<'a> {
-    buf: &'a [u8],
+/// A message as the chunks it arrived in (most often one): slices of the received HTTP/2
+/// DATA frames, never copied into one buffer.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Chunks(Vec<Bytes>);
+
+impl Chunks {
+    /// Bytes of the message.
+    pub fn len(&self) -> usize {
+        self.0.iter().map(|c| c.len()).sum()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+    /// The chunks.
+    pub fn parts(&self) -> &[Bytes] {
+        &self.0
+    }
+    /// The message in one buffer: its chunk when there is one, else a copy (for the small
+    /// replies that prost decodes).
+    pub fn contiguous(&self) -> Bytes {
+        match self.0.as_slice() {
+            [] => Bytes::new(),
+            [one] => one.clone(),
+            _ => self.cursor().to_vec().into(),
+        }
+    }
+    fn cursor(&self) -> Cur<'_> {
+        Cur { parts: &self.0, i: 0, off: 0, left: self.len() }
+    }
+}
+
+impl From<Bytes> for Chunks {
+    fn from(b: Bytes) -> Self {
+        Chunks(vec![b])
+    }
+}
+
+impl From<Vec<Bytes>> for Chunks {
+    fn from(parts: Vec<Bytes>) -> Self {
+        Chunks(parts)
+    }
 }
 
 fn malformed(what: &str) -> ClientError {
     ClientError::Lost(Failure::new(Code::DataLoss, format!("a malformed reply from the server ({what})")))
 }
 
-impl<'a> Wire<'a> {
+/// A protobuf wire reader over `left` bytes of a message's chunks, from chunk `i`, offset `off`.
+#[derive(Clone, Copy)]
+struct Cur<'a> {
+    parts: &'a [Bytes],
+    i: usize,
+    off: usize,
+    left: usize,
+}
+
+impl<'a> Cur<'a> {
     fn done(&self) -> bool {
-        self.buf.is_empty()
+        self.left == 0
+    }
+    fn byte(&mut self) -> Result<u8> {
+        if self.left == 0 {
+            return Err(malformed("a truncated field"));
+        }
+        loop {
+            let c = self.parts.get(self.i).ok_or_else(|| malformed("a truncated field"))?;
+            if let Some(&b) = c.get(self.off) {
+                self.off += 1;
+                self.left -= 1;
+                return Ok(b);
+            }
+            self.i += 1;
+            self.off = 0;
+        }
     }
     fn varint(&mut self) -> Result<u64> {
         let mut x = 0u64;
         for i in 0..10 {
-            let (&b, rest) = self.buf.split_first().ok_or_else(|| malformed("a truncated varint"))?;
-            self.buf = rest;
+            let b = self.byte()?;
             x |= u64::from(b & 0x7f) << (7 * i);
             if b < 0x80 {
                 return Ok(x);
@@ -437,15 +616,30 @@ impl<'a> Wire<'a> {
         let k = self.varint()?;
         Ok((k >> 3, (k & 7) as u8))
     }
-    fn take(&mut self, n: usize) -> Result<&'a [u8]> {
-        if n > self.buf.len() {
+    /// Moves `n` bytes on (`n` <= `left`).
+    fn advance(&mut self, mut n: usize) {
+        self.left -= n;
+        while n > 0 {
+            let avail = self.parts.get(self.i).map_or(0, |c| c.len() - self.off.min(c.len()));
+            if n < avail {
+                self.off += n;
+                return;
+            }
+            n -= avail;
+            self.i += 1;
+            self.off = 0;
+        }
+    }
+    /// The next `n` bytes as a reader of their own; this one moves past them.
+    fn take(&mut self, n: usize) -> Result<Cur<'a>> {
+        if n > self.left {
             return Err(malformed("a field longer than its message"));
         }
-        let (a, b) = self.buf.split_at(n);
-        self.buf = b;
-        Ok(a)
+        let sub = Cur { left: n, ..*self };
+        self.advance(n);
+        Ok(sub)
     }
-    fn bytes(&mut self) -> Result<&'a [u8]> {
+    fn bytes(&mut self) -> Result<Cur<'a>> {
         let n = usize::try_from(self.varint()?).map_err(|_| malformed("a huge length"))?;
         self.take(n)
     }
@@ -458,12 +652,53 @@ impl<'a> Wire<'a> {
             _ => Err(malformed("an unknown wire type")),
         }
     }
+    /// The bytes left, chunk by chunk: (chunk index, range in it).
+    fn pieces(self) -> impl Iterator<Item = (usize, std::ops::Range<usize>)> + 'a {
+        let (parts, mut i, mut off, mut left) = (self.parts, self.i, self.off, self.left);
+        std::iter::from_fn(move || {
+            while left > 0 {
+                let c = parts.get(i)?;
+                let (from, n) = (off.min(c.len()), (c.len() - off.min(c.len())).min(left));
+                i += 1;
+                off = 0;
+                if n > 0 {
+                    left -= n;
+                    return Some((i - 1, from..from + n));
+                }
+            }
+            None
+        })
+    }
+    /// The bytes left as chunks: slices of the received ones.
+    fn chunks(self) -> Chunks {
+        let parts = self.parts;
+        Chunks(self.pieces().map(|(i, r)| parts[i].slice(r)).collect())
+    }
+    /// The bytes left, copied into one buffer.
+    fn to_vec(self) -> Vec<u8> {
+        let parts = self.parts;
+        let mut out = Vec::with_capacity(self.left);
+        for (i, r) in self.pieces() {
+            out.extend_from_slice(&parts[i][r]);
+        }
+        out
+    }
+    /// Copies the bytes left into `dst` (exactly as many).
+    fn copy_to(self, dst: &mut [u8]) {
+        let parts = self.parts;
+        let mut at = 0;
+        for (i, r) in self.pieces() {
+            let n = r.len();
+            dst[at..at + n].copy_from_slice(&parts[i][r]);
+            at += n;
+        }
+    }
 }
 
-/// The payload `field` of an `EnvironmentResponse` (a slice of `reply`, not a copy), or its
-/// in-band error.
-pub fn payload(reply: &Bytes, field: u32) -> Result<Bytes> {
-    let mut w = Wire { buf: reply };
+/// The payload `field` of an `EnvironmentResponse` (slices of `reply`'s chunks, not a copy),
+/// or its in-band error.
+pub fn payload(reply: &Chunks, field: u32) -> Result<Chunks> {
+    let mut w = reply.cursor();
     let mut found = None;
     while !w.done() {
         let (f, wt) = w.key()?;
@@ -473,24 +708,27 @@ pub fn payload(reply: &Bytes, field: u32) -> Result<Bytes> {
         }
         let body = w.bytes()?;
         if f == 16 {
-            let s = crate::gen::google::rpc::Status::decode(body).map_err(|_| malformed("an undecodable error"))?;
+            let s = crate::gen::google::rpc::Status::decode(body.to_vec().as_slice())
+                .map_err(|_| malformed("an undecodable error"))?;
             return Err(ClientError::Answered(status_failure(&s)));
         }
         if f == u64::from(field) {
             found = Some(body);
         }
     }
-    found.map(Bytes::copy_from_slice).ok_or_else(|| malformed(&format!("no field {field} in the EnvironmentResponse")))
+    found.map(Cur::chunks).ok_or_else(|| malformed(&format!("no field {field} in the EnvironmentResponse")))
 }
 
 /// An in-band `google.rpc.Status`, with the core's error kind when a detail names one.
 pub fn status_failure(s: &crate::gen::google::rpc::Status) -> Failure {
     let kind = s.details.iter().filter(|d| d.type_url == KIND_TYPE_URL).find_map(|d| {
-        let mut w = Wire { buf: &d.value };
+        let value = Chunks::from(Bytes::copy_from_slice(&d.value));
+        let mut w = value.cursor();
         while !w.done() {
             let (f, wt) = w.key().ok()?;
             if f == 1 && wt == 2 {
-                return std::str::from_utf8(w.bytes().ok()?).ok().and_then(formation_core::Kind::from_name);
+                let name = w.bytes().ok()?.to_vec();
+                return std::str::from_utf8(&name).ok().and_then(formation_core::Kind::from_name);
             }
             w.skip(wt).ok()?;
         }
@@ -527,10 +765,10 @@ impl Dest<'_> {
     }
 
     /// Copies an `XArray` message's values (packed, in one or more runs, or one by one).
-    fn fill(&mut self, name: &str, array: &[u8]) -> Result<()> {
+    fn fill(&mut self, name: &str, array: Cur<'_>) -> Result<()> {
         let want = self.len();
         let mut at = 0usize;
-        let mut w = Wire { buf: array };
+        let mut w = array;
         let short = || malformed(&format!("observation {name}: more values than its {want}"));
         while !w.done() {
             let (f, wt) = w.key()?;
@@ -542,22 +780,18 @@ impl Dest<'_> {
                 (Dest::F32(d), 2) => at = copy_fixed(d, at, w.bytes()?).ok_or_else(short)?,
                 (Dest::F64(d), 2) => at = copy_fixed(d, at, w.bytes()?).ok_or_else(short)?,
                 (Dest::F32(d), 5) => {
-                    *d.get_mut(at).ok_or_else(short)? = f32::from_le_bytes(w.take(4)?.try_into().unwrap_or_default());
+                    let v = f32::from_le_bytes(w.take(4)?.to_vec().try_into().unwrap_or_default());
+                    *d.get_mut(at).ok_or_else(short)? = v;
                     at += 1;
                 }
                 (Dest::F64(d), 1) => {
-                    *d.get_mut(at).ok_or_else(short)? = f64::from_le_bytes(w.take(8)?.try_into().unwrap_or_default());
+                    let v = f64::from_le_bytes(w.take(8)?.to_vec().try_into().unwrap_or_default());
+                    *d.get_mut(at).ok_or_else(short)? = v;
                     at += 1;
                 }
-                (Dest::Bool(d), 2) => {
-                    let mut p = Wire { buf: w.bytes()? };
-                    while !p.done() {
-                        *d.get_mut(at).ok_or_else(short)? = p.varint()? != 0;
-                        at += 1;
-                    }
-                }
+                (Dest::Bool(d), 2) => at = copy_bools(d, at, w.bytes()?)?.ok_or_else(short)?,
                 (Dest::U32(d), 2) => {
-                    let mut p = Wire { buf: w.bytes()? };
+                    let mut p = w.bytes()?;
                     while !p.done() {
                         *d.get_mut(at).ok_or_else(short)? = p.varint()? as u32;
                         at += 1;
@@ -581,25 +815,54 @@ impl Dest<'_> {
     }
 }
 
-/// Copies packed little-endian values into `d` from `at`; the new position, or None if they
-/// do not fit (or are not whole values).
-fn copy_fixed<T: bytemuck::Pod>(d: &mut [T], at: usize, raw: &[u8]) -> Option<usize> {
+/// Copies packed little-endian values into `d` from `at`, chunk by chunk; the new position, or
+/// None if they do not fit (or are not whole values).
+fn copy_fixed<T: bytemuck::Pod>(d: &mut [T], at: usize, raw: Cur<'_>) -> Option<usize> {
     let size = std::mem::size_of::<T>();
-    if !raw.len().is_multiple_of(size) {
+    if !raw.left.is_multiple_of(size) {
         return None;
     }
-    let n = raw.len() / size;
+    let n = raw.left / size;
     let dst = d.get_mut(at..at.checked_add(n)?)?;
     if cfg!(target_endian = "little") {
-        bytemuck::cast_slice_mut::<T, u8>(dst).copy_from_slice(raw);
+        raw.copy_to(bytemuck::cast_slice_mut::<T, u8>(dst));
     } else {
-        for (x, c) in dst.iter_mut().zip(raw.chunks_exact(size)) {
+        for (x, c) in dst.iter_mut().zip(raw.to_vec().chunks_exact(size)) {
             let mut b: Vec<u8> = c.to_vec();
             b.reverse();
             *x = bytemuck::pod_read_unaligned(&b);
         }
     }
     Some(at + n)
+}
+
+/// Packed bools into `d` from `at`: runs of one-byte varints (what any encoder writes for a
+/// bool) chunk by chunk, a longer varint parsed in full. The new position, or None if they do
+/// not fit.
+fn copy_bools(d: &mut [bool], mut at: usize, mut raw: Cur<'_>) -> Result<Option<usize>> {
+    let parts = raw.parts;
+    let mut fast = 0;
+    for (i, r) in raw.pieces() {
+        let bytes = &parts[i][r];
+        let run = bytes.iter().position(|&b| b >= 0x80).unwrap_or(bytes.len());
+        let Some(dst) = at.checked_add(run).and_then(|end| d.get_mut(at..end)) else { return Ok(None) };
+        for (x, &b) in dst.iter_mut().zip(bytes) {
+            *x = b != 0;
+        }
+        at += run;
+        fast += run;
+        if run < bytes.len() {
+            break;
+        }
+    }
+    raw.advance(fast);
+    while !raw.done() {
+        let v = raw.varint()?;
+        let Some(x) = d.get_mut(at) else { return Ok(None) };
+        *x = v != 0;
+        at += 1;
+    }
+    Ok(Some(at))
 }
 
 /// One observation a step reply must carry, and where it goes.
@@ -609,28 +872,28 @@ pub struct Target<'a> {
     pub dest: Dest<'a>,
 }
 
-/// Decodes a `StepResponse` (the payload bytes) into `targets`; returns its state. Every
+/// Decodes a `StepResponse` (the payload's chunks) into `targets`; returns its state. Every
 /// target must be in the reply, with its dtype and its number of values.
-pub fn decode_step(step: &[u8], targets: &mut [Target<'_>]) -> Result<i32> {
+pub fn decode_step(step: &Chunks, targets: &mut [Target<'_>]) -> Result<i32> {
     let mut state = 0i32;
     let mut filled = 0usize;
-    let mut w = Wire { buf: step };
+    let mut w = step.cursor();
     while !w.done() {
         let (f, wt) = w.key()?;
         match (f, wt) {
             (1, 0) => state = w.varint()? as i32,
             (2, 2) => {
-                let mut e = Wire { buf: w.bytes()? };
-                let (mut uid, mut tensor) = (0u64, &[][..]);
+                let mut e = w.bytes()?;
+                let (mut uid, mut tensor) = (0u64, None);
                 while !e.done() {
                     match e.key()? {
                         (1, 0) => uid = e.varint()?,
-                        (2, 2) => tensor = e.bytes()?,
+                        (2, 2) => tensor = Some(e.bytes()?),
                         (_, wt) => e.skip(wt)?,
                     }
                 }
                 let Some(t) = targets.iter_mut().find(|t| t.uid == uid) else { continue };
-                decode_tensor(t, tensor)?;
+                decode_tensor(t, tensor.unwrap_or(Cur { parts: &[], i: 0, off: 0, left: 0 }))?;
                 filled += 1;
             }
             (_, wt) => w.skip(wt)?,
@@ -642,8 +905,8 @@ pub fn decode_step(step: &[u8], targets: &mut [Target<'_>]) -> Result<i32> {
     Ok(state)
 }
 
-fn decode_tensor(t: &mut Target<'_>, tensor: &[u8]) -> Result<()> {
-    let mut w = Wire { buf: tensor };
+fn decode_tensor(t: &mut Target<'_>, tensor: Cur<'_>) -> Result<()> {
+    let mut w = tensor;
     let mut seen = false;
     while !w.done() {
         let (f, wt) = w.key()?;
@@ -705,7 +968,7 @@ pub struct RemoteWorld {
     pub num_envs: Option<usize>,
     /// Observation uid by name.
     pub uids: HashMap<String, u64>,
-    action_shape: Vec<i32>,
+    action_shape: Vec<usize>,
     bounds: (f32, f32),
     closed: bool,
 }
@@ -726,7 +989,11 @@ impl RemoteWorld {
         let specs = pb::JoinWorldResponse::decode(body).map_err(|_| malformed("JoinWorld"))?.specs.unwrap_or_default();
         let uids = specs.observations.iter().map(|(&uid, s)| (s.name.clone(), uid)).collect();
         let action = specs.actions.get(&1).ok_or_else(|| malformed("no action uid 1 in the specs"))?;
-        let action_shape = action.shape.clone();
+        let action_shape = action
+            .shape
+            .iter()
+            .map(|&d| usize::try_from(d).map_err(|_| malformed("a variable dimension in the action spec")))
+            .collect::<Result<Vec<usize>>>()?;
         let mut world = RemoteWorld {
             conn,
             world_name,
@@ -784,12 +1051,6 @@ impl RemoteWorld {
         }
     }
 
-    fn step_request(actions: Option<pb::Tensor>, requested: &[u64]) -> Bytes {
-        let actions = actions.into_iter().map(|t| (1, t)).collect();
-        let step = pb::StepRequest { actions, requested_observations: requested.to_vec() };
-        pb::EnvironmentRequest { payload: Some(Req::Step(step)) }.encode_to_vec().into()
-    }
-
     /// Sends a reset (env b seeded `seeds[b]`, where `mask`) and the step that returns its
     /// observations; [`RemoteWorld::recv_reset`] takes both replies.
     pub fn send_reset(&mut self, seeds: Option<&[u64]>, mask: Option<&[bool]>, requested: &[u64]) -> Result<()> {
@@ -808,12 +1069,12 @@ impl RemoteWorld {
             settings.insert("mask".to_string(), Value::Bools(m.to_vec()).tensor());
         }
         let reset = pb::EnvironmentRequest { payload: Some(Req::Reset(pb::ResetRequest { settings })) };
-        self.conn.send(reset.encode_to_vec().into())?;
-        self.conn.send(Self::step_request(None, requested))
+        self.conn.send(frame(&reset))?;
+        self.conn.send(crate::tensor::wire::step_request(&[], None, requested).into())
     }
 
-    /// The replies to [`RemoteWorld::send_reset`]: the observations' step, as payload bytes.
-    pub async fn recv_reset(&mut self, deadline: Instant) -> Result<Bytes> {
+    /// The replies to [`RemoteWorld::send_reset`]: the observations' step, as its chunks.
+    pub async fn recv_reset(&mut self, deadline: Instant) -> Result<Chunks> {
         let reset = self.conn.recv(deadline).await?;
         let step = self.conn.recv(deadline).await?;
         payload(&reset, 4)?;
@@ -826,16 +1087,12 @@ impl RemoteWorld {
         let (lo, hi) = self.bounds;
         scratch.clear();
         scratch.extend(actions.iter().map(|&a| (a as f32).clamp(lo, hi)));
-        let tensor = pb::Tensor {
-            payload: Some(pb::tensor::Payload::Floats(pb::tensor::FloatArray { array: std::mem::take(scratch) })),
-            shape: self.action_shape.clone(),
-        };
-        let bytes = Self::step_request(Some(tensor), requested);
-        self.conn.send(bytes)
+        let request = crate::tensor::wire::step_request(&self.action_shape, Some(scratch), requested);
+        self.conn.send(request.into())
     }
 
-    /// The reply to a step, as the `StepResponse`'s bytes.
-    pub async fn recv_step(&mut self, deadline: Instant) -> Result<Bytes> {
+    /// The reply to a step, as the `StepResponse`'s chunks.
+    pub async fn recv_step(&mut self, deadline: Instant) -> Result<Chunks> {
         let reply = self.conn.recv(deadline).await?;
         payload(&reply, 3)
     }
@@ -871,7 +1128,7 @@ mod tests {
         wire::observation::<u32>(7, &[], &[300], &mut raw);
         wire::observation::<f64>(9, &[2], &[0.1, -1e300], &mut raw);
         let reply = wire::step_response(2, &raw);
-        let step = payload(&Bytes::from(reply), 3).unwrap();
+        let step = payload(&Chunks::from(Bytes::from(reply)), 3).unwrap();
         let (mut a, mut b, mut c, mut d) = ([0f32; 4], [false; 3], [0u32; 1], [0f64; 2]);
         let mut targets = [
             Target { uid: 9, name: "d", dest: Dest::F64(&mut d) },
@@ -898,15 +1155,93 @@ mod tests {
         wire::varint(entry.len() as u64, &mut step);
         step.extend_from_slice(&entry);
         let mut e = [0f32; 2];
-        decode_step(&step, &mut [Target { uid: 5, name: "e", dest: Dest::F32(&mut e) }]).unwrap();
+        decode_step(&Chunks::from(Bytes::from(step)), &mut [Target { uid: 5, name: "e", dest: Dest::F32(&mut e) }])
+            .unwrap();
         assert_eq!(e, [0.5, 7.0]);
+    }
+
+    /// `bytes` cut at `cuts` into chunks.
+    fn cut(bytes: &[u8], cuts: &[usize]) -> Vec<Bytes> {
+        let mut parts = vec![];
+        let mut from = 0;
+        for &c in cuts.iter().chain([&bytes.len()]) {
+            parts.push(Bytes::copy_from_slice(&bytes[from..c]));
+            from = c;
+        }
+        parts
+    }
+
+    #[test]
+    fn replies_decode_alike_however_they_are_cut_into_chunks() {
+        let mut raw = vec![];
+        let floats: Vec<f32> = (0..9).map(|i| i as f32 * 0.25 - 1.0).collect();
+        wire::observation::<f32>(1, &[3, 3], &floats, &mut raw);
+        wire::observation::<bool>(2, &[4], &[true, false, false, true], &mut raw);
+        wire::observation::<u32>(3, &[2], &[7, 70000], &mut raw);
+        wire::observation::<f64>(4, &[3], &[0.1, -2.0, 1e-300], &mut raw);
+        let reply = wire::step_response(1, &raw);
+        let decode = |chunks: Chunks| {
+            let (mut a, mut b, mut c, mut d) = ([0f32; 9], [false; 4], [0u32; 2], [0f64; 3]);
+            let step = payload(&chunks, 3).unwrap();
+            let mut targets = [
+                Target { uid: 1, name: "a", dest: Dest::F32(&mut a) },
+                Target { uid: 2, name: "b", dest: Dest::Bool(&mut b) },
+                Target { uid: 3, name: "c", dest: Dest::U32(&mut c) },
+                Target { uid: 4, name: "d", dest: Dest::F64(&mut d) },
+            ];
+            assert_eq!(decode_step(&step, &mut targets).unwrap(), 1);
+            (a.to_vec(), b.to_vec(), c.to_vec(), d.to_vec())
+        };
+        let whole = decode(Chunks::from(Bytes::from(reply.clone())));
+        assert_eq!(whole, (floats.clone(), vec![true, false, false, true], vec![7, 70000], vec![0.1, -2.0, 1e-300]));
+        // Every cut in two, pairs of cuts (an f32 or f64 split across chunks, a varint split),
+        // and empty chunks.
+        for i in 0..=reply.len() {
+            assert_eq!(decode(Chunks::from(cut(&reply, &[i]))), whole, "cut at {i}");
+            for j in (i..=reply.len()).step_by(3) {
+                assert_eq!(decode(Chunks::from(cut(&reply, &[i, j]))), whole, "cuts at {i}, {j}");
+            }
+        }
+        // One byte per chunk.
+        let bytes: Vec<usize> = (1..reply.len()).collect();
+        assert_eq!(decode(Chunks::from(cut(&reply, &bytes))), whole);
+    }
+
+    #[test]
+    fn frames_are_cut_from_chunks_at_their_prefixes() {
+        let messages: Vec<Vec<u8>> = vec![vec![1, 2, 3], vec![], (0..=255).collect(), vec![9; 40]];
+        let mut stream = vec![];
+        for m in &messages {
+            stream.push(0);
+            stream.extend_from_slice(&(m.len() as u32).to_be_bytes());
+            stream.extend_from_slice(m);
+        }
+        for step in [1, 2, 3, 5, 7, 64, stream.len()] {
+            let mut framer = Framer::default();
+            let mut got = vec![];
+            for piece in stream.chunks(step) {
+                framer.push(Bytes::copy_from_slice(piece));
+                while let Some(m) = framer.next(1000).unwrap() {
+                    got.push(m.contiguous().to_vec());
+                }
+            }
+            assert_eq!(got, messages, "chunks of {step}");
+            assert_eq!(framer.buffered, 0);
+        }
+        // A message over the limit is refused from its prefix alone; so is a compressed one.
+        let mut framer = Framer::default();
+        framer.push(Bytes::from_static(&[0, 0, 1, 0, 0, 1]));
+        assert_eq!(framer.next(1000).err(), Some(FrameError::TooLarge(65536)));
+        let mut framer = Framer::default();
+        framer.push(Bytes::from_static(&[1, 0, 0, 0, 1, 7]));
+        assert_eq!(framer.next(1000).err(), Some(FrameError::Compressed));
     }
 
     #[test]
     fn wrong_replies_are_errors_not_panics() {
         let mut raw = vec![];
         wire::observation::<f32>(1, &[3], &[1.0, 2.0, 3.0], &mut raw);
-        let step = payload(&Bytes::from(wire::step_response(1, &raw)), 3).unwrap();
+        let step = payload(&Chunks::from(Bytes::from(wire::step_response(1, &raw))), 3).unwrap();
         // Too few slots, a different dtype, a missing observation, truncated bytes.
         let mut two = [0f32; 2];
         assert!(decode_step(&step, &mut [Target { uid: 1, name: "a", dest: Dest::F32(&mut two) }]).is_err());
@@ -916,9 +1251,11 @@ mod tests {
         assert!(decode_step(&step, &mut [Target { uid: 1, name: "a", dest: Dest::F64(&mut f64s) }]).is_err());
         let mut other = [0f32; 3];
         assert!(decode_step(&step, &mut [Target { uid: 2, name: "b", dest: Dest::F32(&mut other) }]).is_err());
-        for cut in 1..step.len() {
+        let whole = step.contiguous();
+        for cut in 1..whole.len() {
             let mut three = [0f32; 3];
-            let r = decode_step(&step[..cut], &mut [Target { uid: 1, name: "a", dest: Dest::F32(&mut three) }]);
+            let short = Chunks::from(whole.slice(..cut));
+            let r = decode_step(&short, &mut [Target { uid: 1, name: "a", dest: Dest::F32(&mut three) }]);
             assert!(r.is_err(), "cut at {cut}");
         }
     }
@@ -928,11 +1265,11 @@ mod tests {
         let f = Failure::core(&formation_core::Error::Action { path: "agent_0".into(), message: "bad".into() });
         let reply = pb::EnvironmentResponse { payload: Some(pb::environment_response::Payload::Error(f.to_status())) }
             .encode_to_vec();
-        assert_eq!(payload(&Bytes::from(reply), 3), Err(ClientError::Answered(f)));
+        assert_eq!(payload(&Chunks::from(Bytes::from(reply)), 3), Err(ClientError::Answered(f)));
         let plain = Failure::not_found("world \"x\" does not exist");
         let reply =
             pb::EnvironmentResponse { payload: Some(pb::environment_response::Payload::Error(plain.to_status())) }
                 .encode_to_vec();
-        assert_eq!(payload(&Bytes::from(reply), 3), Err(ClientError::Answered(plain)));
+        assert_eq!(payload(&Chunks::from(Bytes::from(reply)), 3), Err(ClientError::Answered(plain)));
     }
 }

@@ -4,58 +4,50 @@
 //! stream ([`SessionStream`]); a batch step blocks on rayon inside `block_in_place`.
 //!
 //! The `Process` method is served by [`ProcessServer`] rather than the generated
-//! `EnvironmentServer`: the same route and codec settings, but its replies are bytes that the
-//! session wrote (a step's observations straight from the env's buffers), which the codec
-//! copies once instead of encoding every value of every tensor again.
+//! `EnvironmentServer`, on the same route: requests are decoded by tonic's `Streaming`, but a
+//! reply goes to the transport as the bytes the session wrote, gRPC frame prefix included (a
+//! step's observations straight from the env's buffers): the response body hands those bytes
+//! to HTTP/2 as they are, where tonic's encoder would copy every reply once more.
 
 use std::convert::Infallible;
 use std::pin::Pin;
 use std::sync::Arc;
 
-use prost::bytes::{Buf, BufMut};
+use http_body::Frame;
+use prost::bytes::{Buf, Bytes};
+use prost::Message;
 use tokio::sync::watch;
 use tokio_stream::wrappers::WatchStream;
 use tokio_stream::Stream;
+use tonic::codec::{DecodeBuf, Decoder, Streaming};
 use tonic::codegen::{http, Body, BoxFuture, Context, Poll, Service, StdError};
-use tonic::{Request, Response, Status, Streaming};
+use tonic::metadata::GRPC_CONTENT_TYPE;
+use tonic::Status;
 
+use crate::gen::dm_env_rpc::v1::environment_request::Payload as Req;
 use crate::gen::dm_env_rpc::v1::EnvironmentRequest;
 use crate::session::{Registry, Session};
-
-/// An `EnvironmentResponse` already in wire bytes (`bytes[start..]`); "encoding" it copies them.
-/// Shared with the session, which writes the next step's reply into the same buffer once the
-/// codec has let go of it (a fresh megabyte buffer per step costs a page fault per 4 KiB).
-#[derive(Clone, Debug, Default, PartialEq)]
-pub struct Encoded {
-    pub bytes: Arc<Vec<u8>>,
-    pub start: usize,
-}
-
-impl prost::Message for Encoded {
-    fn encode_raw(&self, buf: &mut impl BufMut) {
-        buf.put_slice(&self.bytes[self.start..]);
-    }
-    fn merge_field(
-        &mut self,
-        tag: u32,
-        wire_type: prost::encoding::WireType,
-        buf: &mut impl Buf,
-        ctx: prost::encoding::DecodeContext,
-    ) -> Result<(), prost::DecodeError> {
-        // Never decoded (replies only go out); a decode skips what it gets.
-        prost::encoding::skip_field(wire_type, tag, buf, ctx)
-    }
-    fn encoded_len(&self) -> usize {
-        self.bytes.len() - self.start
-    }
-    fn clear(&mut self) {
-        self.bytes = Arc::default();
-        self.start = 0;
-    }
-}
+use crate::tensor;
 
 /// The route of the one method, `Process`.
 const PROCESS_PATH: &str = "/dm_env_rpc.v1.Environment/Process";
+
+/// Bytes of the gRPC frame prefix: a compression flag and the message length (u32, big-endian).
+pub const FRAME_PREFIX: usize = 5;
+
+/// A reply's gRPC frame, `bytes[start..]`, lent to the transport without a copy: the session
+/// keeps the buffer and writes the next step's reply into it once the transport has let go of
+/// it (a fresh megabyte buffer per step costs a page fault per 4 KiB).
+struct FrameBytes {
+    bytes: Arc<Vec<u8>>,
+    start: usize,
+}
+
+impl AsRef<[u8]> for FrameBytes {
+    fn as_ref(&self) -> &[u8] {
+        &self.bytes[self.start..]
+    }
+}
 
 /// The dm_env_rpc `Environment` service as a tower service (see the module doc).
 #[derive(Clone)]
@@ -74,18 +66,6 @@ impl tonic::server::NamedService for ProcessServer {
     const NAME: &'static str = "dm_env_rpc.v1.Environment";
 }
 
-struct ProcessSvc(Arc<EnvService>);
-
-impl tonic::server::StreamingService<EnvironmentRequest> for ProcessSvc {
-    type Response = Encoded;
-    type ResponseStream = SessionStream;
-    type Future = BoxFuture<Response<Self::ResponseStream>, Status>;
-    fn call(&mut self, request: Request<Streaming<EnvironmentRequest>>) -> Self::Future {
-        let inner = self.0.clone();
-        Box::pin(async move { inner.process(request).await })
-    }
-}
-
 impl<B> Service<http::Request<B>> for ProcessServer
 where
     B: Body + Send + 'static,
@@ -101,20 +81,99 @@ where
 
     fn call(&mut self, req: http::Request<B>) -> Self::Future {
         if req.uri().path() != PROCESS_PATH {
+            let path = req.uri().path().to_string();
             return Box::pin(async move {
-                let mut response = http::Response::new(tonic::body::Body::default());
-                let headers = response.headers_mut();
-                headers.insert(Status::GRPC_STATUS, (tonic::Code::Unimplemented as i32).into());
-                headers.insert(http::header::CONTENT_TYPE, tonic::metadata::GRPC_CONTENT_TYPE);
-                Ok(response)
+                Ok(Status::unimplemented(format!("{path}: this server serves {PROCESS_PATH} only")).into_http())
+            });
+        }
+        // Requests are never compressed by the clients this serves; say so rather than fail later.
+        let encoding = req.headers().get("grpc-encoding").map(|v| v.as_bytes().to_vec());
+        if let Some(e) = encoding.filter(|e| e.as_slice() != b"identity") {
+            let e = String::from_utf8_lossy(&e).into_owned();
+            return Box::pin(async move {
+                Ok(Status::unimplemented(format!("grpc-encoding {e:?}: this server takes uncompressed messages only"))
+                    .into_http())
             });
         }
         let (inner, max) = (self.inner.clone(), self.max_message_bytes);
         Box::pin(async move {
-            let codec = tonic_prost::ProstCodec::<Encoded, EnvironmentRequest>::default();
-            let mut grpc = tonic::server::Grpc::new(codec).apply_max_message_size_config(Some(max), Some(max));
-            Ok(grpc.streaming(ProcessSvc(inner), req).await)
+            let decoder = RequestDecoder;
+            let inbound = Streaming::new_request(decoder, req.into_body(), None, Some(max));
+            let stream = match inner.process(inbound) {
+                Ok(s) => s,
+                Err(status) => return Ok(status.into_http()),
+            };
+            let mut response = http::Response::new(tonic::body::Body::new(ReplyBody { stream, max, ended: false }));
+            response.headers_mut().insert(http::header::CONTENT_TYPE, GRPC_CONTENT_TYPE);
+            Ok(response)
         })
+    }
+}
+
+/// Requests by prost, but a step's FLOAT actions by one copy per array
+/// ([`tensor::wire::decode_step_request`]): prost reads packed floats one at a time.
+struct RequestDecoder;
+
+impl Decoder for RequestDecoder {
+    type Item = EnvironmentRequest;
+    type Error = Status;
+    fn decode(&mut self, src: &mut DecodeBuf<'_>) -> Result<Option<EnvironmentRequest>, Status> {
+        // The whole message is buffered by now: this splits it off without a copy.
+        let n = src.remaining();
+        let bytes = src.copy_to_bytes(n);
+        if let Some(step) = tensor::wire::decode_step_request(&bytes) {
+            return Ok(Some(EnvironmentRequest { payload: Some(Req::Step(step)) }));
+        }
+        EnvironmentRequest::decode(bytes).map(Some).map_err(|e| Status::internal(e.to_string()))
+    }
+}
+
+/// The response body: each reply's frame as one DATA chunk, then the trailers with the status.
+struct ReplyBody {
+    stream: SessionStream,
+    max: usize,
+    ended: bool,
+}
+
+fn trailers(status: &Status) -> Frame<Bytes> {
+    let mut map = http::HeaderMap::new();
+    if status.add_header(&mut map).is_err() {
+        map.insert(Status::GRPC_STATUS, (status.code() as i32).into());
+    }
+    Frame::trailers(map)
+}
+
+impl Body for ReplyBody {
+    type Data = Bytes;
+    type Error = Status;
+
+    fn poll_frame(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<Option<Result<Frame<Bytes>, Status>>> {
+        let this = &mut *self;
+        if this.ended {
+            return Poll::Ready(None);
+        }
+        let item = match Pin::new(&mut this.stream).poll_next(cx) {
+            Poll::Pending => return Poll::Pending,
+            Poll::Ready(item) => item,
+        };
+        let status = match item {
+            Some(Ok(frame)) if frame.len() - FRAME_PREFIX <= this.max => {
+                return Poll::Ready(Some(Ok(Frame::data(frame))))
+            }
+            Some(Ok(frame)) => Status::resource_exhausted(format!(
+                "a reply of {} bytes is over this server's message limit of {} bytes",
+                frame.len() - FRAME_PREFIX,
+                this.max
+            )),
+            Some(Err(status)) => status,
+            None => Status::ok(""),
+        };
+        this.ended = true;
+        Poll::Ready(Some(Ok(trailers(&status))))
+    }
+
+    fn is_end_stream(&self) -> bool {
+        self.ended
     }
 }
 
@@ -149,7 +208,8 @@ pub struct SessionStream {
 }
 
 impl Stream for SessionStream {
-    type Item = Result<Encoded, Status>;
+    /// A reply's gRPC frame.
+    type Item = Result<Bytes, Status>;
 
     fn poll_next(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<Option<Self::Item>> {
         let this = &mut *self;
@@ -180,7 +240,7 @@ impl Stream for SessionStream {
                 } else {
                     tokio::task::block_in_place(|| session.handle_encoded(req))
                 };
-                Poll::Ready(Some(Ok(Encoded { bytes, start })))
+                Poll::Ready(Some(Ok(Bytes::from_owner(FrameBytes { bytes, start }))))
             }
         }
     }
@@ -188,17 +248,14 @@ impl Stream for SessionStream {
 
 impl EnvService {
     /// One connection's stream.
-    pub async fn process(
-        &self,
-        request: Request<Streaming<EnvironmentRequest>>,
-    ) -> Result<Response<SessionStream>, Status> {
+    pub fn process(&self, inbound: Streaming<EnvironmentRequest>) -> Result<SessionStream, Status> {
         let guard = self.registry.connect().map_err(|f| f.to_grpc())?;
-        Ok(Response::new(SessionStream {
-            inbound: request.into_inner(),
+        Ok(SessionStream {
+            inbound,
             session: Session::new(self.registry.clone(), guard),
             shutdown: WatchStream::new(self.shutdown.clone()),
             done: false,
-        }))
+        })
     }
 }
 
@@ -218,7 +275,7 @@ fn same(a: &[u8], b: &[u8]) -> bool {
 }
 
 impl tonic::service::Interceptor for TokenCheck {
-    fn call(&mut self, req: Request<()>) -> Result<Request<()>, Status> {
+    fn call(&mut self, req: tonic::Request<()>) -> Result<tonic::Request<()>, Status> {
         let Some(token) = &self.token else { return Ok(req) };
         let given = req.metadata().get("authorization").map(|v| v.as_bytes()).unwrap_or_default();
         let given = given.strip_prefix(b"Bearer ").unwrap_or(b"");

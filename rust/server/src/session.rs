@@ -320,13 +320,13 @@ impl Session {
         }
     }
 
-    /// Answers one request as the wire bytes of its `EnvironmentResponse`: a step's
-    /// observations are written straight from the env's buffers (see [`tensor::wire`]).
-    /// Returns the bytes and where the message starts in them.
+    /// Answers one request as its gRPC frame: the prefix, then the wire bytes of its
+    /// `EnvironmentResponse` (a step's observations written straight from the env's buffers,
+    /// see [`tensor::wire`]). Returns the bytes and where the frame starts in them.
     pub fn handle_encoded(&mut self, req: EnvironmentRequest) -> (Arc<Vec<u8>>, usize) {
         if let Some(Req::Step(r)) = &req.payload {
-            // One buffer of the reply's size, the last reply's when the codec is done with it:
-            // growing one step by step re-copies megabytes, a fresh one faults in every page.
+            // One buffer of the reply's size, the last reply's when the transport is done with
+            // it: growing one step by step re-copies megabytes, a fresh one faults in every page.
             let bound =
                 self.joined.as_ref().map_or(0, |(_, slot)| lock(slot).world.wire_bound(&r.requested_observations));
             let mut buf = Arc::try_unwrap(std::mem::take(&mut self.reply)).unwrap_or_default();
@@ -336,17 +336,18 @@ impl Session {
             return match self.step_into(r, Some(&mut buf)) {
                 Ok(resp) => {
                     let start = tensor::wire::finish_step_response(resp.state, &mut buf);
+                    let start = tensor::wire::grpc_frame(&mut buf, start);
                     self.reply = Arc::new(buf);
                     (self.reply.clone(), start)
                 }
                 Err(f) => {
                     self.reply = Arc::new(buf);
-                    let bytes = EnvironmentResponse { payload: Some(Resp::Error(f.to_status())) }.encode_to_vec();
-                    (Arc::new(bytes), 0)
+                    let reply = EnvironmentResponse { payload: Some(Resp::Error(f.to_status())) };
+                    (Arc::new(tensor::wire::framed(&reply)), 0)
                 }
             };
         }
-        (Arc::new(self.handle(req).encode_to_vec()), 0)
+        (Arc::new(tensor::wire::framed(&self.handle(req))), 0)
     }
 
     fn step(&mut self, r: &StepRequest) -> Reply<StepResponse> {

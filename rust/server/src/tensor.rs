@@ -385,6 +385,64 @@ mod tests {
     }
 
     #[test]
+    fn step_requests_are_written_and_read_as_prost_does() {
+        use crate::gen::dm_env_rpc::v1::environment_request::Payload as Req;
+        use crate::gen::dm_env_rpc::v1::{EnvironmentRequest, StepRequest};
+        use prost::Message;
+        let floats: Vec<f32> = (0..12).map(|i| i as f32 * 0.5 - 3.0).collect();
+        let cases = [
+            (vec![2, 3, 2], Some(&floats[..]), vec![1, 2, 300]),
+            (vec![], None, vec![4]),
+            (vec![6, 2], Some(&floats[..]), vec![]),
+        ];
+        for (shape, action, requested) in cases {
+            let want = EnvironmentRequest {
+                payload: Some(Req::Step(StepRequest {
+                    actions: action.map(|a| (1, floats_of(&shape, a))).into_iter().collect(),
+                    requested_observations: requested.clone(),
+                })),
+            };
+            let frame = wire::step_request(&shape, action, &requested);
+            assert_eq!(frame[5..], want.encode_to_vec()[..], "{shape:?}");
+            assert_eq!(frame[..5], [&[0u8][..], &(frame.len() as u32 - 5).to_be_bytes()].concat()[..]);
+            let Some(Req::Step(step)) = want.payload.clone() else { unreachable!() };
+            assert_eq!(wire::decode_step_request(&frame[5..]), Some(step.clone()));
+            // Every prefix: read alike, or left to prost (never a different message).
+            for cut in 0..frame.len() - 5 {
+                let part = &frame[5..5 + cut];
+                if let Some(fast) = wire::decode_step_request(part) {
+                    let slow = EnvironmentRequest::decode(part).expect("prost reads what the fast path read");
+                    assert_eq!(slow.payload, Some(Req::Step(fast)), "cut at {cut}");
+                }
+            }
+        }
+        // Another dtype, another request, an unknown field: prost's to decode.
+        let doubles = EnvironmentRequest {
+            payload: Some(Req::Step(StepRequest {
+                actions: [(
+                    1,
+                    Tensor {
+                        shape: vec![2],
+                        payload: Some(Payload::Doubles(tensor::DoubleArray { array: vec![1.0, 2.0] })),
+                    },
+                )]
+                .into(),
+                requested_observations: vec![],
+            })),
+        };
+        assert_eq!(wire::decode_step_request(&doubles.encode_to_vec()), None);
+        let leave = EnvironmentRequest { payload: Some(Req::LeaveWorld(Default::default())) };
+        assert_eq!(wire::decode_step_request(&leave.encode_to_vec()), None);
+        let mut unknown = wire::step_request(&[1], Some(&[0.5]), &[1])[5..].to_vec();
+        unknown.extend_from_slice(&[0x20, 1]); // field 4, varint, at the top
+        assert_eq!(wire::decode_step_request(&unknown), None);
+    }
+
+    fn floats_of(shape: &[usize], v: &[f32]) -> Tensor {
+        floats(shape, v.to_vec())
+    }
+
+    #[test]
     fn settings_become_json() {
         let t = Tensor { shape: vec![], payload: Some(Payload::Int64s(tensor::Int64Array { array: vec![7] })) };
         assert_eq!(setting_json("seed", &t).unwrap(), serde_json::json!(7));
@@ -466,9 +524,15 @@ pub mod wire {
         }
     }
 
-    /// Appends one `observations` map entry (field 2 of `StepResponse`): `uid` -> a tensor of
-    /// `shape` holding `v`. Field order and lengths as prost writes them.
-    pub fn observation<T: Packed>(uid: u64, shape: &[usize], v: &[T], out: &mut Vec<u8>) {
+    /// Bytes of a map entry `uid` -> a tensor of `shape` holding `v` (as [`map_entry`] writes it,
+    /// its key and length included).
+    pub fn map_entry_len<T: Packed>(uid: u64, shape: &[usize], v: &[T]) -> usize {
+        let (_, _, entry) = entry_lens(uid, shape, v);
+        1 + varint_len(entry as u64) + entry
+    }
+
+    /// (packed data, tensor, entry) lengths.
+    fn entry_lens<T: Packed>(uid: u64, shape: &[usize], v: &[T]) -> (usize, usize, usize) {
         let data = T::packed_len(v);
         // Array { repeated array = 1 [packed] }: omitted when empty, as prost does.
         let array = if v.is_empty() { 0 } else { 1 + varint_len(data as u64) + data };
@@ -477,9 +541,18 @@ pub mod wire {
             + varint_len(array as u64)
             + array
             + if shape.is_empty() { 0 } else { 1 + varint_len(dims as u64) + dims };
-        let entry = 1 + varint_len(uid) + 1 + varint_len(tensor as u64) + tensor;
+        (data, tensor, 1 + varint_len(uid) + 1 + varint_len(tensor as u64) + tensor)
+    }
+
+    /// Appends one entry of a `map<uint64, Tensor>` field whose key byte is `key` (0x12:
+    /// `StepResponse.observations`; 0x0a: `StepRequest.actions`): `uid` -> a tensor of `shape`
+    /// holding `v`. Field order and lengths as prost writes them.
+    pub fn map_entry<T: Packed>(key: u8, uid: u64, shape: &[usize], v: &[T], out: &mut Vec<u8>) {
+        let (data, tensor, entry) = entry_lens(uid, shape, v);
+        let dims: usize = shape.iter().map(|&d| varint_len(d as u64)).sum();
+        let array = if v.is_empty() { 0 } else { 1 + varint_len(data as u64) + data };
         out.reserve(entry + 1 + varint_len(entry as u64));
-        out.push(0x12); // StepResponse.observations = 2, length-delimited
+        out.push(key);
         varint(entry as u64, out);
         out.push(0x08); // key = 1, varint
         varint(uid, out);
@@ -501,7 +574,152 @@ pub mod wire {
         }
     }
 
-    /// Room left at the front of a step reply's buffer for its header (at most 22 bytes).
+    /// Appends one `observations` map entry (field 2 of `StepResponse`): `uid` -> a tensor of
+    /// `shape` holding `v`.
+    pub fn observation<T: Packed>(uid: u64, shape: &[usize], v: &[T], out: &mut Vec<u8>) {
+        map_entry(0x12, uid, shape, v, out)
+    }
+
+    /// The gRPC frame of `EnvironmentRequest { step: StepRequest { actions: {1: FLOAT tensor of
+    /// `shape` holding `action`}, requested_observations } }`, written in one pass (prost
+    /// writes packed floats one by one).
+    pub fn step_request(shape: &[usize], action: Option<&[f32]>, requested: &[u64]) -> Vec<u8> {
+        let entry = action.map_or(0, |a| map_entry_len(1, shape, a));
+        let ids: usize = requested.iter().map(|&u| varint_len(u)).sum();
+        let obs = if requested.is_empty() { 0 } else { 1 + varint_len(ids as u64) + ids };
+        let step = entry + obs;
+        let message = 1 + varint_len(step as u64) + step;
+        let mut out = Vec::with_capacity(5 + message);
+        out.resize(5, 0);
+        out.push(0x1a); // EnvironmentRequest.step = 3
+        varint(step as u64, &mut out);
+        if let Some(a) = action {
+            map_entry(0x0a, 1, shape, a, &mut out);
+        }
+        if !requested.is_empty() {
+            out.push(0x12); // requested_observations = 2, packed
+            varint(ids as u64, &mut out);
+            for &u in requested {
+                varint(u, &mut out);
+            }
+        }
+        grpc_frame(&mut out, 5);
+        out
+    }
+
+    /// A protobuf wire reader over one message.
+    pub struct Reader<'a> {
+        pub buf: &'a [u8],
+    }
+
+    impl<'a> Reader<'a> {
+        pub fn done(&self) -> bool {
+            self.buf.is_empty()
+        }
+        pub fn varint(&mut self) -> Option<u64> {
+            let mut x = 0u64;
+            for i in 0..10 {
+                let (&b, rest) = self.buf.split_first()?;
+                self.buf = rest;
+                x |= u64::from(b & 0x7f) << (7 * i);
+                if b < 0x80 {
+                    return Some(x);
+                }
+            }
+            None
+        }
+        /// (field number, wire type).
+        pub fn key(&mut self) -> Option<(u64, u8)> {
+            let k = self.varint()?;
+            Some((k >> 3, (k & 7) as u8))
+        }
+        pub fn bytes(&mut self) -> Option<&'a [u8]> {
+            let n = usize::try_from(self.varint()?).ok()?;
+            if n > self.buf.len() {
+                return None;
+            }
+            let (a, b) = self.buf.split_at(n);
+            self.buf = b;
+            Some(a)
+        }
+    }
+
+    /// A step request decoded by one copy per FLOAT action array, or None for anything this
+    /// does not read exactly as prost would (any other request, dtype or field), which prost
+    /// then decodes.
+    pub fn decode_step_request(message: &[u8]) -> Option<crate::gen::dm_env_rpc::v1::StepRequest> {
+        use crate::gen::dm_env_rpc::v1::tensor::{FloatArray, Payload};
+        use crate::gen::dm_env_rpc::v1::{StepRequest, Tensor};
+        let mut top = Reader { buf: message };
+        let (3, 2) = top.key()? else { return None };
+        let mut step = Reader { buf: top.bytes()? };
+        if !top.done() {
+            return None;
+        }
+        let mut out = StepRequest::default();
+        while !step.done() {
+            match step.key()? {
+                (1, 2) => {
+                    let mut entry = Reader { buf: step.bytes()? };
+                    let (mut uid, mut tensor) = (0u64, Tensor::default());
+                    while !entry.done() {
+                        match entry.key()? {
+                            (1, 0) => uid = entry.varint()?,
+                            (2, 2) => tensor = decode_float_tensor(entry.bytes()?)?,
+                            _ => return None,
+                        }
+                    }
+                    out.actions.insert(uid, tensor);
+                }
+                (2, 2) => {
+                    let mut ids = Reader { buf: step.bytes()? };
+                    while !ids.done() {
+                        out.requested_observations.push(ids.varint()?);
+                    }
+                }
+                (2, 0) => out.requested_observations.push(step.varint()?),
+                _ => return None,
+            }
+        }
+        return Some(out);
+
+        /// A tensor with a FLOAT payload (packed) and a packed shape.
+        fn decode_float_tensor(bytes: &[u8]) -> Option<Tensor> {
+            let mut t = Reader { buf: bytes };
+            let mut out = Tensor::default();
+            while !t.done() {
+                match t.key()? {
+                    (1, 2) if out.payload.is_none() => {
+                        let mut a = Reader { buf: t.bytes()? };
+                        let mut values: Vec<f32> = vec![];
+                        while !a.done() {
+                            let (1, 2) = a.key()? else { return None };
+                            let raw = a.bytes()?;
+                            if !raw.len().is_multiple_of(4) || !cfg!(target_endian = "little") {
+                                return None;
+                            }
+                            let start = values.len();
+                            values.resize(start + raw.len() / 4, 0.0);
+                            bytemuck::cast_slice_mut::<f32, u8>(&mut values[start..]).copy_from_slice(raw);
+                        }
+                        out.payload = Some(Payload::Floats(FloatArray { array: values }));
+                    }
+                    (15, 2) => {
+                        let mut dims = Reader { buf: t.bytes()? };
+                        while !dims.done() {
+                            out.shape.push(dims.varint()? as i32);
+                        }
+                    }
+                    (15, 0) => out.shape.push(t.varint()? as i32),
+                    _ => return None,
+                }
+            }
+            Some(out)
+        }
+    }
+
+    /// Room left at the front of a step reply's buffer for its header (at most 22 bytes) and
+    /// the gRPC frame prefix (5).
     pub const HEADROOM: usize = 32;
 
     /// Turns `buf` (`HEADROOM` bytes, then observation entries written by [`observation`])
@@ -520,6 +738,25 @@ pub mod wire {
         let start = HEADROOM - head.len();
         buf[start..HEADROOM].copy_from_slice(&head);
         start
+    }
+
+    /// Writes the gRPC frame prefix (uncompressed, the length big-endian) in front of the
+    /// message `buf[start..]`, which needs 5 bytes free before it; returns where the frame starts.
+    pub fn grpc_frame(buf: &mut [u8], start: usize) -> usize {
+        let len = (buf.len() - start) as u32;
+        let at = start - 5;
+        buf[at] = 0;
+        buf[at + 1..start].copy_from_slice(&len.to_be_bytes());
+        at
+    }
+
+    /// `message` as a gRPC frame.
+    pub fn framed(message: &impl prost::Message) -> Vec<u8> {
+        let mut buf = Vec::with_capacity(5 + message.encoded_len());
+        buf.resize(5, 0);
+        message.encode_raw(&mut buf);
+        grpc_frame(&mut buf, 5);
+        buf
     }
 
     /// The bytes of `EnvironmentResponse { step: StepResponse { state, observations } }`, where

@@ -339,7 +339,10 @@ impl World {
         let vals = tensor::decode_floats(t, &self.action, &mut self.scratch)?;
         let (lo, hi) = self.action.bounds.unwrap_or((-1.0, 1.0));
         let k = self.spec.agents.len();
-        for (pos, &x) in vals.iter().enumerate() {
+        // A branch-free check of the whole batch first (it vectorises); the search for the
+        // first bad value only on failure. NaN fails both comparisons.
+        let inside = vals.iter().fold(true, |ok, &x| ok & (f64::from(x) >= lo) & (f64::from(x) <= hi));
+        for (pos, &x) in vals.iter().enumerate().filter(|_| !inside) {
             if !(lo..=hi).contains(&f64::from(x)) {
                 let (e, c) = (pos / (2 * k), (pos % (2 * k)) / 2);
                 let pair = [vals[(e * k + c) * 2], vals[(e * k + c) * 2 + 1]];
