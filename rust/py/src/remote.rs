@@ -4,6 +4,7 @@
 //! server; requests go to every server before any reply is awaited, so they step at once.
 //! Replies are decoded straight into NumPy buffers this object owns, the GIL released.
 
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard, TryLockError};
 use std::time::Duration;
 
@@ -16,30 +17,85 @@ use pyo3::types::{PyBool, PyDict, PyFloat, PyInt, PyList, PyString};
 
 use crate::errors::{kind_error, to_py, ActionError, PreconditionError};
 
-/// One tokio runtime per process (made again in a forked child, where the parent's threads
-/// do not exist).
-fn runtime() -> PyResult<Arc<tokio::runtime::Runtime>> {
-    static RT: Mutex<Option<(u32, Arc<tokio::runtime::Runtime>)>> = Mutex::new(None);
+/// The client's tokio runtime, one per process (made again in a forked child, where the
+/// parent's threads do not exist). A current-thread runtime, driven by the thread that waits
+/// for a reply: that thread writes the requests and reads the replies itself, as a blocking
+/// socket client does, with no hand-off to a runtime thread and back (a thread wake-up each
+/// way, tens of microseconds on a VM, milliseconds on a loaded machine). Between calls a
+/// ticker thread drives it every [`TICK`] that no call has, so that HTTP/2 pings and window
+/// updates are answered while Python does other work: a server drops a connection whose
+/// pings go unanswered.
+struct Client {
+    rt: tokio::runtime::Runtime,
+    /// Calls driving the runtime now, and when the last one ended (ms since `epoch`).
+    calls: AtomicUsize,
+    last: AtomicU64,
+    epoch: std::time::Instant,
+}
+
+/// How often an idle client's runtime is driven.
+const TICK: Duration = Duration::from_millis(200);
+
+impl Client {
+    fn now_ms(&self) -> u64 {
+        self.epoch.elapsed().as_millis() as u64
+    }
+
+    /// Runs `f` to completion on this thread, driving every connection meanwhile.
+    fn block_on<F: std::future::Future>(&self, f: F) -> F::Output {
+        self.calls.fetch_add(1, Ordering::SeqCst);
+        let out = self.rt.block_on(f);
+        self.last.store(self.now_ms(), Ordering::SeqCst);
+        self.calls.fetch_sub(1, Ordering::SeqCst);
+        out
+    }
+
+    /// The ticker's turn: a few passes over the ready tasks and the sockets, when idle.
+    fn tick(&self) {
+        let idle = self.calls.load(Ordering::SeqCst) == 0
+            && self.now_ms().saturating_sub(self.last.load(Ordering::SeqCst)) >= TICK.as_millis() as u64;
+        if idle {
+            self.block_on(async {
+                for _ in 0..4 {
+                    tokio::task::yield_now().await;
+                }
+            });
+        }
+    }
+}
+
+fn runtime() -> PyResult<Arc<Client>> {
+    static RT: Mutex<Option<(u32, Arc<Client>)>> = Mutex::new(None);
     let mut g = RT.lock().unwrap_or_else(|e| e.into_inner());
     let pid = std::process::id();
     if let Some((p, rt)) = g.as_ref() {
         if *p == pid {
             return Ok(rt.clone());
         }
-        // A fork's copy: its worker threads are the parent's; never shut it down here.
+        // A fork's copy: its threads are the parent's; never shut it down here.
         if let Some((_, old)) = g.take() {
             std::mem::forget(old);
         }
     }
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(1)
-        .thread_name("formation-gym-client")
+    let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
         .map_err(|e| PyRuntimeError::new_err(format!("cannot start the client's runtime: {e}")))?;
-    let rt = Arc::new(rt);
-    *g = Some((pid, rt.clone()));
-    Ok(rt)
+    let client =
+        Arc::new(Client { rt, calls: AtomicUsize::new(0), last: AtomicU64::new(0), epoch: std::time::Instant::now() });
+    let ticker = Arc::downgrade(&client);
+    std::thread::Builder::new()
+        .name("formation-gym-client".into())
+        .spawn(move || loop {
+            std::thread::sleep(TICK);
+            match ticker.upgrade() {
+                Some(c) => c.tick(),
+                None => return,
+            }
+        })
+        .map_err(|e| PyRuntimeError::new_err(format!("cannot start the client's ticker thread: {e}")))?;
+    *g = Some((pid, client.clone()));
+    Ok(client)
 }
 
 fn remote_error(py: Python<'_>, code: Code, message: &str) -> PyErr {
@@ -555,7 +611,18 @@ impl PyRemoteCore {
     fn step_async(&self, py: Python<'_>, actions: PyReadonlyArrayDyn<'_, f64>) -> PyResult<()> {
         let mut g = self.lock(py)?;
         let st = self.open(py, &mut g)?;
-        self.send_step(py, st, actions)
+        self.send_step(py, st, actions)?;
+        // On the wire before this returns: the runtime runs only inside a call.
+        let rt = runtime()?;
+        let shards = &mut st.shards;
+        py.detach(|| {
+            rt.block_on(async {
+                for sh in shards.iter_mut() {
+                    sh.world.flush().await;
+                }
+            })
+        });
+        Ok(())
     }
 
     /// Waits for the step in flight and writes its outputs.
@@ -626,8 +693,17 @@ impl PyRemoteCore {
                 })
             });
         }
-        // The connections close with their streams, off the GIL (dropping them wakes the runtime).
-        py.detach(move || drop(shards));
+        // The connections close with their streams, off the GIL; a few turns of the runtime let
+        // HTTP/2 end them now rather than at the next tick.
+        let rt = runtime()?;
+        py.detach(move || {
+            drop(shards);
+            rt.block_on(async {
+                for _ in 0..4 {
+                    tokio::task::yield_now().await;
+                }
+            })
+        });
         Ok(())
     }
 

@@ -326,6 +326,22 @@ impl Connection {
         Instant::now() + self.timeout
     }
 
+    /// Lets the transport take the queued requests and write them to the socket, for a runtime
+    /// driven only by its caller (a current-thread runtime): until all are taken by the request
+    /// body, then a few turns more for HTTP/2 to write them (each turn runs every ready task and
+    /// polls the sockets once). Bounded; a request left unwritten goes out with the next wait.
+    pub async fn flush(&mut self) {
+        for _ in 0..64 {
+            if self.tx.capacity() == self.tx.max_capacity() {
+                break;
+            }
+            tokio::task::yield_now().await;
+        }
+        for _ in 0..3 {
+            tokio::task::yield_now().await;
+        }
+    }
+
     /// Queues one request's gRPC frame (its reply comes in order, from [`Connection::recv`]).
     pub fn send(&mut self, request: Bytes) -> Result<()> {
         if let Some(f) = &self.lost {
@@ -1100,6 +1116,11 @@ impl RemoteWorld {
     /// The deadline of replies to requests sent now.
     pub fn deadline(&self) -> Instant {
         self.conn.deadline()
+    }
+
+    /// See [`Connection::flush`].
+    pub async fn flush(&mut self) {
+        self.conn.flush().await
     }
 
     /// Leaves and destroys the world; errors are the caller's to ignore (the server frees a
