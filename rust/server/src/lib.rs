@@ -55,8 +55,8 @@ pub struct Config {
     /// HTTP/2 ping interval and the time to wait for its answer: a dead peer is dropped then.
     pub keepalive: Duration,
     pub keepalive_timeout: Duration,
-    /// Threads of the async runtime: single-env steps run on the thread that read them, a
-    /// batched step in `block_in_place` (the other streams move to the other threads).
+    /// Threads of the async runtime: steps run on the thread that read them, a very large
+    /// batch's in `block_in_place` (the other streams move to the other threads).
     pub threads: usize,
 }
 

@@ -1,7 +1,8 @@
 //! The gRPC face: one bidirectional `Process` stream per connection.
 //!
 //! Each stream gets a [`Session`], answered request by request on the task that serves the
-//! stream ([`SessionStream`]); a batch step blocks on rayon inside `block_in_place`.
+//! stream ([`SessionStream`]); the step of a very large batch blocks on rayon inside
+//! `block_in_place`.
 //!
 //! The `Process` method is served by [`ProcessServer`] rather than the generated
 //! `EnvironmentServer`, on the same route: requests are decoded by tonic's `Streaming`, but a
@@ -195,8 +196,8 @@ fn stream_error(status: Status) -> Status {
 /// One connection's replies: each is answered when the transport asks for the next, on the
 /// task that serves the stream, so a request costs no thread hand-off (on a 2-core VM a
 /// wake-up of an idle thread costs 50-100 us, more than a single-env step). A step that takes
-/// milliseconds (a batched world, creating one) runs in `block_in_place`, which moves this
-/// worker's other tasks to another thread first. The transport only asks for a reply when the
+/// longer than a few milliseconds (a very large batch, creating a world) runs in
+/// `block_in_place`, which moves this worker's other tasks to another thread first. The transport only asks for a reply when the
 /// client has room for it, so a client that pipelines or stops reading is held back by HTTP/2
 /// flow control instead of growing the server's memory; replies keep the requests' order.
 /// Dropping the stream (the client is gone) drops the session, which frees its worlds.

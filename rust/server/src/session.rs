@@ -83,10 +83,17 @@ impl Default for ServerLimits {
     }
 }
 
-/// Worlds of at most this many robots (num_envs x N) step on the async worker itself: a step
-/// takes tens of microseconds (B = 64, N = 3: 60 us), less than handing the worker's other
-/// streams to another thread for `block_in_place` (a thread wake-up, 40-100 us on a VM).
+/// Batches of at most this many robots (num_envs x N) step on one thread by default: a step
+/// takes tens of microseconds (B = 64, N = 3: 15-60 us), less than waking a pool's threads.
 pub const LIGHT_ROBOTS: usize = 256;
+
+/// Worlds of at most this many robots step on the async worker that read the request; larger
+/// ones in `block_in_place`, which first hands the worker's other streams to another thread.
+/// The hand-off costs more than the wait it spares other streams for steps of milliseconds:
+/// paper_fig1_v0 at B = 4096 (12,288 robots) on 2 cores, the step and its reply took
+/// 0.57-0.61 ms on the worker against 0.72-0.92 ms in `block_in_place`. The runtime's other
+/// worker serves the other connections meanwhile.
+pub const BLOCKING_ROBOTS: usize = 1 << 16;
 
 fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
     // A panic while a world was locked is caught inside World (catch_unwind); a poisoned lock
@@ -303,14 +310,14 @@ impl Session {
             .ok_or_else(|| Failure::precondition("not joined to a world: send JoinWorld first"))
     }
 
-    /// Whether answering `req` takes microseconds (a step or reset of a world of at most
-    /// [`LIGHT_ROBOTS`] robots, join, leave, properties), so that it may run on the async
-    /// worker that read it.
+    /// Whether answering `req` takes at most a few milliseconds (a step or reset of a world of
+    /// at most [`BLOCKING_ROBOTS`] robots, join, leave, properties), so that it may run on the
+    /// async worker that read it.
     pub fn is_light(&self, req: &EnvironmentRequest) -> bool {
         let small = || {
             self.joined.as_ref().is_some_and(|(_, slot)| {
                 let s = lock(slot);
-                s.world.num_envs().unwrap_or(1).saturating_mul(s.world.agents().len()) <= LIGHT_ROBOTS
+                s.world.num_envs().unwrap_or(1).saturating_mul(s.world.agents().len()) <= BLOCKING_ROBOTS
             })
         };
         match &req.payload {
