@@ -172,6 +172,9 @@ pub fn serve(config: Config) -> Result<ServerHandle, String> {
     let router = builder
         .initial_stream_window_size(Some(4 << 20))
         .initial_connection_window_size(Some(16 << 20))
+        // Clients may send a batch's actions in one DATA frame: at the default 16 KiB, B = 4096
+        // envs' actions (98 KB) take 7 frames, each its own write and reads.
+        .max_frame_size(Some((1 << 24) - 1))
         .http2_keepalive_interval(Some(config.keepalive))
         .http2_keepalive_timeout(Some(config.keepalive_timeout))
         .tcp_nodelay(true)
