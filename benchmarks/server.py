@@ -30,7 +30,7 @@ end):
   hit all; the floor: the in-process step plus a raw TCP round trip carrying the reply's bytes;
 - a pipelined loop at B = 1024 (``step_async``, 0.5 ms of waiting as for a policy on an
   accelerator, ``step_wait``) against the synchronous loop with the same wait, in process and
-  remote (training outputs);
+  remote (training outputs): throughput, and the median iteration beside it;
 - the training outputs' throughput of one client over two servers (B split in halves) against
   one server; a 2-core machine runs both servers and the client on the same two cores, so it
   cannot show scaling: the figure says what sharding costs, not what it gains;
@@ -220,11 +220,18 @@ def wait_for(seconds: float) -> None:
         time.sleep(left)
 
 
-def batch_rates(envs: dict, b: int, seconds: float, slices: int = 6, wait: float | None = None) -> dict[str, float]:
+def batch_rates(
+    envs: dict,
+    b: int,
+    seconds: float,
+    slices: int = 6,
+    wait: float | None = None,
+    iterations: dict[str, list[float]] | None = None,
+) -> dict[str, float]:
     """Agent-steps/s of back-to-back steps of each env, run in alternating slices (random
     actions made before the clock). ``wait``: each step is followed by that many seconds of
     waiting, and an env whose name ends in ``_pipelined`` waits between ``step_async`` and
-    ``step_wait`` instead."""
+    ``step_wait`` instead. ``iterations``: filled with each env's loop iteration times, s."""
     acts = np.random.default_rng(0).uniform(-1, 1, (4, b, 3, 2)).astype(np.float32)
     steps = dict.fromkeys(envs, 0)
     spent = dict.fromkeys(envs, 0.0)
@@ -235,7 +242,9 @@ def batch_rates(envs: dict, b: int, seconds: float, slices: int = 6, wait: float
         for name, env in envs.items():
             n, t0 = 0, time.perf_counter()
             piped = name.endswith("_pipelined")
-            while time.perf_counter() - t0 < seconds / slices:
+            times = iterations.setdefault(name, []) if iterations is not None else None
+            t = t0
+            while t - t0 < seconds / slices:
                 if piped:
                     env.step_async(acts[n % 4])
                     wait_for(wait or 0.0)
@@ -245,6 +254,10 @@ def batch_rates(envs: dict, b: int, seconds: float, slices: int = 6, wait: float
                     if wait:
                         wait_for(wait)
                 n += 1
+                t_end = time.perf_counter()
+                if times is not None:
+                    times.append(t_end - t)
+                t = t_end
             spent[name] += time.perf_counter() - t0
             steps[name] += n
     return {name: steps[name] * b * 3 / spent[name] for name in envs}
@@ -393,12 +406,19 @@ def main() -> None:
         local = fg.BatchEnv(SCENARIO, b)
         far = remote.BatchEnv(addr, SCENARIO, b, infos=TRAINING_INFOS)
         envs = {"local": local, "local_pipelined": local, "remote": far, "remote_pipelined": far}
-        rates = batch_rates(envs, b, 2 * secs, wait=0.5e-3)
+        its: dict[str, list[float]] = {}
+        rates = batch_rates(envs, b, 2 * secs, wait=0.5e-3, iterations=its)
         far.close()
+        # The median iteration beside the throughput: the machine's other load lengthens the
+        # tail of a loop with more thread hand-offs, which the mean carries and the median not.
+        p50 = {k: float(np.median(v)) * 1e3 for k, v in its.items()}
         res["pipelined_b1024_wait_0.5ms_agent_steps_per_s"] = {
             **rates,
             "local_speedup": rates["local_pipelined"] / rates["local"],
             "remote_speedup": rates["remote_pipelined"] / rates["remote"],
+            "p50_iteration_ms": p50,
+            "local_p50_speedup": p50["local"] / p50["local_pipelined"],
+            "remote_p50_speedup": p50["remote"] / p50["remote_pipelined"],
         }
 
         # Two servers behind one client (training outputs), against one server.
@@ -476,10 +496,17 @@ def table(r: dict) -> str:
             f"{x['raw_tcp_s'] * 1e3:.2g} / {x['raw_tcp_s_training'] * 1e3:.2g} ms) | >= 0.85x floor{target} |"
         )
     q = r["pipelined_b1024_wait_0.5ms_agent_steps_per_s"]
+    m = q.get("p50_iteration_ms")
+
+    def p50(k: str) -> str:
+        if not m:
+            return ""
+        return f"; p50 iteration {m[k]:.3f} vs {m[k + '_pipelined']:.3f} ms ({q[k + '_p50_speedup']:.2f}x)"
+
     rows.append(
         f"| pipelined B=1024, 0.5 ms wait: step_async/step_wait vs step | remote {q['remote_pipelined']:.3g} vs "
-        f"{q['remote']:.3g} ({q['remote_speedup']:.2f}x) | - | in process {q['local_pipelined']:.3g} vs "
-        f"{q['local']:.3g} ({q['local_speedup']:.2f}x) | >= 1.3x both |"
+        f"{q['remote']:.3g} ({q['remote_speedup']:.2f}x{p50('remote')}) | - | in process {q['local_pipelined']:.3g} vs "
+        f"{q['local']:.3g} ({q['local_speedup']:.2f}x{p50('local')}) | >= 1.3x both |"
     )
     for key, x in r["sharded_training_agent_steps_per_s"].items():
         rows.append(

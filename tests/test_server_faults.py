@@ -464,3 +464,25 @@ def test_connection_and_world_limits_are_resource_exhausted():
         for c in conns:
             c.close()
         server.stop()
+
+
+def test_an_idle_rust_client_answers_keepalive_pings_between_calls():
+    # The Rust client's runtime runs inside its calls; between them a ticker answers the
+    # server's HTTP/2 pings. Unanswered, a 0.3 s keepalive drops the connection after 0.6 s.
+    server = start("--keepalive", "0.3")
+    try:
+        env = formation_gym.remote.BatchEnv(server.address, "paper_fig1_v0", num_envs=4, infos=["success"])
+        env.reset(seed=0)
+        env.step(np.zeros((4, 3, 2)))
+        c = connect(server.address)
+        try:
+            ext = properties.PropertiesExtension(c)
+            time.sleep(2.0)  # no call on env meanwhile
+            assert int(ext["server.worlds"]) == 1
+        finally:
+            c.close()
+        obs, *_ = env.step(np.zeros((4, 3, 2)))
+        assert obs.shape == (4, 3, 24)
+        env.close()
+    finally:
+        server.stop()
