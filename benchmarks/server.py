@@ -28,6 +28,7 @@ end):
   the local infos) and the training outputs (``infos=["success"]``: obs, reward, terminated,
   truncated, success), through both clients, run in alternating slices so that load changes
   hit all; the floor: the in-process step plus a raw TCP round trip carrying the reply's bytes;
+  the same ratios on median steps beside them;
 - a pipelined loop at B = 1024 (``step_async``, 0.5 ms of waiting as for a policy on an
   accelerator, ``step_wait``) against the synchronous loop with the same wait, in process and
   remote (training outputs): throughput, and the median iteration beside it;
@@ -377,7 +378,8 @@ def main() -> None:
                 "grpcio": remote.BatchEnv(addr, SCENARIO, b, client="grpcio"),
                 "grpcio_training": remote.BatchEnv(addr, SCENARIO, b, infos=TRAINING_INFOS, client="grpcio"),
             }
-            rates = batch_rates(envs, b, 2 * secs)
+            its: dict[str, list[float]] = {}
+            rates = batch_rates(envs, b, 2 * secs, slices=12, iterations=its)
             sizes = {k: sum(a.nbytes for a in envs[k].outputs.values()) for k in ("rust", "rust_training")}
             for k, e in envs.items():
                 if k != "local":
@@ -399,6 +401,13 @@ def main() -> None:
                 row[f"{k}_training_vs_local"] = rates[f"{k}_training"] / loc
                 row[f"{k}_vs_floor"] = rates[k] / floor["rust"]
                 row[f"{k}_training_vs_floor"] = rates[f"{k}_training"] / floor["rust_training"]
+            # The same ratios on median steps: the machine's other load lands on whichever env
+            # runs at the time, and on the mean; the median step is what the code costs.
+            p50 = {k: float(np.median(v)) for k, v in its.items()}
+            row["p50_step_ms"] = {k: v * 1e3 for k, v in p50.items()}
+            for k, size in (("rust", sizes["rust"]), ("rust_training", sizes["rust_training"])):
+                row[f"{k}_vs_floor_p50"] = (p50["local"] + tcp_s[size]) / p50[k]
+                row[f"{k}_vs_local_p50"] = p50["local"] / p50[k]
             res["batch_agent_steps_per_s"][str(b)] = row
 
         # Pipelining at B = 1024: 0.5 ms of waiting per step, after the step or while it runs.
@@ -486,10 +495,16 @@ def table(r: dict) -> str:
     for key in ("64", "1024", "4096"):
         x = b[key]
         target = {"64": "", "1024": "; training >= 0.5x local", "4096": "; training >= 0.7x local"}[key]
+        med = ""
+        if "p50_step_ms" in x:
+            med = (
+                f"; median steps: {x['rust_vs_floor_p50']:.2f}x / {x['rust_training_vs_floor_p50']:.2f}x floor, "
+                f"training {x['rust_training_vs_local_p50']:.2f}x local"
+            )
         rows.append(
             f"| BatchEnv B={key} agent-steps/s, every output / training outputs | {x['rust']:.3g} "
             f"({x['rust_vs_floor']:.2f}x floor, {x['rust_vs_local']:.2f}x local) / {x['rust_training']:.3g} "
-            f"({x['rust_training_vs_floor']:.2f}x floor, {x['rust_training_vs_local']:.2f}x local) | "
+            f"({x['rust_training_vs_floor']:.2f}x floor, {x['rust_training_vs_local']:.2f}x local{med}) | "
             f"{x['grpcio']:.3g} ({x['grpcio_vs_floor']:.2f}x) / {x['grpcio_training']:.3g} "
             f"({x['grpcio_training_vs_floor']:.2f}x) | in process {x['local']:.3g}; raw TCP floor {x['floor']:.3g} / "
             f"{x['floor_training']:.3g} ({x['reply_bytes'] / 1e6:.2g} / {x['reply_bytes_training'] / 1e6:.2g} MB in "
