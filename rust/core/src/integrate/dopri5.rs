@@ -178,8 +178,8 @@ impl Stepper<'_> {
                     }
                     obs.point(t, &state.y, &state.active);
                 }
-                Some((pair, a, b)) => {
-                    t = self.on_crossing(state, t, tb, h, pair, (a, b), obs)?;
+                Some((pair, bracket)) => {
+                    t = self.on_crossing(state, t, tb, h, pair, bracket, obs)?;
                     events += 1;
                 }
             }

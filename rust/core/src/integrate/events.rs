@@ -6,7 +6,7 @@ use super::{Bounces, Crossing, Observer, Stepper, WorldState};
 use crate::error::{Error, Result};
 use crate::model::avoidance::{alpha_active, annulus_switch};
 use crate::model::dynamics::{
-    active_from_positions, rhs_pair_off, rhs_sliding_off, rim_lambdas, rim_terms, Rims, NO_RIMS,
+    active_from_positions, rhs_pair_off, rhs_sliding_off, rim_lambdas, rim_terms, AgentInput, Rims, NO_RIMS,
 };
 use crate::{Real, Vec2};
 
@@ -47,24 +47,26 @@ pub(crate) const HYSTERESIS: Real = 2e-14;
 /// back within 2 v / (a0 + b), outside a0 < 0 brings it back within 2 v / |a0|, at most
 /// v^2 / (2 |a0|) off the rim. The switch averages to lambda_eq over that orbit (its time inside
 /// is the fraction |a0| / b of the period), so the Filippov motion is the chatter's mean, within
-/// the orbit's size. The chatter does not die out (the orbit is neutral to first order: measured
-/// on `random_dense_v0`, bounces every 0.5 to 3 ms with 0.5 to 4 cm/s for the whole run), so
-/// the core slides once the orbit predicted at an entry is smaller than SLIDE_AMPLITUDE and
-/// shorter than CHATTER_PERIOD, over which a0 and b barely change. The Filippov motion leaves
-/// the rim at rest where the chatter leaves with its bounce speed, sqrt(2 |a0| SLIDE_AMPLITUDE)
-/// at most, so the bound sets the error a slide leaves behind: at 5e-6, robots riding a rim
-/// for a few hundred ms (tests/data/grazing.json, hundreds of crossings) slid and ended up to
-/// 9.6e-5 from scipy's solution; at 1e-6 those rides are followed crossing by crossing (5e-7),
-/// and the lasting rims of the sliding tests still slide.
-pub(crate) const SLIDE_AMPLITUDE: Real = 1e-6;
+/// the orbit's size. The core slides once the orbit predicted at an entry is smaller than
+/// SLIDE_AMPLITUDE and shorter than CHATTER_PERIOD, over which a0 and b barely change, and the
+/// ride is predicted to outlast its orbit ([`EXIT_ACTION`]).
+pub(crate) const SLIDE_AMPLITUDE: Real = 5e-6;
 /// See [`SLIDE_AMPLITUDE`], seconds.
 pub(crate) const CHATTER_PERIOD: Real = 5e-3;
-/// How long, seconds, lambda_eq extrapolated linearly over the pair's streak of bounces must
-/// stay inside (0, 1) for the core to slide. The Filippov motion leaves the rim at rest, where
-/// the chatter leaves with its bounce speed (zeta_i off by up to that speed), so a graze that
-/// ends within tens of milliseconds is followed crossing by crossing (measured on a 37 ms graze
-/// at 2.5 cm/s: 1.4e-4 position error later in the run when slid, 6e-9 followed).
-pub(crate) const SLIDE_HORIZON: Real = 0.1;
+/// The chatter orbit's action, m^2/s, that a ride may still have where it is predicted to end
+/// for the core to slide on it. The Filippov motion leaves the rim at rest, where the chatter
+/// leaves with its last bounce's speed (zeta_i off by that much), and that speed grows with the
+/// action J = loop integral of ds/dt ds = (2/3) v^3 (1 / |a0| + 1 / (a0 + b)). Over a ride J decays
+/// at the rate at which the robot's input damps ds/dt ([`Stepper::chatter_damping`]: 40.25/s
+/// predicted, 39.6/s measured on `graze_hundreds_a` of tests/data/grazing.json), so a ride that
+/// lambda_eq's trend over the pair's streak of bounces says lasts T is slid when
+/// J e^(-rate T) <= EXIT_ACTION, however short T (an orbit of nanometres chattering at kHz,
+/// which would exhaust RK4's crossing budget, slides at once). Measured on that file's rides of
+/// 137 to 150 ms, slid from SLIDE_AMPLITUDE, the position error against scipy's solution by the
+/// action left at their end: 5.5e-10, 9.6e-5; 1.6e-10, 1.4e-5; 4.5e-11, 1.4e-6; 1e-13, none of
+/// its own (1.7e-7). At 1e-12 those three are followed crossing by crossing, and the rides of
+/// seconds on the families slide.
+pub(crate) const EXIT_ACTION: Real = 1e-12;
 /// Bounces in a streak before its trend is trusted (lambda_eq varies from bounce to bounce).
 pub(crate) const SLIDE_BOUNCES: u32 = 8;
 /// Distance off the rim, metres, at which a sliding robot whose equivalent control left
@@ -74,11 +76,30 @@ pub(crate) const LEAVE_DISTANCE: Real = 1e-7;
 /// Width of the bracket at which a crossing time is accepted, seconds.
 pub(crate) const EVENT_TIME_TOL: Real = 1e-12;
 
+/// Secant steps from the interpolant's root before [`Stepper::locate`] falls back to Illinois
+/// iteration on the bracket (two or three suffice on a transversal crossing).
+const SECANT_STEPS: u32 = 4;
+
+/// Where a step's interpolant crosses a boundary, in step time: the sample bracket [a, b] of the
+/// first sign change, the root of the cubic in it and the cubic's slope dg/dt there.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub(crate) struct Bracket {
+    pub(crate) a: Real,
+    pub(crate) b: Real,
+    pub(crate) est: Real,
+    pub(crate) slope: Real,
+}
+
+impl Bracket {
+    /// A pair already on the wrong side at the start of the step.
+    pub(crate) const AT_START: Bracket = Bracket { a: 0.0, b: 0.0, est: 0.0, slope: 0.0 };
+}
+
 impl Stepper<'_> {
     /// The earliest crossing between y0 (derivative f0) and `y1` (derivative `f1`) over a step h:
-    /// (pair index, bracket [a, b] in step time), or `Some((pair, 0, 0))` for a pair already on
-    /// the wrong side at the start.
-    pub(crate) fn find_crossing(&self, y0: &[Real], h: Real, active: &[bool]) -> Option<(usize, Real, Real)> {
+    /// its pair index and [`Bracket`] in step time, or a zero bracket ([`Bracket::AT_START`]) for a
+    /// pair already on the wrong side at the start.
+    pub(crate) fn find_crossing(&self, y0: &[Real], h: Real, active: &[bool]) -> Option<(usize, Bracket)> {
         let (sc, m) = (self.sc, self.set.m);
         if m == 0 {
             return None;
@@ -87,7 +108,7 @@ impl Stepper<'_> {
         let y1 = &self.s.y1;
         let (p0s, p1s) = (l.p(y0), l.p(y1));
         let (v0s, v1s) = (l.p(&self.s.f0), l.p(&self.s.f1));
-        let mut best: Option<(usize, Real, Real, Real)> = None; // pair, a, b, estimate
+        let mut best: Option<(usize, Bracket)> = None;
         for i in 0..l.n {
             let (p0, p1, v0, v1) = (p0s[i], p1s[i], v0s[i], v1s[i]);
             // Bound on how far the Hermite cubic strays from p0 over the step.
@@ -101,7 +122,7 @@ impl Stepper<'_> {
                 let mg = self.margin(pair);
                 let g0 = g_of(act, annulus_switch(p0, o, sc.r_safe)) + mg;
                 if g0 < 0.0 {
-                    return Some((pair, 0.0, 0.0));
+                    return Some((pair, Bracket::AT_START));
                 }
                 let g1 = g_of(act, annulus_switch(p1, o, sc.r_safe)) + mg;
                 if g1 >= 0.0 && g0.min(g1) > reach {
@@ -132,12 +153,15 @@ impl Stepper<'_> {
                     }
                 }
                 let est = hi * h;
-                if best.is_none_or(|b| est < b.3) {
-                    best = Some((pair, a0 * h, b0 * h, est));
+                if best.is_none_or(|(_, b)| est < b.est) {
+                    // The cubic's slope at its root, per second (a central difference on it).
+                    let d = 1e-6;
+                    let slope = (g_at(hi + d) - g_at(hi - d)) / (2.0 * d * h);
+                    best = Some((pair, Bracket { a: a0 * h, b: b0 * h, est, slope }));
                 }
             }
         }
-        best.map(|(pair, a, b, _)| (pair, a, b))
+        best
     }
 
     #[inline]
@@ -156,44 +180,106 @@ impl Stepper<'_> {
         g_of(active[pair], annulus_switch(p, &self.sc.obstacles[k], self.sc.r_safe)) + self.margin(pair)
     }
 
-    /// Illinois iteration for the crossing time of `pair` on real partial steps; leaves the
-    /// state just past the boundary in `yp` and returns the step time and whether the boundary
-    /// was really crossed (false: `yp` is a plain partial step, no toggle).
-    fn locate(&mut self, y0: &[Real], h: Real, pair: usize, bracket: (Real, Real), active: &[bool]) -> (Real, bool) {
+    /// The crossing time of `pair` on real partial steps (the method's own step of that size
+    /// from y0): secant steps from the interpolant's root, each aimed EVENT_TIME_TOL / 2 past the
+    /// boundary, then, if they left the bracket or did not converge, Illinois iteration on the
+    /// tightest bracket they found. Leaves the state just past the boundary in `yp` and returns
+    /// the step time and whether the boundary was really crossed (false: `yp` is a plain partial
+    /// step, no toggle).
+    fn locate(&mut self, y0: &[Real], h: Real, pair: usize, br: Bracket, active: &[bool]) -> (Real, bool) {
         let g0 = self.g_pair(y0, pair, active);
         let g1 = self.g_pair(&self.s.y1, pair, active);
         let eval = |this: &mut Self, th: Real| {
             this.partial(y0, th, active);
             this.g_pair(&this.s.yp, pair, active)
         };
-        // Real bracket: try the Hermite one, else the whole step.
-        let (mut a, mut b) = bracket;
-        let mut ga = if a == 0.0 { g0 } else { eval(self, a) };
-        let mut gb = if b == h { g1 } else { eval(self, b) };
+        // The latest point past the boundary keeps its state in `yb` (at b = h: in `y1`), so that
+        // the answer is not stepped to again.
+        let mut yb_t = Real::NAN;
+        let keep = |this: &mut Self, yb_t: &mut Real, t: Real| {
+            std::mem::swap(&mut this.s.yp, &mut this.s.yb);
+            *yb_t = t;
+        };
+        let tol = EVENT_TIME_TOL;
+        // Real points either side: (time, g), g >= 0 before the boundary and g < 0 past it.
+        let mut lo = (0.0, g0);
+        let mut hi = (g1 < 0.0).then_some((h, g1));
+        // 1e-12 s: the jump in zeta's rate is c_alpha / R_safe, so a crossing-time error dt moves
+        // zeta by about 1e-9 at most, far below either method's local error. A point past the
+        // boundary is accepted once the time to the root that its residual stands for, at the
+        // secant's slope, is within it: a residual in metres (a fixed 1e-13 m) is worth
+        // 1e-13 / |ds/dt| seconds, which on a near-tangential graze is many times EVENT_TIME_TOL
+        // (measured: such a bias over a thousand crossings moved positions by 2e-6 against
+        // scipy's solution).
+        let done = |lo: (Real, Real), hi: (Real, Real), slope: Real| hi.0 - lo.0 <= tol || -hi.1 <= tol * -slope;
+        let mut slope = br.slope;
+        let mut x = br.est;
+        let mut last: Option<(Real, Real)> = None;
+        if slope < 0.0 && slope.is_finite() && x > 0.0 && x <= h {
+            for _ in 0..SECANT_STEPS {
+                let gx = eval(self, x);
+                if gx < 0.0 {
+                    keep(self, &mut yb_t, x);
+                    hi = Some((x, gx));
+                } else if x > lo.0 {
+                    lo = (x, gx);
+                }
+                if let Some((xl, gl)) = last {
+                    let sl = (gx - gl) / (x - xl);
+                    if sl < 0.0 && sl.is_finite() {
+                        slope = sl;
+                    }
+                }
+                last = Some((x, gx));
+                if let Some(b) = hi {
+                    if done(lo, b, slope) {
+                        self.past(y0, h, b.0, yb_t, active);
+                        return (b.0, true);
+                    }
+                }
+                // Within the real bracket, and short of the interpolant's bracket's end while no
+                // point past the boundary is known (beyond it, a point before the boundary may
+                // be past a graze's entry and exit).
+                let next = x - gx / slope + 0.5 * tol;
+                let upper = match hi {
+                    Some(b) if b.0 < h => b.0,
+                    _ => br.b,
+                };
+                if !(next > lo.0 && next < upper) {
+                    break;
+                }
+                x = next;
+            }
+        }
+        // Illinois iteration on a real bracket: the points found above, else the interpolant's
+        // bracket, else the whole step.
+        let (mut a, mut ga) = if lo.0 >= br.a || br.a == 0.0 { lo } else { (br.a, eval(self, br.a)) };
+        let (mut b, mut gb) = match hi {
+            Some(b) if b.0 < h || br.b == h => b,
+            None if br.b == h => (h, g1),
+            _ => {
+                let gb = eval(self, br.b);
+                if gb < 0.0 {
+                    keep(self, &mut yb_t, br.b);
+                }
+                (br.b, gb)
+            }
+        };
         if !(ga >= 0.0 && gb < 0.0) {
             if g1 < 0.0 {
-                a = 0.0;
-                ga = g0;
-                b = h;
-                gb = g1;
+                (a, ga, b, gb) = (0.0, g0, h, g1);
             } else {
                 // The interpolant dipped across but the real step does not: no crossing here.
                 // Advance to the middle of the bracket without toggling; the shorter rest of the
                 // step is then checked again with a more accurate interpolant.
-                let th = 0.5 * (bracket.0 + bracket.1);
+                let th = 0.5 * (br.a + br.b);
                 self.partial(y0, th, active);
                 return (th, false);
             }
         }
         let mut side = 0i8;
         for _ in 0..60 {
-            // 1e-12 s: the jump in zeta's rate is c_alpha / R_safe, so a crossing-time error
-            // dt moves zeta by about 1e-9 at most, far below either method's local error. The
-            // bracket, or the time to the root that the residual g(b) stands for at the secant's
-            // slope: a residual in metres (a fixed 1e-13 m) is worth 1e-13 / |ds/dt| seconds,
-            // which on a near-tangential graze is many times EVENT_TIME_TOL (measured: such a
-            // bias over a thousand crossings moved positions by 2e-6 against scipy's solution).
-            if b - a <= EVENT_TIME_TOL || -gb <= EVENT_TIME_TOL * (ga - gb) / (b - a) {
+            if done((a, ga), (b, gb), (ga - gb) / (a - b)) {
                 break;
             }
             let mut c = b - gb * (b - a) / (gb - ga);
@@ -202,6 +288,7 @@ impl Stepper<'_> {
             }
             let gc = eval(self, c);
             if gc < 0.0 {
+                keep(self, &mut yb_t, c);
                 b = c;
                 gb = gc;
                 if side == -1 {
@@ -217,14 +304,26 @@ impl Stepper<'_> {
                 side = 1;
             }
         }
-        self.partial(y0, b, active);
+        self.past(y0, h, b, yb_t, active);
         (b, true)
     }
 
+    /// The state at step time b, past the boundary, into `yp`: the one `locate` kept in `yb`
+    /// (`yb_t`), at b = h the step's end, else (never on the paths above) a partial step.
+    fn past(&mut self, y0: &[Real], h: Real, b: Real, yb_t: Real, active: &[bool]) {
+        if yb_t == b {
+            std::mem::swap(&mut self.s.yp, &mut self.s.yb);
+        } else if b == h {
+            self.s.yp.copy_from_slice(&self.s.y1);
+        } else {
+            self.partial(y0, b, active);
+        }
+    }
+
     /// Cuts the current step at the crossing of `pair` (or at once for a pair already on the
-    /// wrong side, `bracket.1 == 0`): moves the state there, returns (time taken, crossed).
-    fn cut(&mut self, state: &mut WorldState, h: Real, pair: usize, bracket: (Real, Real)) -> (Real, bool) {
-        if bracket.1 == 0.0 {
+    /// wrong side, `bracket.b == 0`): moves the state there, returns (time taken, crossed).
+    fn cut(&mut self, state: &mut WorldState, h: Real, pair: usize, bracket: Bracket) -> (Real, bool) {
+        if bracket.b == 0.0 {
             return (0.0, true);
         }
         let r = self.locate(&state.y, h, pair, bracket, &state.active);
@@ -243,7 +342,7 @@ impl Stepper<'_> {
         tb: Real,
         h: Real,
         pair: usize,
-        bracket: (Real, Real),
+        bracket: Bracket,
         obs: &mut O,
     ) -> Result<Real> {
         let (theta, crossed) = self.cut(state, h, pair, bracket);
@@ -321,7 +420,8 @@ impl Stepper<'_> {
             return Ok(t);
         }
         // A lasting rim, not a passing graze: over a streak of SLIDE_BOUNCES bounces or more,
-        // lambda_eq's trend keeps it inside (0, 1) for SLIDE_HORIZON.
+        // lambda_eq's trend keeps it inside (0, 1) for long enough that the orbit dies out first
+        // (EXIT_ACTION).
         let b = match self.mem.bounces[pair] {
             Some(b) if t - b.t < CHATTER_PERIOD => Bounces { t, n: b.n + 1, ..b },
             _ => Bounces { t, t0: t, eq0: eq, n: 1 },
@@ -332,7 +432,17 @@ impl Stepper<'_> {
         }
         let rate = (eq - b.eq0) / (t - b.t0);
         let horizon = if rate < 0.0 { eq / -rate } else { (1.0 - eq) / rate };
-        if horizon < SLIDE_HORIZON {
+        // The time the orbit needs to die out (EXIT_ACTION) before the ride ends.
+        let action = 2.0 / 3.0 * v * v * v * (1.0 / out + 1.0 / inn);
+        let damping = self.chatter_damping(i);
+        let outlast = if action <= EXIT_ACTION {
+            0.0
+        } else if damping > 0.0 {
+            (action / EXIT_ACTION).ln() / damping
+        } else {
+            Real::INFINITY
+        };
+        if horizon < outlast {
             return Ok(t);
         }
         let tau = v / inn;
@@ -367,6 +477,21 @@ impl Stepper<'_> {
         }
         self.start_sliding(i, [Some(pair), None], t, obs);
         Ok(t)
+    }
+
+    /// Eqs. (3), (6), (10), (11): the rate at which robot i's input damps ds/dt on a rim, 1/s. With
+    /// the pair's switch held, d(ds/dt)/dt takes -c_f deg_i ds/dt from the formation term (3),
+    /// -c_zeta deg_i from the diffusion (10) of zeta_i (whose fast part is ds/dt's: u_i = ... +
+    /// zeta_i, eq. (11)) and -c_p / N from the centroid term (6); deg_i is the sum of the robot's
+    /// edge weights. A policy's input in place of uf + ug (`ReplacePlusZeta`) leaves the
+    /// diffusion alone.
+    fn chatter_damping(&self, i: usize) -> Real {
+        let g = &self.sc.gains;
+        let deg: Real = self.sc.graph.neighbours(i).map(|(_, w)| w).sum();
+        match self.inputs.get(i).copied().unwrap_or_default() {
+            AgentInput::ReplacePlusZeta(_) => g.c_zeta * deg,
+            _ => (g.c_f + g.c_zeta) * deg + g.c_p / self.set.layout.n as Real,
+        }
     }
 
     /// A robot sliding on the rim of `p1` enters the annulus of `pair` (overlapping annuli): it

@@ -182,7 +182,7 @@ pub(crate) struct Memory {
     /// Per agent, whether it had a located crossing in the current env step
     /// (`Stepper::crossing_robots`).
     pub(crate) crossed_in_step: Vec<bool>,
-    /// Per pair, its current streak of small chatter bounces (`events::SLIDE_HORIZON`), if any.
+    /// Per pair, its current streak of small chatter bounces (`events::EXIT_ACTION`), if any.
     pub(crate) bounces: Vec<Option<Bounces>>,
 }
 
@@ -251,8 +251,8 @@ impl Memory {
 pub(crate) struct Integrator {
     /// Shared by the envs of a batch (a scenario's constants, 64 bytes every step reads).
     set: Arc<Settings>,
-    /// Boxed, so that lending it to a batch env swaps a pointer, not 13 vectors; `None` in a
-    /// batch env, which borrows its thread's (nothing of it is read per step).
+    /// Boxed, so that lending it to a batch env swaps a pointer, not a score of vectors; `None`
+    /// in a batch env, which borrows its thread's (nothing of it is read per step).
     s: Option<Box<Scratch>>,
     mem: Memory,
     /// The exact step's system for the current scenario and input kinds.
@@ -697,6 +697,47 @@ mod tests {
             // The state after 0.2 s: p exact (constant velocity), the switch on.
             assert!((state.y[1] - 8.0).abs() < 1e-12, "{m:?}: y = {}", state.y[1]);
             assert!(state.active[0]);
+        }
+    }
+
+    #[test]
+    fn the_located_crossings_integrators_find_a_known_crossing_to_1e_12_in_two_partial_steps() {
+        // As above with the exact free-space step off: the held velocity is integrated by RK4 /
+        // dopri5 and the crossing located on real partial steps. On a straight path the step's
+        // interpolant is exact, so the secant from its root lands at once: under RK4 (fixed
+        // substeps, so the same steps either way) the run costs at most two partial steps and
+        // the restart after the cut (f0, a step, f1) more than the same run without the obstacle.
+        let base = builtin::load("paper_fig1_v0").unwrap();
+        for m in [Method::Rk4, Method::Dopri5] {
+            let run = |far: bool| {
+                let mut spec = with_method(&base, m).spec().clone();
+                spec.sim.exact_free_space = false;
+                if far {
+                    spec.obstacles.iter_mut().for_each(|o| o.center[0] += 100.0);
+                }
+                let sc = Scenario::new(spec).unwrap();
+                let mut integ = Integrator::new(&sc);
+                let mut state = WorldState::initial(&sc);
+                let inputs = [
+                    AgentInput::Replace(Vec2::new(0.0, -10.0)),
+                    AgentInput::Replace(Vec2::zeros()),
+                    AgentInput::Replace(Vec2::zeros()),
+                ];
+                let mut obs = Crossings::default();
+                for _ in 0..20 {
+                    integ.advance(&sc, &mut state, &inputs, &mut obs).unwrap();
+                }
+                (obs.0, integ.stats.rhs_evals, state.y[1])
+            };
+            let ((cr, evals, y), (none, evals_far, _)) = (run(false), run(true));
+            assert!(none.is_empty(), "{m:?}: {none:?}");
+            assert_eq!(cr.len(), 1, "{m:?}: {cr:?}");
+            assert!((cr[0].time - 0.175).abs() < 1e-12, "{m:?}: crossing at {} vs 0.175", cr[0].time);
+            assert!((y - 8.0).abs() < 1e-12, "{m:?}: y = {y}");
+            if m == Method::Rk4 {
+                let extra = evals - evals_far;
+                assert!(extra <= 2 * 3 + 1 + 3 + 1, "{extra} more evaluations ({evals} vs {evals_far})");
+            }
         }
     }
 

@@ -95,8 +95,8 @@ impl Stepper<'_> {
                     self.fallback(state, t, tb, 1, obs)?;
                     break;
                 }
-                Some((pair, a, b)) => {
-                    t = self.on_crossing(state, t, tb, h, pair, (a, b), obs)?;
+                Some((pair, bracket)) => {
+                    t = self.on_crossing(state, t, tb, h, pair, bracket, obs)?;
                     events += 1;
                 }
             }

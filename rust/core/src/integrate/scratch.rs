@@ -5,7 +5,7 @@ use crate::{Real, Vec2};
 
 /// The integrator's work vectors: stage derivatives, trial states, the stage switching state.
 /// Nothing in them outlives a call of `advance` except f0 (see `Memory::f0_valid`), so the envs
-/// of a batch share one per thread instead of carrying 12 vectors each
+/// of a batch share one per thread instead of carrying their own
 /// ([`super::Integrator::lend_scratch`]).
 #[derive(Clone, Debug, Default)]
 pub(crate) struct Scratch {
@@ -17,6 +17,8 @@ pub(crate) struct Scratch {
     pub(crate) y1: Vec<Real>,
     /// End of a partial step (event location).
     pub(crate) yp: Vec<Real>,
+    /// The latest partial step past a boundary (event location).
+    pub(crate) yb: Vec<Real>,
     /// Derivative at the start of the step.
     pub(crate) f0: Vec<Real>,
     /// Derivative at the end of the trial step.
@@ -47,6 +49,7 @@ impl Scratch {
             ytmp: z(),
             y1: z(),
             yp: z(),
+            yb: z(),
             f0: z(),
             f1: z(),
             stage_active: vec![false; pairs],
@@ -72,6 +75,7 @@ impl Scratch {
             + self.ytmp.capacity()
             + self.y1.capacity()
             + self.yp.capacity()
+            + self.yb.capacity()
             + self.f0.capacity()
             + self.f1.capacity()
             + self.ez.capacity()
