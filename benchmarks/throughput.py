@@ -9,7 +9,7 @@ Writes benchmarks/results/throughput.json and its Markdown tables; with --readme
 table into the README and the full tables into docs/performance.md (between their ``perf``
 markers; ``--from-json FILE --readme`` rewrites both from a saved run).
 
-Measured, all with random actions and time per step only (action generation excluded):
+Measured, time per step only (action generation excluded):
 - the headline, honest workloads: `BatchEnv` B = 4096 on the paper scenarios (obstacles in the
   robots' path) and on the families (a new layout at every reset), random actions (a fresh draw
   each step from a pool) and the paper's law (mode residual, zero actions), autoreset on, with
@@ -198,11 +198,11 @@ def bench_workload(name, b, threads, policy, exact, min_time):
 
 def bench_workloads(b, threads_list, min_time, names=WORKLOADS):
     """The paper scenarios and the free-space layout with both policies and thread counts; the
-    families (a new layout at every reset) with random actions on all cores."""
+    families (a new layout at every reset) with both policies on all cores."""
     rows = []
     for name in names:
         family = name.startswith(("random_", "corridor_"))
-        for policy in ("random",) if family else ("random", "law"):
+        for policy in ("random", "law"):
             for th in threads_list[-1:] if family else threads_list:
                 for exact in (True, False):
                     r = bench_workload(name, b, th, policy, exact, min_time)
