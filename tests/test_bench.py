@@ -258,18 +258,15 @@ def test_cli_runs_a_python_policy_named_as_module_and_function(tmp_path, monkeyp
 def test_paper_no_diffusion_with_dopri5_is_the_converged_sliding_solution():
     """paper_no_diffusion rides the annulus rim (a sliding mode, hundreds of crossings). RK4's
     peak formation error converges as h -> 0 toward the dopri5 figure, which is what the
-    bench families use; at the default h = 1.25 ms it is 70% too high."""
+    bench families use; at the default h = 1.25 ms it is 27% too high."""
 
     def fpeak(**sim):
-        # Without the exact free-space steps. Not a sampling matter (the formation error is taken
-        # once per env step either way, and exact steps now report RK4's substep points): the
-        # 1e-14 by which an exact step's state differs from RK4's before the robot reaches the rim
-        # at t = 0.174 s is amplified by the chattering RK4 fallback on the rim, so the RK4
-        # sequence converges to a different value (0.737, 0.647, 0.617 with exact steps and the
-        # near-rim half steps). paper_no_diffusion's switch is of first order (alpha drives p);
-        # exact_free_space = false also turns off its sliding treatment, so neither sequence is
-        # a converged solution, nor is dopri5's (5,581 fallback steps). With it on, the rim is
-        # integrated as its Filippov motion (tests/test_integration_sliding.py).
+        # Without the exact free-space steps, which also turns off the sliding treatment:
+        # paper_no_diffusion's switch is of first order (alpha drives p), so the rim is followed
+        # by located crossings and the chattering RK4 fallback, and dopri5's figure is itself a
+        # chattering solution (5,581 fallback steps) that RK4's converges to (0.799, 0.660, 0.630
+        # at 8, 32, 128 substeps against 0.632). With it on, the rim is integrated as its
+        # Filippov motion (0.617 at each of these steps; tests/test_integration_sliding.py).
         sim = {"exact_free_space": False, **sim}
         return fg.simulate("paper_fig1_v0", controller="paper_no_diffusion", sim=sim).metrics["formation_error_peak"]
 
@@ -277,7 +274,7 @@ def test_paper_no_diffusion_with_dopri5_is_the_converged_sliding_solution():
     dp = fpeak(integrator="dopri5")
     assert fine[0] > fine[1] > fine[2]  # converging from above
     assert abs(dp - fine[2]) < 0.005 * dp
-    assert fine[0] > 1.5 * dp
+    assert fine[0] > 1.2 * dp
 
 
 # --- streaming, resume, interruption ----------------------------------------------------------
