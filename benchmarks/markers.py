@@ -8,7 +8,9 @@ result tables), so that a benchmark script writes its own table and nobody copie
 
 from __future__ import annotations
 
+import datetime
 import os
+import platform
 import re
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -34,3 +36,24 @@ def readme() -> str:
 
 def docs_page(name: str) -> str:
     return os.path.join(ROOT, "docs", name)
+
+
+def cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor()
+
+
+def machine() -> dict:
+    """What a table's caption names once: the CPU, its cores and the day of the run."""
+    return {"cpu": cpu_model(), "cores": os.cpu_count() or 1, "date": datetime.date.today().isoformat()}
+
+
+def machine_caption(m: dict) -> str:
+    cores = m.get("cores", m.get("cpus", "?"))
+    return f"{m.get('cpu', 'CPU not recorded')}, {cores} cores, {m.get('date', 'date not recorded')}"

@@ -46,6 +46,8 @@ from typing import Any
 
 import numpy as np
 
+from markers import docs_page, machine, machine_caption, replace_between
+
 HERE = os.path.dirname(os.path.abspath(__file__))
 SCENARIO = "random_n4_v0"
 TRAINING = {"mode": "steer", "shield": "cbf", "action_repeat": 10, "success_tol": 1e-3}
@@ -247,7 +249,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--mappo-envs", type=int, default=256)
     p.add_argument("--no-rllib", action="store_true", help="skip the RLlib runner comparison")
     p.add_argument("--out", default=os.path.join(HERE, "results", "marl.json"))
+    p.add_argument("--docs", action="store_true", help="write the tables into docs/performance.md")
+    p.add_argument("--from-json", help="print (and with --docs write) the tables of a saved run")
     a = p.parse_args(argv)
+    if a.from_json:
+        with open(a.from_json, encoding="utf-8") as f:
+            saved = json.load(f)
+        print(table(saved))
+        if a.docs:
+            replace_between(docs_page("performance.md"), "marl", table(saved))
+        return 0
     _quiet()
     import torch
 
@@ -322,7 +333,7 @@ def main(argv: list[str] | None = None) -> int:
             "quick": quick,
         },
         "versions": versions(),
-        "machine": {"cpus": os.cpu_count(), "platform": platform.platform()},
+        "machine": {**machine(), "platform": platform.platform()},
         "load_average": {"start": load0, "end": load1},
         "elapsed_s": round(time.time() - started, 1),
         "collector_frames_per_s": collect,
@@ -343,6 +354,8 @@ def main(argv: list[str] | None = None) -> int:
         json.dump(result, f, indent=1)
         f.write("\n")
     print(table(result))
+    if a.docs:
+        replace_between(docs_page("performance.md"), "marl", table(result))
     return 0
 
 
@@ -396,7 +409,8 @@ def table(r: dict[str, Any]) -> str:
             else []
         ),
         "",
-        f"load average: start {la['start'][0]:.2f}, end {la['end'][0]:.2f}; {r['elapsed_s']} s",
+        f"{machine_caption(r['machine'])}; load average: start {la['start'][0]:.2f}, end {la['end'][0]:.2f}; "
+        f"{r['elapsed_s']} s",
     ]
     return "\n".join(lines)
 

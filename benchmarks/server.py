@@ -54,6 +54,8 @@ from typing import Any
 
 import numpy as np
 
+from markers import docs_page, machine, machine_caption, replace_between
+
 HERE = os.path.dirname(os.path.abspath(__file__))
 SCENARIO = "paper_fig1_v0"
 #: What a trainer reads besides obs, reward, terminated and truncated.
@@ -304,7 +306,16 @@ def main() -> None:
         action="store_true",
         help="keep every core busy with idle-priority loops (see Awake): idle cores' wake-ups left out",
     )
+    ap.add_argument("--docs", action="store_true", help="write the table into docs/server.md")
+    ap.add_argument("--from-json", help="print (and with --docs write) the table of a saved run")
     args = ap.parse_args()
+    if args.from_json:
+        with open(args.from_json) as f:
+            saved = json.load(f)
+        print(table(saved))
+        if args.docs:
+            replace_between(docs_page("server.md"), "server", table(saved))
+        return
 
     from dm_env_rpc.v1 import dm_env_rpc_pb2 as pb
     from dm_env_rpc.v1 import tensor_utils as tu
@@ -315,7 +326,7 @@ def main() -> None:
     n = 2000 if args.quick else 5000
     secs = 1.0 if args.quick else 3.0
     res: dict = {
-        "machine": {"cpus": os.cpu_count(), "python": platform.python_version()},
+        "machine": {**machine(), "python": platform.python_version()},
         "scenario": SCENARIO,
         "server": args.binary or "formation_gym.serve (this extension module)",
         "load_average_start": list(os.getloadavg()),
@@ -476,6 +487,8 @@ def main() -> None:
     with open(args.out, "w") as f:
         json.dump(res, f, indent=2)
     print(table(res))
+    if args.docs:
+        replace_between(docs_page("server.md"), "server", table(res))
 
 
 def table(r: dict) -> str:
@@ -533,7 +546,10 @@ def table(r: dict) -> str:
     rows.append(f"| 100 idle joined worlds | +{r['idle_100_worlds_rss_mb']:.1f} MB RSS | - | - | <= 100 MB |")
     la0, la1 = r["load_average_start"][0], r["load_average_end"][0]
     awake = "every core kept busy by idle-priority loops" if r.get("cores_kept_awake") else "idle cores"
-    rows.append(f"\nLoad average (1 min) {la0:.1f} at the start, {la1:.1f} at the end; {awake}; server: {r['server']}.")
+    rows.append(
+        f"\n{machine_caption(r['machine'])}; load average (1 min) {la0:.1f} at the start, {la1:.1f} at the end; "
+        f"{awake}; server: {r['server']}."
+    )
     return "\n".join(rows)
 
 

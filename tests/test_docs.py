@@ -83,6 +83,8 @@ def test_result_tables_are_what_the_scripts_write_from_the_committed_results():
         throughput = _load("benchmarks/throughput.py", "throughput_script")
         reliability = _load("benchmarks/reliability.py", "reliability_script")
         thresholds = _load("benchmarks/safe_thresholds.py", "safe_thresholds_script")
+        server = _load("benchmarks/server.py", "server_script")
+        marl = _load("benchmarks/marl.py", "marl_script")
     finally:
         sys.path.remove(os.path.join(ROOT, "benchmarks"))
     from formation_gym.bench.episodes import checkpoint_controller
@@ -96,6 +98,10 @@ def test_result_tables_are_what_the_scripts_write_from_the_committed_results():
         thr = json.load(f)
     with open(os.path.join(RESULTS, "reliability.json"), encoding="utf-8") as f:
         rel = json.load(f)
+    with open(os.path.join(RESULTS, "server.json"), encoding="utf-8") as f:
+        srv = json.load(f)
+    with open(os.path.join(RESULTS, "marl.json"), encoding="utf-8") as f:
+        mrl = json.load(f)
     bench_dir = os.path.join(RESULTS, "bench_v0")
     with open(os.path.join(bench_dir, "config.json"), encoding="utf-8") as f:
         config = json.load(f)
@@ -114,6 +120,8 @@ def test_result_tables_are_what_the_scripts_write_from_the_committed_results():
     assert _between(readme, "perf") == throughput.headline(thr), how
     assert _between(_read("docs", "performance.md"), "perf") == throughput.table(thr), how
     assert table_of(_between(_read("docs", "reliability.md"), "reliability")) == reliability.table(rel), how
+    assert _between(_read("docs", "server.md"), "server") == server.table(srv), how
+    assert _between(_read("docs", "performance.md"), "marl") == marl.table(mrl), how
     assert table_of(_between(readme, "bench")) == table_of(readme_text(config, summary, "benchmarks/results/bench_v0"))
     assert _between(readme, "train") == report.headline(heldout, runs), how
     safe = thresholds.table(thresholds.summarise(thresholds.read_rows(bench_dir)), bench_dir)

@@ -161,6 +161,22 @@ def test_remote_outputs_hold_the_previous_step_until_step_wait(client):
         env.close()
 
 
+def _wait_stopped(pid: int) -> None:
+    """Until every thread of ``pid`` is stopped: a thread on the other core, or not scheduled
+    yet on a loaded machine, stops only when it next enters the kernel, and may answer a step
+    or two before that."""
+    deadline = time.monotonic() + 5.0
+    while time.monotonic() < deadline:
+        states = []
+        for tid in os.listdir(f"/proc/{pid}/task"):
+            with open(f"/proc/{pid}/task/{tid}/stat", encoding="ascii") as f:
+                states.append(f.read().rsplit(")", 1)[1].split()[0])
+        if all(s in ("T", "t") for s in states):
+            return
+        time.sleep(0.001)
+    raise AssertionError(f"server {pid} did not stop within 5 s: thread states {states}")
+
+
 @pytest.mark.parametrize("client", CLIENTS)
 @pytest.mark.parametrize("how", ["killed", "stopped"])
 def test_a_lost_server_is_named_within_the_timeout(servers, client, how):
@@ -175,6 +191,7 @@ def test_a_lost_server_is_named_within_the_timeout(servers, client, how):
             victim.proc.wait()
         else:
             os.kill(victim.proc.pid, signal.SIGSTOP)
+            _wait_stopped(victim.proc.pid)
         t0 = time.monotonic()
         with pytest.raises(remote.RemoteError) as e:
             for _ in range(3):

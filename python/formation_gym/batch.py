@@ -197,6 +197,10 @@ class BatchEnv:
         """Whether a step started by ``step_async`` awaits its ``step_wait``."""
         return bool(self._core.in_flight)
 
+    def close(self) -> None:
+        """Nothing to release in process (the core's threads go with the env); a remote
+        ``BatchEnv`` closes its connections here, so that code written for one runs on both."""
+
     @property
     def obs(self) -> np.ndarray:
         """The current observations (B, k, obs_dim), a view."""

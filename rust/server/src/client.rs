@@ -22,6 +22,7 @@ pub use tonic::Code;
 use tonic::Status;
 
 use crate::error::{Failure, KIND_TYPE_URL};
+use crate::error_chain;
 use crate::gen::dm_env_rpc::v1 as pb;
 use crate::gen::dm_env_rpc::v1::environment_request::Payload as Req;
 use crate::gen::dm_env_rpc::v1::extensions::properties as props;
@@ -175,18 +176,6 @@ fn frame(message: &impl Message) -> Bytes {
     crate::tensor::wire::framed(message).into()
 }
 
-/// An error and its sources, one line.
-fn chain(e: &dyn std::error::Error) -> String {
-    let mut out = e.to_string();
-    let mut src = e.source();
-    while let Some(s) = src {
-        out.push_str(": ");
-        out.push_str(&s.to_string());
-        src = s.source();
-    }
-    out
-}
-
 /// One `Process` stream.
 pub struct Connection {
     address: String,
@@ -244,7 +233,9 @@ impl Connection {
         };
         let scheme = if opts.tls_ca.is_some() { "https" } else { "http" };
         let mut ep = Endpoint::from_shared(format!("{scheme}://{address}"))
-            .map_err(|e| ClientError::Unreachable(format!("address: {address:?} is not host:port ({})", chain(&e))))?
+            .map_err(|e| {
+                ClientError::Unreachable(format!("address: {address:?} is not host:port ({})", error_chain(&e)))
+            })?
             .connect_timeout(opts.timeout)
             .tcp_nodelay(true)
             // Batched replies are megabytes: the server never waits on the client's window.
@@ -259,11 +250,13 @@ impl Connection {
             let host = address.rsplit_once(':').map_or(address, |(h, _)| h).trim_matches(['[', ']']);
             let tls = ClientTlsConfig::new().domain_name(host);
             let verifier = pinned::Verifier::new(pem).map_err(|e| ClientError::Unreachable(format!("tls_ca: {e}")))?;
-            ep = ep.tls_config_with_verifier(tls, std::sync::Arc::new(verifier)).map_err(|e| unreachable(chain(&e)))?;
+            ep = ep
+                .tls_config_with_verifier(tls, std::sync::Arc::new(verifier))
+                .map_err(|e| unreachable(error_chain(&e)))?;
         }
         let channel = match tokio::time::timeout(opts.timeout, ep.connect()).await {
             Err(_) => return Err(unreachable("no channel".into())),
-            Ok(Err(e)) => return Err(unreachable(chain(&e))),
+            Ok(Err(e)) => return Err(unreachable(error_chain(&e))),
             Ok(Ok(c)) => c,
         };
         let (tx, rx) = mpsc::channel::<Bytes>(16);
@@ -285,7 +278,9 @@ impl Connection {
         let lost = |s: Status| ClientError::Lost(stream_failure(address, &s));
         let start = async {
             let mut channel: Channel = channel;
-            std::future::poll_fn(|cx| channel.poll_ready(cx)).await.map_err(|e| ClientError::Unreachable(chain(&e)))?;
+            std::future::poll_fn(|cx| channel.poll_ready(cx))
+                .await
+                .map_err(|e| ClientError::Unreachable(error_chain(&e)))?;
             channel.call(request).await.map_err(|e| lost(Status::from_error(Box::new(e))))
         };
         let response = match tokio::time::timeout(opts.timeout, start).await {

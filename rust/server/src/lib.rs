@@ -101,7 +101,7 @@ pub struct ServerHandle {
 }
 
 /// An error and its sources, one line (tonic's errors say little at the top).
-fn error_chain(e: &dyn std::error::Error) -> String {
+pub(crate) fn error_chain(e: &dyn std::error::Error) -> String {
     let mut out = e.to_string();
     let mut src = e.source();
     while let Some(s) = src {
