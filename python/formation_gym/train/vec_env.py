@@ -205,8 +205,7 @@ class BatchVecEnv(VecEnv):
         return self._obs(), rewards, dones, out_infos
 
     def close(self) -> None:
-        if self._remote:
-            self.batch.close()  # type: ignore[attr-defined]
+        self.batch.close()
 
     def get_attr(self, attr_name: str, indices=None) -> list[Any]:
         return [getattr(self, attr_name)] * len(self._indices(indices))
