@@ -7,11 +7,13 @@
 //! valgrind --tool=cachegrind --cache-sim=yes --LL=4194304,16,64 \
 //!     target/release/batchprof 4096 12 1 [/tmp/bench_n3_m2.json]
 //! ```
-//! Arguments: B, steps, threads, scenario file, warm-up steps (default 0). The actions are
-//! `benchmarks/throughput.py`'s random workload: one of 16 fixed uniform draws per step. Prints
-//! agent-steps/s and a hash of the outputs' bits (equal hashes: the same outputs).
+//! Arguments: B, steps, threads, scenario file, warm-up steps (default 0), policy (default
+//! `random`). The actions are `benchmarks/throughput.py`'s random workload, one of 16 fixed
+//! uniform draws per step, or with `law` its law workload: mode residual with zero actions (the
+//! paper's law). Prints agent-steps/s and a hash of the outputs' bits (equal hashes: the same
+//! outputs).
 
-use formation_core::env::EnvOptions;
+use formation_core::env::{EnvOptions, Mode};
 use formation_core::scenario::family::Family;
 use formation_core::Scenario;
 use formation_core::{Autoreset, BatchEnv};
@@ -22,7 +24,9 @@ fn main() {
     let threads: usize = a[3].parse().unwrap();
     let path = a.get(4).map(String::as_str).unwrap_or("/tmp/bench_n3_m2.json");
     let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{path}: {e} (see the header of this file)"));
-    let o = EnvOptions { max_cycles: Some(1000), ..EnvOptions::default() };
+    let law = a.get(6).is_some_and(|p| p == "law");
+    let mode = if law { Mode::Residual } else { Mode::Replace };
+    let o = EnvOptions { max_cycles: Some(1000), mode, ..EnvOptions::default() };
     // A family file (with its robot and obstacle counts fixed, as benchmarks/throughput.py
     // writes them) draws a new layout at every reset.
     let mut batch = if text.contains("\"family\"") {
@@ -42,7 +46,11 @@ fn main() {
             (0..b * k * 2)
                 .map(|_| {
                     x = x.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-                    (x >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
+                    if law {
+                        0.0
+                    } else {
+                        (x >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
+                    }
                 })
                 .collect()
         })
