@@ -42,7 +42,7 @@ import time
 
 import numpy as np
 
-from markers import docs_page, readme, replace_between
+from markers import cpu_model, docs_page, readme, replace_between
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 
@@ -403,17 +403,6 @@ def peak_rss_child(b):
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     return int(out.stdout.strip()) * 1024
-
-
-def cpu_model():
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor()
 
 
 def versions():
