@@ -76,6 +76,10 @@ def write_tables(res: dict) -> None:
     md = table(res)
     replace_between(readme(), "accuracy", md)
     replace_between(docs_page("accuracy.md"), "accuracy", md)
+    if "grazing" in res:
+        replace_between(docs_page("accuracy.md"), "grazing", grazing_table(res["grazing"]))
+    if "sliding" in res:
+        replace_between(docs_page("accuracy.md"), "sliding", sliding_table(res["sliding"]))
 
 
 def regular_cases(n_random: int):
@@ -119,41 +123,81 @@ def free_space(n_random: int) -> None:
     print(f"\nworst position difference, exact vs dopri5 at rtol 1e-12: {worst:.1e}")
 
 
-def sliding() -> None:
+def sliding() -> dict:
     """Where the rims chatter (seeds 2, 3, 8 of tests/reference.py's random scenarios): default
     settings and dopri5, with the sliding treatment, against the core's dopri5 at rtol 1e-12
     following every crossing (`sim.exact_free_space = false`: no exact steps, no sliding
     treatment, max_events 100,000); and a graze without sliding (seed 78) against scipy."""
-    print("\n| seed | run | max dp | final dp | formation err. | centroid err. | crossings | sliding | time |")
-    print("|---|---|---|---|---|---|---|---|---|")
     tight = {"integrator": "dopri5", "rtol": 1e-12, "atol": 1e-14, "max_events": 100_000, "max_rhs_evals": 10**8}
+    rows = []
     for seed in (2, 3, 8):
         d = reference.random_scenario(seed)
-        t0 = time.time()
         ref = fg.simulate(d, sim={**tight, "exact_free_space": False})
-        t_ref = time.time() - t0
-        st = ref.metrics["integrator"]
-        print(f"| {seed} | converged | - | - | - | - | {st['crossings']} | - | {t_ref:.2f} s |")
+        rows.append({"seed": seed, "run": "converged reference", "crossings": ref.metrics["integrator"]["crossings"]})
         for name, sim in (("default", {}), ("dopri5", {"integrator": "dopri5"})):
-            t0 = time.time()
             tr = fg.simulate(d, sim=sim)
-            dt = time.time() - t0
             m, mr, st = tr.metrics, ref.metrics, tr.metrics["integrator"]
-            print(
-                f"| {seed} | {name} | {np.abs(tr.p - ref.p).max():.1e} | {np.abs(tr.p[-1] - ref.p[-1]).max():.1e} "
-                f"| {abs(m['formation_error_final'] - mr['formation_error_final']):.1e} "
-                f"| {abs(m['centroid_distance_final'] - mr['centroid_distance_final']):.1e} | {st['crossings']} "
-                f"| {st['sliding_entries']} x {st['sliding_time']:.2f} s | {dt:.2f} s |"
+            rows.append(
+                {
+                    "seed": seed,
+                    "run": name,
+                    "max_dp": float(np.abs(tr.p - ref.p).max()),
+                    "final_dp": float(np.abs(tr.p[-1] - ref.p[-1]).max()),
+                    "formation_final": abs(m["formation_error_final"] - mr["formation_error_final"]),
+                    "centroid_final": abs(m["centroid_distance_final"] - mr["centroid_distance_final"]),
+                    "crossings": st["crossings"],
+                    "sliding_entries": st["sliding_entries"],
+                    "sliding_time": st["sliding_time"],
+                }
             )
     d = reference.random_scenario(78)
     _, pref, nev = reference.solve_reference(d)
+    graze = {"seed": 78, "crossings_scipy": nev}
     for name, sim in (("default", {}), ("dopri5", {"integrator": "dopri5"})):
         tr = fg.simulate(d, sim=sim)
         st = tr.metrics["integrator"]
-        print(
-            f"graze, seed 78 ({nev} crossings in scipy), {name}: max dp {np.abs(tr.p - pref).max():.1e}, "
-            f"{st['crossings']} crossings, {st['fallback_steps']} fallback steps, {st['sliding_entries']} sliding"
+        graze[name] = {
+            "max_dp": float(np.abs(tr.p - pref).max()),
+            "crossings": st["crossings"],
+            "fallback_steps": st["fallback_steps"],
+            "sliding_entries": st["sliding_entries"],
+        }
+    out = {"rows": rows, "graze_without_sliding": graze}
+    print(sliding_table(out))
+    return out
+
+
+def sliding_table(res: dict) -> str:
+    lines = [
+        "| seed | run | max position error | final positions | formation / centroid error, final "
+        "| crossings | sliding |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in res["rows"]:
+        if r["run"] == "converged reference":
+            lines.append(f"| {r['seed']} | converged reference | - | - | - | {r['crossings']:,} | - |")
+        else:
+            lines.append(
+                f"| {r['seed']} | {r['run']} | {r['max_dp']:.1e} | {r['final_dp']:.1e} | {r['formation_final']:.0e} / "
+                f"{r['centroid_final']:.0e} | {r['crossings']:,} | {r['sliding_entries']} x {r['sliding_time']:.2f} s |"
+            )
+    g = res["graze_without_sliding"]
+    lines.append(
+        f"\nA graze without a sliding mode (seed {g['seed']}, {g['crossings_scipy']} crossings in scipy), "
+        "against scipy: "
+        f"dopri5 {g['dopri5']['max_dp']:.1e} ({g['dopri5']['crossings']} crossings, {g['dopri5']['fallback_steps']} "
+        f"fallback steps), the default {g['default']['max_dp']:.1e} ({g['default']['crossings']} crossings)."
+    )
+    return "\n".join(lines)
+
+
+def grazing_table(rows: list[dict]) -> str:
+    lines = ["| layout | N | m | crossings (scipy) | default | dopri5 |", "|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(
+            f"| {r['name']} | {r['n']} | {r['m']} | {r['crossings']:,} | {r['default']:.1e} | {r['dopri5']:.1e} |"
         )
+    return "\n".join(lines)
 
 
 def grazing() -> list[dict]:
@@ -188,8 +232,18 @@ def main() -> None:
     ap.add_argument("--sliding-only", action="store_true")
     ap.add_argument("--grazing-only", action="store_true")
     args = ap.parse_args()
-    if args.grazing_only:
-        grazing()
+    if args.grazing_only or args.sliding_only:
+        # One part rerun; with --readme it replaces that part of the saved run and its table.
+        part = {"grazing": grazing} if args.grazing_only else {"sliding": sliding}
+        for key, run in part.items():
+            out = run()
+            if args.readme:
+                with open(args.json, encoding="utf-8") as f:
+                    res = json.load(f)
+                res[key] = out
+                with open(args.json, "w", encoding="utf-8") as f:
+                    json.dump(res, f, indent=1)
+                write_tables(res)
         return
     if args.from_json:
         with open(args.from_json, encoding="utf-8") as f:
@@ -200,9 +254,6 @@ def main() -> None:
         return
     if args.free_space_only:
         free_space(args.random)
-        return
-    if args.sliding_only:
-        sliding()
         return
     cases, seeds = regular_cases(args.random)
     substeps = [1, 2, 4, 8]
@@ -232,6 +283,7 @@ def main() -> None:
         "rows": rows,
     }
     res["grazing"] = grazing()
+    res["sliding"] = sliding()
     print(table(res))
     if args.json:
         with open(args.json, "w", encoding="utf-8") as f:
@@ -239,7 +291,6 @@ def main() -> None:
     if args.readme:
         write_tables(res)
     free_space(args.random)
-    sliding()
 
 
 if __name__ == "__main__":

@@ -117,6 +117,8 @@ def test_result_tables_are_what_the_scripts_write_from_the_committed_results():
     how = "rewrite with the script named beside the table (see docs/architecture.md)"
     assert _between(readme, "accuracy") == accuracy.table(acc), how
     assert _between(_read("docs", "accuracy.md"), "accuracy") == accuracy.table(acc), how
+    assert _between(_read("docs", "accuracy.md"), "grazing") == accuracy.grazing_table(acc["grazing"]), how
+    assert _between(_read("docs", "accuracy.md"), "sliding") == accuracy.sliding_table(acc["sliding"]), how
     assert _between(readme, "perf") == throughput.headline(thr), how
     assert _between(_read("docs", "performance.md"), "perf") == throughput.table(thr), how
     assert table_of(_between(_read("docs", "reliability.md"), "reliability")) == reliability.table(rel), how
