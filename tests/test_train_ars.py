@@ -74,3 +74,39 @@ def test_the_episode_score_orders_the_outcomes():
         limit,
     )
     assert s[0] > s[1] > s[2] > s[3]
+
+
+def test_a_search_from_a_fixed_action_starts_from_that_rule(tmp_path):
+    # Mode brace from (1, 0): every robot's formation term at full stiffness at iteration 0; the
+    # curve's first point is that rule, the same as the rule run as a bench controller.
+    cfg = ARSConfig(**TINY, seed=3, mode="brace", start=(1.0, 0.0))
+    run = train_ars(cfg, str(tmp_path / "r"), progress=False)
+    with open(tmp_path / "r" / "curve.csv", newline="") as f:
+        first = next(csv.DictReader(f))
+    assert first["iteration"] == "0" and run["config"]["start"] == (1.0, 0.0)
+
+    def rule(obs):
+        return np.tile([1.0, 0.0], (np.asarray(obs).shape[0], 1))
+
+    opts = {k: v for k, v in cfg.env_options().items() if k not in ("mode", "shield")}
+    c = bench.PolicyController("rule", rule, "cbf", "brace", opts)
+    s = bench.run(["random_n4_v0"], [c], episodes=2, seed=EVAL_SEED, progress=False).summary()[0]
+    assert float(first["eval_formation_error_peak"]) == pytest.approx(s["formation_error_peak"][0], rel=1e-12)
+    with pytest.raises(ValueError, match=r"start: must be two numbers in \[-1, 1\], got \(2\.0, 0\.0\)"):
+        train_ars(ARSConfig(**TINY, start=(2.0, 0.0)), str(tmp_path / "bad"), progress=False)
+
+
+def test_the_report_benches_a_brace_runs_start_rule_and_its_modes_zero_action():
+    from formation_gym.train.report import shield_rows
+
+    run = {
+        "config": {"algorithm": "ars", "start": [1.0, 0.0]},
+        "env_options": {"mode": "brace", "shield": "cbf", "action_repeat": 10, "cbf_margin": 0.3},
+    }
+    rows = {c.name: c for c in shield_rows(run)}
+    assert list(rows) == ["zeta_cap16+cbf_m0.3", "brace_a1_0+cbf_m0.3", "law+cbf_m0.3", "nominal_cbf_m0.3"]
+    # The zero action of mode brace is mode saturate's, bit for bit: one row for both.
+    assert rows["zeta_cap16+cbf_m0.3"].mode == "saturate" and rows["brace_a1_0+cbf_m0.3"].mode == "brace"
+    np.testing.assert_array_equal(rows["brace_a1_0+cbf_m0.3"].policy(np.zeros((3, 7))), [[1.0, 0.0]] * 3)
+    run["config"]["start"] = [0.0, 0.0]
+    assert "brace_a1_0+cbf_m0.3" not in {c.name for c in shield_rows(run)}

@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import os
 import signal
 import sys
@@ -254,6 +255,12 @@ def _train_ars(args: argparse.Namespace) -> int:
         v = getattr(args, name)
         if v is not None:
             setattr(cfg, name, v)
+    if args.ars_start is not None:
+        cfg.start = args.ars_start
+    for name in ("step_size", "noise"):
+        v = getattr(args, f"ars_{name}")
+        if v is not None:
+            setattr(cfg, name, v)
     run = train_ars(cfg, args.out, progress=not args.quiet)
     print(
         f"{run['env_steps']} env steps in {run['wall_s']} s ({run['iterations']} iterations); best eval safe success "
@@ -262,6 +269,17 @@ def _train_ars(args: argparse.Namespace) -> int:
         f"to {args.out}/"
     )
     return 0
+
+
+def _pair(text: str) -> tuple[float, float]:
+    """Two numbers in [-1, 1], ``A0,A1``."""
+    try:
+        a = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected two numbers A0,A1, got {text!r}") from None
+    if len(a) != 2 or not all(math.isfinite(x) and -1.0 <= x <= 1.0 for x in a):
+        raise argparse.ArgumentTypeError(f"expected two numbers in [-1, 1], got {text!r}")
+    return (a[0], a[1])
 
 
 def _number(text: str) -> int:
@@ -338,7 +356,7 @@ def parser() -> argparse.ArgumentParser:
         help="comma-separated: "
         + ", ".join(CONTROLLERS)
         + ", py:module:function[:shield[:mode]] for a Python policy (shield none/paper/cbf,"
-        " mode replace/residual/steer/saturate; the module may be in the current directory), or policy:DIR for a"
+        " mode replace/residual/steer/saturate/brace; the module may be in the current directory), or policy:DIR for a"
         " checkpoint of formation-gym train (default: all reference controllers)",
     )
     b.add_argument(
@@ -382,9 +400,9 @@ def parser() -> argparse.ArgumentParser:
     t.add_argument("family", help="built-in family name or family JSON path (e.g. random_n4_v0, random_dense_v0)")
     t.add_argument(
         "--mode",
-        choices=["steer", "saturate", "residual", "replace"],
-        help="what the action does: turn and scale zeta_i (default), turn and cap zeta_i, a velocity residual,"
-        " or u_i itself",
+        choices=["steer", "saturate", "brace", "residual", "replace"],
+        help="what the action does: turn and scale zeta_i (default), turn and cap zeta_i, stiffen the formation"
+        " term and slow the group (zeta_i capped), a velocity residual, or u_i itself",
     )
     t.add_argument("--shield", choices=["none", "paper", "cbf"], default="cbf")
     t.add_argument("--steps", type=_number, default=50_000_000, help="env steps of dt (default 5e7)")
@@ -418,6 +436,14 @@ def parser() -> argparse.ArgumentParser:
         help="sb3 (default: the bench checkpoint), rllib (PPO with env runners as Ray actors; the rllib extra) or"
         " ars (augmented random search of a linear policy, NumPy only; its defaults: mode saturate, cbf margin 0.3)",
     )
+    t.add_argument(
+        "--ars-start",
+        type=_pair,
+        metavar="A0,A1",
+        help="--backend ars: the action the search starts from, every robot's (default 0,0: the mode's zero action)",
+    )
+    t.add_argument("--ars-step-size", type=float, help="--backend ars: the search's step size (default 0.01)")
+    t.add_argument("--ars-noise", type=float, help="--backend ars: the perturbations' size (default 0.02)")
     t.add_argument("--ray-address", default=None, help="ray.init(address=...) for --backend rllib (default: local)")
     t.add_argument(
         "--env-address",

@@ -55,8 +55,9 @@ class PolicyController:
             (agent order), actions (N, 2) in [-1, 1] (scaled by ``u_max``).
         shield: ``"none"``, ``"paper"`` or ``"cbf"`` (see ``parallel_env``).
         mode: ``"replace"``, ``"residual"`` (the action is added to the paper's law),
-            ``"steer"`` (the action turns and scales the law's avoidance term) or ``"saturate"``
-            (it turns the term and sets the cap on its length).
+            ``"steer"`` (the action turns and scales the law's avoidance term), ``"saturate"``
+            (it turns the term and sets the cap on its length) or ``"brace"`` (it stiffens the
+            formation term and slows the group; the avoidance term capped).
         options: further env options (``u_max``, ``observation``, ...).
 
     Example:

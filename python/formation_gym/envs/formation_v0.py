@@ -12,7 +12,7 @@ table generated from the core, so this docstring keeps no copy of them:
 
 - **Action space**: ``Box(-1, 1, (2,), float32)`` per agent; actions outside the box are
   clipped, NaN or infinite ones raise ``ActionError`` naming the agent. The ``mode`` option
-  (``replace``, ``residual``, ``steer``, ``saturate``) says how an action becomes u_i, the
+  (``replace``, ``residual``, ``steer``, ``saturate``, ``brace``) says how an action becomes u_i, the
   ``shield`` option (``paper``, ``cbf``) what filters it.
 - **Observation space**: ``Box(-1e4, 1e4, (obs_dim,), float32)``, the same layout for every
   agent, in the named blocks of ``env.spec["obs_blocks"]``; ``state()`` / ``state_space`` give

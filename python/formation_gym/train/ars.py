@@ -16,7 +16,8 @@ An episode's score: 1 for a safe success (the env's ``safe_success`` on its endi
 to ``success_tol``, clear of the obstacles and in formation by the family's limits), 0.5 for a
 success, minus 0.25 x min(2, its peak formation error over the family's limit) (a gradient
 where every candidate succeeds). The policy is ``a = clip(W x + b, -1, 1)``, x the normalised,
-clipped observation, starting from W = 0, b = 0 (the mode's zero action). No torch: the
+clipped observation, starting from W = 0, b = ``start`` (default 0: the mode's zero action; another
+start is a fixed rule, which the curve's first point evaluates and labels as such). No torch: the
 checkpoint is ``checkpoint.CheckpointPolicy`` with no hidden layer.
 
 Sharing the trainer's evaluation: the curve's layouts (``EVAL_SEED``), the held-out ones
@@ -102,6 +103,8 @@ class ARSConfig:
     eval_episodes: int = 50
     max_minutes: float = 0.0
     threads: int = 0
+    #: The action every robot takes at iteration 0 (the bias; W starts at 0).
+    start: tuple[float, float] = (0.0, 0.0)
 
     def env_options(self) -> dict[str, Any]:
         """The env options of training, of the checkpoint and of its evaluation."""
@@ -212,6 +215,12 @@ def train_ars(cfg: ARSConfig, out: str, *, progress: bool = True) -> dict[str, A
 
     if cfg.top > cfg.directions:
         raise ValueError(f"top: must be <= directions ({cfg.directions}), got {cfg.top}")
+    if len(cfg.start) != 2 or not all(math.isfinite(x) and -1.0 <= x <= 1.0 for x in cfg.start):
+        raise ValueError(f"start: must be two numbers in [-1, 1], got {cfg.start!r}")
+    for name in ("step_size", "noise"):
+        v = getattr(cfg, name)
+        if not (math.isfinite(v) and v > 0):
+            raise ValueError(f"{name}: must be a finite number > 0, got {v!r}")
     os.makedirs(out, exist_ok=True)
     t_start = time.time()
     rng = np.random.default_rng(cfg.seed)
@@ -222,8 +231,8 @@ def train_ars(cfg: ARSConfig, out: str, *, progress: bool = True) -> dict[str, A
     opts = cfg.env_options()
     parts = [_Shape(f, C, n, opts, cfg.threads) for (f, _), n in zip(shapes, per_shape)]
     d = parts[0].env.obs.shape[-1]
-    W, bias = np.zeros((2, d)), np.zeros(2)
-    # Running sums of the visited states, started from the zero action's states on one batch
+    W, bias = np.zeros((2, d)), np.asarray(cfg.start, dtype=float).copy()
+    # Running sums of the visited states, started from the start action's states on one batch
     # of layouts (raw observations reach hundreds: a first iteration on unnormalised ones
     # would only saturate the actions).
     s1, s2, count = np.zeros(d), np.zeros(d), 0
@@ -231,7 +240,7 @@ def train_ars(cfg: ARSConfig, out: str, *, progress: bool = True) -> dict[str, A
     for p in parts:
         seeds = [int(x) for x in rng.integers(0, 2**63, size=p.L)]
         zero = np.zeros((C, 2, d))
-        _, (a1, a2, n), steps = p.run(seeds, zero, np.zeros((C, 2)), np.zeros(d), np.ones(d))
+        _, (a1, a2, n), steps = p.run(seeds, zero, np.tile(bias, (C, 1)), np.zeros(d), np.ones(d))
         s1, s2, count, env_steps = s1 + a1, s2 + a2, count + n, env_steps + steps
 
     def stats() -> tuple[np.ndarray, np.ndarray]:
@@ -275,7 +284,7 @@ def train_ars(cfg: ARSConfig, out: str, *, progress: bool = True) -> dict[str, A
         }
         rows.append(row)
         _write_curve_ars(out, rows)
-        # Among searched policies: iteration 0 (the zero action) is on the curve, not a candidate.
+        # Among searched policies: iteration 0 (the start action, a fixed rule) is on the curve, not a candidate.
         key = (row["eval_safe_success"], row["eval_success"])
         if iteration > 0 and key >= (best["safe_success"], best["success"]):
             best.update(

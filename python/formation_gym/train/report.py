@@ -3,11 +3,13 @@
 ``python -m formation_gym.train.report RESULTS`` benches, per family trained on, the reference
 controllers (``paper``, ``paper_no_diffusion``, ``nominal_cbf``, ``nominal_cbf_rsafe``), each
 run's shield with a zero action (the law with that shield; for steer runs also the avoidance
-term dropped, which is ``nominal_cbf`` at the run's CBF margin) and every ``RESULTS/*/checkpoint``
-on the 200 held-out layouts (seeds 1,000,000-1,000,199, never trained on: each run's
-``run.json`` says so). It writes the bench's files to ``RESULTS/heldout_<family>/``, the tables
-to ``RESULTS/results.md`` and one figure of learning curves per group of runs (the run folders'
-names without their ``_seed<K>``) to ``RESULTS/learning_curve_<group>.png``. NumPy only (plus
+term dropped, which is ``nominal_cbf`` at the run's CBF margin; for an ARS run that started from
+another action, that fixed rule) and every ``RESULTS/*/checkpoint`` on the 200 held-out layouts
+(seeds 1,000,000-1,000,199, never trained on: each run's ``run.json`` says so; a checkpoint
+another library's trainer wrote, whose ``run.json`` does not say, is benched as a row with no
+budget, curve or shield rows). It writes the bench's files to ``RESULTS/heldout_<family>/``, the
+tables to ``RESULTS/results.md`` and one figure of learning curves per group of runs (the run
+folders' names without their ``_seed<K>``) to ``RESULTS/learning_curve_<group>.png``. NumPy only (plus
 matplotlib for the plots): no torch. ``--from-saved`` takes the held-out rows already in
 ``RESULTS/heldout_<family>/`` instead of running the bench again (and writes the tables only,
 not the figures); ``--readme PATH`` also writes the headline table (per family, the references
@@ -17,6 +19,7 @@ and one row per training setup) between PATH's ``train`` markers.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import os
@@ -26,6 +29,7 @@ import numpy as np
 
 from formation_gym import bench
 from formation_gym.bench.episodes import checkpoint_controller
+from formation_gym.train import checkpoint
 from formation_gym.train.trainer import HELDOUT_EPISODES, HELDOUT_SEED, REFERENCES, plot_curves
 
 #: The env's default CBF margin (``cbf_margin``), m.
@@ -35,6 +39,13 @@ DEFAULT_MARGIN = 0.1
 def zero_action(obs: np.ndarray) -> np.ndarray:
     """The zero action for every robot: the paper's law in modes residual and steer."""
     return np.zeros((np.asarray(obs).shape[0], 2))
+
+
+def constant_action(a0: float, a1: float, obs: np.ndarray) -> np.ndarray:
+    """The action ``(a0, a1)`` for every robot: a fixed rule (``functools.partial(constant_action, a0, a1)``)."""
+    a = np.zeros((np.asarray(obs).shape[0], 2))
+    a[:, 0], a[:, 1] = a0, a1
+    return a
 
 
 def drop_avoidance(obs: np.ndarray) -> np.ndarray:
@@ -47,9 +58,11 @@ def drop_avoidance(obs: np.ndarray) -> np.ndarray:
 
 def shield_rows(run: dict) -> list[bench.PolicyController]:
     """The rows that show what a run's action and shield do without the policy: its mode's zero
-    action (the law in modes residual and steer; in mode saturate the law with zeta_i capped at
-    ``zeta_limit``), and for a cbf shield at another margin than nominal_cbf's, the law with the
-    shield (if not that already) and ``nominal_cbf`` at that margin (the avoidance term dropped)."""
+    action (the law in modes residual and steer; in modes saturate and brace the law with zeta_i
+    capped at ``zeta_limit``, the same bits in both), the fixed action an ARS run started from
+    when not zero (``<mode>_a<a0>_<a1>+<shield>``, a hand rule), and for a cbf shield at another
+    margin than nominal_cbf's, the law with the shield (if not that already) and ``nominal_cbf``
+    at that margin (the avoidance term dropped)."""
     opts = dict(run["env_options"])
     mode, shield = opts.pop("mode"), opts.pop("shield")
     for k in ("action_repeat", "success_tol"):
@@ -58,12 +71,16 @@ def shield_rows(run: dict) -> list[bench.PolicyController]:
     tag = shield if shield != "cbf" or margin == DEFAULT_MARGIN else f"cbf_m{margin:g}"
     law_opts = {k: v for k, v in opts.items() if k not in ("zeta_limit", "residual_scale")}
     rows = []
-    if mode == "saturate":
+    if mode in ("saturate", "brace"):
         cap = opts.get("zeta_limit", 16.0)
         rows.append(bench.PolicyController(f"zeta_cap{cap:g}+{tag}", zero_action, shield, "saturate", opts))
-    if mode in ("residual", "steer") or (mode == "saturate" and shield == "cbf"):
+    a0, a1 = run["config"].get("start", (0.0, 0.0))
+    if (a0, a1) != (0.0, 0.0):
+        rule = functools.partial(constant_action, a0, a1)
+        rows.append(bench.PolicyController(f"{mode}_a{a0:g}_{a1:g}+{tag}", rule, shield, mode, opts))
+    if mode in ("residual", "steer") or (mode in ("saturate", "brace") and shield == "cbf"):
         rows.append(bench.PolicyController(f"law+{tag}", zero_action, shield, "steer", law_opts))
-    if mode in ("steer", "saturate") and shield == "cbf" and margin != DEFAULT_MARGIN:
+    if mode in ("steer", "saturate", "brace") and shield == "cbf" and margin != DEFAULT_MARGIN:
         # nominal_cbf (margin 0.1) is a reference row already; at another margin, this one.
         name = f"nominal_cbf_m{margin:g}"
         rows.append(bench.PolicyController(name, drop_avoidance, shield, "steer", law_opts))
@@ -184,6 +201,12 @@ def main(argv: list[str] | None = None) -> int:
     for d in runs_in(args.results):
         with open(os.path.join(d, "run.json"), encoding="utf-8") as f:
             run = json.load(f)
+        if "heldout_seeds" not in run:
+            # A checkpoint another library's trainer wrote (e.g. BenchMARL's): benched on its
+            # family's held-out layouts as a row of its own, with no budget, curve or shield rows.
+            family = checkpoint.load(os.path.join(d, "checkpoint")).family
+            by_family.setdefault(family, []).append(d)
+            continue
         lo, hi = run["heldout_seeds"]
         if run["eval_layouts_seen_in_training"] or lo > HELDOUT_SEED or hi < HELDOUT_SEED + args.episodes - 1:
             raise SystemExit(f"{d}: its held-out seeds {lo}..{hi} do not cover the evaluation, or were trained on")
@@ -195,12 +218,13 @@ def main(argv: list[str] | None = None) -> int:
     for family, dirs in by_family.items():
         ctrls: list = list(REFERENCES)
         for d in dirs:
-            for c in shield_rows(run_of[d]):
+            for c in shield_rows(run_of[d]) if d in run_of else ():
                 if c.name not in {x if isinstance(x, str) else x.name for x in ctrls}:
                     ctrls.append(c)
         for d in dirs:
             c = checkpoint_controller(os.path.join(d, "checkpoint"))
-            named[c.name] = run_of[d]
+            if d in run_of:
+                named[c.name] = run_of[d]
             ctrls.append(c)
         if args.from_saved:
             if family not in saved:

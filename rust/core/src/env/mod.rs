@@ -66,6 +66,8 @@ pub struct Env {
     /// Peak formation error over the episode so far, and the layout's `safe_success` limits.
     ep_peak_formation_error: Real,
     safe: SafeLimits,
+    /// Mode `brace`'s largest stiffness on this layout ([`stiffness_limit`]).
+    stiffness_limit: Real,
     cycles: usize,
     prev_centroid_dist: Real,
     /// Episode ended by collision or success.
@@ -218,6 +220,7 @@ impl Env {
             ep_min_clearance: Real::INFINITY,
             ep_peak_formation_error: 0.0,
             safe: SafeLimits::of(&sc),
+            stiffness_limit: stiffness_limit(&sc),
             cycles: 0,
             prev_centroid_dist: 0.0,
             terminated: false,
@@ -337,6 +340,7 @@ impl Env {
         // The integrator's settings and sizes are the family's, the same for every draw.
         self.max_cycles = self.opts.max_cycles.unwrap_or(sc.steps);
         self.safe = SafeLimits::of(&sc);
+        self.stiffness_limit = stiffness_limit(&sc);
         self.sc = Arc::new(sc);
         self.layout = (seed, s.draws);
         Ok(())
@@ -571,13 +575,20 @@ impl Env {
         } else {
             Vec2::zeros()
         };
+        // Mode brace: the group's one pace, the slowest any robot asks for.
+        let pace = if self.opts.mode == Mode::Brace {
+            actions.chunks_exact(2).fold(1.0, |s: Real, a| s.min(pace_of(a[1].clamp(-1.0, 1.0))))
+        } else {
+            1.0
+        };
         for (c, &i) in self.spec.controlled.iter().enumerate() {
             let (a0, a1) = (actions[2 * c].clamp(-1.0, 1.0), actions[2 * c + 1].clamp(-1.0, 1.0));
-            let law = if with_law {
-                crate::model::formation::u_formation(i, p, &self.sc.offsets, &self.sc.graph, g.c_f) + ug + zeta[i]
+            let uf = if with_law {
+                crate::model::formation::u_formation(i, p, &self.sc.offsets, &self.sc.graph, g.c_f)
             } else {
                 Vec2::zeros()
             };
+            let law = if with_law { uf + ug + zeta[i] } else { Vec2::zeros() };
             // What the policy adds to u_i: its velocity, or (steer) zeta_i turned and scaled,
             // minus zeta_i. Held over the env step like every policy input.
             let a = match self.opts.mode {
@@ -589,16 +600,26 @@ impl Env {
                     let (a0, a1) = if near { (a0, a1) } else { (0.0, 0.0) };
                     saturate_zeta(zeta[i], a0, a1, self.opts.zeta_limit) - zeta[i]
                 }
+                Mode::Brace => {
+                    let z = saturate_zeta(zeta[i], 0.0, 0.0, self.opts.zeta_limit);
+                    let k = stiffness_of(a0, self.stiffness_limit);
+                    // At a zero action, saturate's arithmetic (the same bits).
+                    if pace == 1.0 && k == 1.0 {
+                        z - zeta[i]
+                    } else {
+                        (k - 1.0) * uf + pace * (ug + z) - ug - zeta[i]
+                    }
+                }
                 _ => scale * Vec2::new(a0, a1),
             };
             // (input, u applied, u requested by the policy)
             let (input, u0, req) = match (self.opts.mode, self.opts.shield) {
                 (Mode::Replace, Shield::None) => (AgentInput::Replace(a), a, a),
-                (Mode::Residual | Mode::Steer | Mode::Saturate, Shield::None) => {
+                (Mode::Residual | Mode::Steer | Mode::Saturate | Mode::Brace, Shield::None) => {
                     (AgentInput::Residual(a), law + a, law + a)
                 }
                 (Mode::Replace, Shield::Paper) => (AgentInput::ReplacePlusZeta(a), a + zeta[i], a),
-                (Mode::Residual | Mode::Steer | Mode::Saturate, Shield::Paper) => {
+                (Mode::Residual | Mode::Steer | Mode::Saturate | Mode::Brace, Shield::Paper) => {
                     unreachable!("rejected by EnvOptions::resolve")
                 }
                 (mode, Shield::Cbf) => {
@@ -811,6 +832,47 @@ pub(crate) fn saturate_zeta(zeta: Vec2, a0: Real, a1: Real, limit: Real) -> Vec2
     Vec2::new(c * z.x - s * z.y, s * z.x + c * z.y)
 }
 
+/// Mode `brace`: the pace one robot asks for, 4^min(0, `a1`) in [1/4, 1] (a1 >= 0: full pace).
+pub(crate) fn pace_of(a1: Real) -> Real {
+    if a1 >= 0.0 {
+        1.0
+    } else {
+        (4.0 as Real).powf(a1)
+    }
+}
+
+/// Mode `brace`: the stiffness of a robot's formation term, 4^`a0` in [1/4, 4], at most `limit`.
+pub(crate) fn stiffness_of(a0: Real, limit: Real) -> Real {
+    if a0 == 0.0 {
+        1.0
+    } else {
+        (4.0 as Real).powf(a0).min(limit)
+    }
+}
+
+/// Largest stiffness of mode `brace`: 4, or less where the formation loop held over an env
+/// step would overshoot. Held over dt (as a shield or the residual holds u_i), eq. (4) with
+/// each u_i's formation term times k_i <= k steps e -> (I - dt c_f K L) e, whose eigenvalues
+/// dt c_f lambda(K L) <= dt c_f k lambda_max(L) must stay below 2; the limit keeps them at
+/// 1.5 or less (lambda_max of the weighted Laplacian, eq. (4)). At least 1 (the law's own).
+pub(crate) fn stiffness_limit(sc: &Scenario) -> Real {
+    let n = sc.num_agents();
+    let mut lap = nalgebra::DMatrix::<Real>::zeros(n, n);
+    for i in 0..n {
+        for (j, w) in sc.graph.neighbours(i) {
+            lap[(i, j)] -= w;
+            lap[(i, i)] += w;
+        }
+    }
+    let lambda = if n == 0 { 0.0 } else { lap.symmetric_eigenvalues().max() };
+    let room = 1.5 / (sc.sim().dt * sc.gains.c_f * lambda);
+    if room.is_finite() {
+        room.clamp(1.0, 4.0)
+    } else {
+        4.0
+    }
+}
+
 #[cfg(test)]
 mod saturate_tests {
     use super::*;
@@ -827,5 +889,25 @@ mod saturate_tests {
         let t = saturate_zeta(z, 1.0, 0.0, 100.0);
         assert!((t - Vec2::new(40.0, 30.0)).norm() < 1e-12, "a quarter turn counter-clockwise: {t:?}");
         assert_eq!(saturate_zeta(Vec2::zeros(), 0.5, 0.3, 16.0), Vec2::zeros());
+    }
+}
+
+#[cfg(test)]
+mod brace_tests {
+    use super::*;
+
+    #[test]
+    fn the_stiffness_limit_keeps_the_held_formation_loop_stable() {
+        // paper_fig1_v0: a triangle of unit weights, lambda_max(L) = 3, dt c_f = 0.1.
+        let mut sc = crate::scenario::builtin::load("paper_fig1_v0").unwrap();
+        assert_eq!(stiffness_limit(&sc), 4.0, "1.5 / 0.3 = 5: the action's own bound, 4");
+        sc.gains.c_f = 25.0; // dt c_f lambda = 0.75
+        assert!((stiffness_limit(&sc) - 2.0).abs() < 1e-12, "{}", stiffness_limit(&sc));
+        sc.gains.c_f = 100.0; // 3: even the law's own stiffness is past 1.5; never below 1
+        assert_eq!(stiffness_limit(&sc), 1.0);
+        assert_eq!(stiffness_of(1.0, 2.0), 2.0);
+        assert_eq!(stiffness_of(-1.0, 2.0), 0.25);
+        assert_eq!(stiffness_of(0.0, 1.0), 1.0);
+        assert_eq!((pace_of(0.7), pace_of(-1.0), pace_of(-0.5)), (1.0, 0.25, 0.5));
     }
 }

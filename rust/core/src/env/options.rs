@@ -32,6 +32,16 @@ pub enum Mode {
     /// that the integral term cancels: robots that turned or capped it differently there would
     /// hold the formation off its shape, so the goal (outside every annulus) is the rule's.
     Saturate,
+    /// The paper's u_i with zeta_i capped at `zeta_limit` (mode `saturate`'s zero action), its
+    /// formation term (eq. (3)) stiffened by k_i = 4^action[0] (at most [`stiffness_limit`]) and
+    /// the rest slowed by a pace the group shares, s = min over the controlled robots of
+    /// 4^min(0, action[1]) in [1/4, 1]: u_i = k_i uf_i + s (ug + zeta_i min(1, zeta_limit /
+    /// |zeta_i|)). Neither moves the law's equilibrium (in formation, at the goal): k_i scales a
+    /// term that is zero there, and one s for every robot slows the group without pulling it out
+    /// of shape. A stiffer formation keeps its shape against the shield's and the barrier's push
+    /// on one robot; a slower group gives a robot that meets an obstacle time, so that its
+    /// neighbours do not run on. A zero action is mode `saturate`'s, bit for bit.
+    Brace,
 }
 
 /// Safety layer on top of the mode.
@@ -76,7 +86,7 @@ pub struct EnvOptions {
     pub shield: Shield,
     /// Speed of a unit action, m/s.
     pub u_max: Real,
-    /// Mode `saturate`: the cap on zeta_i's length in u_i at a zero action, m/s.
+    /// Modes `saturate` and `brace`: the cap on zeta_i's length in u_i at a zero action, m/s.
     pub zeta_limit: Real,
     /// Speed of a unit residual action in mode `residual`, m/s; default `u_max`. The paper's
     /// own u_i is about 0.1 u_max, so a smaller scale keeps exploration near the law.
@@ -240,6 +250,7 @@ impl EnvOptions {
             let mode = match self.mode {
                 Mode::Residual => "residual",
                 Mode::Steer => "steer",
+                Mode::Brace => "brace",
                 _ => "saturate",
             };
             return Err(Error::options(

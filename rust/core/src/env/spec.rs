@@ -328,6 +328,11 @@ impl EnvSpec {
                         "[turn, cap] of the agent's avoidance term zeta_i within R_safe of an obstacle: a0 quarter \
                          turns, its length capped at zeta_limit x 4^a1 (elsewhere zeta_limit)"
                     }
+                    Mode::Brace => {
+                        "[stiffness, pace]: the agent's formation term times 4^a0 (bounded so that the \
+                         formation loop stays stable at the env step), the coordinator's command and the capped \
+                         avoidance term times the group's pace, the least 4^min(0, a1) of its robots"
+                    }
                 }
                 .to_owned()
                     + " (clipped to the box; non-finite is an error)",
