@@ -536,11 +536,17 @@ def plot_curves(runs: list[str], path: str, title: str | None = None) -> None:
             run = json.load(f)
         levels = run["levels"]
         label = f"{os.path.basename(os.path.normpath(d))}"
+        start = run["config"].get("start", [0.0, 0.0]) if "config" in run else [0.0, 0.0]
         for col, x in enumerate(("env_steps", "wall_s")):
             xs = [r[x] / (1e6 if x == "env_steps" else 60) for r in curve]
             for row, (key, _, _) in enumerate(panels):
                 ys = [r.get(key, math.nan) for r in curve]
                 axes[row, col].plot(xs, ys, marker="o", ms=3, label=label)
+                if any(start) and curve:
+                    # An ARS run's iteration 0 is the fixed action it started from: a hand rule.
+                    rule = f"iteration 0: the fixed rule a = ({start[0]:g}, {start[1]:g}), not learned"
+                    seen = rule in axes[row, col].get_legend_handles_labels()[1]
+                    axes[row, col].plot(xs[:1], ys[:1], "k*", ms=11, zorder=5, label=None if seen else rule)
     styles = dict(zip(REFERENCES, ("--", "-.", ":", (0, (1, 4)))))
     for col in range(2):
         for name, style in styles.items():
