@@ -140,7 +140,7 @@ def headline(summaries: dict[str, list[dict]], runs: dict[str, dict]) -> str:
         groups: dict[str, list[dict]] = {}
         for s in summary:
             run = runs.get(s["controller"])
-            if run is not None:
+            if run is not None and "config" in run:  # one of this package's trainers' runs
                 algo = run["config"].get("algorithm", "ppo").upper()
                 setup = f"{algo}, " + re.sub(r"_seed\d+$", "", s["controller"].removeprefix("policy:"))
                 groups.setdefault(setup, []).append(s)
@@ -215,7 +215,7 @@ def main(argv: list[str] | None = None) -> int:
     texts = []
     summaries: dict[str, list[dict]] = {}
     named: dict[str, dict] = {}
-    for family, dirs in by_family.items():
+    for family, dirs in sorted(by_family.items()):  # the order of saved_summaries
         ctrls: list = list(REFERENCES)
         for d in dirs:
             for c in shield_rows(run_of[d]) if d in run_of else ():
