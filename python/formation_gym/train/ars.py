@@ -29,7 +29,6 @@ number of threads.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import json
 import math
@@ -47,8 +46,8 @@ from formation_gym.train.trainer import (
     HELDOUT_SEED,
     _write_curve,
     evaluate,
+    finish_run,
     neighbour_bound,
-    plot_curves,
     reference_levels,
     shapes_of,
     split_envs,
@@ -352,42 +351,17 @@ def train_ars(cfg: ARSConfig, out: str, *, progress: bool = True) -> dict[str, A
         "wall_s": round(wall, 1),
         "env_steps_per_s": round(env_steps / wall, 1),
     }
-    _ckpt.save_arrays(os.path.join(out, "last"), _arrays(W, bias, mean, var), _checkpoint_config(cfg, extra))
-    best_extra = dict(
+    return finish_run(
+        out,
+        cfg,
+        {"algorithm": "ars", **dataclasses.asdict(cfg)},
         extra,
-        selected_at_env_steps=best["env_steps"],
-        selected_eval_success=best["success"],
-        selected_eval_safe_success=best["safe_success"],
+        _arrays(W, bias, mean, var),
+        best,
+        levels,
+        rows,
+        lambda e: _checkpoint_config(cfg, e),
     )
-    _ckpt.save_arrays(os.path.join(out, "checkpoint"), best["arrays"], _checkpoint_config(cfg, best_extra))
-    run = {
-        "config": {"algorithm": "ars", **dataclasses.asdict(cfg)},
-        "env_options": cfg.env_options(),
-        **extra,
-        "best": {
-            "env_steps": best["env_steps"],
-            "eval_success": best["success"],
-            "eval_safe_success": best["safe_success"],
-        },
-        "levels": {
-            c: {
-                "success": s["success_rate"][0],
-                "safe_success": s["safe_success_rate"][0],
-                "control_effort": s["control_effort"][0],
-                "formation_error_peak": s["formation_error_peak"][0],
-            }
-            for c, s in levels.items()
-        },
-        "eval_seeds": [EVAL_SEED, EVAL_SEED + cfg.eval_episodes - 1],
-        "heldout_seeds": [HELDOUT_SEED, HELDOUT_SEED + HELDOUT_EPISODES - 1],
-        "curve": rows[-1],
-    }
-    with open(os.path.join(out, "run.json"), "w", encoding="utf-8") as f:
-        json.dump(run, f, indent=1, default=float)
-        f.write("\n")
-    with contextlib.suppress(ImportError):  # matplotlib (the train extra has it): no plot without it
-        plot_curves([out], os.path.join(out, "learning_curve.png"))
-    return run
 
 
 def _write_curve_ars(out: str, rows: list[dict]) -> None:

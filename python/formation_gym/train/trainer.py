@@ -33,6 +33,7 @@ import json
 import math
 import os
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -460,16 +461,44 @@ def train(cfg: TrainConfig, out: str, *, progress: bool = True) -> dict[str, Any
         "env_steps_per_s": round(env_steps() / train_wall, 1),
         "agent_decisions_per_s": round(model.num_timesteps / train_wall, 1),
     }
-    _ckpt.save_arrays(os.path.join(out, "last"), _policy_arrays(model, venv), _ckpt_config(cfg, venv, extra))
+    return finish_run(
+        out,
+        cfg,
+        dataclasses.asdict(cfg),
+        extra,
+        _policy_arrays(model, venv),
+        best,
+        levels,
+        rows,
+        lambda e: _ckpt_config(cfg, venv, e),
+    )
+
+
+def finish_run(
+    out: str,
+    cfg: Any,
+    config: dict,
+    extra: dict,
+    last: dict,
+    best: dict,
+    levels: dict,
+    rows: list[dict],
+    checkpoint_config: Callable[[dict], dict],
+) -> dict:
+    """A trainer's outputs in ``out``: ``last/`` (the policy ``last``) and ``checkpoint/`` (the
+    best one on the curve), each with ``checkpoint_config(extra)``; ``run.json`` (the settings
+    ``config``, the run's figures ``extra``, the choice of the best, the reference controllers'
+    levels on the curve's layouts, the last curve row) and the learning-curve figure."""
+    _ckpt.save_arrays(os.path.join(out, "last"), last, checkpoint_config(extra))
     best_extra = dict(
         extra,
         selected_at_env_steps=best["env_steps"],
         selected_eval_success=best["success"],
         selected_eval_safe_success=best["safe_success"],
     )
-    _ckpt.save_arrays(os.path.join(out, "checkpoint"), best["arrays"], _ckpt_config(cfg, venv, best_extra))
+    _ckpt.save_arrays(os.path.join(out, "checkpoint"), best["arrays"], checkpoint_config(best_extra))
     run = {
-        "config": dataclasses.asdict(cfg),
+        "config": config,
         "env_options": cfg.env_options(),
         **extra,
         "best": {
