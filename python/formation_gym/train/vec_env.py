@@ -14,8 +14,8 @@ ended by success or collision, so PPO bootstraps from the value of the terminal 
 ``infos[i]["episode"]`` (``r`` the robot's return, ``l`` its length in decisions, ``t`` wall
 time) are set on the ending step, so SB3 logs ``rollout/success_rate`` and ``ep_rew_mean``.
 
-Seeding: ``seed(s)`` gives env b the layout seed ``SeedSequence([s, b])``'s 64-bit draw (so
-different training seeds never share a stream); an unseeded first reset draws the seed from
+Seeding: ``seed(s)`` gives env b the layout seed ``SeedSequence([s]).generate_state(B)[b]``, a
+64-bit draw (so different training seeds never share a stream); an unseeded first reset draws the seed from
 OS entropy, so two processes never repeat each other's layouts. Each later reset continues the
 env's own stream. ``layout_seeds`` keeps the seed of every layout trained on (parsed from the
 core's layout name), so evaluation can prove its layouts were never seen (for envs of a

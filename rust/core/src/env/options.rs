@@ -33,7 +33,8 @@ pub enum Mode {
     /// hold the formation off its shape, so the goal (outside every annulus) is the rule's.
     Saturate,
     /// The paper's u_i with zeta_i capped at `zeta_limit` (mode `saturate`'s zero action), its
-    /// formation term (eq. (3)) stiffened by k_i = 4^action[0] (at most [`stiffness_limit`]) and
+    /// formation term (eq. (3)) stiffened by k_i = 4^action[0] (at most 4, less where the formation
+    /// loop held over dt would overshoot: 1.5 / (dt c_f lambda_max(L)), at least 1) and
     /// the rest slowed by a pace the group shares, s = min over the controlled robots of
     /// 4^min(0, action[1]) in [1/4, 1]: u_i = k_i uf_i + s (ug + zeta_i min(1, zeta_limit /
     /// |zeta_i|)). Neither moves the law's equilibrium (in formation, at the goal): k_i scales a
@@ -122,7 +123,7 @@ pub struct EnvOptions {
     pub reset_noise: Real,
     /// End the episode (terminated) on success; off, episodes run to `max_cycles`.
     pub terminate_on_success: bool,
-    /// Keep the run's metrics ([`crate::run::metrics::Metrics`], as `simulate` reports them).
+    /// Keep the run's metrics (as `simulate` reports them).
     pub record_metrics: bool,
 }
 
