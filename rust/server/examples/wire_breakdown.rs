@@ -3,11 +3,14 @@
 //! wire encoding, a plain copy of as many bytes), then the same world on a formation-server in
 //! a child process through the Rust client on a current-thread runtime, as the binding drives
 //! it (the round trip to the reply's bytes, their decode into buffers), with the CPU time and
-//! page faults of both processes per step.
+//! page faults of both processes per step; last a raw TCP round trip of the reply's bytes between
+//! two processes (this binary as `tcp-peer`), the transport floor.
 //!
 //! ```text
 //! cargo build --release -p formation-server --features wire-breakdown --example wire_breakdown --bin formation-server
 //! target/release/examples/wire_breakdown [B=4096] [STEPS=200] [SERVER=target/release/formation-server]
+//! THREADS=1 target/release/examples/wire_breakdown 1024   # the remote world's num_threads
+//! SERVER_THREADS=1 target/release/examples/wire_breakdown 64   # the server's async threads (2)
 //! SERVER_WRAP="valgrind --tool=callgrind" target/release/examples/wire_breakdown 4096 60   # the server's instructions
 //! ```
 //! The workload is paper_fig1_v0 with random actions (one of 4 fixed uniform draws per step, as
@@ -42,6 +45,9 @@ fn cpu(pid: u32) -> (f64, u64) {
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();
+    if args.get(1).map(String::as_str) == Some("tcp-peer") {
+        return tcp_peer();
+    }
     let b: usize = args.get(1).map_or(4096, |s| s.parse().unwrap());
     let n: usize = args.get(2).map_or(200, |s| s.parse().unwrap());
     let bin = args.get(3).cloned().unwrap_or("target/release/formation-server".into());
@@ -59,7 +65,13 @@ fn main() {
     let me0 = cpu(std::process::id());
     let mut buf = Vec::with_capacity(w.wire_bound(&uids) + 64);
     let mut dst = vec![0u8; w.wire_bound(&uids) + 64];
+    // `GAP_US=g`: the in-process loop sleeps g us between steps, as the server idles while a
+    // reply travels and the client decodes it (the pool's threads fall asleep meanwhile).
+    let gap = std::time::Duration::from_micros(std::env::var("GAP_US").map_or(0, |g| g.parse().expect("GAP_US")));
     for i in 0..n {
+        if !gap.is_zero() {
+            std::thread::sleep(gap);
+        }
         let t0 = Instant::now();
         w.set_action(&acts[i % 4]).unwrap();
         w.step().unwrap();
@@ -95,7 +107,7 @@ fn main() {
     cmd.push(bin.clone());
     let mut child = std::process::Command::new(&cmd[0])
         .args(&cmd[1..])
-        .args(["--port", "0", "--threads", "2"])
+        .args(["--port", "0", "--threads", &std::env::var("SERVER_THREADS").unwrap_or("2".into())])
         .stdout(std::process::Stdio::piped())
         .spawn()
         .expect("server binary");
@@ -103,13 +115,7 @@ fn main() {
     std::io::BufRead::read_line(&mut std::io::BufReader::new(child.stdout.as_mut().unwrap()), &mut line).unwrap();
     let addr = line.trim().rsplit(' ').next().unwrap().to_string();
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
-    let mut world = rt
-        .block_on(RemoteWorld::create(
-            &addr,
-            &ConnectOptions::default(),
-            &[("scenario".into(), Value::Str("paper_fig1_v0".into())), ("num_envs".into(), Value::Int(b as i64))],
-        ))
-        .unwrap();
+    let mut world = rt.block_on(RemoteWorld::create(&addr, &ConnectOptions::default(), &remote_settings(b))).unwrap();
     let spec: serde_json::Value = serde_json::from_str(&world.spec_json).unwrap();
     let outs: Vec<(String, String, usize)> = spec["outputs"]
         .as_array()
@@ -189,6 +195,63 @@ fn main() {
     drop(world);
     terminate(child.id());
     let _ = child.wait();
+    let floor = raw_tcp(buf.len(), n);
+    println!(
+        "raw TCP B={b}: an 8-byte request and a reply of {} bytes between two processes {:.3} ms (the floor's transport)",
+        buf.len(),
+        floor
+    );
+}
+
+/// Median ms of `n` raw TCP round trips (8 bytes out, `size` back) to a `tcp-peer` child.
+fn raw_tcp(size: usize, n: usize) -> f64 {
+    use std::io::{Read, Write};
+    let exe = std::env::current_exe().unwrap();
+    let mut peer =
+        std::process::Command::new(exe).arg("tcp-peer").stdout(std::process::Stdio::piped()).spawn().unwrap();
+    let mut line = String::new();
+    std::io::BufRead::read_line(&mut std::io::BufReader::new(peer.stdout.as_mut().unwrap()), &mut line).unwrap();
+    let mut s = std::net::TcpStream::connect(("127.0.0.1", line.trim().parse::<u16>().unwrap())).unwrap();
+    s.set_nodelay(true).unwrap();
+    let mut buf = vec![0u8; size];
+    let mut ts = vec![];
+    for _ in 0..n {
+        let t0 = Instant::now();
+        s.write_all(&(size as u64).to_le_bytes()).unwrap();
+        s.read_exact(&mut buf).unwrap();
+        ts.push(t0.elapsed().as_secs_f64());
+    }
+    drop(s);
+    let _ = peer.wait();
+    med(ts)
+}
+
+/// The raw TCP peer: answers each 8-byte size with that many bytes, until the connection ends.
+fn tcp_peer() {
+    use std::io::{Read, Write};
+    let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    println!("{}", l.local_addr().unwrap().port());
+    let (mut c, _) = l.accept().unwrap();
+    c.set_nodelay(true).unwrap();
+    let mut out = vec![7u8; 0];
+    let mut head = [0u8; 8];
+    while c.read_exact(&mut head).is_ok() {
+        let size = u64::from_le_bytes(head) as usize;
+        out.resize(size, 7);
+        if c.write_all(&out).is_err() {
+            break;
+        }
+    }
+}
+
+/// The remote world's settings; `THREADS=n` adds `num_threads` (the server's default otherwise).
+fn remote_settings(b: usize) -> Vec<(String, Value)> {
+    let mut s =
+        vec![("scenario".into(), Value::Str("paper_fig1_v0".into())), ("num_envs".into(), Value::Int(b as i64))];
+    if let Ok(t) = std::env::var("THREADS") {
+        s.push(("num_threads".into(), Value::Int(t.parse().expect("THREADS: an integer"))));
+    }
+    s
 }
 
 /// 4 fixed draws of `n` actions, uniform in [-1, 1) (float32 values, as the wire carries).
