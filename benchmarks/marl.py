@@ -51,6 +51,8 @@ from markers import docs_page, machine, machine_caption, replace_between
 HERE = os.path.dirname(os.path.abspath(__file__))
 SCENARIO = "random_n4_v0"
 TRAINING = {"mode": "steer", "shield": "cbf", "action_repeat": 10, "success_tol": 1e-3}
+# BatchedEnv's infos= for a training loop: what MAPPO's critic and the logs read.
+LEAN_INFOS = ["reward_terms", "success", "collision", "state"]
 
 
 def _quiet():
@@ -275,6 +277,7 @@ def main(argv: list[str] | None = None) -> int:
         {
             "ours": lambda: collector_fps(lambda: ours(b, a.threads), b * t, batches),
             "ours_training_options": lambda: collector_fps(lambda: ours(b, a.threads, **TRAINING), b * t, batches),
+            "ours_lean": lambda: collector_fps(lambda: ours(b, a.threads, infos=LEAN_INFOS), b * t, batches),
             "vmas": lambda: collector_fps(lambda: vmas(b, a.threads), b * t, batches),
             "one_env_wrapper": lambda: collector_fps(lambda: one_env(a.threads), 200 if quick else 1000, batches),
         },
@@ -321,6 +324,7 @@ def main(argv: list[str] | None = None) -> int:
         "config": {
             "scenario": SCENARIO,
             "training_options": TRAINING,
+            "lean_infos": LEAN_INFOS,
             "envs": b,
             "steps_per_batch": t,
             "batches": batches,
@@ -376,6 +380,15 @@ def table(r: dict[str, Any]) -> str:
         f"| BatchedEnv {cfg['scenario']} (defaults) | {f(c, 'ours')} | 1 |",
         f"| BatchedEnv {cfg['scenario']} (steer, cbf, 10 steps/decision) | {f(c, 'ours_training_options')} | "
         f"{c['ours_training_options']['median'] / c['ours']['median']:.2f} |",
+        *(
+            [
+                f"| BatchedEnv {cfg['scenario']} (infos: {', '.join(cfg['lean_infos'])}) | {f(c, 'ours_lean')} | "
+                f"{c['ours_lean']['median'] / c['ours']['median']:.2f} (vs VmasEnv "
+                f"{c['ours_lean']['median'] / c['vmas']['median']:.1f}x) |"
+            ]
+            if "ours_lean" in c
+            else []
+        ),
         f"| VmasEnv navigation N=3 | {f(c, 'vmas')} | "
         f"{1 / q['collector_ours_vs_vmas']:.3f} (ours {q['collector_ours_vs_vmas']:.1f}x) |",
         f"| PettingZooWrapper, one env | {f(c, 'one_env_wrapper')} | "

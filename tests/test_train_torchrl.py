@@ -87,6 +87,38 @@ def _replay(td, seed, scenario="random_n4_v0", **opts):
     return env
 
 
+def test_infos_keeps_only_the_outputs_it_names_with_the_same_values():
+    from torchrl.envs.utils import check_env_specs
+
+    from formation_gym.errors import OptionsError
+
+    full = BatchedEnv("random_n4_v0", num_envs=3, **OPTS)
+    lean = BatchedEnv("random_n4_v0", num_envs=3, infos=["reward_terms", "success", "state"], **OPTS)
+    check_env_specs(lean)
+    keys = set(lean.full_observation_spec.keys(True, True))
+    terms = {("agents", "info", f"reward_{t}") for t in lean.batch_env.spec["reward_terms"]}
+    assert keys == {("agents", "observation"), ("info", "success"), "state"} | terms
+    assert ("agents", "info", "cost") in set(full.full_observation_spec.keys(True, True))
+    for env in (full, lean):
+        env.set_seed(5)
+    torch.manual_seed(0)
+    a = full.rollout(30, break_when_any_done=False)
+    torch.manual_seed(0)
+    b = lean.rollout(30, break_when_any_done=False)
+    for key in [
+        ("next", "agents", "observation"),
+        ("next", "agents", "reward"),
+        ("next", "info", "success"),
+        ("next", "state"),
+        ("next", "done"),
+    ]:
+        assert torch.equal(a[key], b[key]), key
+    with pytest.raises(OptionsError, match="infos: unknown output 'sucess'"):
+        BatchedEnv("random_n4_v0", num_envs=2, infos=["sucess"])
+    with pytest.raises(OptionsError, match="infos: a list of output names"):
+        BatchedEnv("random_n4_v0", num_envs=2, infos="success")
+
+
 def test_rollout_is_the_same_bits_as_batch_env_across_partial_resets():
     env = BatchedEnv("random_n4_v0", num_envs=5, **OPTS)
     env.set_seed(11)

@@ -17,6 +17,10 @@ consume). Its keys, shapes and specs come from the core's spec (``BatchEnv.spec`
   ``positions``, ``episode_length`` and the other ``episode_*`` statistics);
 - ``"done"``, ``"terminated"``, ``"truncated"`` (B, 1) bool: per env.
 
+``infos=[...]`` keeps only the outputs it names (output names of the core's schema, e.g.
+``["reward_terms", "success", "state"]``) besides the observation, reward and flags, as the
+remote ``BatchEnv``'s ``infos=`` does: fewer keys cost TorchRL less per step.
+
 Float64 outputs become float32, ``episode_length`` int64, per-robot and per-env scalars get a
 trailing axis of 1. Each step copies every output once into fresh tensors: TorchRL keeps the
 tensors a step returns (collectors stack them later), so handing out the core's buffers, which
@@ -65,13 +69,30 @@ def _torch_dtype(np_dtype: str):
     return torch.from_numpy(np.zeros(0, _np_dtype(np_dtype))).dtype
 
 
-def layout(spec: dict[str, Any]) -> list[tuple[tuple[str, ...], str, int | None, dict[str, Any]]]:
+def layout(
+    spec: dict[str, Any], infos: list[str] | tuple[str, ...] | None = None
+) -> list[tuple[tuple[str, ...], str, int | None, dict[str, Any]]]:
     """Where each output of the core's ``spec`` goes in the tensordict: (key, output name,
     column of ``reward_terms`` or None, the output's array spec). Per-robot and per-env scalars
-    get a trailing axis of 1 (TorchRL's reward and done shapes)."""
+    get a trailing axis of 1 (TorchRL's reward and done shapes). ``infos``: the outputs kept
+    besides the observation, reward and flags (None: every output); an unknown name is an
+    ``OptionsError`` naming it."""
+    names = [o["name"] for o in spec["outputs"]]
+    keep = None
+    if infos is not None:
+        from formation_gym.errors import OptionsError
+
+        if isinstance(infos, str):
+            raise OptionsError(f"infos: a list of output names, got the string {infos!r}")
+        unknown = [n for n in infos if n not in names]
+        if unknown:
+            raise OptionsError(f"infos: unknown output {unknown[0]!r}; the outputs are {names}")
+        keep = {_OBS, _REWARD, *_DONES, *infos}
     rows: list[tuple[tuple[str, ...], str, int | None, dict[str, Any]]] = []
     for o in spec["outputs"]:
         name = o["name"]
+        if keep is not None and name not in keep:
+            continue
         if name == _OBS:
             rows.append(((GROUP, "observation"), name, None, o))
         elif name == _REWARD:
@@ -157,6 +178,8 @@ def _define_batched_env(EnvBase):  # noqa: C901 - one class body
             num_envs: B.
             num_threads: the core's threads (0 = all cores).
             device: where the tensors go (the core steps on the CPU; default ``"cpu"``).
+            infos: the outputs kept in the tensordict besides ``obs``, ``reward``,
+                ``terminated`` and ``truncated`` (default: every output).
             **options: the formation_v0 options (``mode``, ``shield``, ``max_cycles``, ...).
         """
 
@@ -167,6 +190,7 @@ def _define_batched_env(EnvBase):  # noqa: C901 - one class body
             *,
             num_threads: int = 0,
             device: Any = "cpu",
+            infos: list[str] | tuple[str, ...] | None = None,
             **options: Any,
         ):
             self._env = BatchEnv(scenario, num_envs, num_threads=num_threads, autoreset="disabled", **options)
@@ -185,7 +209,7 @@ def _define_batched_env(EnvBase):  # noqa: C901 - one class body
             # (key, the core's NumPy buffer, column, dtype in the tensordict, shape), in schema order.
             self._reads = []
             leaves: dict[tuple[str, ...], Any] = {}
-            for key, name, column, o in layout(spec):
+            for key, name, column, o in layout(spec, infos):
                 shape = _shape(o, column)
                 self._reads.append((key, out[name], column, _np_dtype(o["dtype"]), (b, *shape)))
                 leaves[key] = _leaf_spec(o, (b, *shape))
