@@ -234,16 +234,14 @@ def main() -> None:
     args = ap.parse_args()
     if args.grazing_only or args.sliding_only:
         # One part rerun; with --readme it replaces that part of the saved run and its table.
-        part = {"grazing": grazing} if args.grazing_only else {"sliding": sliding}
-        for key, run in part.items():
-            out = run()
-            if args.readme:
-                with open(args.json, encoding="utf-8") as f:
-                    res = json.load(f)
-                res[key] = out
-                with open(args.json, "w", encoding="utf-8") as f:
-                    json.dump(res, f, indent=1)
-                write_tables(res)
+        key, out = ("grazing", grazing()) if args.grazing_only else ("sliding", sliding())
+        if args.readme:
+            with open(args.json, encoding="utf-8") as f:
+                res = json.load(f)
+            res[key] = out
+            with open(args.json, "w", encoding="utf-8") as f:
+                json.dump(res, f, indent=1)
+            write_tables(res)
         return
     if args.from_json:
         with open(args.from_json, encoding="utf-8") as f:

@@ -41,6 +41,7 @@ import numpy as np
 import formation_gym as fg
 from formation_gym.train import checkpoint as _ckpt
 from formation_gym.train.trainer import (
+    EVAL_COLUMNS,
     EVAL_SEED,
     HELDOUT_EPISODES,
     HELDOUT_SEED,
@@ -59,16 +60,7 @@ ARS_CURVE_COLUMNS = [
     "env_steps",
     "iteration",
     "wall_s",
-    "eval_success",
-    "eval_success_low",
-    "eval_success_high",
-    "eval_safe_success",
-    "eval_safe_success_low",
-    "eval_safe_success_high",
-    "eval_collisions",
-    "eval_effort",
-    "eval_formation_error_peak",
-    "eval_min_clearance",
+    *EVAL_COLUMNS,
     "train_score",
     "train_success",
     "train_safe_success",

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from formation_gym.train.vec_env import BatchVecEnv, VecEnv, env_seeds
+from formation_gym.train.vec_env import BatchVecEnv, VecEnv, WholeBatchAttrs, env_seeds
 
 __all__ = ["SafeVecEnv", "ShapeMixVecEnv"]
 
@@ -64,7 +64,7 @@ class SafeVecEnv(BatchVecEnv):
         return obs, rewards, dones, infos
 
 
-class ShapeMixVecEnv(VecEnv):
+class ShapeMixVecEnv(WholeBatchAttrs, VecEnv):
     """Envs of several shapes as one SB3 ``VecEnv`` (their sub-envs concatenated).
 
     Args:
@@ -135,20 +135,3 @@ class ShapeMixVecEnv(VecEnv):
     def close(self) -> None:
         for p in self.parts:
             p.close()
-
-    def get_attr(self, attr_name: str, indices=None) -> list[Any]:
-        return [getattr(self, attr_name)] * len(self._indices(indices))
-
-    def set_attr(self, attr_name: str, value: Any, indices=None) -> None:
-        setattr(self, attr_name, value)
-
-    def env_method(self, method_name: str, *method_args, indices=None, **method_kwargs) -> list[Any]:
-        raise AttributeError(f"ShapeMixVecEnv has no per-env method {method_name!r}")
-
-    def env_is_wrapped(self, wrapper_class, indices=None) -> list[bool]:
-        return [False] * len(self._indices(indices))
-
-    def _indices(self, indices) -> list[int]:
-        if indices is None:
-            return list(range(self.num_envs))
-        return [indices] if isinstance(indices, int) else list(indices)

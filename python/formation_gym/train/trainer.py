@@ -51,10 +51,8 @@ EVAL_SEED = 2_000_000
 HELDOUT_SEED = 1_000_000
 HELDOUT_EPISODES = 200
 
-CURVE_COLUMNS = [
-    "env_steps",
-    "decisions",
-    "wall_s",
+#: The learning curve's evaluation columns, shared by every trainer's ``curve.csv``.
+EVAL_COLUMNS = [
     "eval_success",
     "eval_success_low",
     "eval_success_high",
@@ -65,6 +63,13 @@ CURVE_COLUMNS = [
     "eval_effort",
     "eval_formation_error_peak",
     "eval_min_clearance",
+]
+
+CURVE_COLUMNS = [
+    "env_steps",
+    "decisions",
+    "wall_s",
+    *EVAL_COLUMNS,
     "train_episodes",
     "train_success",
     "train_safe_success",

@@ -69,7 +69,31 @@ def layout_seed(name: str) -> int | None:
     return int(tail) if sep and tail.isdigit() else None
 
 
-class BatchVecEnv(VecEnv):
+class WholeBatchAttrs:
+    """SB3's per-env attribute calls for a VecEnv whose sub-envs are one object: an attribute is
+    the env's own for every index, and there are no per-env methods or wrappers."""
+
+    num_envs: int
+
+    def get_attr(self, attr_name: str, indices=None) -> list[Any]:
+        return [getattr(self, attr_name)] * len(self._indices(indices))
+
+    def set_attr(self, attr_name: str, value: Any, indices=None) -> None:
+        setattr(self, attr_name, value)
+
+    def env_method(self, method_name: str, *method_args, indices=None, **method_kwargs) -> list[Any]:
+        raise AttributeError(f"{type(self).__name__} has no per-env method {method_name!r}")
+
+    def env_is_wrapped(self, wrapper_class, indices=None) -> list[bool]:
+        return [False] * len(self._indices(indices))
+
+    def _indices(self, indices) -> list[int]:
+        if indices is None:
+            return list(range(self.num_envs))
+        return [indices] if isinstance(indices, int) else list(indices)
+
+
+class BatchVecEnv(WholeBatchAttrs, VecEnv):
     """B envs of ``BatchEnv`` as B*k SB3 sub-envs sharing one policy.
 
     Args:
@@ -207,24 +231,7 @@ class BatchVecEnv(VecEnv):
     def close(self) -> None:
         self.batch.close()
 
-    def get_attr(self, attr_name: str, indices=None) -> list[Any]:
-        return [getattr(self, attr_name)] * len(self._indices(indices))
-
-    def set_attr(self, attr_name: str, value: Any, indices=None) -> None:
-        setattr(self, attr_name, value)
-
-    def env_method(self, method_name: str, *method_args, indices=None, **method_kwargs) -> list[Any]:
-        raise AttributeError(f"BatchVecEnv has no per-env method {method_name!r}")
-
-    def env_is_wrapped(self, wrapper_class, indices=None) -> list[bool]:
-        return [False] * len(self._indices(indices))
-
     # --- helpers -------------------------------------------------------------------------
-
-    def _indices(self, indices) -> list[int]:
-        if indices is None:
-            return list(range(self.num_envs))
-        return [indices] if isinstance(indices, int) else list(indices)
 
     def _obs(self) -> np.ndarray:
         o = self.batch.obs.reshape(self.num_envs, -1)
